@@ -1,0 +1,1 @@
+"""agloc.service — the HTTP service (FastAPI) and the ``agloc`` command line."""
