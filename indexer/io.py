@@ -1,0 +1,960 @@
+"""Point-cloud ingest (PLY, PCD, LAS, LAZ, COPC) and writers, shared by the indexer and the service.
+
+Result type
+    :class:`PointCloud` — ``xyz`` (N, 3) float64 in the units of the source's CRS as stored in the
+    file (no reprojection here; :func:`indexer.crs.to_utm` converts to UTM metres, heights included);
+    ``intensity`` (N,) float32 or None; ``classification`` (N,) uint8 (ASPRS classes) or None;
+    ``gps_time`` (N,) float64 seconds or None; ``crs`` a :class:`pyproj.CRS` or None; ``meta`` a dict
+    (``format``, ``source``, ``header_point_count``, ``points_read`` (decoded), ``points_dropped``
+    (by class), ``points_returned``, ``creation_date`` (:class:`datetime.date` or None),
+    ``gps_time_type`` ("adjusted_standard", "week" or None), ``crs_source`` ("explicit", "file" or
+    None), ``file_crs`` (the file's own CRS or None), ``bounds_query``, and format-specific entries:
+    LAS ``las_version``/``point_format``/``scales``/``offsets``, PLY ``ply_text``/``ply_byte_order``,
+    PCD ``pcd_encoding``/``pcd_fields``). ``meta`` holds Python objects (a CRS, a date): not JSON.
+
+Input
+    A path or raw bytes (an HTTP upload). The format is sniffed from the magic bytes (``ply`` line,
+    ``# .PCD``/``VERSION`` header, ``LASF``; COPC is a LAZ whose first VLR is the COPC info VLR);
+    ``fmt=`` ("ply", "pcd", "las", "laz", "copc") overrides the sniffing.
+
+Errors
+    Every problem with the input raises :class:`model.errors.InvalidPointCloud` (or a subclass:
+    :class:`~model.errors.UnsupportedFormat` for unknown formats) with a message that names the source
+    and says what is wrong: empty input, truncated or corrupt data (the header promises more points
+    than the file holds), missing x/y/z fields, non-finite coordinates. Decoder failures of any kind
+    are converted, including lazrs panics (``pyo3_runtime.PanicException``, a ``BaseException``);
+    only ``KeyboardInterrupt``, ``SystemExit``, ``GeneratorExit`` and ``MemoryError`` pass through.
+    NaN/inf coordinates: the file is refused (never silently dropped) since they mean a broken export;
+    note that organized ROS clouds that mark missing returns with NaN must be made dense first.
+
+Drop-class policy
+    ASPRS noise classes ``model.contract.NOISE_CLASSES`` (7 low noise, 18 high noise) are dropped at
+    read time by default; ``drop_classes`` replaces that set (pass ``(*NOISE_CLASSES, 12)`` to drop
+    more, ``()`` to keep everything). The number dropped is ``meta["points_dropped"]``. An empty
+    result after dropping/bounds is returned as is (the caller decides; preprocessing raises
+    ``TooSparse``); a file holding no points is refused.
+
+CRS policy
+    ``crs=`` given → it overrides whatever the file says (``meta["crs_source"] == "explicit"``);
+    otherwise the file's CRS (WKT VLR preferred, else GeoTIFF keys: laspy ``header.parse_crs()``);
+    PLY/PCD carry none. Refusing files without a CRS, feet → metres and the vertical unit (that of a
+    compound CRS's vertical part, else the horizontal unit) are handled in :mod:`indexer.crs`.
+
+Chunked reading
+    LAS/LAZ are streamed with ``laspy.open(...).chunk_iterator(chunk_size)`` (lazrs backend), noise
+    classes dropped per chunk; :func:`iter_las_chunks` exposes the chunks for tiling huge files.
+    COPC with ``bounds`` uses ``laspy.CopcReader`` and a ``laspy.copc.Bounds`` query (only the octree
+    nodes that overlap are decompressed); other formats are filtered after reading.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import io
+import os
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import laspy
+import numpy as np
+import plyfile
+import pypcd4
+import pyproj
+from laspy.copc import Bounds as _CopcBounds
+
+from model.contract import NOISE_CLASSES
+from model.errors import InvalidPointCloud, UnsupportedFormat
+
+__all__ = [
+    "FORMATS",
+    "LasInfo",
+    "PointCloud",
+    "iter_las_chunks",
+    "las_info",
+    "read_point_cloud",
+    "sniff_format",
+    "write_las",
+    "write_pcd",
+    "write_ply",
+]
+
+FORMATS: tuple[str, ...] = ("ply", "pcd", "las", "laz", "copc")
+"""Format names accepted by ``fmt=`` and returned by :func:`sniff_format`."""
+
+Source = str | os.PathLike | bytes | bytearray | memoryview
+BoundsXY = tuple[float, float, float, float]
+
+_PASS_THROUGH = (KeyboardInterrupt, SystemExit, GeneratorExit, MemoryError)
+_INTENSITY_NAMES = ("intensity", "scalar_intensity", "reflectance", "remission", "i")
+_LAZ = laspy.LazBackend.Lazrs
+
+
+@dataclass
+class PointCloud:
+    """A point cloud as read from a file.
+
+    ``xyz`` (N, 3) float64 in the source CRS units; ``intensity`` (N,) float32 | None;
+    ``classification`` (N,) uint8 | None; ``gps_time`` (N,) float64 s | None; ``crs`` pyproj.CRS | None.
+    """
+
+    xyz: np.ndarray
+    intensity: np.ndarray | None = None
+    classification: np.ndarray | None = None
+    gps_time: np.ndarray | None = None
+    crs: pyproj.CRS | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+
+@dataclass
+class LasInfo:
+    """Header summary of a LAS/LAZ/COPC file; ``bounds`` (xmin, ymin, zmin, xmax, ymax, zmax) in file units."""
+
+    path: Path
+    point_count: int
+    bounds: tuple[float, float, float, float, float, float]
+    crs: pyproj.CRS | None
+    creation_date: _dt.date | None
+    gps_time_type: str | None
+    size_bytes: int
+    format: str = "las"
+    version: str = ""
+    point_format: int = -1
+
+
+# ----------------------------------------------------------------------------------------------------
+# helpers
+
+
+def _source_name(source: Source, name: str | None) -> str:
+    if name:
+        return str(name)
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        return "<upload>"
+    return str(source)
+
+
+@contextmanager
+def _converting(src: str, what: str) -> Iterator[None]:
+    """Turn any decoder failure (including lazrs panics, a BaseException) into InvalidPointCloud."""
+    try:
+        yield
+    except InvalidPointCloud:
+        raise
+    except _PASS_THROUGH:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - pyo3 PanicException is a BaseException
+        raise _as_invalid(exc, src, what) from exc
+
+
+def _as_invalid(exc: BaseException, src: str, what: str) -> InvalidPointCloud:
+    text = str(exc).strip()
+    detail = text.splitlines()[0] if text else type(exc).__name__
+    if len(detail) > 200:
+        detail = detail[:200] + "..."
+    return InvalidPointCloud(f"{src}: {what} ({type(exc).__name__}: {detail})")
+
+
+def _load_bytes(source: Source, src: str) -> bytes | None:
+    """Raw bytes for a bytes source; None for a path (checked to exist and be non-empty)."""
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        data = bytes(source)
+        if not data:
+            raise InvalidPointCloud(f"{src}: empty upload (0 bytes)")
+        return data
+    path = Path(source)
+    if not path.is_file():
+        raise InvalidPointCloud(f"{src}: no such file")
+    if path.stat().st_size == 0:
+        raise InvalidPointCloud(f"{src}: empty file (0 bytes)")
+    return None
+
+
+def _head(source: Source, data: bytes | None, n: int = 4096) -> bytes:
+    if data is not None:
+        return data[:n]
+    with open(source, "rb") as fh:  # type: ignore[arg-type]
+        return fh.read(n)
+
+
+def _open_binary(source: Source, data: bytes | None) -> BinaryIO:
+    return io.BytesIO(data) if data is not None else open(source, "rb")  # type: ignore[arg-type]
+
+
+def _is_pcd_header(head: bytes) -> bool:
+    for raw in head.split(b"\n")[:12]:
+        line = raw.strip()
+        if not line:
+            continue
+        if line.startswith(b"# .PCD") or line.startswith(b"VERSION") or line.startswith(b"FIELDS"):
+            return True
+        if line.startswith(b"#"):
+            continue
+        return False
+    return False
+
+
+def _las_kind(head: bytes) -> str:
+    """'las', 'laz' or 'copc' from the first bytes of a LASF file (public header + first VLR)."""
+    if len(head) < 105:
+        return "las"
+    header_size = int.from_bytes(head[94:96], "little")
+    compressed = bool(head[104] & 0xC0)
+    if compressed and len(head) >= header_size + 54:
+        vlr = head[header_size : header_size + 54]
+        if vlr[2:18].rstrip(b"\0") == b"copc" and int.from_bytes(vlr[18:20], "little") == 1:
+            return "copc"
+    return "laz" if compressed else "las"
+
+
+def sniff_format(head: bytes) -> str | None:
+    """Format name ("ply", "pcd", "las", "laz", "copc") from the first bytes of a file, or None."""
+    if head.startswith(b"ply\n") or head.startswith(b"ply\r\n"):
+        return "ply"
+    if head.startswith(b"LASF"):
+        return _las_kind(head)
+    if _is_pcd_header(head):
+        return "pcd"
+    return None
+
+
+def _check_finite(xyz: np.ndarray, src: str) -> None:
+    finite = np.isfinite(xyz).all(axis=1)
+    if not finite.all():
+        bad = int((~finite).sum())
+        raise InvalidPointCloud(
+            f"{src}: {bad} of {len(xyz)} points have non-finite (NaN or inf) x/y/z coordinates; "
+            "the file is refused (fix the export rather than drop points silently)"
+        )
+
+
+def _apply_bounds(mask: np.ndarray | None, xyz: np.ndarray, bounds: BoundsXY | None) -> np.ndarray | None:
+    if bounds is None:
+        return mask
+    xmin, ymin, xmax, ymax = bounds
+    inside = (xyz[:, 0] >= xmin) & (xyz[:, 0] <= xmax) & (xyz[:, 1] >= ymin) & (xyz[:, 1] <= ymax)
+    return inside if mask is None else (mask & inside)
+
+
+def _subset(pc: PointCloud, keep: np.ndarray) -> PointCloud:
+    def cut(a: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None else a[keep]
+
+    return PointCloud(
+        xyz=pc.xyz[keep],
+        intensity=cut(pc.intensity),
+        classification=cut(pc.classification),
+        gps_time=cut(pc.gps_time),
+        crs=pc.crs,
+        meta=pc.meta,
+    )
+
+
+def _concat(parts: list[PointCloud], template: PointCloud | None = None) -> PointCloud:
+    if not parts:
+        assert template is not None
+        return template
+
+    def cat(name: str) -> np.ndarray | None:
+        arrays = [getattr(p, name) for p in parts]
+        if any(a is None for a in arrays):
+            return None
+        return np.concatenate(arrays)
+
+    first = parts[0]
+    return PointCloud(
+        xyz=np.concatenate([p.xyz for p in parts]).reshape(-1, 3),
+        intensity=cat("intensity"),
+        classification=cat("classification"),
+        gps_time=cat("gps_time"),
+        crs=first.crs,
+        meta=first.meta,
+    )
+
+
+def _drop_mask(classification: np.ndarray | None, drop: tuple[int, ...]) -> np.ndarray | None:
+    if classification is None or not drop:
+        return None
+    return ~np.isin(classification, drop)
+
+
+# ----------------------------------------------------------------------------------------------------
+# LAS / LAZ / COPC
+
+
+def _gps_time_type(header: laspy.LasHeader) -> str | None:
+    try:
+        kind = header.global_encoding.gps_time_type
+    except AttributeError:
+        return None
+    return "adjusted_standard" if int(kind) == 1 else "week"
+
+
+def _creation_date(header: laspy.LasHeader) -> _dt.date | None:
+    try:
+        date = header.creation_date
+    except (ValueError, OverflowError):
+        return None
+    if date is None or date.year <= 1:
+        return None
+    return date
+
+
+def _file_crs(header: laspy.LasHeader) -> tuple[pyproj.CRS | None, str | None]:
+    try:
+        return header.parse_crs(), None
+    except _PASS_THROUGH:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - a malformed CRS record must not crash the read
+        return None, f"{type(exc).__name__}: {exc}"
+
+
+def _las_meta(header: laspy.LasHeader, fmt: str, src: str) -> dict[str, Any]:
+    return {
+        "format": fmt,
+        "source": src,
+        "header_point_count": int(header.point_count),
+        "creation_date": _creation_date(header),
+        "gps_time_type": _gps_time_type(header),
+        "las_version": str(header.version),
+        "point_format": int(header.point_format.id),
+        "scales": tuple(float(s) for s in header.scales),
+        "offsets": tuple(float(o) for o in header.offsets),
+    }
+
+
+def _record_to_cloud(points: Any, has_gps: bool) -> PointCloud:
+    xyz = np.empty((len(points), 3), dtype=np.float64)
+    xyz[:, 0] = points.x
+    xyz[:, 1] = points.y
+    xyz[:, 2] = points.z
+    return PointCloud(
+        xyz=xyz,
+        intensity=np.asarray(points.intensity, dtype=np.float32),
+        classification=np.asarray(points.classification, dtype=np.uint8),
+        gps_time=np.asarray(points.gps_time, dtype=np.float64) if has_gps else None,
+    )
+
+
+def _check_uncompressed_size(header: laspy.LasHeader, size: int | None, src: str) -> None:
+    if size is None or header.are_points_compressed:
+        return
+    need = int(header.offset_to_point_data) + int(header.point_count) * int(header.point_format.size)
+    if need > size:
+        have = max(0, (size - int(header.offset_to_point_data)) // int(header.point_format.size))
+        raise InvalidPointCloud(
+            f"{src}: truncated LAS file (header says {header.point_count} points, "
+            f"only {have} fit in its {size} bytes)"
+        )
+
+
+def _check_laz_chunk_table(stream: BinaryIO, header: laspy.LasHeader, size: int, src: str) -> None:
+    """LAZ point data starts with the int64 offset of the chunk table; past the end of file = truncated."""
+    pos = stream.tell()
+    try:
+        stream.seek(int(header.offset_to_point_data))
+        raw = stream.read(8)
+    finally:
+        stream.seek(pos)
+    if len(raw) < 8:
+        raise InvalidPointCloud(f"{src}: truncated LAZ file (it ends inside its header, at byte {size})")
+    table = int.from_bytes(raw, "little", signed=True)
+    if table > size:
+        raise InvalidPointCloud(
+            f"{src}: truncated LAZ file (header says {header.point_count} points; the file is {size} bytes "
+            f"but its chunk table lies at byte {table})"
+        )
+
+
+def _iter_las(
+    source: Source,
+    data: bytes | None,
+    src: str,
+    fmt: str,
+    chunk_size: int,
+    drop: tuple[int, ...],
+    bounds: BoundsXY | None,
+    crs: pyproj.CRS | None,
+    meta_extra: dict[str, Any],
+) -> Iterator[PointCloud]:
+    """Yield filtered chunks; raises InvalidPointCloud when fewer points than promised could be read."""
+    size = len(data) if data is not None else Path(source).stat().st_size  # type: ignore[arg-type]
+    stream = _open_binary(source, data)
+    try:
+        with _converting(src, f"not a readable {fmt.upper()} file"):
+            reader = laspy.open(stream, mode="r", laz_backend=_LAZ, closefd=False)
+        with reader:
+            header = reader.header
+            _check_uncompressed_size(header, size, src)
+            file_crs, crs_error = _file_crs(header)
+            meta = _las_meta(header, fmt, src)
+            if crs_error:
+                meta["crs_error"] = crs_error
+            meta.update(meta_extra)
+            out_crs = crs if crs is not None else file_crs
+            meta["crs_source"] = "explicit" if crs is not None else ("file" if file_crs else None)
+            meta["file_crs"] = file_crs
+            has_gps = "gps_time" in header.point_format.dimension_names
+            expected = int(header.point_count)
+            if expected == 0:
+                raise InvalidPointCloud(f"{src}: the file holds no points (header point count is 0)")
+            if header.are_points_compressed:
+                _check_laz_chunk_table(stream, header, size, src)
+            read = dropped = 0
+            what = "corrupt LAZ data" if header.are_points_compressed else "corrupt LAS data"
+            it = reader.chunk_iterator(chunk_size)
+            while True:
+                try:
+                    points = next(it)
+                    if len(points) == 0:
+                        break
+                    chunk = _record_to_cloud(points, has_gps)
+                except StopIteration:
+                    break
+                except _PASS_THROUGH:
+                    raise
+                except BaseException as exc:  # noqa: BLE001 - lazrs panics are BaseExceptions
+                    if "fill whole buffer" in str(exc) or "UnexpectedEof" in str(exc):
+                        raise InvalidPointCloud(
+                            f"{src}: the {fmt.upper()} point data ends before the {expected} points its "
+                            f"header promises (truncated or corrupt file, or a header point count larger "
+                            f"than the file); decoding failed after {read} points"
+                        ) from exc
+                    raise _as_invalid(
+                        exc, src, f"{what} (header says {expected} points, decoding failed after {read})"
+                    ) from exc
+                read += len(chunk)
+                keep = _drop_mask(chunk.classification, drop)
+                if keep is not None:
+                    dropped += int((~keep).sum())
+                keep = _apply_bounds(keep, chunk.xyz, bounds)
+                if keep is not None:
+                    chunk = _subset(chunk, keep)
+                _check_finite(chunk.xyz, src)
+                chunk.crs = out_crs
+                meta["points_read"] = read
+                meta["points_dropped"] = dropped
+                chunk.meta = meta
+                yield chunk
+                if read >= expected:
+                    break
+            if read < expected:
+                raise InvalidPointCloud(
+                    f"{src}: truncated {fmt.upper()} stream (header says {expected} points, "
+                    f"only {read} could be read)"
+                )
+    finally:
+        stream.close()
+
+
+def _empty_cloud(with_gps: bool, crs: pyproj.CRS | None, meta: dict[str, Any]) -> PointCloud:
+    return PointCloud(
+        xyz=np.empty((0, 3), np.float64),
+        intensity=np.empty(0, np.float32),
+        classification=np.empty(0, np.uint8),
+        gps_time=np.empty(0, np.float64) if with_gps else None,
+        crs=crs,
+        meta=meta,
+    )
+
+
+def _read_las(
+    source: Source,
+    data: bytes | None,
+    src: str,
+    fmt: str,
+    drop: tuple[int, ...],
+    bounds: BoundsXY | None,
+    crs: pyproj.CRS | None,
+    chunk_size: int = 100_000,
+) -> PointCloud:
+    parts = list(_iter_las(source, data, src, fmt, chunk_size, drop, bounds, crs, {"bounds_query": bounds}))
+    if not parts:  # pragma: no cover - the iterator raises before yielding nothing
+        raise InvalidPointCloud(f"{src}: no points could be read")
+    pc = _concat(parts)
+    pc.meta["points_returned"] = len(pc)
+    return pc
+
+
+def _read_copc(
+    source: Source,
+    data: bytes | None,
+    src: str,
+    drop: tuple[int, ...],
+    bounds: BoundsXY | None,
+    crs: pyproj.CRS | None,
+) -> PointCloud:
+    if bounds is None:
+        return _read_las(source, data, src, "copc", drop, None, crs)
+    stream = _open_binary(source, data)
+    try:
+        with _converting(src, "not a readable COPC file"):
+            reader = laspy.CopcReader(stream, close_fd=False)
+        header = reader.header
+        if int(header.point_count) == 0:
+            raise InvalidPointCloud(f"{src}: the file holds no points (header point count is 0)")
+        file_crs, crs_error = _file_crs(header)
+        meta = _las_meta(header, "copc", src)
+        if crs_error:
+            meta["crs_error"] = crs_error
+        xmin, ymin, xmax, ymax = (float(b) for b in bounds)
+        query = _CopcBounds(mins=np.array([xmin, ymin]), maxs=np.array([xmax, ymax]))
+        with _converting(src, "corrupt COPC data in the bounds query"):
+            points = reader.query(bounds=query)
+            has_gps = "gps_time" in header.point_format.dimension_names
+            pc = _record_to_cloud(points, has_gps)
+    finally:
+        stream.close()
+    keep = _drop_mask(pc.classification, drop)
+    dropped = 0 if keep is None else int((~keep).sum())
+    read = len(pc)
+    if keep is not None:
+        pc = _subset(pc, keep)
+    _check_finite(pc.xyz, src)
+    meta.update(
+        bounds_query=bounds,
+        points_read=read,
+        points_dropped=dropped,
+        points_returned=len(pc),
+        crs_source="explicit" if crs is not None else ("file" if file_crs else None),
+        file_crs=file_crs,
+    )
+    pc.crs = crs if crs is not None else file_crs
+    pc.meta = meta
+    return pc
+
+
+# ----------------------------------------------------------------------------------------------------
+# PLY / PCD
+
+
+def _finish_plain(
+    xyz: np.ndarray,
+    intensity: np.ndarray | None,
+    src: str,
+    fmt: str,
+    bounds: BoundsXY | None,
+    crs: pyproj.CRS | None,
+    meta_extra: dict[str, Any],
+) -> PointCloud:
+    n = len(xyz)
+    if n == 0:
+        raise InvalidPointCloud(f"{src}: the {fmt.upper()} file holds no points")
+    _check_finite(xyz, src)
+    pc = PointCloud(xyz=xyz, intensity=intensity, crs=crs)
+    keep = _apply_bounds(None, xyz, bounds)
+    if keep is not None:
+        pc = _subset(pc, keep)
+    pc.meta = {
+        "format": fmt,
+        "source": src,
+        "header_point_count": n,
+        "points_read": n,
+        "points_dropped": 0,
+        "points_returned": len(pc),
+        "creation_date": None,
+        "gps_time_type": None,
+        "crs_source": "explicit" if crs is not None else None,
+        "file_crs": None,
+        "bounds_query": bounds,
+        **meta_extra,
+    }
+    return pc
+
+
+_PLY_SIZES = {
+    **dict.fromkeys(("char", "int8", "uchar", "uint8"), 1),
+    **dict.fromkeys(("short", "int16", "ushort", "uint16"), 2),
+    **dict.fromkeys(("int", "int32", "uint", "uint32", "float", "float32"), 4),
+    **dict.fromkeys(("double", "float64"), 8),
+}
+
+
+def _check_ply_size(head: bytes, size: int, src: str) -> None:
+    """Refuse a PLY whose header promises more rows than its body can hold (before any allocation)."""
+    end = head.find(b"end_header")
+    if end < 0:
+        return  # no complete header in the first bytes: let plyfile report it
+    body_start = head.find(b"\n", end)
+    if body_start < 0:
+        return
+    body = size - body_start - 1
+    ascii_fmt = False
+    count = 0
+    per_row = 0
+    elements: list[tuple[str, int, int]] = []
+    name = ""
+    for raw in head[:end].decode("ascii", "replace").splitlines():
+        parts = raw.split()
+        if not parts:
+            continue
+        if parts[0] == "format" and len(parts) > 1:
+            ascii_fmt = parts[1] == "ascii"
+        elif parts[0] == "element" and len(parts) >= 3 and parts[2].isdigit():
+            if name:
+                elements.append((name, count, per_row))
+            name, count, per_row = parts[1], int(parts[2]), 0
+        elif parts[0] == "property" and len(parts) >= 3:
+            if ascii_fmt:
+                per_row += 2  # at least one digit and a separator per value
+            elif parts[1] == "list" and len(parts) >= 5:
+                per_row += _PLY_SIZES.get(parts[2], 1)
+            else:
+                per_row += _PLY_SIZES.get(parts[1], 1)
+    if name:
+        elements.append((name, count, per_row))
+    need = sum(c * r for _, c, r in elements)
+    if need > body:
+        counts = ", ".join(f"{c} {n}" for n, c, _ in elements)
+        raise InvalidPointCloud(
+            f"{src}: truncated PLY file (header says {counts}: at least {need} bytes of data, "
+            f"but only {max(body, 0)} follow the header)"
+        )
+
+
+def _read_ply(
+    source: Source, data: bytes | None, src: str, bounds: BoundsXY | None, crs: pyproj.CRS | None
+) -> PointCloud:
+    size = len(data) if data is not None else Path(source).stat().st_size  # type: ignore[arg-type]
+    _check_ply_size(_head(source, data, 65536), size, src)
+    stream = _open_binary(source, data)
+    try:
+        with _converting(src, "not a readable PLY file (corrupt or truncated)"):
+            ply = plyfile.PlyData.read(stream)
+            names = [el.name for el in ply.elements]
+            if "vertex" not in names:
+                raise InvalidPointCloud(f"{src}: PLY file has no 'vertex' element (elements: {names})")
+            vertex = ply["vertex"].data
+            props = {p.lower(): p for p in (vertex.dtype.names or ())}
+            missing = [a for a in ("x", "y", "z") if a not in props]
+            if missing:
+                raise InvalidPointCloud(
+                    f"{src}: PLY vertices lack the coordinate field(s) {', '.join(missing)} "
+                    f"(fields present: {', '.join(vertex.dtype.names or ()) or 'none'})"
+                )
+            xyz = np.empty((len(vertex), 3), dtype=np.float64)
+            for i, a in enumerate("xyz"):
+                xyz[:, i] = vertex[props[a]]
+            intensity = None
+            for cand in _INTENSITY_NAMES:
+                if cand in props:
+                    intensity = np.asarray(vertex[props[cand]], dtype=np.float32)
+                    break
+            extra = {"ply_text": bool(ply.text), "ply_byte_order": ply.byte_order}
+    finally:
+        stream.close()
+    return _finish_plain(xyz, intensity, src, "ply", bounds, crs, extra)
+
+
+def _read_pcd(
+    source: Source, data: bytes | None, src: str, bounds: BoundsXY | None, crs: pyproj.CRS | None
+) -> PointCloud:
+    stream = _open_binary(source, data)
+    try:
+        with _converting(src, "not a readable PCD file (corrupt or truncated)"):
+            pcd = pypcd4.PointCloud.from_fileobj(stream)  # type: ignore[arg-type]
+            md = pcd.metadata
+            fields = list(md.fields)
+            missing = [a for a in ("x", "y", "z") if a not in fields]
+            if missing:
+                raise InvalidPointCloud(
+                    f"{src}: PCD file lacks the coordinate field(s) {', '.join(missing)} "
+                    f"(fields present: {', '.join(fields) or 'none'})"
+                )
+            got = len(pcd.pc_data)
+            if got != int(md.points):
+                raise InvalidPointCloud(
+                    f"{src}: truncated PCD data (header says {md.points} points, only {got} could be read)"
+                )
+            arr = pcd.pc_data
+            xyz = np.empty((got, 3), dtype=np.float64)
+            for i, a in enumerate("xyz"):
+                xyz[:, i] = arr[a]
+            intensity = None
+            lower = {f.lower(): f for f in fields}
+            for cand in _INTENSITY_NAMES:
+                if cand in lower:
+                    intensity = np.asarray(arr[lower[cand]], dtype=np.float32)
+                    break
+            extra = {"pcd_encoding": md.data.value, "pcd_fields": tuple(fields)}
+    finally:
+        stream.close()
+    return _finish_plain(xyz, intensity, src, "pcd", bounds, crs, extra)
+
+
+# ----------------------------------------------------------------------------------------------------
+# public readers
+
+
+def _explicit_crs(crs: pyproj.CRS | str | int | None, src: str) -> pyproj.CRS | None:
+    if crs is None:
+        return None
+    if isinstance(crs, pyproj.CRS):
+        return crs
+    try:
+        return pyproj.CRS.from_user_input(crs)
+    except pyproj.exceptions.CRSError as exc:
+        raise InvalidPointCloud(
+            f"{src}: the CRS given explicitly ({crs!r}) is not understood: {exc}"
+        ) from exc
+
+
+def read_point_cloud(
+    source: Source,
+    *,
+    fmt: str | None = None,
+    crs: pyproj.CRS | str | int | None = None,
+    drop_classes: Iterable[int] = NOISE_CLASSES,
+    bounds: BoundsXY | None = None,
+    name: str | None = None,
+) -> PointCloud:
+    """Read a PLY/PCD/LAS/LAZ/COPC file (path or raw bytes) into a :class:`PointCloud`.
+
+    ``xyz`` stays in the file's CRS units. ``fmt`` overrides format sniffing; ``crs`` overrides the
+    file's CRS; ``drop_classes`` are ASPRS classes removed at read time; ``bounds``
+    (xmin, ymin, xmax, ymax) in file units keeps only points inside (a COPC octree query for COPC);
+    ``name`` labels a bytes source in messages (e.g. the upload's filename).
+    Raises InvalidPointCloud (UnsupportedFormat for unknown formats).
+    """
+    src = _source_name(source, name)
+    data = _load_bytes(source, src)
+    head = _head(source, data)
+    if fmt is not None:
+        fmt = fmt.lower().lstrip(".")
+        if fmt not in FORMATS:
+            raise UnsupportedFormat(f"{src}: unknown format {fmt!r} (supported: {', '.join(FORMATS)})")
+    else:
+        fmt = sniff_format(head)
+        if fmt is None:
+            raise UnsupportedFormat(
+                f"{src}: unsupported or unrecognised point-cloud format (first bytes {head[:8]!r}); "
+                "supported: PLY, PCD, LAS, LAZ, COPC"
+            )
+    explicit = _explicit_crs(crs, src)
+    drop = tuple(int(c) for c in drop_classes)
+    if bounds is not None:
+        bounds = tuple(float(b) for b in bounds)  # type: ignore[assignment]
+        if len(bounds) != 4 or not (bounds[0] <= bounds[2] and bounds[1] <= bounds[3]):
+            raise ValueError(f"bounds must be (xmin, ymin, xmax, ymax), got {bounds}")
+    if fmt == "ply":
+        return _read_ply(source, data, src, bounds, explicit)
+    if fmt == "pcd":
+        return _read_pcd(source, data, src, bounds, explicit)
+    if fmt == "copc":
+        return _read_copc(source, data, src, drop, bounds, explicit)
+    return _read_las(source, data, src, fmt, drop, bounds, explicit)
+
+
+def iter_las_chunks(
+    path: str | os.PathLike | bytes,
+    *,
+    chunk_size: int = 1_000_000,
+    drop_classes: Iterable[int] = NOISE_CLASSES,
+    bounds: BoundsXY | None = None,
+    name: str | None = None,
+) -> Iterator[PointCloud]:
+    """Stream a LAS/LAZ/COPC file as PointCloud chunks of at most ``chunk_size`` points (file CRS units).
+
+    Noise classes are dropped per chunk; the ``meta`` dict is shared by all chunks and holds running
+    counts. Raises InvalidPointCloud (possibly after some chunks were yielded) on truncation/corruption.
+    """
+    src = _source_name(path, name)
+    data = _load_bytes(path, src)
+    fmt = sniff_format(_head(path, data))
+    if fmt not in ("las", "laz", "copc"):
+        raise UnsupportedFormat(f"{src}: not a LAS/LAZ/COPC file")
+    drop = tuple(int(c) for c in drop_classes)
+    yield from _iter_las(path, data, src, fmt, chunk_size, drop, bounds, None, {"bounds_query": bounds})
+
+
+def las_info(path: str | os.PathLike) -> LasInfo:
+    """Read only the header of a LAS/LAZ/COPC file (no point decompression)."""
+    src = str(path)
+    _load_bytes(path, src)
+    p = Path(path)
+    fmt = sniff_format(_head(p, None))
+    if fmt not in ("las", "laz", "copc"):
+        raise UnsupportedFormat(f"{src}: not a LAS/LAZ/COPC file")
+    with _converting(src, f"not a readable {fmt.upper()} header"):
+        with laspy.open(p, mode="r", laz_backend=_LAZ) as reader:
+            h = reader.header
+    crs, _ = _file_crs(h)
+    mins, maxs = h.mins, h.maxs
+    return LasInfo(
+        path=p,
+        point_count=int(h.point_count),
+        bounds=(
+            float(mins[0]),
+            float(mins[1]),
+            float(mins[2]),
+            float(maxs[0]),
+            float(maxs[1]),
+            float(maxs[2]),
+        ),
+        crs=crs,
+        creation_date=_creation_date(h),
+        gps_time_type=_gps_time_type(h),
+        size_bytes=p.stat().st_size,
+        format=fmt,
+        version=str(h.version),
+        point_format=int(h.point_format.id),
+    )
+
+
+# ----------------------------------------------------------------------------------------------------
+# writers
+
+
+def _check_xyz(xyz: np.ndarray) -> np.ndarray:
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise InvalidPointCloud(f"xyz must have shape (N, 3), got {xyz.shape}")
+    if not np.isfinite(xyz).all():
+        raise InvalidPointCloud("xyz contains NaN or inf; refusing to write")
+    return xyz
+
+
+def _check_len(arr: Any, n: int, what: str) -> np.ndarray | None:
+    if arr is None:
+        return None
+    a = np.asarray(arr)
+    if a.shape != (n,):
+        raise InvalidPointCloud(f"{what} must have shape ({n},), got {a.shape}")
+    return a
+
+
+def write_las(
+    path: str | os.PathLike,
+    xyz: np.ndarray,
+    *,
+    crs: pyproj.CRS | str | int | None,
+    classification: np.ndarray | None = None,
+    intensity: np.ndarray | None = None,
+    gps_time: np.ndarray | None = None,
+    return_number: np.ndarray | None = None,
+    number_of_returns: np.ndarray | None = None,
+    scale: float = 0.01,
+    point_format: int = 6,
+    gps_time_type: str = "adjusted_standard",
+    creation_date: _dt.date | None = None,
+) -> None:
+    """Write a LAS (``.las``) or LAZ (``.laz``, lazrs) file.
+
+    ``xyz`` (N, 3) float64 in ``crs`` units, stored with ``scale`` (default 0.01) and per-axis offsets
+    from the data's minimum. ``point_format`` 6 (LAS 1.4, CRS as a WKT VLR) or 1/3 (LAS 1.2, CRS as
+    GeoTIFF keys, WKT VLR when the CRS has no GeoTIFF form); ``crs=None`` writes no CRS.
+    ``classification`` uint8 (0..31 for formats 1/3); ``intensity`` 0..65535; ``gps_time`` seconds
+    (``gps_time_type`` "adjusted_standard" or "week"); returns 1-based counts; ``creation_date``
+    defaults to today (pass one for byte-reproducible files).
+    """
+    if gps_time_type not in ("adjusted_standard", "week"):
+        raise ValueError(f"gps_time_type must be 'adjusted_standard' or 'week', got {gps_time_type!r}")
+    if point_format not in (1, 3, 6):
+        raise ValueError(f"point_format must be 1, 3 or 6, got {point_format}")
+    xyz = _check_xyz(xyz)
+    n = len(xyz)
+    path = Path(path)
+    version = "1.4" if point_format >= 6 else "1.2"
+    header = laspy.LasHeader(point_format=point_format, version=version)
+    mins = xyz.min(axis=0) if n else np.zeros(3)
+    maxs = xyz.max(axis=0) if n else np.zeros(3)
+    offsets = np.floor(mins)
+    header.offsets = offsets
+    header.scales = np.array([scale, scale, scale], dtype=np.float64)
+    if n and np.any((maxs - offsets) / scale > np.iinfo(np.int32).max):
+        raise InvalidPointCloud(f"extent too large for scale {scale}: max - offset = {maxs - offsets}")
+    header.global_encoding.gps_time_type = (
+        laspy.header.GpsTimeType.STANDARD
+        if gps_time_type == "adjusted_standard"
+        else laspy.header.GpsTimeType.WEEK_TIME
+    )
+    header.creation_date = creation_date if creation_date is not None else _dt.date.today()
+    if crs is not None:
+        crs_obj = pyproj.CRS.from_user_input(crs)
+        try:
+            header.add_crs(crs_obj)
+        except Exception:  # GeoTIFF keys cannot express this CRS: fall back to a WKT VLR
+            header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(crs_obj.to_wkt()))
+    las = laspy.LasData(header)
+    las.x = xyz[:, 0]
+    las.y = xyz[:, 1]
+    las.z = xyz[:, 2]
+    cls = _check_len(classification, n, "classification")
+    if cls is not None:
+        las.classification = cls.astype(np.uint8)
+    inten = _check_len(intensity, n, "intensity")
+    if inten is not None:
+        las.intensity = np.clip(np.round(inten), 0, 65535).astype(np.uint16)
+    gps = _check_len(gps_time, n, "gps_time")
+    if gps is not None:
+        las.gps_time = gps.astype(np.float64)
+    rn = _check_len(return_number, n, "return_number")
+    if rn is not None:
+        las.return_number = rn.astype(np.uint8)
+    nr = _check_len(number_of_returns, n, "number_of_returns")
+    if nr is not None:
+        las.number_of_returns = nr.astype(np.uint8)
+    elif rn is not None:
+        las.number_of_returns = rn.astype(np.uint8)
+    compress = path.suffix.lower() == ".laz"
+    las.write(str(path), do_compress=compress, laz_backend=_LAZ if compress else None)
+
+
+def write_ply(
+    path: str | os.PathLike,
+    xyz: np.ndarray,
+    *,
+    intensity: np.ndarray | None = None,
+    binary: bool = True,
+    big_endian: bool = False,
+    double: bool = False,
+) -> None:
+    """Write a PLY vertex file: x/y/z float32 (``double=True``: float64), optional float32 intensity.
+
+    ``binary=False`` writes ASCII; ``big_endian`` picks binary_big_endian.
+    """
+    xyz = _check_xyz(xyz)
+    inten = _check_len(intensity, len(xyz), "intensity")
+    ftype = "f8" if double else "f4"
+    dtype = [("x", ftype), ("y", ftype), ("z", ftype)]
+    if inten is not None:
+        dtype.append(("intensity", "f4"))
+    arr = np.empty(len(xyz), dtype=dtype)
+    arr["x"], arr["y"], arr["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    if inten is not None:
+        arr["intensity"] = inten
+    el = plyfile.PlyElement.describe(arr, "vertex")
+    order = ">" if big_endian else "<"
+    plyfile.PlyData([el], text=not binary, byte_order=order).write(str(path))
+
+
+def write_pcd(
+    path: str | os.PathLike,
+    xyz: np.ndarray,
+    *,
+    intensity: np.ndarray | None = None,
+    binary: bool = True,
+    double: bool = False,
+) -> None:
+    """Write a PCD v0.7 file (as PCL/ROS do): x/y/z float32 (``double=True``: float64), optional intensity.
+
+    ``binary=False`` writes ASCII.
+    """
+    xyz = _check_xyz(xyz)
+    inten = _check_len(intensity, len(xyz), "intensity")
+    ftype = np.float64 if double else np.float32
+    arrays = [xyz[:, 0].astype(ftype), xyz[:, 1].astype(ftype), xyz[:, 2].astype(ftype)]
+    fields = ["x", "y", "z"]
+    types: list[type] = [ftype, ftype, ftype]
+    if inten is not None:
+        arrays.append(inten.astype(np.float32))
+        fields.append("intensity")
+        types.append(np.float32)
+    pcd = pypcd4.PointCloud.from_points(arrays, fields, types)
+    enc = pypcd4.Encoding.BINARY if binary else pypcd4.Encoding.ASCII
+    pcd.save(Path(path), encoding=enc)

@@ -1,0 +1,34 @@
+"""Shared pytest fixtures (keep minimal: helpers put their own fixtures in their own test files)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _fetch_module():
+    spec = importlib.util.spec_from_file_location(
+        "_agloc_fetch_test_data", REPO / "tools" / "fetch_test_data.py"
+    )
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses need the module registered
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="session")
+def als_data() -> Path:
+    """Directory holding the real ALS sample files (``../shared/data`` if present, else ``.cache/als-data``)."""
+    d = _fetch_module().als_data_dir()
+    if d is None:
+        pytest.fail(
+            "real ALS test files not found in ../shared/data or .cache/als-data; "
+            "run `python tools/fetch_test_data.py` first (make test does)"
+        )
+    return d
