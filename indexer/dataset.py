@@ -1,0 +1,465 @@
+"""Data-set builder: synthetic cities → a training / evaluation set in the CS-Campus3D on-disk layout.
+
+Input: synthetic-city directories (``indexer.synth`` output)::
+
+    CITY/city.json                       seed, epsg, origin, params
+    CITY/als/*.laz                       classified ALS tiles (UTM)
+    CITY/ground/poses.csv                scan_id,trajectory,file,easting,northing,z,yaw_rad,n_points
+    CITY/ground/<trajectory>/<scan>.ply  ground scans in the sensor frame (origin at sensor, x forward)
+
+Preprocessing is :func:`model.preprocess.preprocess_submap`, exactly as the indexer and the service
+use it: ALS database submaps on the UTM grid (:func:`indexer.tiling.iter_submaps`) with the
+``classification`` ground method (synthetic ALS is classified); ground submaps with ``fast`` (the
+service's query method), centred on the sensor, cropped to the same 100 m square. Ground scans are
+rotated by their pose yaw into the east/north frame (``rotate_to_enu``), like CS-Campus3D, whose
+ground and aerial submaps share orientation.
+
+Output (mirrors CS-Campus3D / PointNetVLAD, as read by CrossLoc3D's ``datasets/umd.py``;
+``out_dir`` plays the role of ``benchmark_datasets/``)::
+
+    out_dir/umd/<seq>/umd_aerial_cloud_20m_100coverage_4096/<name>.bin   float64 (4096, 3), C order
+    out_dir/umd/<seq>/umd_aerial_cloud_20m_100coverage_4096.csv          file,northing,easting
+    out_dir/umd/<seq>/meta.csv                                           file,northing,easting,n_real,n_nonground,ground_z
+    out_dir/training_queries_umd_4096.pickle   {i: {"query": rel_path, "northing", "easting",
+                                                    "positives": [i...], "negatives": [i...]}}
+    out_dir/umd_evaluation_database.pickle     [ {i: {"query", "northing", "easting"}} per eval set ]
+    out_dir/umd_evaluation_query.pickle        [ {i: {"query", "northing", "easting", m: [db idx]}} per eval set ]
+    out_dir/build.json                         seeds, split, counts, skipped, parameters
+
+Sequences are ``<city>_aerial`` and ``<city>_ground_<trajectory>``; a path containing ``ground`` is a
+ground submap (the same rule holds for the real CS-Campus3D names ``umcp_lidar5_ground_umd_gps_*``
+vs ``umcp_lidar5_cloud_*``). The training catalogue lists aerial submaps first, then ground submaps.
+Positives: same city and centre distance ``< positive_radius`` (100 m), self excluded; negatives:
+other cities, or same city at ``>= negative_radius``. Evaluation set ``k`` pairs database ``k`` (the
+aerial submaps of one city) with query set ``k`` (that city's test ground submaps); each query's key
+``m`` lists its positives in database ``m`` (empty for other cities). Sets: first the train cities
+with test trajectories (within-city split by trajectory), then whole held-out test cities.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import pickle
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from model.contract import MIN_POINTS, N_POINTS, POSITIVE_RADIUS_M, STRIDE_M, TILE_SIZE_M
+from model.errors import InvalidPointCloud, TooSparse
+
+SUBMAP_DIR = "umd_aerial_cloud_20m_100coverage_4096"
+"""Per-sequence folder of ``.bin`` files and stem of its CSV (the CS-Campus3D name)."""
+TRAIN_PICKLE = "training_queries_umd_4096.pickle"
+EVAL_DATABASE_PICKLE = "umd_evaluation_database.pickle"
+EVAL_QUERY_PICKLE = "umd_evaluation_query.pickle"
+BUILD_JSON = "build.json"
+
+
+@dataclass
+class SubmapEntry:
+    """One written submap: rel_path (from out_dir), northing/easting (m, UTM), city, kind
+    (``"aerial"`` | ``"ground"``), trajectory (ground only), n_real, n_nonground, ground_z (m)."""
+
+    rel_path: str
+    northing: float
+    easting: float
+    city: str
+    kind: str
+    trajectory: str = ""
+    n_real: int = 0
+    n_nonground: int = 0
+    ground_z: float = 0.0
+
+
+@dataclass
+class CityResult:
+    """Submaps written for one city, and what was skipped (``{"id": ..., "reason": ...}``)."""
+
+    name: str
+    seed: int | None
+    aerial: list[SubmapEntry] = field(default_factory=list)
+    ground: list[SubmapEntry] = field(default_factory=list)
+    skipped_aerial: list[dict] = field(default_factory=list)
+    skipped_ground: list[dict] = field(default_factory=list)
+
+
+# ------------------------------------------------------------------------------------------- workers
+
+
+def _preprocess_job(job: dict) -> dict:
+    """Worker: preprocess one submap and write its .bin; returns metadata or the skip reason."""
+    from model.preprocess import preprocess_submap
+
+    try:
+        sm = preprocess_submap(
+            job["xyz"],
+            job["center"],
+            ground=job["ground"],
+            classification=job.get("classification"),
+            submap_id=job["id"],
+            n_points=job["n_points"],
+            half_size=job["tile_size"] / 2.0,
+            min_points=job["min_points"],
+            sensor_z=job.get("sensor_z"),
+            crop_half_size=job.get("crop_half_size"),
+        )
+    except TooSparse as exc:
+        return {"id": job["id"], "skipped": str(exc)}
+    out = Path(job["out_path"])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.ascontiguousarray(sm.points, dtype=np.float64).tofile(out)
+    return {"id": job["id"], "n_real": sm.n_real, "n_nonground": sm.n_nonground, "ground_z": sm.ground_z}
+
+
+def _run_jobs(jobs: Iterator[dict], workers: int, on_result: Callable[[dict, dict], None]) -> None:
+    """Run jobs inline (workers <= 1) or on a process pool with a bounded queue (flat memory)."""
+    if workers <= 1:
+        for job in jobs:
+            on_result(job, _preprocess_job(job))
+        return
+    max_inflight = 4 * workers
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        inflight: dict[Future, dict] = {}
+        for job in jobs:
+            meta = {k: v for k, v in job.items() if k not in ("xyz", "classification")}
+            inflight[pool.submit(_preprocess_job, job)] = meta
+            if len(inflight) >= max_inflight:
+                done, _ = wait(inflight, return_when=FIRST_COMPLETED)
+                for f in done:
+                    on_result(inflight.pop(f), f.result())
+        for f in list(inflight):
+            on_result(inflight.pop(f), f.result())
+
+
+# ------------------------------------------------------------------------------------------- cities
+
+
+def read_city_json(city_dir: Path) -> dict:
+    """``CITY/city.json`` as a dict ({} when absent)."""
+    p = Path(city_dir) / "city.json"
+    return json.loads(p.read_text()) if p.exists() else {}
+
+
+def read_poses(city_dir: Path) -> list[dict]:
+    """Rows of ``CITY/ground/poses.csv`` with numeric fields converted (easting, northing, z, yaw_rad m/rad)."""
+    p = Path(city_dir) / "ground" / "poses.csv"
+    if not p.exists():
+        return []
+    rows = []
+    with p.open(newline="") as f:
+        for r in csv.DictReader(f):
+            for k in ("easting", "northing", "z", "yaw_rad"):
+                r[k] = float(r[k])
+            rows.append(r)
+    return rows
+
+
+def split_trajectories(
+    trajectories: Sequence[str], test_trajectories: Sequence[str] | None, test_fraction: float
+) -> tuple[list[str], list[str]]:
+    """(train, test) trajectory names. Explicit ``test_trajectories`` win (names, or ``city:name``
+    already resolved by the caller); otherwise the last ``ceil(test_fraction * n)`` by sorted name,
+    at least one when there are two or more trajectories."""
+    trajs = sorted(set(trajectories))
+    if test_trajectories is not None:
+        test = [t for t in trajs if t in set(test_trajectories)]
+    else:
+        k = math.ceil(test_fraction * len(trajs)) if len(trajs) >= 2 else 0
+        test = trajs[len(trajs) - k :] if k else []
+    train = [t for t in trajs if t not in set(test)]
+    return train, test
+
+
+def _rel(seq: str, name: str) -> str:
+    return f"umd/{seq}/{SUBMAP_DIR}/{name}.bin"
+
+
+def _aerial_jobs(city_dir: Path, name: str, out_dir: Path, p: dict, result: CityResult) -> Iterator[dict]:
+    from indexer.crs import utm_zone_label
+    from indexer.tiling import TilingReport, iter_submaps, tile_id
+
+    info = read_city_json(city_dir)
+    epsg = int(info.get("epsg", 32611))
+    files = sorted((city_dir / "als").glob("*.la[sz]"))
+    report = TilingReport()
+    zone = utm_zone_label(epsg)
+    seq = f"{name}_aerial"
+    for sm in iter_submaps(
+        files, utm_epsg=epsg, stride=p["stride"], tile_size=p["tile_size"], min_points=p["min_points"],
+        policy=p["edge_policy"], report=report,
+    ):
+        tid = tile_id(name, zone, sm.center[0], sm.center[1])
+        yield {
+            "xyz": sm.points, "classification": sm.classification, "center": sm.center, "id": tid,
+            "ground": p["als_ground_method"], "n_points": p["n_points"], "tile_size": p["tile_size"],
+            "min_points": p["min_points"], "out_path": str(out_dir / _rel(seq, tid)),
+            "rel_path": _rel(seq, tid), "easting": float(sm.center[0]), "northing": float(sm.center[1]),
+            "kind": "aerial", "city": name,
+        }
+    for s in report.skipped:
+        result.skipped_aerial.append({"id": tile_id(name, zone, *s.center), "reason": s.reason})
+
+
+def _ground_jobs(city_dir: Path, name: str, out_dir: Path, p: dict, trajs: set[str]) -> Iterator[dict]:
+    from indexer.io import read_point_cloud
+
+    for i, r in enumerate(read_poses(city_dir)):
+        if r["trajectory"] not in trajs or i % p["scan_step"]:
+            continue
+        # ``file`` is relative to the city folder (or to ground/); fall back to ground/<traj>/<name>.
+        cands = [city_dir / r["file"], city_dir / "ground" / r["file"],
+                 city_dir / "ground" / r["trajectory"] / Path(r["file"]).name]
+        path = next((c for c in cands if c.exists()), cands[0])
+        xyz = read_point_cloud(path).xyz
+        if p["rotate_to_enu"]:
+            c, s = math.cos(r["yaw_rad"]), math.sin(r["yaw_rad"])
+            xyz = np.column_stack([c * xyz[:, 0] - s * xyz[:, 1], s * xyz[:, 0] + c * xyz[:, 1], xyz[:, 2]])
+        seq = f"{name}_ground_{r['trajectory']}"
+        sid = str(r["scan_id"])
+        yield {
+            "xyz": xyz, "center": (0.0, 0.0), "id": f"{name}/{sid}", "ground": p["ground_method"],
+            "sensor_z": 0.0, "crop_half_size": p["ground_half_size"], "n_points": p["n_points"],
+            "tile_size": p["tile_size"], "min_points": p["min_points"],
+            "out_path": str(out_dir / _rel(seq, sid)), "rel_path": _rel(seq, sid),
+            "easting": r["easting"], "northing": r["northing"], "kind": "ground", "city": name,
+            "trajectory": r["trajectory"],
+        }
+
+
+def _process_city(
+    city_dir: Path, out_dir: Path, p: dict, trajs: set[str], *, aerial: bool = True
+) -> CityResult:
+    name = city_dir.name
+    result = CityResult(name=name, seed=read_city_json(city_dir).get("seed"))
+
+    def on_result(job: dict, res: dict) -> None:
+        if "skipped" in res:
+            lst = result.skipped_aerial if job["kind"] == "aerial" else result.skipped_ground
+            lst.append({"id": job["id"], "reason": res["skipped"]})
+            return
+        entry = SubmapEntry(
+            rel_path=job["rel_path"], northing=job["northing"], easting=job["easting"], city=name,
+            kind=job["kind"], trajectory=job.get("trajectory", ""), n_real=res["n_real"],
+            n_nonground=res["n_nonground"], ground_z=res["ground_z"],
+        )
+        (result.aerial if job["kind"] == "aerial" else result.ground).append(entry)
+
+    if aerial:
+        _run_jobs(_aerial_jobs(city_dir, name, out_dir, p, result), p["workers"], on_result)
+    try:
+        _run_jobs(_ground_jobs(city_dir, name, out_dir, p, trajs), p["workers"], on_result)
+    except InvalidPointCloud as exc:
+        raise InvalidPointCloud(f"{name}: {exc}") from None
+    result.aerial.sort(key=lambda e: (e.northing, e.easting))
+    result.ground.sort(key=lambda e: e.rel_path)
+    return result
+
+
+def _write_sequence_csvs(out_dir: Path, entries: list[SubmapEntry]) -> None:
+    by_seq: dict[str, list[SubmapEntry]] = {}
+    for e in entries:
+        by_seq.setdefault(e.rel_path.split("/")[1], []).append(e)
+    for seq, es in by_seq.items():
+        d = out_dir / "umd" / seq
+        d.mkdir(parents=True, exist_ok=True)
+        with (d / f"{SUBMAP_DIR}.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["file", "northing", "easting"])
+            for e in es:
+                w.writerow([e.rel_path, f"{e.northing:.3f}", f"{e.easting:.3f}"])
+        with (d / "meta.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["file", "northing", "easting", "n_real", "n_nonground", "ground_z"])
+            for e in es:
+                w.writerow([e.rel_path, f"{e.northing:.3f}", f"{e.easting:.3f}", e.n_real, e.n_nonground,
+                            f"{e.ground_z:.3f}"])
+
+
+# ---------------------------------------------------------------------------------------- catalogues
+
+
+def training_catalog(
+    entries: list[SubmapEntry], positive_radius: float, negative_radius: float, *, write_negatives: bool = True
+) -> dict[int, dict]:
+    """PointNetVLAD/CS-Campus3D training catalogue over ``entries`` (aerial first, then ground)."""
+    xy = np.array([[e.northing, e.easting] for e in entries], dtype=np.float64).reshape(-1, 2)
+    cities = np.array([e.city for e in entries])
+    catalog: dict[int, dict] = {}
+    all_idx = np.arange(len(entries))
+    for city in np.unique(cities):
+        idx = all_idx[cities == city]
+        tree = cKDTree(xy[idx])
+        for i in idx:
+            near_pos = idx[tree.query_ball_point(xy[i], positive_radius)]
+            d = np.linalg.norm(xy[near_pos] - xy[i], axis=1)
+            pos = np.sort(near_pos[(d < positive_radius) & (near_pos != i)])
+            item = {"query": entries[i].rel_path, "northing": entries[i].northing, "easting": entries[i].easting,
+                    "positives": pos.tolist()}
+            if write_negatives:
+                non_neg = idx[tree.query_ball_point(xy[i], negative_radius)]
+                d = np.linalg.norm(xy[non_neg] - xy[i], axis=1)
+                non_neg = non_neg[d < negative_radius]
+                item["negatives"] = np.setdiff1d(all_idx, non_neg, assume_unique=True).tolist()
+            catalog[int(i)] = item
+    return dict(sorted(catalog.items()))
+
+
+def evaluation_catalogs(
+    sets: list[tuple[list[SubmapEntry], list[SubmapEntry]]], positive_radius: float
+) -> tuple[list[dict[int, dict]], list[dict[int, dict]]]:
+    """(databases, query sets) for evaluation sets ``[(aerial database, ground queries), ...]``."""
+    databases: list[dict[int, dict]] = []
+    queries: list[dict[int, dict]] = []
+    for db, _ in sets:
+        databases.append({i: {"query": e.rel_path, "northing": e.northing, "easting": e.easting}
+                          for i, e in enumerate(db)})
+    for k, (db, qs) in enumerate(sets):
+        dxy = np.array([[e.northing, e.easting] for e in db], dtype=np.float64).reshape(-1, 2)
+        tree = cKDTree(dxy) if len(dxy) else None
+        qcat: dict[int, dict] = {}
+        for i, q in enumerate(qs):
+            item: dict = {"query": q.rel_path, "northing": q.northing, "easting": q.easting}
+            for m in range(len(sets)):
+                item[m] = []
+            if tree is not None:
+                cand = np.asarray(tree.query_ball_point([q.northing, q.easting], positive_radius), dtype=np.int64)
+                d = np.linalg.norm(dxy[cand] - [q.northing, q.easting], axis=1) if len(cand) else np.zeros(0)
+                item[k] = np.sort(cand[d < positive_radius]).tolist()
+            qcat[i] = item
+        queries.append(qcat)
+    return databases, queries
+
+
+def _dump(obj: object, path: Path) -> None:
+    with path.open("wb") as f:
+        pickle.dump(obj, f, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+# ------------------------------------------------------------------------------------------- builder
+
+
+def build_dataset(
+    city_dirs_train: Sequence[str | Path],
+    city_dirs_test: Sequence[str | Path],
+    out_dir: str | Path,
+    *,
+    test_trajectories: Sequence[str] | None = None,
+    test_fraction: float = 0.2,
+    positive_radius: float = POSITIVE_RADIUS_M,
+    negative_radius: float | None = None,
+    stride: float = STRIDE_M,
+    tile_size: float = TILE_SIZE_M,
+    ground_half_size: float | None = None,
+    min_points: int = MIN_POINTS,
+    n_points: int = N_POINTS,
+    edge_policy: str = "center",
+    als_ground_method: str = "classification",
+    ground_method: str = "fast",
+    rotate_to_enu: bool = True,
+    write_negatives: bool = True,
+    scan_step: int = 1,
+    workers: int = 2,
+) -> dict:
+    """Build a CS-Campus3D-layout data set in ``out_dir``; returns the ``build.json`` summary.
+
+    city_dirs_train: cities whose aerial submaps and training trajectories form the training set
+    and whose test trajectories (``test_trajectories`` names, ``city:name`` to target one city; by
+    default the last ``test_fraction`` of each city's sorted trajectories) form within-city
+    evaluation sets. city_dirs_test: held-out cities (other seeds), each a whole evaluation set.
+    positive_radius / negative_radius (m; default ``2 * positive_radius``): centre distances for
+    positives (``<``) and negatives (``>=``). ground_half_size (m): half edge of the square kept
+    around the sensor for ground submaps (default ``tile_size / 2``). scan_step: keep every k-th scan.
+    workers: preprocessing processes (1 = inline).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    neg_r = 2.0 * positive_radius if negative_radius is None else float(negative_radius)
+    p = {
+        "stride": float(stride), "tile_size": float(tile_size), "min_points": int(min_points),
+        "n_points": int(n_points), "edge_policy": edge_policy, "als_ground_method": als_ground_method,
+        "ground_method": ground_method, "rotate_to_enu": bool(rotate_to_enu), "scan_step": max(1, int(scan_step)),
+        "workers": int(workers),
+        "ground_half_size": float(tile_size / 2.0 if ground_half_size is None else ground_half_size),
+    }
+    train_dirs = [Path(d) for d in city_dirs_train]
+    test_dirs = [Path(d) for d in city_dirs_test]
+    names = [d.name for d in train_dirs + test_dirs]
+    if len(set(names)) != len(names):
+        raise InvalidPointCloud(f"city directory names must be unique, got {names}")
+    for d in train_dirs + test_dirs:
+        if not (d / "als").is_dir():
+            raise InvalidPointCloud(f"{d}: not a synthetic city (no als/ folder)")
+
+    train_results: list[CityResult] = []
+    splits: dict[str, dict[str, list[str]]] = {}
+    for d in train_dirs:
+        trajs = [r["trajectory"] for r in read_poses(d)]
+        explicit = None
+        if test_trajectories is not None:
+            explicit = [t.split(":", 1)[1] if ":" in t else t for t in test_trajectories
+                        if ":" not in t or t.split(":", 1)[0] == d.name]
+        tr, te = split_trajectories(trajs, explicit, test_fraction)
+        splits[d.name] = {"train": tr, "test": te}
+        train_results.append(_process_city(d, out, p, set(tr) | set(te)))
+    test_results = []
+    for d in test_dirs:
+        trajs = sorted({r["trajectory"] for r in read_poses(d)})
+        splits[d.name] = {"train": [], "test": trajs}
+        test_results.append(_process_city(d, out, p, set(trajs)))
+
+    # Training catalogue: all aerial submaps of the train cities, then their training ground submaps.
+    train_aerial = [e for r in train_results for e in r.aerial]
+    train_ground = [e for r in train_results for e in r.ground if e.trajectory in splits[r.name]["train"]]
+    train_entries = train_aerial + train_ground
+    _dump(training_catalog(train_entries, positive_radius, neg_r, write_negatives=write_negatives),
+          out / TRAIN_PICKLE)
+    # Evaluation sets: within-city test trajectories, then held-out cities.
+    eval_sets: list[tuple[str, list[SubmapEntry], list[SubmapEntry]]] = []
+    for r in train_results:
+        qs = [e for e in r.ground if e.trajectory in splits[r.name]["test"]]
+        if qs:
+            eval_sets.append((f"{r.name} (within-city: {', '.join(splits[r.name]['test'])})", r.aerial, qs))
+    for r in test_results:
+        eval_sets.append((f"{r.name} (held-out city)", r.aerial, r.ground))
+    databases, queries = evaluation_catalogs([(db, qs) for _, db, qs in eval_sets], positive_radius)
+    _dump(databases, out / EVAL_DATABASE_PICKLE)
+    _dump(queries, out / EVAL_QUERY_PICKLE)
+    _write_sequence_csvs(out, [e for r in train_results + test_results for e in r.aerial + r.ground])
+
+    def city_summary(r: CityResult, role: str) -> dict:
+        return {
+            "role": role, "seed": r.seed, "aerial": len(r.aerial), "ground": len(r.ground),
+            "skipped_aerial": len(r.skipped_aerial), "skipped_ground": len(r.skipped_ground),
+            "skipped": (r.skipped_aerial + r.skipped_ground)[:200], "split": splits[r.name],
+        }
+
+    summary = {
+        "format": "CS-Campus3D (PointNetVLAD pickles, float64 4096x3 .bin)",
+        "params": {**p, "positive_radius": positive_radius, "negative_radius": neg_r,
+                   "test_fraction": test_fraction, "write_negatives": write_negatives},
+        "cities": {**{r.name: city_summary(r, "train") for r in train_results},
+                   **{r.name: city_summary(r, "test") for r in test_results}},
+        "training": {"aerial": len(train_aerial), "ground": len(train_ground), "total": len(train_entries)},
+        "evaluation_sets": [
+            {"index": k, "name": n, "database": len(db), "queries": len(qs),
+             "queries_with_positive": sum(1 for q in queries[k].values() if q[k])}
+            for k, (n, db, qs) in enumerate(eval_sets)
+        ],
+        "files": {"training": TRAIN_PICKLE, "database": EVAL_DATABASE_PICKLE, "queries": EVAL_QUERY_PICKLE},
+    }
+    (out / BUILD_JSON).write_text(json.dumps(summary, indent=2, default=_json_default))
+    return summary
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, SubmapEntry):
+        return asdict(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
