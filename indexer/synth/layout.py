@@ -1,0 +1,476 @@
+"""Procedural city plan: terrain, districts, street grids, buildings, vegetation, street furniture, walks.
+
+Everything here is plain geometry in the *city frame*: metres, origin at the city's SW corner, x east,
+y north, z up (terrain height, a few metres of rolling relief). Nothing is meshed here
+(:mod:`indexer.synth.scene` does that); the plan is a deterministic function of ``(seed, params)``.
+
+Plan, in order:
+
+- **Terrain**: a sum of a few long-wavelength sinusoids (300–1200 m, total relief ~4–8 m) plus small
+  bumps (60–120 m, ~0.3 m). :meth:`Terrain.height` is analytic; the mesh samples it on a grid.
+- **Districts**: the city is split into an ``n × n`` grid of districts (~350 m each). Each has its own
+  street-grid orientation (−45°…45°), block size (50–110 m), street half-width and a type:
+  ``downtown`` (centre; 15–80 m, flat roofs, courtyards/U/L footprints), ``mixed`` (6–25 m, flat or
+  pitched) or ``residential`` (4–11 m houses, gable roofs, hedges, fences, garden trees). Block corners
+  must lie inside the district shrunk by a margin (blocks cut by the district edge become open land
+  with scattered trees; 8 % of blocks are parks); the margins between districts are arterials lined
+  with trees. A district too small for 2 blocks (tiny test cities) gets an unrotated, finer grid.
+- **Cross-section of a street** (distances from the centreline): carriageway to ``hw``; parked cars
+  centred at ``hw − 1.1``; trees and poles at ``hw + 0.7``; walking path at ``hw + 2.0``; block edge at
+  ``hw + 3.5`` (hedges/fences just inside it).
+- **Walks** (trajectories ``traj0..``): along sidewalks of one district's grid, turning at intersections
+  at random, resampled later by arc length.
+- **Temporal change** between the ALS epoch and the ground epoch: ~20 % of cars only in ALS,
+  ~20 % new cars only in ground, one building (nearest the middle of ``traj0``) only in ground,
+  ~15 % of trees near walks only in ALS. Every object carries ``epoch`` in ``{"both", "als", "ground"}``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+SIDEWALK_M = 3.5
+"""Distance from the curb (carriageway edge) to the block edge, metres."""
+PATH_OFFSET_M = 2.0
+"""Walking path distance from the curb, metres."""
+FURNITURE_OFFSET_M = 0.7
+"""Trees and poles distance from the curb, metres."""
+
+
+@dataclass
+class Terrain:
+    """Rolling analytic terrain ``z = h(x, y)`` in metres (city frame)."""
+
+    kx: np.ndarray
+    ky: np.ndarray
+    amp: np.ndarray
+    phase: np.ndarray
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, relief_m: float = 6.0) -> Terrain:
+        n_big, n_small = 4, 6
+        lam = np.concatenate([rng.uniform(300, 1200, n_big), rng.uniform(60, 120, n_small)])
+        amp = np.concatenate([rng.uniform(0.5, 1.0, n_big) * relief_m / (2 * n_big) * 2,
+                              rng.uniform(0.1, 0.3, n_small) / 2])
+        th = rng.uniform(0, 2 * np.pi, lam.size)
+        return cls(kx=2 * np.pi * np.cos(th) / lam, ky=2 * np.pi * np.sin(th) / lam, amp=amp,
+                   phase=rng.uniform(0, 2 * np.pi, lam.size))
+
+    def height(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """Terrain height (metres) at city-frame ``x, y`` (any broadcastable shapes)."""
+        x = np.asarray(x, dtype=np.float64)[..., None]
+        y = np.asarray(y, dtype=np.float64)[..., None]
+        return np.sum(self.amp * np.sin(self.kx * x + self.ky * y + self.phase), axis=-1)
+
+
+@dataclass
+class District:
+    """One district: an axis-aligned rectangle with its own rotated street grid."""
+
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+    angle: float  # radians, street-grid orientation
+    sx: float  # block pitch along local u, metres
+    sy: float  # block pitch along local v, metres
+    hw: float  # carriageway half-width, metres
+    kind: str  # "downtown" | "mixed" | "residential"
+    ou: float = 0.0  # grid offset along u
+    ov: float = 0.0
+    blocks: set[tuple[int, int]] = field(default_factory=set)  # (k, m) of built blocks
+
+    @property
+    def center(self) -> np.ndarray:
+        return np.array([(self.x0 + self.x1) / 2, (self.y0 + self.y1) / 2])
+
+    def to_world(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """District-grid ``(u, v)`` (metres) → city-frame ``(x, y)``."""
+        c, s = math.cos(self.angle), math.sin(self.angle)
+        cx, cy = self.center
+        return cx + c * np.asarray(u) - s * np.asarray(v), cy + s * np.asarray(u) + c * np.asarray(v)
+
+    def inside(self, x: np.ndarray, y: np.ndarray, margin: float) -> np.ndarray:
+        return ((x > self.x0 + margin) & (x < self.x1 - margin)
+                & (y > self.y0 + margin) & (y < self.y1 - margin))
+
+    def grid_u(self, k: np.ndarray) -> np.ndarray:
+        return self.ou + np.asarray(k) * self.sx
+
+    def grid_v(self, k: np.ndarray) -> np.ndarray:
+        return self.ov + np.asarray(k) * self.sy
+
+
+@dataclass
+class CityPlan:
+    """The full plan. Object tables are dicts of equal-length numpy arrays (city frame, metres)."""
+
+    size_m: float
+    terrain: Terrain
+    districts: list[District]
+    parts: dict[str, np.ndarray]  # building parts: cx cy lx ly ang h roof(0 flat/1 gable) ridge bid epoch
+    trees: dict[str, np.ndarray]  # x y trunk_h trunk_r crown_rx crown_rz epoch
+    boxes: dict[str, np.ndarray]  # hedges/fences/cars: cx cy cz lx ly lz ang kind(0 hedge,1 fence,2 car) epoch
+    poles: dict[str, np.ndarray]  # x y h r
+    walks: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (K, 2) polyline vertices
+    changes: list[dict] = field(default_factory=list)
+
+
+EPOCH_CODES = {"both": 0, "als": 1, "ground": 2}
+
+
+class _Tables:
+    """Row accumulator for object tables."""
+
+    def __init__(self, *names: str) -> None:
+        self.names = names
+        self.rows: list[tuple] = []
+
+    def add(self, *row: float) -> None:
+        self.rows.append(row)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        a = np.array(self.rows, dtype=np.float64).reshape(-1, len(self.names))
+        return {n: a[:, i] for i, n in enumerate(self.names)}
+
+
+def _rect_parts(rng: np.random.Generator, kind: str, w: float, d: float) -> list[tuple[float, float, float, float]]:
+    """Footprint as overlapping rectangles ``(cu, cv, lu, lv)`` inside a lot ``w × d`` centred at 0."""
+    if kind == "rect":
+        lu, lv = w * rng.uniform(0.6, 0.95), d * rng.uniform(0.6, 0.95)
+        return [(0.0, 0.0, lu, lv)]
+    t = min(w, d) * rng.uniform(0.3, 0.4)  # wing thickness
+    if kind == "L":
+        return [(0.0, -d / 2 + t / 2, w, t), (-w / 2 + t / 2, 0.0, t, d)]
+    if kind == "U":
+        return [(0.0, -d / 2 + t / 2, w, t), (-w / 2 + t / 2, 0.0, t, d), (w / 2 - t / 2, 0.0, t, d)]
+    # courtyard
+    return [(0.0, -d / 2 + t / 2, w, t), (0.0, d / 2 - t / 2, w, t),
+            (-w / 2 + t / 2, 0.0, t, d), (w / 2 - t / 2, 0.0, t, d)]
+
+
+def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories: int | None = None) -> CityPlan:
+    """Build the deterministic city plan for ``seed`` on a ``size_m × size_m`` square (metres)."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 1]))
+    terrain = Terrain.random(rng)
+    nd = max(1, int(round(size_m / 350.0)))
+    edge = size_m / nd
+    districts: list[District] = []
+    for i in range(nd):
+        for j in range(nd):
+            dc = math.hypot(i + 0.5 - nd / 2, j + 0.5 - nd / 2) / max(nd / 2, 1)
+            kind = "downtown" if (dc < 0.45 and nd > 1) else ("mixed" if rng.random() < 0.4 else "residential")
+            if nd == 1:
+                kind = "mixed"
+            angle = math.radians(float(rng.choice(np.arange(-45, 45, 5))))
+            sx, sy = rng.uniform(70, 110), rng.uniform(55, 90)
+            if kind == "residential":
+                sx, sy = rng.uniform(80, 120), rng.uniform(45, 60)
+            districts.append(District(x0=i * edge, y0=j * edge, x1=(i + 1) * edge, y1=(j + 1) * edge,
+                                      angle=angle, sx=sx, sy=sy, hw=rng.uniform(4.0, 6.0), kind=kind,
+                                      ou=rng.uniform(0, sx), ov=rng.uniform(0, sy)))
+
+    parts = _Tables("cx", "cy", "lx", "ly", "ang", "h", "roof", "ridge", "bid", "epoch")
+    trees = _Tables("x", "y", "trunk_h", "trunk_r", "crown_rx", "crown_rz", "epoch")
+    boxes = _Tables("cx", "cy", "cz", "lx", "ly", "lz", "ang", "kind", "epoch")
+    poles = _Tables("x", "y", "h", "r")
+    bid = 0
+
+    def add_tree(x: float, y: float, big: float = 1.0) -> None:
+        rx = rng.uniform(2.0, 4.5) * big
+        trees.add(x, y, rng.uniform(2.5, 4.0), rng.uniform(0.15, 0.3) * big, rx, rx * rng.uniform(0.8, 1.2), 0)
+
+    def add_building(d: District, cu: float, cv: float, w: float, dep: float, ang_off: float) -> None:
+        nonlocal bid
+        if d.kind == "downtown":
+            fp = str(rng.choice(["rect", "L", "U", "court"], p=[0.3, 0.25, 0.2, 0.25]))
+            h = float(np.clip(rng.lognormal(math.log(30), 0.5), 15, 80))
+            roof = 0
+        elif d.kind == "mixed":
+            fp = str(rng.choice(["rect", "L", "U"], p=[0.5, 0.3, 0.2]))
+            h = rng.uniform(6, 25)
+            roof = int(rng.random() < 0.35)
+        else:
+            fp = str(rng.choice(["rect", "L"], p=[0.7, 0.3]))
+            h = rng.uniform(4, 8)
+            roof = int(rng.random() < 0.85)
+        c, s = math.cos(ang_off), math.sin(ang_off)
+        for pu, pv, lu, lv in _rect_parts(rng, fp, w, dep):
+            uu, vv = cu + c * pu - s * pv, cv + s * pu + c * pv
+            x, y = d.to_world(uu, vv)
+            ridge = min(lu, lv) * rng.uniform(0.25, 0.45) if roof else 0.0
+            parts.add(float(x), float(y), lu, lv, d.angle + ang_off, h, roof, ridge, bid, 0)
+        bid += 1
+
+    for d in districts:
+        _ensure_blocks(d, edge)
+        ks = np.arange(math.floor((-edge - d.ou) / d.sx) - 1, math.ceil((edge - d.ou) / d.sx) + 2)
+        ls = np.arange(math.floor((-edge - d.ov) / d.sy) - 1, math.ceil((edge - d.ov) / d.sy) + 2)
+        inset = d.hw + SIDEWALK_M
+        for k in ks[:-1]:
+            for m in ls[:-1]:
+                u0, u1 = d.grid_u(k) + inset, d.grid_u(k + 1) - inset
+                v0, v1 = d.grid_v(m) + inset, d.grid_v(m + 1) - inset
+                cu_, cv_ = np.array([u0, u1, u1, u0]), np.array([v0, v0, v1, v1])
+                wx, wy = d.to_world(cu_, cv_)
+                if not np.all(d.inside(wx, wy, 8.0)):
+                    # partly outside the district: open land with scattered trees where inside
+                    if d.inside(np.mean(wx), np.mean(wy), 0.0):
+                        for _ in range(int((u1 - u0) * (v1 - v0) / 300)):
+                            x, y = d.to_world(rng.uniform(u0, u1), rng.uniform(v0, v1))
+                            if d.inside(x, y, 10.0):
+                                add_tree(float(x), float(y), rng.uniform(0.8, 1.3))
+                    continue
+                d.blocks.add((int(k), int(m)))
+                bw, bd = u1 - u0, v1 - v0
+                mv = (v0 + v1) / 2
+                r = rng.random()
+                if r < 0.08:  # park
+                    for _ in range(int(bw * bd / 120)):
+                        x, y = d.to_world(rng.uniform(u0 + 2, u1 - 2), rng.uniform(v0 + 2, v1 - 2))
+                        add_tree(float(x), float(y), rng.uniform(0.8, 1.4))
+                elif d.kind == "residential":
+                    for side in (-1, 1):
+                        dep = bd / 2
+                        u = u0
+                        while u < u1 - 12:
+                            lw = min(rng.uniform(14, 24), u1 - u)
+                            lot_cv = mv + side * dep / 2
+                            add_building(d, u + lw / 2, lot_cv + side * dep * 0.1, lw * 0.75, dep * 0.5, 0.0)
+                            tx, ty = d.to_world(u + lw * rng.uniform(0.2, 0.8), mv + side * rng.uniform(1, 3))
+                            if rng.random() < 0.7:
+                                add_tree(float(tx), float(ty))
+                            # hedge or fence along the street-side lot edge
+                            ev = v0 + 0.4 if side < 0 else v1 - 0.4
+                            hx, hy = d.to_world(u + lw / 2, ev)
+                            if rng.random() < 0.5:
+                                boxes.add(float(hx), float(hy), 0, lw - 2.5, 0.8, rng.uniform(1.0, 1.8), d.angle, 0, 0)
+                            else:
+                                boxes.add(float(hx), float(hy), 0, lw - 2.5, 0.08, rng.uniform(1.0, 1.6), d.angle, 1, 0)
+                            u += lw
+                else:
+                    nb = 1 if (d.kind == "downtown" and rng.random() < 0.5) else int(rng.integers(2, 4))
+                    lw = bw / nb
+                    for b in range(nb):
+                        add_building(d, u0 + lw * (b + 0.5), mv, lw * rng.uniform(0.75, 0.92),
+                                     bd * rng.uniform(0.7, 0.92), 0.0)
+                # street furniture along the 4 block sides (each street gets both sides from its 2 blocks)
+                for (a0, a1, fixed, along_u, sgn) in ((u0, u1, v0, True, -1), (u0, u1, v1, True, 1),
+                                                      (v0, v1, u0, False, -1), (v0, v1, u1, False, 1)):
+                    off = SIDEWALK_M - FURNITURE_OFFSET_M
+                    car_off = SIDEWALK_M + 1.1
+                    t = a0 + rng.uniform(3, 8)
+                    while t < a1 - 3:
+                        f = fixed + sgn * off
+                        x, y = d.to_world(t, f) if along_u else d.to_world(f, t)
+                        if rng.random() < (0.75 if d.kind != "downtown" else 0.4):
+                            add_tree(float(x), float(y), 0.9)
+                        t += rng.uniform(8, 15)
+                    t = a0 + rng.uniform(5, 15)
+                    while t < a1 - 5:
+                        f = fixed + sgn * off
+                        x, y = d.to_world(t, f) if along_u else d.to_world(f, t)
+                        poles.add(float(x), float(y), rng.uniform(5, 8), 0.12)
+                        t += rng.uniform(25, 40)
+                    t = a0 + 5
+                    while t < a1 - 8:
+                        if rng.random() < 0.45:
+                            f = fixed + sgn * car_off
+                            x, y = d.to_world(t + 2.3, f) if along_u else d.to_world(f, t + 2.3)
+                            ang = d.angle + (0.0 if along_u else math.pi / 2)
+                            boxes.add(float(x), float(y), 0, 4.5, 1.8, rng.uniform(1.4, 1.7), ang, 2, 0)
+                        t += 6.5
+        # trees on the district margins (arterials/parks)
+        for _ in range(int((d.x1 - d.x0) * 4 / 12)):
+            side = int(rng.integers(0, 4))
+            a = rng.uniform(0, 1)
+            x = d.x0 + 3 + (d.x1 - d.x0 - 6) * a if side < 2 else (d.x0 + 3 if side == 2 else d.x1 - 3)
+            y = (d.y0 + 3 if side == 0 else d.y1 - 3) if side < 2 else d.y0 + 3 + (d.y1 - d.y0 - 6) * a
+            add_tree(float(x), float(y), 1.1)
+
+    plan = CityPlan(size_m=size_m, terrain=terrain, districts=districts, parts=parts.arrays(),
+                    trees=trees.arrays(), boxes=boxes.arrays(), poles=poles.arrays())
+    n_traj = n_trajectories or int(np.clip(round(trajectory_km / 0.6), 1, 6))
+    plan.walks = _make_walks(rng, plan, trajectory_km * 1000.0 / n_traj, n_traj)
+    _temporal_changes(rng, plan)
+    return plan
+
+
+def _n_full_blocks(d: District, edge: float) -> int:
+    """Number of blocks of ``d``'s grid lying fully inside the district (8 m margin)."""
+    ks = np.arange(math.floor((-edge - d.ou) / d.sx) - 1, math.ceil((edge - d.ou) / d.sx) + 2)
+    ls = np.arange(math.floor((-edge - d.ov) / d.sy) - 1, math.ceil((edge - d.ov) / d.sy) + 2)
+    inset = d.hw + SIDEWALK_M
+    n = 0
+    for k in ks[:-1]:
+        for m in ls[:-1]:
+            u0, u1 = d.grid_u(k) + inset, d.grid_u(k + 1) - inset
+            v0, v1 = d.grid_v(m) + inset, d.grid_v(m + 1) - inset
+            wx, wy = d.to_world(np.array([u0, u1, u1, u0]), np.array([v0, v0, v1, v1]))
+            n += bool(np.all(d.inside(wx, wy, 8.0)))
+    return n
+
+
+def _ensure_blocks(d: District, edge: float) -> None:
+    """Small districts (tiny test cities): straighten and shrink the grid until ≥ 2 blocks fit."""
+    if _n_full_blocks(d, edge) >= 2:
+        return
+    d.angle = 0.0
+    for _ in range(12):
+        # centre the grid so that a whole number of blocks fits
+        d.ou, d.ov = d.sx / 2, d.sy / 2
+        if _n_full_blocks(d, edge) >= 2:
+            return
+        d.ou, d.ov = 0.0, 0.0
+        if _n_full_blocks(d, edge) >= 2:
+            return
+        d.sx, d.sy = max(d.sx * 0.85, 30.0), max(d.sy * 0.85, 30.0)
+
+
+def _make_walks(rng: np.random.Generator, plan: CityPlan, length_m: float, n: int) -> dict[str, np.ndarray]:
+    """Random sidewalk walks, each ``length_m`` long, on the grids of (preferably distinct) districts."""
+    walks: dict[str, np.ndarray] = {}
+    order = rng.permutation(len(plan.districts))
+    for w in range(n * 4):
+        if len(walks) == n:
+            break
+        d = plan.districts[int(order[w % len(order)])]
+        # valid intersections: the sidewalk corner point lies well inside the district
+        o = d.hw + PATH_OFFSET_M
+        half = max(d.x1 - d.x0, d.y1 - d.y0)
+        ks = np.arange(math.floor((-half - d.ou) / d.sx) - 1, math.ceil((half - d.ou) / d.sx) + 2)
+        ls = np.arange(math.floor((-half - d.ov) / d.sy) - 1, math.ceil((half - d.ov) / d.sy) + 2)
+        K, L = np.meshgrid(ks, ls, indexing="ij")
+        x, y = d.to_world(d.grid_u(K) + o, d.grid_v(L) + o)
+        ok = d.inside(x, y, 15.0 if min(d.x1 - d.x0, d.y1 - d.y0) > 300 else 4.0)
+        valid = {(int(a), int(b)) for a, b in zip(K[ok], L[ok], strict=True)
+                 if any((a - i, b - j) in d.blocks for i in (0, 1) for j in (0, 1))}
+        if not valid:
+            continue
+        cells = sorted(c for c in valid
+                       if any((c[0] + a, c[1] + b) in valid for a, b in ((1, 0), (-1, 0), (0, 1), (0, -1))))
+        if not cells:
+            continue
+        cur = cells[int(rng.integers(len(cells)))]
+        pts = [cur]
+        prev_dir = None
+        total = 0.0
+        steps = 0
+        while total < length_m and steps < 10000:
+            steps += 1
+            dirs = [(1, 0), (-1, 0), (0, 1), (0, -1)]
+            cand = [dd for dd in dirs if (cur[0] + dd[0], cur[1] + dd[1]) in valid]
+            if not cand:
+                break
+            if prev_dir is not None and len(cand) > 1:
+                back = (-prev_dir[0], -prev_dir[1])
+                cand = [dd for dd in cand if dd != back] or cand
+            if prev_dir in cand and rng.random() < 0.5:
+                dd = prev_dir
+            else:
+                dd = cand[int(rng.integers(len(cand)))]
+            nxt = (cur[0] + dd[0], cur[1] + dd[1])
+            total += d.sx if dd[0] else d.sy
+            pts.append(nxt)
+            cur, prev_dir = nxt, dd
+        kk = np.array([p[0] for p in pts], dtype=np.float64)
+        ll = np.array([p[1] for p in pts], dtype=np.float64)
+        x, y = d.to_world(d.grid_u(kk) + o, d.grid_v(ll) + o)
+        poly = np.stack([x, y], axis=1)
+        walks[f"traj{len(walks)}"] = _truncate(poly, length_m)
+    return walks
+
+
+def _truncate(poly: np.ndarray, length_m: float) -> np.ndarray:
+    """Cut a polyline ``(K, 2)`` to at most ``length_m`` of arc length."""
+    seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    if cum[-1] <= length_m:
+        return poly
+    i = int(np.searchsorted(cum, length_m))
+    f = (length_m - cum[i - 1]) / seg[i - 1]
+    end = poly[i - 1] + f * (poly[i] - poly[i - 1])
+    return np.vstack([poly[:i], end])
+
+
+def resample(poly: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points every ``step_m`` along a polyline: ``(xy (M,2), yaw (M,) radians, s (M,) arc length m)``."""
+    seg = np.diff(poly, axis=0)
+    seglen = np.linalg.norm(seg, axis=1)
+    keep = seglen > 1e-6
+    if not np.any(keep):
+        return poly[:1].copy(), np.zeros(1), np.zeros(1)
+    seg, seglen = seg[keep], seglen[keep]
+    starts = poly[:-1][keep]
+    cum = np.concatenate([[0.0], np.cumsum(seglen)])
+    s = np.arange(0.0, cum[-1] + 1e-9, step_m)
+    i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seglen) - 1)
+    f = (s - cum[i]) / seglen[i]
+    xy = starts[i] + f[:, None] * seg[i]
+    yaw = np.arctan2(seg[i, 1], seg[i, 0])
+    return xy, yaw, s
+
+
+def _dist_to_walks(plan: CityPlan, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Horizontal distance (m) from points to the nearest walk vertex sampled every 5 m."""
+    if not plan.walks or x.size == 0:
+        return np.full(x.shape, np.inf)
+    samples = np.vstack([resample(p, 5.0)[0] for p in plan.walks.values()])
+    from scipy.spatial import cKDTree
+
+    return cKDTree(samples).query(np.stack([x, y], axis=1))[0]
+
+
+def _temporal_changes(rng: np.random.Generator, plan: CityPlan) -> None:
+    """Mark objects as ALS-only or ground-only and record the changes in ``plan.changes``."""
+    als, gnd = EPOCH_CODES["als"], EPOCH_CODES["ground"]
+    b = plan.boxes
+    cars = np.flatnonzero(b["kind"] == 2)
+    if cars.size:
+        dcar = _dist_to_walks(plan, b["cx"][cars], b["cy"][cars])
+        near = cars[dcar < 60]
+        pool = near if near.size >= 5 else cars
+        pick = rng.permutation(pool)
+        n_rm = max(1, int(0.2 * pool.size))
+        removed, moved = pick[:n_rm], pick[n_rm:2 * n_rm]
+        b["epoch"][removed] = als
+        for i in removed:
+            plan.changes.append({"type": "car_removed", "x": float(b["cx"][i]), "y": float(b["cy"][i])})
+        # moved cars: the ALS-epoch car stays, the ground-epoch one is shifted along the street
+        new_rows = []
+        for i in moved:
+            shift = rng.choice([-1.0, 1.0]) * rng.uniform(6.5, 13.0)
+            ang = b["ang"][i]
+            row = {k: v[i] for k, v in b.items()}
+            row["cx"] += shift * math.cos(ang)
+            row["cy"] += shift * math.sin(ang)
+            row["epoch"] = gnd
+            b["epoch"][i] = als
+            new_rows.append(row)
+            plan.changes.append({"type": "car_moved", "x": float(b["cx"][i]), "y": float(b["cy"][i]),
+                                 "to_x": float(row["cx"]), "to_y": float(row["cy"])})
+        for k in b:
+            b[k] = np.concatenate([b[k], np.array([r[k] for r in new_rows], dtype=np.float64)])
+    p = plan.parts
+    if p["bid"].size and plan.walks:
+        mid_poly = next(iter(plan.walks.values()))
+        mid = resample(mid_poly, 1.0)[0]
+        mid = mid[len(mid) // 2]
+        dist = np.hypot(p["cx"] - mid[0], p["cy"] - mid[1])
+        new_bid = p["bid"][int(np.argmin(dist))]
+        sel = p["bid"] == new_bid
+        p["epoch"][sel] = gnd
+        plan.changes.append({"type": "building_new", "building_id": int(new_bid),
+                             "x": float(p["cx"][sel].mean()), "y": float(p["cy"][sel].mean()),
+                             "note": "present in the ground epoch, absent from ALS"})
+    t = plan.trees
+    if t["x"].size:
+        dt = _dist_to_walks(plan, t["x"], t["y"])
+        near = np.flatnonzero(dt < 60)
+        n_rm = int(0.15 * near.size)
+        for i in rng.permutation(near)[:n_rm]:
+            t["epoch"][i] = als
+            plan.changes.append({"type": "tree_removed", "x": float(t["x"][i]), "y": float(t["y"][i])})
