@@ -1,0 +1,184 @@
+"""Benchmark the retrieval network configs and the fast octree ops against ocnn's (CPU by default).
+
+Prints, per config: parameter count, embedding latency p50/p95 at batch 1, throughput (submaps/s) at
+batch 32, and the time of one training step (8 queries + 8 positives: student forward + teacher
+forward + SSL + batch-hard triplet + backward + AdamW + EMA). Then ocnn ops vs ours on one 4096-point
+cloud at depth 6, and the hand-crafted baseline's throughput. The machine's load average is printed
+because the CPUs may be shared.
+
+    .venv/bin/python bench/bench_model.py                  # small (targets: p50 <= 30 ms, >= 60 submaps/s)
+    .venv/bin/python bench/bench_model.py --configs small paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+# Under CPU contention libgomp's default spin-waiting makes 2-thread torch ops up to ~10x slower
+# (measured: small config batch-1 p50 625 ms ACTIVE vs 49 ms PASSIVE at load average 6 on 2 cores).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from model.handcrafted import HandcraftedEmbedder  # noqa: E402
+from model.network.config import count_parameters, get_config  # noqa: E402
+from model.network.losses import batch_hard_triplet, total_loss  # noqa: E402
+from model.network.model import RetrievalModel  # noqa: E402
+from model.network.octree_input import OctreeBatch, build_octree, synthetic_submaps  # noqa: E402
+from model.network.ops import nempty_neighbours, octree_conv, octree_dwconv, to_padded_index  # noqa: E402
+from model.network.ssl import PatchSSLHeads, PatchSSLLoss, Teacher  # noqa: E402
+
+CPU_TIMES: list[float] = []
+"""Process CPU seconds of each call of the latest :func:`timeit` (all threads)."""
+
+
+def timeit(fn: Callable[[], object], reps: int, warmup: int = 2) -> list[float]:
+    """Wall-clock seconds of ``reps`` calls after ``warmup`` calls (CPU seconds go to ``CPU_TIMES``)."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    CPU_TIMES.clear()
+    for _ in range(reps):
+        c = time.process_time()
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+        CPU_TIMES.append(time.process_time() - c)
+    return out
+
+
+def cpu_note(per: int = 1) -> str:
+    """Median CPU time per call (and per item) of the latest timeit: a contention-robust figure."""
+    c = statistics.median(CPU_TIMES)
+    return f"[CPU time {c * 1e3:.1f} ms/call" + (f", {c / per * 1e3:.1f} ms/submap]" if per > 1 else "]")
+
+
+def pct(xs: list[float], q: float) -> float:
+    """q-quantile of xs, in milliseconds."""
+    return float(np.quantile(np.asarray(xs), q)) * 1e3
+
+
+def bench_config(name: str, reps1: int, reps32: int, reps_train: int, device: torch.device) -> None:
+    """Print the figures for one config."""
+    torch.manual_seed(0)
+    cfg = get_config(name)
+    model = RetrievalModel(cfg).to(device).eval()
+    print(f"[{name}] parameters: {count_parameters(model):,}")
+    pts = torch.from_numpy(synthetic_submaps(32, 4096, seed=0)).to(device)
+    with torch.inference_mode():
+        i = iter(range(10**9))
+        t1 = timeit(lambda: model(pts[next(i) % 32 :][:1]), reps1)
+        print(f"[{name}] batch 1: p50 {pct(t1, 0.5):.1f} ms, p95 {pct(t1, 0.95):.1f} ms ({reps1} runs) {cpu_note()}")
+        t32 = timeit(lambda: model(pts), reps32, warmup=1)
+        print(f"[{name}] batch 32: {32 / statistics.median(t32):.1f} submaps/s (median of {reps32}) {cpu_note(32)}")
+        ob = OctreeBatch.from_points(pts, cfg.octree_depth, cfg.full_depth)
+        print(f"[{name}] non-empty nodes per submap by depth: "
+              + ", ".join(f"{d}:{ob.num_nodes(d) / 32:.0f}" for d in range(2, cfg.octree_depth + 1)))
+
+    model.train()
+    heads = PatchSSLHeads(cfg, {d: model.backbone.channels(d) for d in cfg.feature_depths}).to(device)
+    teacher = Teacher(model, heads)
+    ssl = PatchSSLLoss(cfg).to(device).train()
+    opt = torch.optim.AdamW([*model.parameters(), *heads.parameters()], lr=cfg.lr, weight_decay=1e-4)
+    train_pts = torch.from_numpy(synthetic_submaps(16, 4096, seed=1)).to(device)
+    pos = torch.eye(8, dtype=torch.bool, device=device)
+
+    def step() -> None:
+        out = model(train_pts, return_patches=True)
+        with torch.no_grad():
+            t_out = teacher.parts[0].forward_batch(out.batch)
+        l_ssl, _ = ssl(out.batch, out.patches, t_out.patches, heads, teacher.parts[1])
+        l_glob, _ = batch_hard_triplet(out.descriptor[:8], out.descriptor[8:], pos, margin=cfg.triplet_margin)
+        opt.zero_grad(set_to_none=True)
+        total_loss(l_glob, l_ssl, cfg.ssl_weight).backward()
+        opt.step()
+        teacher.update(model, heads, momentum=cfg.ema_momentum)
+
+    tt = timeit(step, reps_train, warmup=1)
+    print(f"[{name}] train step (8 queries + 8 positives, SSL + triplet + AdamW + EMA): "
+          f"{statistics.median(tt):.2f} s (median of {reps_train}) {cpu_note()}")
+
+
+def bench_ops() -> None:
+    """ocnn 2.2.1 ops vs ours, one 4096-point cloud at depth 6, 64 channels."""
+    import ocnn
+
+    pts = torch.from_numpy(synthetic_submaps(1, 4096, seed=0))
+    t_build = timeit(lambda: build_octree(pts, 6, 2), 10)
+    octree = build_octree(pts, 6, 2)
+    print(f"[ops] octree build (depth 6): {pct(t_build, 0.5):.1f} ms; nodes at depth 6: {int(octree.nnum_nempty[6])}")
+
+    def ocnn_neigh() -> None:
+        o = build_octree(pts, 6, 2)
+        o.construct_all_neigh()
+
+    t_ref = timeit(ocnn_neigh, 5)
+    t_ours = timeit(lambda: [nempty_neighbours(octree, d) for d in range(1, 7)], 5)
+    t6 = timeit(lambda: nempty_neighbours(octree, 6), 5)
+    print(f"[ops] neighbours all depths: ocnn construct_all_neigh (+build) {pct(t_ref, 0.5) - pct(t_build, 0.5):.1f} ms, "
+          f"ours {pct(t_ours, 0.5):.1f} ms (depth 6 only: {pct(t6, 0.5):.1f} ms)")
+    octree.construct_all_neigh()
+    n, c = int(octree.nnum_nempty[6]), 64
+    x = torch.randn(n, c)
+    neigh = to_padded_index(nempty_neighbours(octree, 6), n)
+    dw = ocnn.nn.OctreeDWConv(c, [3], nempty=True)
+    w = dw.weights.detach().squeeze(1).contiguous()
+    with torch.no_grad():
+        a = timeit(lambda: dw(x, octree, 6), 5)
+        b = timeit(lambda: octree_dwconv(x, neigh, w), 5)
+        conv = ocnn.nn.OctreeConv(c, c, [3], nempty=True)
+        cc = timeit(lambda: conv(x, octree, 6), 5)
+        d = timeit(lambda: octree_conv(x, neigh, conv.weights), 5)
+    print(f"[ops] depthwise conv 3x3x3 @64ch: ocnn {pct(a, 0.5):.1f} ms, ours {pct(b, 0.5):.1f} ms")
+    print(f"[ops] conv 3x3x3 64->64: ocnn {pct(cc, 0.5):.1f} ms, ours {pct(d, 0.5):.1f} ms")
+    xg = x.clone().requires_grad_(True)
+    wg = w.clone().requires_grad_(True)
+    xo = x.clone().requires_grad_(True)
+    fb_ours = timeit(lambda: octree_dwconv(xg, neigh, wg).sum().backward(), 5)
+    fb_ocnn = timeit(lambda: dw(xo, octree, 6).sum().backward(), 3)
+    print(f"[ops] depthwise conv forward+backward: ocnn {pct(fb_ocnn, 0.5):.1f} ms, ours {pct(fb_ours, 0.5):.1f} ms")
+
+
+def bench_handcrafted() -> None:
+    """Throughput of the Scan-Context-style baseline."""
+    emb = HandcraftedEmbedder()
+    pts = synthetic_submaps(32, 4096, seed=0)
+    t = timeit(lambda: emb.embed(pts), 5)
+    t1 = timeit(lambda: emb.embed(pts[:1]), 20)
+    print(f"[scancontext] batch 1 p50 {pct(t1, 0.5):.1f} ms; batch 32 {32 / statistics.median(t):.0f} submaps/s")
+
+
+def main() -> None:
+    """CLI."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--configs", nargs="+", default=["small"])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=40, help="batch-1 runs (paper: a quarter)")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--no-ops", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {device}, "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, "
+          f"load average before: {os.getloadavg()[0]:.2f} (CPUs: {os.cpu_count()})")
+    for name in args.configs:
+        big = name == "paper"
+        bench_config(name, max(3, args.reps // 4) if big else args.reps, 1 if big else 3, 1 if big else 3, device)
+    if not args.no_ops:
+        bench_ops()
+        bench_handcrafted()
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,184 @@
+"""The Embedder: a trained retrieval network (safetensors weights + JSON model card) that maps
+preprocessed submaps ``(B, 4096, 3)`` float32 in ``[-1, 1]`` to ``(B, 256)`` L2-normalised descriptors.
+
+Weights load with safetensors only (no pickle). ``model_hash`` is the sha256 of the weights file; a
+store records it and :meth:`Embedder.check_compatible` refuses a store built by another model.
+A shipped model ``NAME`` lives at ``model/weights/NAME.safetensors`` with its card ``NAME.json``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from model.handcrafted import HandcraftedEmbedder, validate_points
+from model.network.config import NetworkConfig, count_parameters
+from model.network.model import RetrievalModel
+
+WEIGHTS_DIR: Path = Path(__file__).resolve().parent / "weights"
+"""Where shipped models live (``<name>.safetensors`` + ``<name>.json``)."""
+
+CARD_FORMAT = "agloc-retrieval-v1"
+
+DESIGN_CHOICES: dict[str, str] = {
+    "octree": "ocnn Octree of the (B, N, 3) points in [-1, 1], one batched octree (batch in key bits 48+)",
+    "input_features": "per leaf node: mean point in [-1, 1] (3) + its offset from the voxel centre (3) (OctFormer 'P')",
+    "stem": "OctFormer patch embedding: conv3 (paper) or linear (small) at the input depth, then kernel-2 stride-2 "
+    "convs (each followed by a conv3 in paper, not in small) down to the first stage depth; BN + ReLU",
+    "windows": "z-order windows of K nodes per cloud (each cloud padded to a multiple of K*D, so windows never mix "
+    "clouds); dilation alternates D=1 / D=stage.dilation over blocks (OctFormer)",
+    "attention": "pre-LN block: x += CPE(x) (depthwise 3x3x3 octree conv + BN); x += MHSA(LN x) with relative "
+    "position bias (per-axis tables, offsets clamped at int(0.8*K*D^(1/3))); x += MLP(LN x)",
+    "downsample": "kernel-2 stride-2 octree conv + BN between stages (OctFormer)",
+    "aggregator": "per depth 4,3,2: Linear+LN to d, k learnable queries single-head cross-attention (keys=values), "
+    "token fuser of residual 2-layer MLPs, one MLP-Mixer layer, flatten, L2-normalise (SALSA); the three vectors "
+    "are concatenated, linearly projected to 256 and L2-normalised",
+    "ssl": "26-neighbourhood in the octree; top-k (4) cosine-similar neighbours by teacher features; class-attention "
+    "aggregation (anchor query) in student and teacher (teacher = EMA); DINO head (MLP, L2, cosine prototypes); "
+    "teacher centering (momentum 0.9); symmetric term trains the student aggregation module (SelfPatch)",
+    "ssl_schedule": "teacher = EMA of student (m 0.996) after warm-up (20 of 300 epochs); during warm-up the "
+    "teacher is a copy of the student (m = 0); teacher in eval mode, BN statistics copied",
+    "loss": "batch-hard triplet on squared L2 of L2-normalised descriptors, margin 0.3 (per query: farthest "
+    "positive, nearest negative in the batch); total = L_global + 0.1 * L_SSL",
+    "optimiser": "AdamW lr 5e-4 (paper), weight decay 1e-4; 8 ground queries + 8 aerial positives per step",
+    "regularisation": "stochastic depth per cloud (paper config 0.1, small 0); BatchNorm in convs/CPE, LayerNorm "
+    "in attention/aggregator",
+}
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 hex digest of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def save_model(model: RetrievalModel, config: NetworkConfig, path: str | Path, card: dict[str, Any] | None = None) -> str:
+    """Write ``path`` (``.safetensors``) and its JSON model card beside it; returns the model hash.
+
+    The card holds ``card`` plus: name, format, config, model_hash, parameters, descriptor_dim, design.
+    """
+    path = Path(path)
+    if path.suffix != ".safetensors":
+        path = path.with_suffix(".safetensors")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
+    save_file(state, str(path), metadata={"format": CARD_FORMAT, "config": config.to_json()})
+    digest = file_sha256(path)
+    full = dict(card or {})
+    full.update(
+        {
+            "name": full.get("name", path.stem),
+            "format": CARD_FORMAT,
+            "config": config.to_dict(),
+            "model_hash": digest,
+            "weights_file": path.name,
+            "parameters": count_parameters(model),
+            "descriptor_dim": config.descriptor_dim,
+        }
+    )
+    full.setdefault("design", DESIGN_CHOICES)
+    path.with_suffix(".json").write_text(json.dumps(full, indent=2, sort_keys=True) + "\n")
+    return digest
+
+
+def resolve_weights(name_or_path: str | Path) -> Path:
+    """A shipped model name -> ``model/weights/<name>.safetensors``; a path is used as given."""
+    p = Path(name_or_path)
+    if p.suffix == ".safetensors" or p.is_file() or p.parent != Path("."):
+        return p
+    return WEIGHTS_DIR / f"{p}.safetensors"
+
+
+def default_device() -> torch.device:
+    """CUDA when available, else CPU."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+class Embedder:
+    """Wraps a :class:`RetrievalModel` for inference: ``embed(points) -> (B, 256)`` float32."""
+
+    def __init__(
+        self,
+        model: RetrievalModel,
+        config: NetworkConfig,
+        name: str,
+        model_hash: str | None = None,
+        card: dict[str, Any] | None = None,
+        device: str | torch.device | None = None,
+    ) -> None:
+        self.device = torch.device(device) if device is not None else default_device()
+        self.model = model.to(self.device).eval()
+        self.config = config
+        self.name = name
+        self.card = card or {}
+        if model_hash is None:  # hash of the in-memory weights as they would be saved
+            h = hashlib.sha256()
+            for k, v in sorted(model.state_dict().items()):
+                h.update(k.encode())
+                h.update(v.detach().cpu().contiguous().numpy().tobytes())
+            model_hash = h.hexdigest()
+        self.model_hash = model_hash
+
+    @classmethod
+    def load(cls, name_or_path: str | Path, device: str | torch.device | None = None) -> Embedder:
+        """Load ``<name>.safetensors`` + ``<name>.json`` (a shipped name or a path); safetensors only."""
+        path = resolve_weights(name_or_path)
+        card_path = path.with_suffix(".json")
+        if not path.is_file():
+            raise FileNotFoundError(f"no model weights at {path}")
+        if not card_path.is_file():
+            raise FileNotFoundError(f"no model card {card_path} beside {path.name}")
+        card = json.loads(card_path.read_text())
+        if card.get("format") != CARD_FORMAT:
+            raise ValueError(f"{card_path}: not an agloc retrieval model card (format {card.get('format')!r})")
+        digest = file_sha256(path)
+        if card.get("model_hash") not in (None, digest):
+            raise ValueError(f"{path}: weights hash {digest[:12]} does not match its card ({card['model_hash'][:12]})")
+        config = NetworkConfig.from_dict(card["config"])
+        model = RetrievalModel(config)
+        model.load_state_dict(load_file(str(path), device="cpu"), strict=True)
+        return cls(model, config, card.get("name", path.stem), digest, card, device)
+
+    @property
+    def descriptor_dim(self) -> int:
+        """Descriptor size (256)."""
+        return self.config.descriptor_dim
+
+    @property
+    def dim(self) -> int:
+        """Alias of :attr:`descriptor_dim`."""
+        return self.config.descriptor_dim
+
+    def check_compatible(self, store_model_hash: str) -> None:
+        """Raise ``ValueError`` when a store was built by a different model."""
+        if store_model_hash != self.model_hash:
+            raise ValueError(
+                f"store was built by model {store_model_hash[:12]}, this embedder is {self.name} "
+                f"({self.model_hash[:12]}); rebuild the store or load the matching model"
+            )
+
+    def embed(self, points: np.ndarray, batch_size: int = 32) -> np.ndarray:
+        """``(B, N, 3)`` float32 in ``[-1, 1]`` -> ``(B, descriptor_dim)`` float32, L2-normalised rows."""
+        pts = validate_points(points)
+        out = np.empty((pts.shape[0], self.config.descriptor_dim), np.float32)
+        with torch.inference_mode():
+            for i in range(0, pts.shape[0], batch_size):
+                x = torch.from_numpy(pts[i : i + batch_size]).to(self.device)
+                out[i : i + batch_size] = self.model(x).float().cpu().numpy()
+        return out
+
+
+def load_any(name_or_path: str | Path, device: str | torch.device | None = None) -> Embedder | HandcraftedEmbedder:
+    """``"scancontext"`` -> the hand-crafted baseline; anything else -> :meth:`Embedder.load`."""
+    if str(name_or_path) == "scancontext":
+        return HandcraftedEmbedder()
+    return Embedder.load(name_or_path, device)

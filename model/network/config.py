@@ -1,0 +1,224 @@
+"""Named configurations of the retrieval network (paper Section 3.2) and helpers for ``agloc model info``.
+
+Three presets: ``paper`` (the published size, about 34.5 M parameters, sized after HOTFormerLoc's
+CS-Campus3D setup: octree depth 7, full depth 2, an OctFormer stage at depth 5, features at depths
+4, 3, 2, 256-d descriptor), ``small`` (sized for 2-core CPU training and serving) and ``tiny`` (tests).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from model.contract import DESCRIPTOR_DIM
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """One OctFormer stage: ``blocks`` attention blocks on the non-empty nodes of octree ``depth``."""
+
+    depth: int
+    channels: int
+    blocks: int
+    heads: int
+    window: int = 32
+    """Window size K (tokens per attention window)."""
+    dilation: int = 4
+    """Dilation D used by every odd block (even blocks use D = 1), as OctFormer alternates."""
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Everything that determines the network's architecture and its SSL/loss hyper-parameters."""
+
+    name: str
+    octree_depth: int
+    full_depth: int
+    stem_channels: tuple[int, ...]
+    """Channels after each stem level, from ``octree_depth`` down (one entry per stem downsampling)."""
+    stages: tuple[StageConfig, ...]
+    feature_depths: tuple[int, ...] = (4, 3, 2)
+    """Octree depths whose patch features feed the aggregator and the patch-level SSL."""
+    stem_conv_at_input: bool = True
+    """Run a 3x3x3 octree conv at the input depth (costly at depth 7/6); else a per-node linear layer."""
+    stem_convs: bool = True
+    """Run a 3x3x3 octree conv after each stem downsampling (else the stem is linear + kernel-2 convs only)."""
+    # Aggregator (SALSA-style, one per feature depth).
+    agg_tokens: int = 16
+    agg_dim: int = 64
+    agg_fuser_blocks: int = 4
+    agg_mlp_ratio: float = 2.0
+    descriptor_dim: int = DESCRIPTOR_DIM
+    # Attention blocks.
+    mlp_ratio: float = 2.0
+    drop_path: float = 0.0
+    # Patch-level SSL (SelfPatch-style) at ``feature_depths``.
+    ssl_positives: int = 4
+    ssl_agg_blocks: int = 1
+    ssl_agg_heads: int = 4
+    ssl_head_hidden: int = 256
+    ssl_head_bottleneck: int = 64
+    ssl_out_dim: int = 1024
+    teacher_temp: float = 0.04
+    student_temp: float = 0.1
+    center_momentum: float = 0.9
+    ema_momentum: float = 0.996
+    warmup_epochs: int = 20
+    epochs: int = 300
+    ssl_weight: float = 0.1
+    """lambda in L_total = L_global + lambda * L_SSL."""
+    triplet_margin: float = 0.3
+    """Margin on squared L2 distances of L2-normalised descriptors (range [0, 4])."""
+    lr: float = 5e-4
+    """Learning rate (paper: 5e-4)."""
+    optimizer: str = "adamw"
+    """Not in the paper: AdamW (betas 0.9/0.999) with ``weight_decay``, cosine decay after a linear warm-up."""
+    weight_decay: float = 1e-4
+    batch_queries: int = 8
+    """Not in the paper: ground queries per step, each with one aerial positive (plus the other pairs'
+    aerial submaps as in-batch negatives), i.e. 2 * batch_queries clouds per step."""
+    notes: dict[str, str] = field(default_factory=dict, compare=False)
+
+    @property
+    def input_channels(self) -> int:
+        """Per-node input features: global xyz in [-1, 1] (3) + offset of the mean point in its voxel (3)."""
+        return 6
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict (the model card stores it)."""
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> NetworkConfig:
+        """Inverse of :meth:`to_dict` (lists become tuples)."""
+        d = dict(d)
+        d["stages"] = tuple(StageConfig(**s) for s in d["stages"])
+        d["stem_channels"] = tuple(d["stem_channels"])
+        d["feature_depths"] = tuple(d["feature_depths"])
+        known = {f.name for f in dataclasses.fields(NetworkConfig)}
+        return NetworkConfig(**{k: v for k, v in d.items() if k in known})
+
+    def to_json(self) -> str:
+        """Canonical JSON (sorted keys), used in the model card and for config hashing."""
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+
+PAPER = NetworkConfig(
+    name="paper",
+    octree_depth=7,
+    full_depth=2,
+    stem_channels=(64, 128),
+    stages=(
+        StageConfig(depth=5, channels=256, blocks=2, heads=8, window=48, dilation=4),
+        StageConfig(depth=4, channels=384, blocks=6, heads=12, window=48, dilation=4),
+        StageConfig(depth=3, channels=384, blocks=4, heads=12, window=48, dilation=2),
+        StageConfig(depth=2, channels=384, blocks=2, heads=12, window=64, dilation=1),
+    ),
+    agg_tokens=16,
+    agg_dim=216,
+    agg_mlp_ratio=2.0,
+    mlp_ratio=4.0,
+    drop_path=0.1,
+    ssl_head_hidden=1024,
+    ssl_head_bottleneck=256,
+    ssl_out_dim=4096,
+    notes={
+        "sizing": "OctFormer/HOTFormerLoc widths (256 at depth 5, 384 below, MLP ratio 4); blocks 2/6/4/2 and "
+        "aggregator d=216 chosen so the retrieval network (without the training-only SSL heads) has "
+        "34,505,216 parameters (paper: 34.5 M)"
+    },
+)
+
+SMALL = NetworkConfig(
+    name="small",
+    octree_depth=6,
+    full_depth=2,
+    stem_channels=(32, 48),
+    stem_conv_at_input=False,
+    stem_convs=False,
+    stages=(
+        StageConfig(depth=4, channels=64, blocks=2, heads=4, window=32, dilation=4),
+        StageConfig(depth=3, channels=96, blocks=2, heads=4, window=32, dilation=2),
+        StageConfig(depth=2, channels=128, blocks=1, heads=4, window=64, dilation=1),
+    ),
+    agg_tokens=8,
+    agg_dim=64,
+    ssl_head_hidden=256,
+    ssl_head_bottleneck=64,
+    ssl_out_dim=1024,
+    notes={
+        "sizing": "depth 6 leaves -> per-node linear -> two kernel-2 stride-2 convs (no 3x3x3 conv and no "
+        "attention at depths 6/5: they cost half the CPU time) -> OctFormer stages at depths 4, 3, 2; "
+        "meets <= 30 ms batch-1 and >= 60 submaps/s at batch 32 on 2 CPU cores (bench/bench_model.py)"
+    },
+)
+
+TINY = NetworkConfig(
+    name="tiny",
+    octree_depth=5,
+    full_depth=2,
+    stem_channels=(8,),
+    stem_conv_at_input=False,
+    stages=(
+        StageConfig(depth=4, channels=16, blocks=2, heads=2, window=16, dilation=2),
+        StageConfig(depth=3, channels=24, blocks=1, heads=2, window=16, dilation=1),
+        StageConfig(depth=2, channels=32, blocks=1, heads=2, window=16, dilation=1),
+    ),
+    agg_tokens=4,
+    agg_dim=16,
+    agg_fuser_blocks=2,
+    descriptor_dim=DESCRIPTOR_DIM,
+    ssl_head_hidden=32,
+    ssl_head_bottleneck=16,
+    ssl_out_dim=64,
+    warmup_epochs=1,
+    epochs=4,
+)
+
+CONFIGS: dict[str, NetworkConfig] = {c.name: c for c in (PAPER, SMALL, TINY)}
+
+
+def get_config(name: str) -> NetworkConfig:
+    """The named preset (``paper``, ``small``, ``tiny``); raises ``KeyError`` listing the names."""
+    try:
+        return CONFIGS[name]
+    except KeyError:
+        raise KeyError(f"unknown network config {name!r}; known: {sorted(CONFIGS)}") from None
+
+
+def count_parameters(module: torch.nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameters (elements) of ``module``."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+def describe(config: NetworkConfig, model: torch.nn.Module | None = None) -> str:
+    """A human-readable summary for ``agloc model info`` (builds the model when ``model`` is None)."""
+    if model is None:
+        from model.network.model import RetrievalModel
+
+        model = RetrievalModel(config)
+    lines = [
+        f"config {config.name}: octree depth {config.octree_depth} (full depth {config.full_depth}), "
+        f"input features {config.input_channels}",
+        f"  stem channels {list(config.stem_channels)} (3x3x3 conv at input depth: {config.stem_conv_at_input}, "
+        f"after each downsampling: {config.stem_convs})",
+    ]
+    for s in config.stages:
+        lines.append(
+            f"  stage @depth {s.depth}: {s.channels} ch, {s.blocks} blocks, {s.heads} heads, "
+            f"window K={s.window}, dilation D=1/{s.dilation}"
+        )
+    lines.append(
+        f"  aggregator @depths {list(config.feature_depths)}: {config.agg_tokens} tokens x {config.agg_dim} d, "
+        f"descriptor {config.descriptor_dim}"
+    )
+    sub = getattr(model, "parameter_breakdown", None)
+    if callable(sub):
+        for k, v in sub().items():
+            lines.append(f"  params {k}: {v:,}")
+    lines.append(f"  parameters (retrieval network): {count_parameters(model):,}")
+    return "\n".join(lines)
