@@ -617,6 +617,33 @@ def _check_ply_size(head: bytes, size: int, src: str) -> None:
         )
 
 
+def _read_ply_data(stream: BinaryIO, data: bytes | None, src: str) -> plyfile.PlyData:
+    """Parse a PLY file; binary bytes held in memory are decoded with one ``np.frombuffer`` per element.
+
+    plyfile memory-maps real files, but for an in-memory stream (an HTTP upload) it falls back to a
+    per-value Python loop (about 1 s for 100k vertices). When no element before or including the
+    last needed one has list properties, the element blocks sit at fixed offsets, so we slice them
+    directly; anything else goes through plyfile unchanged.
+    """
+    if data is None:
+        return plyfile.PlyData.read(stream)
+    header = plyfile.PlyData._parse_header(stream)  # noqa: SLF001 - public read() does the same
+    if header.text or any(isinstance(p, plyfile.PlyListProperty) for el in header.elements for p in el.properties):
+        stream.seek(0)
+        return plyfile.PlyData.read(stream)
+    offset = stream.tell()
+    for el in header.elements:
+        dtype = el.dtype(header.byte_order)
+        need = dtype.itemsize * el.count
+        if offset + need > len(data):
+            raise InvalidPointCloud(
+                f"{src}: truncated PLY body: element '{el.name}' needs {need} bytes, only {max(len(data) - offset, 0)} remain"
+            )
+        el.data = np.frombuffer(data, dtype=dtype, count=el.count, offset=offset)
+        offset += need
+    return header
+
+
 def _read_ply(
     source: Source, data: bytes | None, src: str, bounds: BoundsXY | None, crs: pyproj.CRS | None
 ) -> PointCloud:
@@ -625,7 +652,7 @@ def _read_ply(
     stream = _open_binary(source, data)
     try:
         with _converting(src, "not a readable PLY file (corrupt or truncated)"):
-            ply = plyfile.PlyData.read(stream)
+            ply = _read_ply_data(stream, data, src)
             names = [el.name for el in ply.elements]
             if "vertex" not in names:
                 raise InvalidPointCloud(f"{src}: PLY file has no 'vertex' element (elements: {names})")

@@ -1,53 +1,82 @@
 """``agloc`` — the command line.
 
-Each sub-command lives beside the code it drives, in a module that exposes ``configure(parser)`` (adds
-its arguments; must import nothing heavy) and ``run(args) -> int`` (does the work; heavy imports go
-inside). This file only lists them, so ``agloc --help`` stays fast.
+Each sub-command lives beside the code it drives, in a module that exposes a ``configure_*(parser)``
+function (adds its arguments; imports nothing heavy) and a ``run_*(args) -> int`` function (does the
+work; heavy imports go inside). This file only lists them, so ``agloc --help`` stays fast.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
-from model.errors import InvalidPointCloud
+# Before torch is imported: the default active OpenMP wait makes two-thread torch about ten times
+# slower when the cores are shared (bench/bench_model.py measures it).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-# name -> (module, one-line help). Order is the order in ``agloc --help``.
-COMMANDS: dict[str, tuple[str, str]] = {}
+from model.errors import InvalidPointCloud  # noqa: E402
 
-
-def _register(name: str, module: str, help_text: str) -> None:
-    COMMANDS[name] = (module, help_text)
-
-
-_register("synth", "indexer.synth.commands", "generate a synthetic city (ALS LAZ tiles, ground scans, poses)")
-_register("dataset", "indexer.dataset_commands", "build a CS-Campus3D-layout training/eval data set from a synthetic city")
+# (words, module, configure function, run function, one-line help), in ``agloc --help`` order.
+COMMANDS: list[tuple[tuple[str, ...], str, str, str, str]] = [
+    (("synth",), "indexer.synth.commands", "configure", "run",
+     "generate a synthetic city (ALS LAZ tiles, ground scans, poses)"),
+    (("dataset",), "indexer.dataset_commands", "configure", "run",
+     "build a CS-Campus3D-layout training/eval data set from synthetic cities"),
+    (("train",), "model.commands", "configure_train", "run_train", "train the retrieval network"),
+    (("eval",), "model.commands", "configure_eval", "run_eval",
+     "evaluate a model (initial vs ER re-ranking, baselines) on a data set"),
+    (("model", "info"), "model.commands", "configure_info", "run_info",
+     "print a network configuration and its parameter count"),
+    (("index",), "indexer.index_commands", "configure_index", "run_index",
+     "index ALS tiles (LAS/LAZ/COPC) into a geo-tagged store"),
+    (("verify",), "indexer.index_commands", "configure_verify", "run_verify",
+     "check a store's files against its manifest"),
+    (("serve",), "service.commands", "configure_serve", "run_serve", "serve a store over HTTP"),
+    (("localize",), "service.commands", "configure_localize", "run_localize",
+     "localize ground scans through a running service"),
+    (("openapi",), "service.commands", "configure_openapi", "run_openapi",
+     "write (or --check) openapi/openapi.json from the app"),
+]
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="agloc", description="Aerial-ground LiDAR localization.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name, (module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        mod = importlib.import_module(module)
-        mod.configure(p)
-        p.set_defaults(_module=module)
+    groups: dict[str, argparse._SubParsersAction] = {}
+    for words, module, configure, run, help_text in COMMANDS:
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:  # an optional piece missing from this install
+            if exc.name != module:
+                raise
+            continue
+        target = sub
+        if len(words) == 2:
+            if words[0] not in groups:
+                group = sub.add_parser(words[0], help=f"{words[0]} commands")
+                groups[words[0]] = group.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+                groups[words[0]].required = True
+            target = groups[words[0]]
+        p = target.add_parser(words[-1], help=help_text, description=help_text)
+        getattr(mod, configure)(p)
+        p.set_defaults(_run=(module, run), _name=" ".join(words))
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    mod = importlib.import_module(args._module)
+    module, run = args._run
     try:
-        return int(mod.run(args) or 0)
+        return int(getattr(importlib.import_module(module), run)(args) or 0)
     except InvalidPointCloud as exc:
-        print(f"agloc {args.command}: error: {exc}", file=sys.stderr)
+        print(f"agloc {args._name}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"agloc {args.command}: interrupted", file=sys.stderr)
+        print(f"agloc {args._name}: interrupted", file=sys.stderr)
         return 130
 
 

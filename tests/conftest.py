@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
 import pytest
+
+# Before torch is imported anywhere: with the default active OpenMP wait, two-thread torch slows
+# down about tenfold when the cores are shared (measured in bench/bench_model.py).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 REPO = Path(__file__).resolve().parents[1]
 

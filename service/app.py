@@ -1,0 +1,149 @@
+"""The FastAPI application: :func:`create_app` builds one from :class:`service.settings.ServiceSettings`.
+
+At start-up the lifespan loads the store and then the model its manifest names (or ``settings.model``),
+and refuses weights whose sha256 differs from the manifest's. Until both are loaded, or when loading
+failed, every endpoint but ``/healthz`` answers 503 with the reason (``/readyz`` included) — the service
+never half-serves. Tests and the CLI can pass ready :class:`Resources` (dependency injection).
+
+Middleware, outermost first: metrics (counts every answer) → API keys (before any body byte is read)
+→ upload size limit (on the bytes received) → routes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from typing import Any
+
+from fastapi import FastAPI
+
+from indexer.localizer import Localizer
+from service.auth import ApiKeyMiddleware
+from service.errors import install_error_handlers
+from service.metrics import Metrics, MetricsMiddleware
+from service.pool import WorkPool
+from service.routes import router
+from service.settings import ServiceSettings
+from service.uploads import BodySizeLimitMiddleware
+
+log = logging.getLogger("agloc.service")
+
+DESCRIPTION = """Aerial–ground LiDAR localisation: upload a ground LiDAR scan, get the matching ALS tiles
+and a position estimate.
+
+**Scan convention.** A scan is given in the sensor's local frame: metres, z up, origin at the sensor;
+no CRS is needed. Formats: PLY (ASCII or binary), PCD, LAS/LAZ.
+
+**Errors** are `{"detail": "..."}` with the status code: 401 (API key), 413 (upload too large), 415
+(not a point-cloud format), 422 (bad parameters or an unusable scan), 503 (not ready, or busy: retry
+after `Retry-After` seconds).
+"""
+
+
+class ResourceError(Exception):
+    """The store or the model could not be loaded; the message says why."""
+
+
+@dataclass
+class Resources:
+    """What the service serves: the opened store, the embedder and the localizer over both."""
+
+    store: Any
+    embedder: Any
+    localizer: Localizer
+
+    def close(self) -> None:
+        """Release the store."""
+        close = getattr(self.store, "close", None)
+        if callable(close):
+            close()
+
+
+def _load_embedder(model_ref: str, config: dict[str, Any], from_manifest: bool) -> Any:
+    """The network by name/path (:meth:`model.embed.Embedder.load`), or — for a store indexed with the
+    weight-free hand-crafted descriptor (manifest ``model.config.kind == "handcrafted"``) — that one,
+    rebuilt from the manifest's parameters (its hash is still checked against the manifest)."""
+    if from_manifest and config.get("kind") == "handcrafted":
+        from model.handcrafted import HandcraftedEmbedder
+
+        params = {k: int(config[k]) for k in ("rings", "sectors", "n_freq") if k in config}
+        return HandcraftedEmbedder(**params)
+    from model.embed import Embedder
+
+    return Embedder.load(model_ref)
+
+
+def load_resources(settings: ServiceSettings) -> Resources:
+    """Open ``settings.store`` and load its model; raise :class:`ResourceError` with a reason."""
+    from indexer.store import Store, StoreError, read_manifest
+
+    if settings.store is None:
+        raise ResourceError("no store configured (agloc serve STORE or AGLOC_STORE)")
+    try:
+        manifest = read_manifest(settings.store)
+        model_ref = settings.model or str((manifest.get("model") or {}).get("name"))
+    except StoreError as exc:
+        raise ResourceError(str(exc)) from exc
+    try:
+        embedder = _load_embedder(model_ref, (manifest.get("model") or {}).get("config") or {}, settings.model is None)
+    except Exception as exc:  # any failure to load weights is a reason for /readyz, not a crash
+        raise ResourceError(f"cannot load model {model_ref!r}: {exc}") from exc
+    try:
+        store = Store.open(settings.store, expected_model_hash=str(embedder.model_hash))
+    except StoreError as exc:
+        raise ResourceError(str(exc)) from exc
+    return Resources(store, embedder, Localizer(store, embedder, shortlist=settings.shortlist))
+
+
+def create_app(
+    settings: ServiceSettings | None = None,
+    *,
+    resources: Resources | None = None,
+    loader: Callable[[ServiceSettings], Resources] = load_resources,
+) -> FastAPI:
+    """Build the app. ``resources``: already loaded (CLI, tests); else ``loader(settings)`` at start-up."""
+    settings = settings or ServiceSettings()
+    metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.pool = WorkPool(settings.workers, settings.queue, retry_after_s=settings.retry_after_s)
+        owned = resources is None
+        if resources is not None:
+            app.state.resources = resources
+        else:
+            try:
+                app.state.resources = await asyncio.to_thread(loader, settings)
+            except Exception as exc:
+                app.state.not_ready = str(exc)
+                log.error("agloc service not ready: %s", exc)
+        try:
+            yield
+        finally:
+            app.state.pool.shutdown()
+            if owned and app.state.resources is not None:
+                app.state.resources.close()
+
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        app_version = version("agloc")
+    except PackageNotFoundError:  # pragma: no cover
+        app_version = "0"
+    app = FastAPI(title="agloc", version=app_version, description=DESCRIPTION, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.metrics = metrics
+    app.state.resources = None
+    app.state.pool = None
+    app.state.not_ready = "starting: store and model not loaded yet"
+    install_error_handlers(app)
+    app.include_router(router)
+    app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_upload_bytes, linger_s=settings.linger_s)
+    app.add_middleware(
+        ApiKeyMiddleware, keys=settings.api_keys, max_drain_bytes=settings.max_upload_bytes, linger_s=settings.linger_s
+    )
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+    return app

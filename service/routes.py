@@ -1,0 +1,335 @@
+"""HTTP routes: thin handlers that validate parameters, run the work in the bounded pool and shape JSON.
+
+Conventions: an uploaded scan is in the sensor's local frame — metres, z up, origin at the sensor —
+and needs no CRS. Errors are ``{"detail": "..."}`` (mapping in :mod:`service.errors`). No route reads
+a filesystem path taken from a request.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, BinaryIO
+
+from fastapi import APIRouter, Depends, File, HTTPException, Path, Query, Request, Security, UploadFile
+from fastapi.responses import JSONResponse, Response
+from fastapi.security import APIKeyHeader, HTTPBearer
+
+from indexer.localizer import GeoPrior, LocalizationResult, LocalizeParameterError
+from model.errors import InvalidPointCloud
+from service.errors import NotReady, UnsupportedMediaType
+from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
+from service.pool import WorkPool
+from service.schemas import (
+    BatchResponse,
+    CoverageResponse,
+    ErrorResponse,
+    HealthResponse,
+    LocalizeResponse,
+    ReadyResponse,
+    RerankMethod,
+    StacItem,
+    TileCollection,
+)
+from service.stac import GEOJSON, tile_item
+
+router = APIRouter()
+
+
+class GeoJSONResponse(JSONResponse):
+    """JSON served as ``application/geo+json``."""
+
+    media_type = GEOJSON
+
+
+# Documentation of the two ways to present a key; enforcement is in service.auth (before the body is read).
+_api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="one of AGLOC_API_KEYS")
+_bearer = HTTPBearer(auto_error=False, description="Authorization: Bearer <one of AGLOC_API_KEYS>")
+SECURED = [Security(_api_key_header), Security(_bearer)]
+
+
+def _err(description: str) -> dict[str, Any]:
+    return {"model": ErrorResponse, "description": description}
+
+
+COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: _err("missing or invalid API key (only when AGLOC_API_KEYS is set)"),
+    413: _err("request body larger than AGLOC_MAX_UPLOAD_MB"),
+    422: _err("invalid parameters"),
+    503: _err("not ready (store/model not loaded) or busy (Retry-After)"),
+}
+UPLOAD_ERRORS: dict[int | str, dict[str, Any]] = {
+    **COMMON_ERRORS,
+    415: _err("not multipart/form-data, or a file that is not PLY/PCD/LAS/LAZ"),
+    422: _err("invalid parameters, or a corrupt, empty, non-finite or too sparse scan"),
+}
+
+
+# -- dependencies -----------------------------------------------------------------------------------
+def get_resources(request: Request) -> Any:
+    """The loaded store/embedder/localizer; NotReady (503) otherwise — the service never half-serves."""
+    res = request.app.state.resources
+    if res is None:
+        raise NotReady(request.app.state.not_ready)
+    return res
+
+
+def get_pool(request: Request) -> WorkPool:
+    """The bounded CPU pool."""
+    pool = request.app.state.pool
+    if pool is None:
+        raise NotReady("worker pool not started")
+    return pool
+
+
+def require_multipart(request: Request) -> None:
+    """415 unless the body is ``multipart/form-data``."""
+    ctype = request.headers.get("content-type", "")
+    if not ctype.lower().startswith("multipart/form-data"):
+        raise UnsupportedMediaType(f"expected a multipart/form-data upload, got {ctype or 'no content type'!r}")
+
+
+def _prior(lat: float | None, lon: float | None, radius_m: float | None) -> GeoPrior | None:
+    given = [v is not None for v in (lat, lon, radius_m)]
+    if not any(given):
+        return None
+    if not all(given):
+        raise LocalizeParameterError("a prior needs all of prior_lat, prior_lon and prior_radius_m")
+    return GeoPrior(lat=float(lat), lon=float(lon), radius_m=float(radius_m))  # type: ignore[arg-type]
+
+
+# -- work run in the pool ----------------------------------------------------------------------------
+def _read_upload(fileobj: BinaryIO, name: str) -> tuple[Any, float]:
+    """Parse an uploaded file (bytes → PointCloud); returns (cloud, parse ms)."""
+    from indexer.io import read_point_cloud
+
+    t0 = time.perf_counter()
+    fileobj.seek(0)
+    data = fileobj.read()
+    if not data:
+        raise InvalidPointCloud(f"{name}: empty upload (0 bytes)")
+    cloud = read_point_cloud(data, name=name)
+    return cloud, (time.perf_counter() - t0) * 1000.0
+
+
+def _with_parse(result: LocalizationResult, parse_ms: float) -> dict[str, Any]:
+    out = result.to_dict()
+    timing = {"parse": parse_ms, **result.timing_ms}
+    timing["total"] = timing.get("total", 0.0) + parse_ms
+    out["timing_ms"] = {k: round(v, 3) for k, v in timing.items()}
+    return out
+
+
+def _localize_one(localizer: Any, fileobj: BinaryIO, name: str, params: dict[str, Any]) -> dict[str, Any]:
+    cloud, parse_ms = _read_upload(fileobj, name)
+    return _with_parse(localizer.localize(cloud, name=name, **params), parse_ms)
+
+
+def _localize_many(localizer: Any, uploads: list[tuple[BinaryIO, str]], params: dict[str, Any]) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    clouds, parse = [], []
+    for i, (fileobj, name) in enumerate(uploads):
+        label = f"files[{i}] ({name})"
+        cloud, ms = _read_upload(fileobj, label)
+        clouds.append(cloud)
+        parse.append(ms)
+    names = [f"files[{i}] ({n})" for i, (_, n) in enumerate(uploads)]
+    results = localizer.localize_batch(clouds, names=names, **params)
+    out = [_with_parse(r, ms) for r, ms in zip(results, parse, strict=True)]
+    total = (time.perf_counter() - t0) * 1000.0
+    return {"results": out, "timing_ms": {"parse": round(sum(parse), 3), "total": round(total, 3), "per_scan": round(total / max(1, len(out)), 3)}}
+
+
+# -- localisation --------------------------------------------------------------------------------------
+@router.post(
+    "/localize",
+    response_model=LocalizeResponse,
+    responses=UPLOAD_ERRORS,
+    dependencies=[*SECURED, Depends(require_multipart)],
+    summary="Localise one ground scan",
+    tags=["localize"],
+)
+async def localize(
+    request: Request,
+    file: UploadFile = File(
+        ..., description="ground scan: PLY (ASCII/binary), PCD or LAS/LAZ in the sensor's local frame (m, z up, origin at the sensor)"
+    ),
+    top_k: int = Query(10, ge=1, le=100, description="matches returned"),
+    rerank: RerankMethod = Query(RerankMethod.er, description="re-ranking method"),
+    k: int | None = Query(None, ge=1, le=10000, description="ER neighbourhood (default: the store's; at most its K_max)"),
+    prior_lat: float | None = Query(None, ge=-90, le=90, description="prior latitude, WGS84 degrees"),
+    prior_lon: float | None = Query(None, ge=-180, le=180, description="prior longitude, WGS84 degrees"),
+    prior_radius_m: float | None = Query(None, gt=0, le=1e6, description="prior radius, metres"),
+    res: Any = Depends(get_resources),
+    pool: WorkPool = Depends(get_pool),
+) -> dict[str, Any]:
+    """Embed an uploaded scan, search the store (optionally inside a prior circle), re-rank and estimate
+    its position. ``distance``: d_final for ER, the re-ranker's own distance for a baseline, the cosine
+    distance for ``none``."""
+    prior = _prior(prior_lat, prior_lon, prior_radius_m)
+    res.localizer.check_params(top_k, rerank.value, k)
+    params = {"top_k": top_k, "rerank": rerank.value, "k": k, "prior": prior}
+    out = await pool.run(_localize_one, res.localizer, file.file, file.filename or "upload", params)
+    request.app.state.metrics.observe_stages("/localize", out["timing_ms"])
+    return out
+
+
+@router.post(
+    "/localize/batch",
+    response_model=BatchResponse,
+    responses=UPLOAD_ERRORS,
+    dependencies=[*SECURED, Depends(require_multipart)],
+    summary="Localise several scans, re-ranked jointly",
+    tags=["localize"],
+)
+async def localize_batch(
+    request: Request,
+    files: list[UploadFile] = File(..., description="ground scans (same formats and frame as /localize)"),
+    top_k: int = Query(10, ge=1, le=100),
+    rerank: RerankMethod = Query(RerankMethod.er),
+    k: int | None = Query(None, ge=1, le=10000),
+    prior_lat: float | None = Query(None, ge=-90, le=90),
+    prior_lon: float | None = Query(None, ge=-180, le=180),
+    prior_radius_m: float | None = Query(None, gt=0, le=1e6),
+    res: Any = Depends(get_resources),
+    pool: WorkPool = Depends(get_pool),
+) -> dict[str, Any]:
+    """ER re-ranks the batch jointly (S = all queries ∪ database); ``results`` in upload order, each shaped
+    like a ``/localize`` answer (shared stages split evenly). At most AGLOC_MAX_BATCH_FILES files."""
+    limit = request.app.state.settings.max_batch_files
+    if len(files) > limit:
+        raise LocalizeParameterError(f"{len(files)} files; at most {limit} per batch (AGLOC_MAX_BATCH_FILES)")
+    prior = _prior(prior_lat, prior_lon, prior_radius_m)
+    res.localizer.check_params(top_k, rerank.value, k)
+    params = {"top_k": top_k, "rerank": rerank.value, "k": k, "prior": prior}
+    uploads = [(f.file, f.filename or "upload") for f in files]
+    out = await pool.run(_localize_many, res.localizer, uploads, params)
+    for r in out["results"]:
+        request.app.state.metrics.observe_stages("/localize/batch", r["timing_ms"])
+    return out
+
+
+# -- tiles and coverage -----------------------------------------------------------------------------
+@router.get(
+    "/tiles/{tile_id}",
+    response_model=StacItem,
+    response_class=GeoJSONResponse,
+    responses={**COMMON_ERRORS, 404: _err("unknown tile id")},
+    dependencies=SECURED,
+    summary="A tile as a STAC Item",
+    tags=["tiles"],
+)
+def get_tile(
+    request: Request,
+    tile_id: str = Path(..., min_length=1, max_length=200, description="e.g. calgary-11N-702150-5662311"),
+    res: Any = Depends(get_resources),
+) -> GeoJSONResponse:
+    """The tile's WGS84 footprint, UTM bbox (``proj:code``, ``proj:bbox``), centre, counts, sources and date."""
+    tile = res.store.tile(tile_id)
+    if tile is None:
+        raise HTTPException(404, f"no tile {tile_id!r} in this store")
+    st = res.store
+    return GeoJSONResponse(tile_item(tile, epsg=st.utm_epsg, utm_zone=st.utm_zone, city=st.city, base_url=str(request.base_url)))
+
+
+def _parse_bbox(bbox: str | None) -> tuple[float, float, float, float]:
+    if bbox is None:
+        return (-180.0, -90.0, 180.0, 90.0)
+    try:
+        w, s, e, n = (float(v) for v in bbox.split(","))
+    except ValueError:
+        raise LocalizeParameterError(f"bbox must be four numbers west,south,east,north; got {bbox!r}") from None
+    if not (-180 <= w <= e <= 180 and -90 <= s <= n <= 90):
+        raise LocalizeParameterError(f"bbox {bbox!r} is not west<=east in [-180,180], south<=north in [-90,90]")
+    return w, s, e, n
+
+
+@router.get(
+    "/tiles",
+    response_model=TileCollection,
+    response_class=GeoJSONResponse,
+    responses=COMMON_ERRORS,
+    dependencies=SECURED,
+    summary="Tiles intersecting a WGS84 bbox (paged)",
+    tags=["tiles"],
+)
+def list_tiles(
+    request: Request,
+    bbox: str | None = Query(None, description="west,south,east,north in WGS84 degrees; default: everything"),
+    limit: int = Query(100, ge=1, le=1000),
+    offset: int = Query(0, ge=0, le=10_000_000),
+    res: Any = Depends(get_resources),
+) -> GeoJSONResponse:
+    """A FeatureCollection of STAC Items with ``numberMatched``/``numberReturned`` and a ``next`` link."""
+    w, s, e, n = _parse_bbox(bbox)
+    st = res.store
+    tiles, total = st.tiles_in_bbox(w, s, e, n, limit=limit, offset=offset)
+    base = str(request.base_url)
+    feats = [tile_item(t, epsg=st.utm_epsg, utm_zone=st.utm_zone, city=st.city, base_url=base) for t in tiles]
+    box = f"{w},{s},{e},{n}"
+    links = [{"rel": "self", "href": f"{base.rstrip('/')}/tiles?bbox={box}&limit={limit}&offset={offset}", "type": GEOJSON}]
+    if offset + len(feats) < total:
+        links.append({"rel": "next", "href": f"{base.rstrip('/')}/tiles?bbox={box}&limit={limit}&offset={offset + limit}", "type": GEOJSON})
+    return GeoJSONResponse({"type": "FeatureCollection", "features": feats, "numberMatched": total, "numberReturned": len(feats), "links": links})
+
+
+@router.get(
+    "/coverage",
+    response_model=CoverageResponse,
+    response_class=GeoJSONResponse,
+    responses=COMMON_ERRORS,
+    dependencies=SECURED,
+    summary="The indexed area (GeoJSON, WGS84)",
+    tags=["tiles"],
+)
+def coverage(res: Any = Depends(get_resources)) -> GeoJSONResponse:
+    """The union of the tile footprints, with the store's city, model, tile count, tile size, stride and UTM zone."""
+    st = res.store
+    feat = dict(st.coverage_geojson())
+    props = dict(feat.get("properties") or {})
+    props.update(
+        city=st.city, model=st.model_name, model_hash=st.model_hash, tile_count=len(st),
+        tile_size_m=st.tile_size, stride_m=st.stride, utm_zone=st.utm_zone, epsg=st.utm_epsg,
+    )
+    feat["properties"] = props
+    return GeoJSONResponse(feat)
+
+
+# -- operations -----------------------------------------------------------------------------------------
+@router.get("/healthz", response_model=HealthResponse, summary="The process is up", tags=["ops"])
+async def healthz() -> dict[str, str]:
+    """Always 200 while the process answers (no auth)."""
+    return {"status": "ok"}
+
+
+@router.get(
+    "/readyz",
+    response_model=ReadyResponse,
+    responses={503: _err("store or model not loaded, with the reason")},
+    summary="Store and model loaded",
+    tags=["ops"],
+)
+async def readyz(request: Request) -> dict[str, Any]:
+    """200 when the store and model are loaded; 503 with the reason otherwise (no auth)."""
+    res = get_resources(request)
+    return {
+        "status": "ready",
+        "store": res.store.path.name,
+        "city": res.store.city,
+        "tiles": len(res.store),
+        "model": res.store.model_name,
+        "model_hash": res.store.model_hash,
+        "rerankers": res.localizer.available_rerankers(),
+    }
+
+
+@router.get(
+    "/metrics",
+    response_class=Response,
+    responses={200: {"content": {METRICS_CONTENT_TYPE: {"schema": {"type": "string"}}}, "description": "Prometheus text format"}, 401: COMMON_ERRORS[401]},
+    dependencies=SECURED,
+    summary="Prometheus metrics",
+    tags=["ops"],
+)
+async def metrics(request: Request) -> Response:
+    """Request counts and latencies per endpoint and status; localisation stage times."""
+    return Response(request.app.state.metrics.render(), media_type=METRICS_CONTENT_TYPE)

@@ -1,0 +1,57 @@
+"""Service settings (pydantic-settings), read from ``AGLOC_*`` environment variables or passed in.
+
+| setting | env | default |
+|---|---|---|
+| store | ``AGLOC_STORE`` | none (``/readyz`` fails until given) |
+| host / port | ``AGLOC_HOST`` / ``AGLOC_PORT`` | ``127.0.0.1`` / ``8000`` |
+| max_upload_mb | ``AGLOC_MAX_UPLOAD_MB`` | 200 (MB = 10^6 bytes, on the bytes received) |
+| max_batch_files | ``AGLOC_MAX_BATCH_FILES`` | 100 |
+| api_keys | ``AGLOC_API_KEYS`` | empty = no auth; comma-separated |
+| workers / queue | ``AGLOC_WORKERS`` / ``AGLOC_QUEUE`` | 2 / 8 (CPU jobs running / waiting; more → 503) |
+| retry_after_s | ``AGLOC_RETRY_AFTER_S`` | 1 (``Retry-After`` of a 503) |
+| model | ``AGLOC_MODEL`` | none = the model the store manifest names |
+| shortlist | ``AGLOC_SHORTLIST`` | 100 (rows re-ranked per query) |
+| linger_s | ``AGLOC_LINGER_S`` | 5 (seconds spent discarding the rest of an oversized upload) |
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+class ServiceSettings(BaseSettings):
+    """Settings of the HTTP service; every field can come from ``AGLOC_<NAME>``."""
+
+    model_config = SettingsConfigDict(env_prefix="AGLOC_", extra="ignore")
+
+    store: Path | None = Field(None, description="store directory written by `agloc index`")
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    max_upload_mb: float = Field(200.0, gt=0, description="upload size limit in MB (10^6 bytes)")
+    max_batch_files: int = Field(100, ge=1)
+    api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    workers: int = Field(2, ge=1, description="threads running CPU-bound work")
+    queue: int = Field(8, ge=0, description="jobs allowed to wait for a worker before 503")
+    retry_after_s: int = Field(1, ge=1)
+    model: str | None = Field(None, description="model name or path; default: the store manifest's")
+    shortlist: int = Field(100, ge=1, le=10000)
+    linger_s: float = Field(5.0, ge=0, description="max seconds discarding an oversized upload after 413")
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, value: object) -> object:
+        """Accept ``"k1,k2"`` (env form) as well as a list; blanks are dropped."""
+        if value is None:
+            return []
+        if isinstance(value, str):
+            return [k.strip() for k in value.split(",") if k.strip()]
+        return value
+
+    @property
+    def max_upload_bytes(self) -> int:
+        """The upload limit in bytes."""
+        return int(self.max_upload_mb * 1_000_000)
