@@ -6,7 +6,7 @@ PIP    := $(VENV)/bin/pip
 AGLOC  := $(VENV)/bin/agloc
 DEMO   := .demo
 
-.PHONY: venv install test lint demo serve bench container-test clean openapi
+.PHONY: venv install test lint demo serve container-test clean openapi
 
 $(VENV)/.installed: pyproject.toml constraints-cpu.txt
 	$(PYTHON) -m venv $(VENV)
@@ -35,3 +35,6 @@ openapi: $(VENV)/.installed
 
 clean:
 	rm -rf $(DEMO) .cache .pytest_cache .ruff_cache
+
+container-test: $(VENV)/.installed
+	bash tools/container_test.sh

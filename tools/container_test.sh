@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# make container-test: build docker/Dockerfile with buildah, start the service from the image on
+# loopback over a small store, and localize a scan through it. Needs buildah (no Docker engine).
+# Uses ../shared/tools/container-base.sh for a local base image when present (images cannot be
+# pulled on the development machines); elsewhere the Dockerfile's default base is pulled.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV_AGLOC=.venv/bin/agloc
+IMAGE=localhost/agloc:test
+WORK=${AGLOC_CONTAINER_WORK:-.cache/container-test}
+PORT=${AGLOC_CONTAINER_PORT:-18765}
+
+build_args=()
+if [ -x ../shared/tools/container-base.sh ]; then
+  ../shared/tools/container-base.sh >/dev/null
+  build_args+=(--pull=never --build-arg BASE=localhost/agloc-base:bookworm)
+fi
+vols=()
+if [ -n "${PIP_FIND_LINKS:-}" ] && [ -d "${PIP_FIND_LINKS}" ]; then
+  vols+=(-v "$PIP_FIND_LINKS:$PIP_FIND_LINKS:ro")
+  build_args+=(--build-arg PIP_FIND_LINKS="$PIP_FIND_LINKS")
+fi
+if [ -n "${PIP_CERT:-}" ] && [ -f "${PIP_CERT}" ]; then
+  vols+=(-v "$PIP_CERT:$PIP_CERT:ro")
+fi
+
+echo "== build $IMAGE"
+buildah bud --format docker --isolation chroot --layers "${vols[@]}" "${build_args[@]}" \
+  -f docker/Dockerfile -t "$IMAGE" .
+
+echo "== small store (host venv, shipped model)"
+mkdir -p "$WORK"
+if [ ! -f "$WORK/store/manifest.json" ]; then
+  rm -rf "$WORK/city" "$WORK/store"
+  $VENV_AGLOC synth "$WORK/city" --seed 4242 --size 250 --trajectory-km 0.3 --quiet
+  $VENV_AGLOC index "$WORK/city/als" --out "$WORK/store" --city ctest --no-progress
+fi
+chmod -R a+rX "$WORK"
+
+echo "== serve from the image on 127.0.0.1:$PORT"
+ctr=$(buildah from --pull=never "$IMAGE")
+cleanup() { kill "${srv:-0}" 2>/dev/null || true; wait "${srv:-0}" 2>/dev/null || true; buildah rm "$ctr" >/dev/null 2>&1 || true; }
+trap cleanup EXIT
+buildah run --isolation chroot -v "$PWD/$WORK/store:/data/store:ro" "$ctr" -- \
+  agloc serve /data/store --host 127.0.0.1 --port "$PORT" --log-level warning &
+srv=$!
+for _ in $(seq 1 120); do
+  if curl -fsS "http://127.0.0.1:$PORT/readyz" >/dev/null 2>&1; then break; fi
+  kill -0 "$srv" 2>/dev/null || { echo "service exited"; exit 1; }
+  sleep 1
+done
+curl -fsS "http://127.0.0.1:$PORT/readyz"; echo
+scan=$(ls "$WORK"/city/ground/*/*.ply | head -n 1)
+echo "== localize $scan through the container"
+$VENV_AGLOC localize "$scan" --url "http://127.0.0.1:$PORT"
+curl -fsS -o /dev/null -w "GET /coverage -> %{http_code}\n" "http://127.0.0.1:$PORT/coverage"
+echo "container-test: OK"

@@ -1,0 +1,133 @@
+"""``make demo``: synthetic city → index with the shipped model → service on 127.0.0.1 → localize.
+
+Every step is the real command a user would run (``agloc synth``, ``agloc index``, ``agloc serve``)
+and every scan goes through HTTP. The demo city's seed differs from the training cities' (11, 12)
+and the evaluation city's (99), so what it prints is held-out performance. Steps whose output
+already exists are reused (delete the work directory to start over).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+from model.contract import POSITIVE_RADIUS_M
+
+AGLOC = [sys.executable, "-m", "service.cli"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _run(cmd: list[str]) -> None:
+    print("$ agloc " + " ".join(cmd[len(AGLOC):]), flush=True)
+    subprocess.run(cmd, check=True)
+
+
+def _wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 180.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    last = ""
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"demo: the service exited with code {proc.returncode}")
+        try:
+            r = httpx.get(f"{url}/readyz", timeout=2.0)
+            if r.status_code == 200:
+                return
+            last = r.text
+        except httpx.HTTPError as exc:
+            last = str(exc)
+        time.sleep(0.5)
+    raise SystemExit(f"demo: service not ready after {timeout_s:.0f} s ({last})")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workdir", type=Path, default=Path(".demo"))
+    ap.add_argument("--seed", type=int, default=2024, help="demo city seed (not a training/eval seed)")
+    ap.add_argument("--size", type=float, default=500.0, help="city edge, m")
+    ap.add_argument("--scans", type=int, default=20, help="ground scans to localize")
+    ap.add_argument("--model", default="small", help="shipped model name or weights path")
+    ap.add_argument("--top-k", type=int, default=25)
+    args = ap.parse_args(argv)
+
+    work: Path = args.workdir
+    city, store = work / "city", work / "store"
+    work.mkdir(parents=True, exist_ok=True)
+    if not (city / "ground" / "poses.csv").exists():
+        _run([*AGLOC, "synth", str(city), "--seed", str(args.seed), "--size", str(args.size),
+              "--trajectory-km", "1.0"])
+    if not (store / "manifest.json").exists():
+        _run([*AGLOC, "index", str(city / "als"), "--out", str(store), "--city", "demo",
+              "--model", args.model])
+
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    print(f"$ agloc serve {store} --host 127.0.0.1 --port {port}", flush=True)
+    server = subprocess.Popen([*AGLOC, "serve", str(store), "--host", "127.0.0.1", "--port", str(port),
+                               "--log-level", "warning"])
+    try:
+        _wait_ready(url, server)
+        with open(city / "ground" / "poses.csv", newline="") as fh:
+            poses = list(csv.DictReader(fh))
+        step = max(len(poses) // args.scans, 1)
+        chosen = poses[::step][: args.scans]
+        print(f"\nlocalizing {len(chosen)} held-out ground scans through POST {url}/localize\n")
+        header = f"{'scan':<16} {'true E':>11} {'true N':>12} {'est E':>11} {'est N':>12} {'error m':>8} {'rank':>5} {'conf':>5}"
+        print(header)
+        print("-" * len(header))
+        errors: list[float] = []
+        ranks: list[int | None] = []
+        with httpx.Client(timeout=120.0) as client:
+            for pose in chosen:
+                path = city / pose["file"]
+                with open(path, "rb") as fh:
+                    r = client.post(f"{url}/localize", params={"top_k": args.top_k},
+                                    files={"file": (path.name, fh, "application/octet-stream")})
+                if r.status_code != 200:
+                    print(f"{pose['scan_id']:<16} HTTP {r.status_code}: {r.json().get('detail')}")
+                    ranks.append(None)
+                    continue
+                res = r.json()
+                te, tn = float(pose["easting"]), float(pose["northing"])
+                est = res["estimate"]
+                err = math.hypot(est["easting"] - te, est["northing"] - tn)
+                rank = next((m["rank"] for m in res["matches"]
+                             if math.hypot(m["easting"] - te, m["northing"] - tn) < POSITIVE_RADIUS_M), None)
+                errors.append(err)
+                ranks.append(rank)
+                print(f"{pose['scan_id']:<16} {te:11.1f} {tn:12.1f} {est['easting']:11.1f} {est['northing']:12.1f} "
+                      f"{err:8.1f} {rank if rank is not None else '>' + str(args.top_k):>5} {est['confidence']:5.2f}")
+        n = len(ranks)
+        ar1 = sum(1 for r in ranks if r == 1) / n if n else 0.0
+        ar5 = sum(1 for r in ranks if r is not None and r <= 5) / n if n else 0.0
+        med = statistics.median(errors) if errors else float("nan")
+        print(f"\nsummary: {n} scans, AR@1 {100 * ar1:.1f} %, AR@5 {100 * ar5:.1f} %, "
+              f"median position error {med:.1f} m (true match = tile centre within {POSITIVE_RADIUS_M:.0f} m)")
+        print(f"serve this store until stopped with: make serve   (or: agloc serve {store})")
+    finally:
+        server.send_signal(signal.SIGINT)
+        try:
+            server.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            server.kill()
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    sys.exit(main())
