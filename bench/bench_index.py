@@ -1,0 +1,202 @@
+"""Benchmark of ``agloc index``: synthetic cities of 1, 4 and 9 km², time split and peak RSS.
+
+    .venv/bin/python bench/bench_index.py                       # 1, 4, 9 km², the small model
+    .venv/bin/python bench/bench_index.py --sizes 1 --synth boxes
+
+Each city is generated once under ``--workdir`` (kept for reruns), then indexed in a fresh subprocess (so
+the peak RSS, ``ru_maxrss``, is that of one indexing run). Printed per city: tiles, seconds per stage
+(read+tile, ground+preprocess, embed, graph, write), total, tiles/s, peak RSS (MiB).
+
+Data (``--synth``): ``city`` = ``indexer.synth.generate_city`` (ray-cast ALS, slow to generate for 9 km²);
+``boxes`` = LAZ tiles of 500 m with a rolling ground (class 2), random box buildings (class 6) and trees
+(class 5) written here (fast); ``auto`` = ``city`` for sizes up to 1 km², ``boxes`` above.
+Model (``--model``): ``model.embed.Embedder.load(name)``; when that fails (no weights yet), the
+hand-crafted ``model.handcrafted.HandcraftedEmbedder``; else a histogram + random projection stand-in defined
+here. The line "embedder:" says which one ran.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+ORIGIN = (700000.0, 5660000.0)  # UTM 11N, metres
+
+
+class HistogramEmbedder:
+    """Stand-in embedder: 8×8×4 occupancy histogram → seeded random projection to 256 dims, L2-normalised."""
+
+    name = "bench-histogram"
+    model_hash = "b" * 64
+    config = {"bins": [8, 8, 4], "dim": 256}
+    dim = 256
+
+    def __init__(self) -> None:
+        self.proj = np.random.default_rng(0).standard_normal((256, 256)).astype(np.float32)
+
+    def embed(self, points: np.ndarray) -> np.ndarray:
+        """(B, 4096, 3) float32 in [-1, 1] → (B, 256) float32."""
+        q = np.clip(((points + 1.0) * np.array([4.0, 4.0, 2.0], dtype=np.float32)).astype(np.int64), 0,
+                    [7, 7, 3])
+        code = q[..., 0] * 32 + q[..., 1] * 4 + q[..., 2]
+        h = np.stack([np.bincount(c, minlength=256) for c in code]).astype(np.float32)
+        v = h @ self.proj
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def make_embedder(model: str) -> tuple[object, str]:
+    """The embedder to benchmark and a line saying which it is."""
+    try:
+        from model.embed import Embedder
+
+        emb = Embedder.load(model)
+        return emb, f"model.embed.Embedder {model!r}"
+    except (ImportError, FileNotFoundError, ValueError) as exc:
+        why = f"model {model!r} not loadable: {exc}"
+    else:
+        why = ""
+    try:
+        from model.handcrafted import HandcraftedEmbedder  # type: ignore[import-not-found]
+
+        return HandcraftedEmbedder(), f"model.handcrafted.HandcraftedEmbedder ({why})"
+    except ImportError:
+        return HistogramEmbedder(), f"bench HistogramEmbedder stand-in ({why}; model.handcrafted not importable)"
+
+
+def synth_boxes(out: Path, size_m: float, density: float, seed: int) -> list[Path]:
+    """Write a ``size_m`` square city as 500 m LAZ tiles (EPSG:32611); ``density`` points per m²."""
+    from indexer.io import write_las
+
+    (out / "als").mkdir(parents=True, exist_ok=True)
+    n_t = max(1, math.ceil(size_m / 500.0))
+    tile = size_m / n_t
+    paths = []
+    for ty in range(n_t):
+        for tx in range(n_t):
+            p = out / "als" / f"tile_{tx}_{ty}.laz"
+            paths.append(p)
+            if p.exists():
+                continue
+            rng = np.random.default_rng([seed, tx, ty])
+            x0, y0 = ORIGIN[0] + tx * tile, ORIGIN[1] + ty * tile
+            n = int(density * tile * tile)
+            xy = rng.uniform((x0, y0), (x0 + tile, y0 + tile), (n, 2))
+            ground_z = 1000.0 + 3 * np.sin(xy[:, 0] / 170.0) + 2 * np.cos(xy[:, 1] / 230.0)
+            cls = np.full(n, 2, np.uint8)
+            z = ground_z.copy()
+            # Buildings (one per 50 m × 50 m on average) rasterised on a 1 m grid: height per cell, 0 = none.
+            side = int(math.ceil(tile))
+            raster = np.zeros((side, side), np.float32)
+            n_b = int(tile * tile / 2500)
+            bc = rng.uniform(0, tile, (n_b, 2))
+            bs = rng.uniform(8, 30, (n_b, 2))
+            bh = rng.uniform(4, 40, n_b).astype(np.float32)
+            for b in range(n_b):
+                (cx, cy), (sx, sy) = bc[b], bs[b]
+                raster[max(0, int(cy - sy / 2)):int(cy + sy / 2), max(0, int(cx - sx / 2)):int(cx + sx / 2)] = bh[b]
+            ij = np.minimum(np.floor(xy - (x0, y0)).astype(np.int64), side - 1)
+            hb = raster[ij[:, 1], ij[:, 0]]
+            bld = hb > 0
+            z[bld] = ground_z[bld] + hb[bld]
+            cls[bld] = 6
+            cell = np.floor((xy - (x0, y0)) / 50.0).astype(np.int64)
+            trees = (cls == 2) & (rng.random(n) < 0.12) & ((cell[:, 0] + cell[:, 1]) % 3 == 0)
+            z[trees] = ground_z[trees] + rng.uniform(2, 15, int(trees.sum()))
+            cls[trees] = 5
+            gps = 3.5e8 + rng.uniform(0, 3600, n)
+            write_las(p, np.column_stack([xy, z]), crs="EPSG:32611", classification=cls, gps_time=gps)
+    return paths
+
+
+def prepare(workdir: Path, km2: float, synth: str, density: float, seed: int) -> tuple[Path, str, float]:
+    """Generate (or reuse) the city of ``km2`` km²; returns (ALS directory, generator name, seconds)."""
+    size_m = 1000.0 * math.sqrt(km2)
+    kind = synth if synth != "auto" else ("city" if km2 <= 1 else "boxes")
+    d = workdir / f"{kind}-{km2:g}km2"
+    t = time.perf_counter()
+    done = d / ".done"
+    if not done.exists():
+        if kind == "city":
+            from indexer.synth import generate_city
+
+            generate_city(d, seed=seed, size_m=size_m, als_density=density, trajectory_km=0.5)
+        else:
+            synth_boxes(d, size_m, density, seed)
+        done.write_text("ok\n")
+    return d / "als", kind, time.perf_counter() - t
+
+
+def run_one(als: str, out: str, model: str, batch_size: int, workers: int, min_points: int) -> dict:
+    """Index ``als`` into ``out`` in this process; returns the summary as a dict (for the parent)."""
+    import shutil
+
+    from indexer.index_pipeline import IndexConfig, run_index
+
+    for p in (Path(out), Path(out + ".partial")):
+        if p.exists():
+            shutil.rmtree(p)
+    emb, which = make_embedder(model)
+    cfg = IndexConfig(inputs=[als], out=Path(out), city="bench", batch_size=batch_size, workers=workers,
+                      min_points=min_points, model=model, progress=False)
+    s = run_index(cfg, embedder=emb)  # type: ignore[arg-type]
+    return {"embedder": which, "tiles": s.tiles, "skipped": s.skipped, "seconds": s.seconds, "total_s": s.total_s,
+            "peak_rss_mib": s.peak_rss_mib, "summary": s.text()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="1,4,9", help="city areas in km², comma-separated (default 1,4,9)")
+    ap.add_argument("--synth", default="auto", choices=("auto", "city", "boxes"))
+    ap.add_argument("--density", type=float, default=14.0, help="ALS density, points per m² (default 14)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--model", default="small")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--min-points", type=int, default=1000)
+    ap.add_argument("--workdir", default=str(REPO / "bench" / "out" / "index"))
+    ap.add_argument("--_run-one", nargs=2, metavar=("ALS", "OUT"), help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a._run_one:
+        res = run_one(a._run_one[0], a._run_one[1], a.model, a.batch_size, a.workers, a.min_points)
+        print("BENCH_JSON " + json.dumps(res))
+        return 0
+    work = Path(a.workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for km2 in [float(s) for s in a.sizes.split(",") if s.strip()]:
+        als, kind, gen_s = prepare(work, km2, a.synth, a.density, a.seed)
+        print(f"[{km2:g} km²] data: {kind} ({gen_s:.0f} s to generate/reuse) in {als}", flush=True)
+        out = work / f"store-{kind}-{km2:g}km2"
+        cmd = [sys.executable, __file__, "--_run-one", str(als), str(out), "--model", a.model,
+               "--batch-size", str(a.batch_size), "--workers", str(a.workers), "--min-points", str(a.min_points)]
+        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=str(REPO))
+        line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("BENCH_JSON ")), None)
+        if proc.returncode != 0 or line is None:
+            print(proc.stdout[-2000:], proc.stderr[-4000:], file=sys.stderr)
+            return 1
+        res = json.loads(line[len("BENCH_JSON "):])
+        print(f"embedder: {res['embedder']}\n{res['summary']}\n", flush=True)
+        rows.append((km2, res))
+    stages = ["read+tile", "ground+preprocess", "embed", "graph", "write"]
+    print("| km² | tiles | " + " | ".join(f"{s} s" for s in stages) + " | total s | tiles/s | peak RSS MiB |")
+    print("|---" * (len(stages) + 5) + "|")
+    for km2, r in rows:
+        sec = r["seconds"]
+        print(f"| {km2:g} | {r['tiles']} | " + " | ".join(f"{sec.get(s, 0.0):.1f}" for s in stages)
+              + f" | {r['total_s']:.1f} | {r['tiles'] / max(r['total_s'], 1e-9):.1f} | {r['peak_rss_mib']:.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""``agloc index`` and ``agloc verify``: argument parsing (light imports only) and the runners.
+
+Wiring (``service/cli.py``): ``configure_index``/``run_index`` for ``index``, ``configure_verify``/``run_verify``
+for ``verify``. The runners return the exit code: 0 success, 1 verification failure, 2 bad input or a job that
+cannot run as asked (the message says why).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def configure_index(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``agloc index TILES... --out STORE ...``."""
+    from model.contract import MIN_POINTS, STRIDE_M, TILE_SIZE_M
+
+    parser.add_argument("tiles", nargs="+", metavar="TILES",
+                        help="LAS/LAZ/COPC files, globs or directories (any CRS, feet or metres)")
+    parser.add_argument("--out", required=True, metavar="STORE", help="store directory to write")
+    parser.add_argument("--city", default="city", help="city name, the first part of each tile id (default: city)")
+    parser.add_argument("--crs", default=None, help="CRS for files whose header has none, e.g. EPSG:2154")
+    parser.add_argument("--utm-zone", default=None, help="UTM zone, e.g. 11N or EPSG:32611 (default: from the data)")
+    parser.add_argument("--tile-size", type=float, default=TILE_SIZE_M, help=f"submap edge, m (default {TILE_SIZE_M:g})")
+    parser.add_argument("--stride", type=float, default=STRIDE_M, help=f"grid stride, m (default {STRIDE_M:g})")
+    parser.add_argument("--min-points", type=int, default=MIN_POINTS,
+                        help=f"minimum points per submap, before and after ground removal (default {MIN_POINTS})")
+    parser.add_argument("--model", default="small", help="shipped model name or weights path (default: small)")
+    parser.add_argument("--batch-size", type=int, default=32, help="submaps per embedding batch and checkpoint")
+    parser.add_argument("--workers", type=int, default=1, help="processes for ground removal/preprocessing")
+    parser.add_argument("--ground", default="auto", choices=("auto", "classification", "csf", "fast"),
+                        help="ground removal: auto = ASPRS class 2 when the submap has it, else CSF")
+    parser.add_argument("--index", default="auto", choices=("auto", "flat", "ivfpq"),
+                        help="first-stage FAISS index: exact flat, IVF-PQ, or auto (IVF-PQ from 200k tiles)")
+    parser.add_argument("--edge-policy", default="center", choices=("center", "contained", "intersects"),
+                        help="which grid centres near the data's edge get a submap (see indexer.tiling)")
+    parser.add_argument("--strip-width", type=float, default=1000.0,
+                        help="tile the city in strips of this width, m, to bound memory (0 = one strip; default 1000)")
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted run (STORE.partial/)")
+    parser.add_argument("--append", action="store_true", help="add new files to an existing store")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run_index(args: argparse.Namespace) -> int:
+    """Run ``agloc index``; prints the summary."""
+    from pathlib import Path
+
+    from indexer.index_pipeline import IndexConfig, IndexJobError
+    from indexer.index_pipeline import run_index as _run
+    from indexer.store import StoreError
+
+    cfg = IndexConfig(
+        inputs=list(args.tiles), out=Path(args.out), city=args.city, crs=args.crs, utm_zone=args.utm_zone,
+        tile_size=args.tile_size, stride=args.stride, min_points=args.min_points, model=args.model,
+        batch_size=max(1, args.batch_size), workers=max(1, args.workers), resume=args.resume, append=args.append,
+        ground=args.ground, index=args.index, policy=args.edge_policy, strip_width=args.strip_width,
+        progress=not args.no_progress and sys.stderr.isatty(),
+    )
+    try:
+        summary = _run(cfg)
+    except (IndexJobError, StoreError) as exc:
+        print(f"agloc index: error: {exc}", file=sys.stderr)
+        return 2
+    print(summary.text())
+    return 0
+
+
+def configure_verify(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``agloc verify STORE``."""
+    parser.add_argument("store", metavar="STORE", help="store directory")
+    parser.add_argument("--sources", action="store_true",
+                        help="also check the source ALS files at their recorded paths against their checksums")
+    parser.add_argument("-q", "--quiet", action="store_true", help="print only failures and the verdict")
+
+
+def run_verify(args: argparse.Namespace) -> int:
+    """Run ``agloc verify``: 0 when every checksum and count agrees, 1 otherwise."""
+    from indexer.store import verify_store
+
+    rep = verify_store(args.store, check_sources=args.sources)
+    for line in rep.lines:
+        if not args.quiet or line.startswith("FAIL"):
+            print(line)
+    print(f"{args.store}: {'OK' if rep.ok else 'FAIL (' + str(len(rep.problems)) + ' problems)'}")
+    return 0 if rep.ok else 1
+
+
+# ``configure``/``run`` pair for a registry that expects one pair per module: ``agloc index``.
+configure = configure_index
+run = run_index

@@ -1,0 +1,915 @@
+"""The geo-tagged store: one directory, no server.
+
+Layout of a store directory (``FORMAT_VERSION`` 1)::
+
+    STORE/
+      manifest.json        format + version, model (name, config, sha256 of weights), descriptor size,
+                           UTM zone/EPSG, tile size and stride, counts, source files (size + sha256),
+                           creation time, FAISS index kind, graph parameters, and "files": the size and
+                           sha256 of every other file of the store (the manifest itself excluded)
+      descriptors.npy      (M, C) float32, the raw descriptors in row order (``np.load(mmap_mode="r")``)
+      faiss_ids.npy        (M,) int64, the FAISS id of each row, strictly increasing (rows are sorted by id)
+      descriptors.faiss    ``IndexIDMap2`` over ``IndexFlatIP`` (exact inner product) on the L2-normalised
+                           descriptors, ids = faiss ids; or over ``IndexIVFPQ`` (``index="ivfpq"``, or
+                           automatically from ``IVFPQ_AUTO_MIN_TILES`` tiles). IVF-PQ only accelerates the
+                           first search; re-ranking always uses ``descriptors.npy``.
+      tiles.sqlite         table ``tiles`` (one row per tile, ``row`` = descriptor row) and two R*Trees on the
+                           tile footprints: ``tiles_utm_rtree`` (metres, the store's UTM zone) and
+                           ``tiles_wgs84_rtree`` (degrees); the R*Tree ``id`` is the row.
+      graph/               the database kNN graph, whatever ``model.rerank.DatabaseGraph.save`` writes
+                           (absent, and ``manifest["graph"]`` null, for a store of fewer than 2 tiles)
+
+Rows are ordered by FAISS id, so the same tiles always give byte-identical files (``created_utc`` in the
+manifest aside). A tile's FAISS id packs its UTM zone and grid indices (``indexer.tiling.faiss_id``), so ids
+are stable across ``--resume`` and ``--append``.
+
+Write side: :func:`build_store` writes a complete store into an empty directory (the manifest last); the
+indexing job (``indexer.index_pipeline``) calls it inside a temporary directory and renames on success.
+Read side: :meth:`Store.open` (read-only, memory-mapped where FAISS allows). :func:`verify_store` recomputes
+every checksum and cross-checks the counts (``agloc verify``).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import sqlite3
+import threading
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT_NAME = "agloc-store"
+FORMAT_VERSION = 1
+"""Bumped on any incompatible change of the layout; :meth:`Store.open` refuses other versions."""
+
+MANIFEST = "manifest.json"
+DESCRIPTORS = "descriptors.npy"
+FAISS_IDS = "faiss_ids.npy"
+FAISS_INDEX = "descriptors.faiss"
+TILES_DB = "tiles.sqlite"
+GRAPH_DIR = "graph"
+
+IVFPQ_AUTO_MIN_TILES = 200_000
+"""With ``index="auto"``, stores with at least this many tiles get an IVF-PQ first-stage index."""
+
+EXACT_FILTER_MAX_ROWS = 16_384
+"""Geo-filtered searches over at most this many allowed rows are done as an exact numpy dot product over
+those rows of ``descriptors.npy`` (faster than a FAISS selector for small sets, and exact even with IVF-PQ);
+larger allowed sets go through FAISS with an ``IDSelectorBatch``."""
+
+DEFAULT_K = 30
+"""Default ER neighbourhood size ``k`` (the paper's best AR@1 on the urban data set is at k = 35, mAP at 50;
+30 is the value its tables report for CS-Urban-Scenes)."""
+
+DEFAULT_K_MAX = 64
+"""Neighbours per row kept in the database kNN graph (upper bound for ``k``)."""
+
+DEFAULT_NPROBE = 16
+"""IVF lists visited per IVF-PQ search."""
+
+class StoreError(Exception):
+    """A store that cannot be used; the message is written for a user (missing file, version/model mismatch,
+    checksum)."""
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+
+def sha256_file(path: str | os.PathLike[str], *, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file, read in ``chunk``-byte pieces."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while True:
+            b = fh.read(chunk)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+# --------------------------------------------------------------------------------------------- records
+
+
+@dataclass
+class Tile:
+    """One indexed submap, as read back from a store.
+
+    ``easting``/``northing``: centre in metres (the store's UTM zone); ``footprint_utm``: (xmin, ymin, xmax, ymax)
+    metres; ``lon``/``lat``: WGS84 centre, degrees; ``polygon_wgs84``: the footprint's corners, closed ring of
+    (lon, lat); ``n_points``/``n_nonground``: points in the square before/after ground removal;
+    ``acquisition_date``: ISO date; ``date_source``: "gps_time" | "header_creation_date" | None.
+    """
+
+    tile_id: str
+    faiss_id: int
+    row: int
+    easting: float
+    northing: float
+    footprint_utm: tuple[float, float, float, float]
+    lon: float
+    lat: float
+    polygon_wgs84: list[tuple[float, float]]
+    n_points: int
+    n_nonground: int
+    source_files: list[str]
+    acquisition_date: str | None
+    date_source: str | None
+
+
+@dataclass
+class TileRecord:
+    """Write-side description of one tile (the WGS84 fields and the row are filled in by :func:`build_store`).
+
+    ``easting``/``northing``: centre, metres UTM; ``footprint_utm``: (xmin, ymin, xmax, ymax), metres.
+    """
+
+    tile_id: str
+    faiss_id: int
+    easting: float
+    northing: float
+    footprint_utm: tuple[float, float, float, float]
+    n_points: int
+    n_nonground: int
+    source_files: list[str] = field(default_factory=list)
+    acquisition_date: str | None = None
+    date_source: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-safe dict (used by the indexing job's checkpoint shards)."""
+        return {
+            "tile_id": self.tile_id,
+            "faiss_id": int(self.faiss_id),
+            "easting": float(self.easting),
+            "northing": float(self.northing),
+            "footprint_utm": [float(v) for v in self.footprint_utm],
+            "n_points": int(self.n_points),
+            "n_nonground": int(self.n_nonground),
+            "source_files": list(self.source_files),
+            "acquisition_date": self.acquisition_date,
+            "date_source": self.date_source,
+        }
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> TileRecord:
+        """Inverse of :meth:`to_json`."""
+        return cls(
+            tile_id=str(d["tile_id"]),
+            faiss_id=int(d["faiss_id"]),
+            easting=float(d["easting"]),
+            northing=float(d["northing"]),
+            footprint_utm=tuple(float(v) for v in d["footprint_utm"]),  # type: ignore[arg-type]
+            n_points=int(d["n_points"]),
+            n_nonground=int(d["n_nonground"]),
+            source_files=[str(s) for s in d.get("source_files", [])],
+            acquisition_date=d.get("acquisition_date"),
+            date_source=d.get("date_source"),
+        )
+
+
+@dataclass
+class ModelInfo:
+    """The model that produced the descriptors: ``name``, ``config`` (JSON-safe dict), ``sha256`` of its
+    weights, descriptor size ``dim``, and ``source``: what ``--model`` was given (a shipped name or a weights
+    path) so that ``agloc serve`` can load the same model (None when unknown)."""
+
+    name: str
+    config: dict[str, Any]
+    sha256: str
+    dim: int
+    source: str | None = None
+
+    @classmethod
+    def from_embedder(cls, embedder: Any, source: str | None = None) -> ModelInfo:
+        """From an embedder with ``.name``, ``.config``, ``.model_hash`` and a descriptor size (``.dim``,
+        ``.descriptor_dim`` or ``.config.descriptor_dim``), e.g. ``model.embed.Embedder``."""
+        cfg = getattr(embedder, "config", {}) or {}
+        dim = getattr(embedder, "dim", None) or getattr(embedder, "descriptor_dim", None) \
+            or getattr(cfg, "descriptor_dim", None) or 0
+        if hasattr(cfg, "to_dict"):
+            cfg = cfg.to_dict()
+        elif not isinstance(cfg, dict):
+            cfg = dict(vars(cfg)) if hasattr(cfg, "__dict__") else {"repr": repr(cfg)}
+        return cls(
+            name=str(embedder.name),
+            config=json.loads(json.dumps(cfg, default=str)),
+            sha256=str(embedder.model_hash),
+            dim=int(dim),
+            source=source,
+        )
+
+
+# --------------------------------------------------------------------------------------------- graph
+
+
+def _build_and_save_graph(descriptors: np.ndarray, out_dir: Path, k_max: int, default_k: int) -> dict[str, Any]:
+    """Build the database kNN graph with ``model.rerank`` and save it under ``out_dir``.
+
+    ``k_max`` and ``default_k`` are clipped to ``M - 1``. Returns the manifest's ``graph`` entry.
+    """
+    from model.rerank import build_database_graph
+
+    m = int(descriptors.shape[0])
+    k_eff = max(1, min(int(k_max), m - 1))
+    k_def = max(1, min(int(default_k), k_eff))
+    graph = build_database_graph(np.ascontiguousarray(descriptors, dtype=np.float32), k_max=k_eff, k_default=k_def)
+    graph.save(out_dir)
+    rows = _graph_rows(graph)
+    return {"dir": GRAPH_DIR, "k_max": k_eff, "k_default": k_def, "rows": m if rows is None else rows}
+
+
+def _load_graph(graph_dir: Path) -> Any:
+    """Load the graph written by :func:`_build_and_save_graph` (memory-mapped)."""
+    try:
+        from model.rerank import DatabaseGraph
+    except ImportError as exc:
+        raise StoreError(f"{graph_dir}: this store has a kNN graph but model.rerank is not importable ({exc})") from exc
+    return DatabaseGraph.load(graph_dir, mmap=True)
+
+
+def _graph_rows(graph: Any) -> int | None:
+    """Number of database rows a loaded graph covers (None when it cannot tell)."""
+    for attr in ("n_rows", "num_rows", "m", "n"):
+        v = getattr(graph, attr, None)
+        if isinstance(v, (int, np.integer)):
+            return int(v)
+    for attr in ("neighbors", "neighbours", "knn", "indices", "rows"):
+        v = getattr(graph, attr, None)
+        if v is not None and hasattr(v, "shape") and len(v.shape) >= 1:
+            return int(v.shape[0])
+    try:
+        return len(graph)
+    except TypeError:
+        return None
+
+
+# --------------------------------------------------------------------------------------------- write
+
+
+def _lonlat(easting: np.ndarray, northing: np.ndarray, utm_epsg: int) -> tuple[np.ndarray, np.ndarray]:
+    from indexer.crs import utm_to_lonlat
+
+    lon, lat = utm_to_lonlat(np.asarray(easting, dtype=np.float64), np.asarray(northing, dtype=np.float64), utm_epsg)
+    return np.asarray(lon, dtype=np.float64), np.asarray(lat, dtype=np.float64)
+
+
+def _build_faiss(normed: np.ndarray, ids: np.ndarray, kind: str) -> tuple[Any, dict[str, Any]]:
+    import faiss
+
+    m, c = normed.shape
+    if kind == "ivfpq":
+        nlist = int(max(1, min(65536, round(4 * math.sqrt(m)), m // 39)))
+        n_sub = next(s for s in (c // 8, c // 4, c // 2, c, 1) if s >= 1 and c % s == 0)
+        nbits = 8 if m >= 256 * 39 else 4 if m >= 16 * 39 else 0
+        if nbits == 0:
+            kind = "flat"
+        else:
+            quant = faiss.IndexFlatIP(c)
+            ivf = faiss.IndexIVFPQ(quant, c, nlist, n_sub, nbits, faiss.METRIC_INNER_PRODUCT)
+            rng = np.random.default_rng(0)
+            n_train = min(m, max(nlist * 64, 256 * 64, 10_000), 200_000)
+            train = normed[np.sort(rng.choice(m, size=n_train, replace=False))] if n_train < m else normed
+            ivf.cp.seed = 1234
+            ivf.train(np.ascontiguousarray(train))
+            ivf.nprobe = min(DEFAULT_NPROBE, nlist)
+            index = faiss.IndexIDMap2(ivf)
+            index.add_with_ids(normed, ids)
+            return index, {"type": "ivfpq", "nlist": nlist, "m": n_sub, "nbits": nbits, "nprobe": ivf.nprobe,
+                           "metric": "inner_product"}
+    index = faiss.IndexIDMap2(faiss.IndexFlatIP(c))
+    if m:
+        index.add_with_ids(normed, ids)
+    return index, {"type": "flat", "metric": "inner_product"}
+
+
+def _write_sqlite(path: Path, tiles: Sequence[Tile]) -> None:
+    from indexer.tiling import faiss_id_to_grid
+
+    con = sqlite3.connect(str(path))
+    try:
+        con.executescript(
+            """
+            CREATE TABLE tiles (
+                row INTEGER PRIMARY KEY,
+                faiss_id INTEGER NOT NULL UNIQUE,
+                tile_id TEXT NOT NULL UNIQUE,
+                grid_i INTEGER NOT NULL,
+                grid_j INTEGER NOT NULL,
+                easting REAL NOT NULL, northing REAL NOT NULL,
+                xmin REAL NOT NULL, ymin REAL NOT NULL, xmax REAL NOT NULL, ymax REAL NOT NULL,
+                lon REAL NOT NULL, lat REAL NOT NULL,
+                polygon_wgs84 TEXT NOT NULL,
+                n_points INTEGER NOT NULL, n_nonground INTEGER NOT NULL,
+                source_files TEXT NOT NULL,
+                acquisition_date TEXT, date_source TEXT
+            );
+            CREATE VIRTUAL TABLE tiles_utm_rtree USING rtree(id, min_x, max_x, min_y, max_y);
+            CREATE VIRTUAL TABLE tiles_wgs84_rtree USING rtree(id, min_lon, max_lon, min_lat, max_lat);
+            """
+        )
+        rows = []
+        utm = []
+        geo = []
+        for t in tiles:
+            _, gi, gj = faiss_id_to_grid(t.faiss_id)
+            x0, y0, x1, y1 = t.footprint_utm
+            rows.append((t.row, t.faiss_id, t.tile_id, gi, gj, t.easting, t.northing, x0, y0, x1, y1, t.lon, t.lat,
+                         json.dumps([[round(a, 9), round(b, 9)] for a, b in t.polygon_wgs84]), t.n_points,
+                         t.n_nonground, json.dumps(t.source_files), t.acquisition_date, t.date_source))
+            utm.append((t.row, x0, x1, y0, y1))
+            lons = [p[0] for p in t.polygon_wgs84]
+            lats = [p[1] for p in t.polygon_wgs84]
+            geo.append((t.row, min(lons), max(lons), min(lats), max(lats)))
+        with con:
+            con.executemany("INSERT INTO tiles VALUES (" + ",".join("?" * 19) + ")", rows)
+            con.executemany("INSERT INTO tiles_utm_rtree VALUES (?,?,?,?,?)", utm)
+            con.executemany("INSERT INTO tiles_wgs84_rtree VALUES (?,?,?,?,?)", geo)
+    finally:
+        con.close()
+
+
+def _file_entries(root: Path) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.name != MANIFEST:
+            rel = p.relative_to(root).as_posix()
+            out[rel] = {"size": p.stat().st_size, "sha256": sha256_file(p)}
+    return out
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def build_store(
+    out_dir: str | os.PathLike[str],
+    *,
+    descriptors: np.ndarray,
+    tiles: Sequence[TileRecord],
+    model: ModelInfo,
+    city: str,
+    utm_epsg: int,
+    tile_size: float,
+    stride: float,
+    min_points: int,
+    sources: Sequence[dict[str, Any]] = (),
+    index: str = "auto",
+    k_max: int = DEFAULT_K_MAX,
+    default_k: int = DEFAULT_K,
+    extra: dict[str, Any] | None = None,
+    created_utc: str | None = None,
+    timings: dict[str, float] | None = None,
+) -> Path:
+    """Write a complete store into ``out_dir`` (created; must be empty or absent) and return its path.
+
+    ``descriptors``: (M, C) float32, row ``r`` describing ``tiles[r]``; rows are re-ordered by FAISS id.
+    ``sources``: one JSON-safe dict per source file (path, size_bytes, sha256, crs, ...), recorded as given.
+    ``index``: "flat" | "ivfpq" | "auto" (IVF-PQ from :data:`IVFPQ_AUTO_MIN_TILES` tiles).
+    The manifest is written last, so a directory without one is never a store. ``timings``, when given, receives
+    seconds per step (``faiss``, ``sqlite``, ``graph``, ``checksums``).
+    """
+    import time
+
+    tm = timings if timings is not None else {}
+    t0 = time.perf_counter()
+    from indexer.crs import utm_zone_label
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if any(out.iterdir()):
+        raise StoreError(f"{out}: output directory is not empty")
+    desc = np.asarray(descriptors, dtype=np.float32)
+    if desc.ndim != 2 or desc.shape[0] != len(tiles):
+        raise ValueError(f"descriptors {desc.shape} do not match {len(tiles)} tiles")
+    if model.dim and desc.shape[1] != model.dim:
+        raise ValueError(f"descriptor size {desc.shape[1]} != model dim {model.dim}")
+    if not np.all(np.isfinite(desc)):
+        raise ValueError("non-finite descriptors")
+    ids = np.array([t.faiss_id for t in tiles], dtype=np.int64)
+    order = np.argsort(ids, kind="stable")
+    ids = ids[order]
+    if ids.size and np.any(np.diff(ids) == 0):
+        raise ValueError("duplicate FAISS ids (the same grid cell twice)")
+    desc = np.ascontiguousarray(desc[order])
+    recs = [tiles[int(i)] for i in order]
+    m, c = desc.shape
+
+    # WGS84 centre and footprint corners in one vectorised transform.
+    e = np.array([t.easting for t in recs], dtype=np.float64)
+    n = np.array([t.northing for t in recs], dtype=np.float64)
+    fp = np.array([t.footprint_utm for t in recs], dtype=np.float64).reshape(m, 4)
+    corners_e = np.stack([fp[:, 0], fp[:, 2], fp[:, 2], fp[:, 0]], axis=1)
+    corners_n = np.stack([fp[:, 1], fp[:, 1], fp[:, 3], fp[:, 3]], axis=1)
+    if m:
+        lon, lat = _lonlat(e, n, utm_epsg)
+        clon, clat = _lonlat(corners_e.ravel(), corners_n.ravel(), utm_epsg)
+        clon, clat = clon.reshape(m, 4), clat.reshape(m, 4)
+    else:
+        lon = lat = np.zeros(0)
+        clon = clat = np.zeros((0, 4))
+    full: list[Tile] = []
+    for r, t in enumerate(recs):
+        ring = [(float(clon[r, q]), float(clat[r, q])) for q in range(4)]
+        ring.append(ring[0])
+        full.append(Tile(t.tile_id, int(t.faiss_id), r, float(t.easting), float(t.northing),
+                         tuple(float(v) for v in t.footprint_utm), float(lon[r]), float(lat[r]), ring,  # type: ignore[arg-type]
+                         int(t.n_points), int(t.n_nonground), list(t.source_files), t.acquisition_date, t.date_source))
+
+    np.save(out / DESCRIPTORS, desc)
+    np.save(out / FAISS_IDS, ids)
+    norms = np.linalg.norm(desc, axis=1, keepdims=True) if m else np.ones((0, 1), np.float32)
+    normed = np.ascontiguousarray(desc / np.maximum(norms, 1e-12), dtype=np.float32)
+    kind = index
+    if kind == "auto":
+        kind = "ivfpq" if m >= IVFPQ_AUTO_MIN_TILES else "flat"
+    if kind not in ("flat", "ivfpq"):
+        raise ValueError(f"unknown index kind {index!r} (flat, ivfpq, auto)")
+    import faiss
+
+    findex, index_info = _build_faiss(normed, ids, kind)
+    faiss.write_index(findex, str(out / FAISS_INDEX))
+    t1 = time.perf_counter()
+    tm["faiss"] = t1 - t0
+    _write_sqlite(out / TILES_DB, full)
+    t2 = time.perf_counter()
+    tm["sqlite"] = t2 - t1
+    graph_info = _build_and_save_graph(desc, out / GRAPH_DIR, k_max, default_k) if m > 1 else None
+    t3 = time.perf_counter()
+    tm["graph"] = t3 - t2
+
+    n_src = len(sources)
+    manifest: dict[str, Any] = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "created_utc": created_utc or _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "model": {"name": model.name, "config": model.config, "sha256": model.sha256, "descriptor_dim": int(c),
+                  "source": model.source},
+        "descriptor_dim": int(c),
+        "city": city,
+        "utm_epsg": int(utm_epsg),
+        "utm_zone": utm_zone_label(int(utm_epsg)),
+        "tile_size_m": float(tile_size),
+        "stride_m": float(stride),
+        "min_points": int(min_points),
+        "counts": {"tiles": m, "descriptors": m, "faiss_ntotal": int(findex.ntotal),
+                   "graph_rows": graph_info["rows"] if graph_info else 0, "sources": n_src},
+        "index": index_info,
+        "graph": graph_info,
+        "rerank": {"default_k": int(graph_info["k_default"] if graph_info else default_k),
+                   "k_max": graph_info["k_max"] if graph_info else 0},
+        "sources": [dict(s) for s in sources],
+        "extra": extra or {},
+        "files": _file_entries(out),
+    }
+    _atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    tm["checksums"] = time.perf_counter() - t3
+    return out
+
+
+# --------------------------------------------------------------------------------------------- read
+
+
+def read_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The manifest of the store at ``path``, with its format checked (raises :class:`StoreError`)."""
+    root = Path(path)
+    if not root.is_dir():
+        raise StoreError(f"{root}: no such store directory")
+    mp = root / MANIFEST
+    if not mp.is_file():
+        raise StoreError(f"{root}: not an agloc store (no {MANIFEST}; an interrupted build leaves STORE.partial/)")
+    try:
+        manifest = json.loads(mp.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise StoreError(f"{mp}: unreadable manifest ({exc})") from exc
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
+        raise StoreError(f"{root}: not an agloc store (manifest format is {manifest.get('format')!r})")
+    ver = manifest.get("format_version")
+    if ver != FORMAT_VERSION:
+        raise StoreError(
+            f"{root}: store format version {ver} is not supported by this agloc (it reads version {FORMAT_VERSION});"
+            " re-index the city with this version"
+        )
+    return manifest
+
+
+def _tile_from_row(r: sqlite3.Row | tuple[Any, ...]) -> Tile:
+    (row, fid, tid, _gi, _gj, e, n, x0, y0, x1, y1, lon, lat, poly, npts, nng, src, date, dsrc) = tuple(r)
+    return Tile(tid, int(fid), int(row), float(e), float(n), (float(x0), float(y0), float(x1), float(y1)),
+                float(lon), float(lat), [(float(a), float(b)) for a, b in json.loads(poly)], int(npts), int(nng),
+                list(json.loads(src)), date, dsrc)
+
+
+_TILE_COLS = ("row, faiss_id, tile_id, grid_i, grid_j, easting, northing, xmin, ymin, xmax, ymax, lon, lat, "
+              "polygon_wgs84, n_points, n_nonground, source_files, acquisition_date, date_source")
+
+
+class Store:
+    """A store opened read-only (see the module docstring for the layout).
+
+    Thread-safe for concurrent searches and tile look-ups (SQLite access is serialised by a lock).
+    """
+
+    def __init__(self, path: Path, manifest: dict[str, Any], descriptors: np.ndarray, faiss_ids: np.ndarray,
+                 index: Any, con: sqlite3.Connection, graph: Any) -> None:
+        self.path = path
+        self.manifest = manifest
+        self.descriptors = descriptors
+        self.faiss_ids = faiss_ids
+        self.index = index
+        self.graph = graph
+        self._con = con
+        self._lock = threading.Lock()
+        self._coverage: dict[str, Any] | None = None
+        self.utm_epsg: int = int(manifest["utm_epsg"])
+        self.utm_zone: str = str(manifest["utm_zone"])
+        self.city: str = str(manifest["city"])
+        self.model_name: str = str(manifest["model"]["name"])
+        self.model_hash: str = str(manifest["model"]["sha256"])
+        self.model_config: dict[str, Any] = dict(manifest["model"].get("config") or {})
+        self.dim: int = int(manifest["descriptor_dim"])
+        self.tile_size: float = float(manifest["tile_size_m"])
+        self.stride: float = float(manifest["stride_m"])
+        rr = manifest.get("rerank") or {}
+        self.default_k: int = int(rr.get("default_k", DEFAULT_K))
+        self.k_max: int = int(rr.get("k_max", 0))
+
+    # -- opening ------------------------------------------------------------------------------------
+    @classmethod
+    def open(cls, path: str | os.PathLike[str], *, expected_model_hash: str | None = None,
+             expected_model_name: str | None = None) -> Store:
+        """Open the store at ``path`` read-only and memory-mapped.
+
+        Refuses (``StoreError``) a missing/foreign directory, another format version, missing or resized files,
+        and, when given, a model hash (sha256 of the weights) or model name that differs from the manifest's.
+        Full checksums are not recomputed here (see :func:`verify_store`); file sizes are.
+        """
+        import faiss
+
+        root = Path(path).resolve()
+        manifest = read_manifest(root)
+        mm = manifest.get("model") or {}
+        if expected_model_hash is not None and mm.get("sha256") != expected_model_hash:
+            raise StoreError(
+                f"{root}: the store was indexed with model {mm.get('name')!r} (weights sha256 {str(mm.get('sha256'))[:12]}…),"
+                f" not with the loaded model (sha256 {expected_model_hash[:12]}…); re-index or load the store's model"
+            )
+        if expected_model_name is not None and mm.get("name") != expected_model_name:
+            raise StoreError(f"{root}: the store was indexed with model {mm.get('name')!r}, not {expected_model_name!r}")
+        for rel, ent in (manifest.get("files") or {}).items():
+            p = root / rel
+            if not p.is_file():
+                raise StoreError(f"{root}: missing store file {rel}")
+            if p.stat().st_size != int(ent["size"]):
+                raise StoreError(f"{root}: {rel} has {p.stat().st_size} bytes, the manifest says {ent['size']}")
+        for rel in (DESCRIPTORS, FAISS_IDS, FAISS_INDEX, TILES_DB):
+            if not (root / rel).is_file():
+                raise StoreError(f"{root}: missing store file {rel}")
+        counts = manifest.get("counts") or {}
+        try:
+            desc = np.load(root / DESCRIPTORS, mmap_mode="r")
+            fids = np.load(root / FAISS_IDS, mmap_mode="r")
+        except (OSError, ValueError) as exc:
+            raise StoreError(f"{root}: unreadable descriptors ({exc})") from exc
+        m = int(counts.get("tiles", -1))
+        if desc.ndim != 2 or desc.shape[0] != m or desc.shape[1] != int(manifest.get("descriptor_dim", -1)):
+            raise StoreError(f"{root}: descriptors {desc.shape} do not match the manifest ({m} tiles,"
+                             f" {manifest.get('descriptor_dim')} dims)")
+        if fids.shape != (m,):
+            raise StoreError(f"{root}: faiss_ids {fids.shape} do not match the manifest ({m} tiles)")
+        fpath = str(root / FAISS_INDEX)
+        try:
+            index = faiss.read_index(fpath, faiss.IO_FLAG_MMAP | faiss.IO_FLAG_READ_ONLY)
+        except RuntimeError:
+            try:
+                index = faiss.read_index(fpath, faiss.IO_FLAG_READ_ONLY)
+            except RuntimeError as exc:
+                raise StoreError(f"{root}: unreadable {FAISS_INDEX} ({exc})") from exc
+        if index.ntotal != m:
+            raise StoreError(f"{root}: {FAISS_INDEX} holds {index.ntotal} vectors, the manifest says {m}")
+        info = manifest.get("index") or {}
+        if info.get("type") == "ivfpq":
+            try:
+                faiss.extract_index_ivf(index).nprobe = int(info.get("nprobe", DEFAULT_NPROBE))
+            except RuntimeError:
+                pass
+        try:
+            con = sqlite3.connect(f"{(root / TILES_DB).as_uri()}?mode=ro", uri=True, check_same_thread=False)
+            n_db = con.execute("SELECT COUNT(*) FROM tiles").fetchone()[0]
+        except sqlite3.Error as exc:
+            raise StoreError(f"{root}: unreadable {TILES_DB} ({exc})") from exc
+        if n_db != m:
+            con.close()
+            raise StoreError(f"{root}: {TILES_DB} holds {n_db} tiles, the manifest says {m}")
+        graph = None
+        if manifest.get("graph"):
+            gdir = root / str(manifest["graph"].get("dir", GRAPH_DIR))
+            if not gdir.is_dir():
+                con.close()
+                raise StoreError(f"{root}: missing the kNN graph directory {gdir.name}/")
+            graph = _load_graph(gdir)
+        return cls(root, manifest, desc, fids, index, con, graph)
+
+    def close(self) -> None:
+        """Close the SQLite connection (the memory maps go with the object)."""
+        with self._lock:
+            self._con.close()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __len__(self) -> int:
+        return int(self.descriptors.shape[0])
+
+    def __repr__(self) -> str:
+        return f"Store({str(self.path)!r}, tiles={len(self)}, model={self.model_name!r}, zone={self.utm_zone})"
+
+    # -- ids ----------------------------------------------------------------------------------------
+    def rows_for_faiss_ids(self, ids: np.ndarray) -> np.ndarray:
+        """Rows (int64, same shape) of FAISS ids; -1 for -1 or unknown ids."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if len(self) == 0:
+            return np.full(ids.shape, -1, dtype=np.int64)
+        pos = np.searchsorted(self.faiss_ids, ids)
+        pos_c = np.clip(pos, 0, len(self) - 1)
+        ok = (ids >= 0) & (np.asarray(self.faiss_ids)[pos_c] == ids)
+        return np.where(ok, pos_c, -1).astype(np.int64)
+
+    # -- search -------------------------------------------------------------------------------------
+    def search(self, query: np.ndarray, k: int, *, rows_allowed: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """First-stage retrieval.
+
+        ``query``: (Q, C) or (C,) float32 (L2-normalised here). Returns ``(distances, rows)``, both (Q, k):
+        cosine distance ``1 - cos`` (float32, ascending) and descriptor rows (int64); when fewer than ``k``
+        candidates exist, rows are padded with -1 and distances with +inf. ``rows_allowed`` restricts the search
+        to those rows (a geo filter, see :meth:`rows_within`): at most :data:`EXACT_FILTER_MAX_ROWS` rows are
+        scored exactly with numpy over ``descriptors.npy``, more through FAISS with an ``IDSelectorBatch``.
+        Ties are broken by row.
+        """
+        import faiss
+
+        q = np.atleast_2d(np.asarray(query, dtype=np.float32))
+        if q.shape[1] != self.dim:
+            raise ValueError(f"query has {q.shape[1]} dims, the store {self.dim}")
+        q = np.ascontiguousarray(q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12), dtype=np.float32)
+        nq = q.shape[0]
+        k = int(k)
+        dist = np.full((nq, max(k, 0)), np.inf, dtype=np.float32)
+        rows = np.full((nq, max(k, 0)), -1, dtype=np.int64)
+        if k <= 0 or len(self) == 0:
+            return dist, rows
+        if rows_allowed is not None:
+            allowed = np.unique(np.asarray(rows_allowed, dtype=np.int64).ravel())
+            allowed = allowed[(allowed >= 0) & (allowed < len(self))]
+            if allowed.size == 0:
+                return dist, rows
+            if allowed.size <= EXACT_FILTER_MAX_ROWS:
+                sub = np.asarray(self.descriptors[allowed], dtype=np.float32)
+                sub = sub / np.maximum(np.linalg.norm(sub, axis=1, keepdims=True), 1e-12)
+                sims = q @ sub.T  # (Q, R)
+                kk = min(k, allowed.size)
+                order = np.argsort(-sims, axis=1, kind="stable")[:, :kk]
+                dist[:, :kk] = 1.0 - np.take_along_axis(sims, order, axis=1)
+                rows[:, :kk] = allowed[order]
+                return dist, rows
+            sel = faiss.IDSelectorBatch(np.ascontiguousarray(np.asarray(self.faiss_ids)[allowed]))
+            info = self.manifest.get("index") or {}
+            if info.get("type") == "ivfpq":
+                params: Any = faiss.SearchParametersIVF(sel=sel, nprobe=int(info.get("nprobe", DEFAULT_NPROBE)))
+            else:
+                params = faiss.SearchParameters(sel=sel)
+            sims, ids = self.index.search(q, k, params=params)
+        else:
+            sims, ids = self.index.search(q, k)
+        r = self.rows_for_faiss_ids(ids)
+        valid = r >= 0
+        dist = np.where(valid, 1.0 - sims, np.inf).astype(np.float32)
+        return dist, r
+
+    def search_within(self, query: np.ndarray, k: int, lon: float, lat: float, radius_m: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """Geo-filtered search: :meth:`search` restricted to :meth:`rows_within` ``(lon, lat, radius_m)``."""
+        return self.search(query, k, rows_allowed=self.rows_within(lon, lat, radius_m))
+
+    # -- geography ----------------------------------------------------------------------------------
+    def _query(self, sql: str, params: Iterable[Any] = ()) -> list[tuple[Any, ...]]:
+        with self._lock:
+            return self._con.execute(sql, tuple(params)).fetchall()
+
+    def rows_within(self, lon: float, lat: float, radius_m: float) -> np.ndarray:
+        """Rows (sorted int64) of the tiles whose centre lies within ``radius_m`` metres of (lon, lat) (WGS84
+        degrees): an R*Tree prefilter on the UTM footprints, then an exact circle test on the UTM centres."""
+        from indexer.crs import lonlat_to_utm
+
+        e, n = lonlat_to_utm(np.array([float(lon)]), np.array([float(lat)]), self.utm_epsg)
+        e0, n0, r = float(np.asarray(e).ravel()[0]), float(np.asarray(n).ravel()[0]), float(radius_m)
+        res = self._query(
+            "SELECT t.row, t.easting, t.northing FROM tiles_utm_rtree AS q JOIN tiles AS t ON t.row = q.id"
+            " WHERE q.max_x >= ? AND q.min_x <= ? AND q.max_y >= ? AND q.min_y <= ?",
+            (e0 - r, e0 + r, n0 - r, n0 + r),
+        )
+        if not res:
+            return np.zeros(0, dtype=np.int64)
+        arr = np.array(res, dtype=np.float64)
+        keep = (arr[:, 1] - e0) ** 2 + (arr[:, 2] - n0) ** 2 <= r * r
+        return np.sort(arr[keep, 0].astype(np.int64))
+
+    def tile(self, tile_id: str) -> Tile | None:
+        """The tile with this readable id, or None."""
+        res = self._query(f"SELECT {_TILE_COLS} FROM tiles WHERE tile_id = ?", (tile_id,))
+        return _tile_from_row(res[0]) if res else None
+
+    def tiles_by_rows(self, rows: Iterable[int]) -> list[Tile]:
+        """Tiles for these rows, in the given order (``IndexError`` for a row outside the store; -1 not allowed)."""
+        rl = [int(r) for r in rows]
+        for r in rl:
+            if not 0 <= r < len(self):
+                raise IndexError(f"row {r} outside the store (0..{len(self) - 1})")
+        found: dict[int, Tile] = {}
+        uniq = sorted(set(rl))
+        for s in range(0, len(uniq), 500):
+            part = uniq[s:s + 500]
+            res = self._query(f"SELECT {_TILE_COLS} FROM tiles WHERE row IN ({','.join('?' * len(part))})", part)
+            for rr in res:
+                t = _tile_from_row(rr)
+                found[t.row] = t
+        return [found[r] for r in rl]
+
+    def tiles_in_bbox(self, west: float, south: float, east: float, north: float, *, limit: int = 100,
+                      offset: int = 0) -> tuple[list[Tile], int]:
+        """Tiles whose WGS84 footprint intersects the box (degrees), ordered by row; ``(page, total)``."""
+        where = (" FROM tiles_wgs84_rtree AS q JOIN tiles AS t ON t.row = q.id"
+                 " WHERE q.max_lon >= ? AND q.min_lon <= ? AND q.max_lat >= ? AND q.min_lat <= ?")
+        box = (float(west), float(east), float(south), float(north))
+        total = int(self._query("SELECT COUNT(*)" + where, box)[0][0])
+        cols = ", ".join("t." + c.strip() for c in _TILE_COLS.split(","))
+        res = self._query(f"SELECT {cols}{where} ORDER BY t.row LIMIT ? OFFSET ?", box + (int(limit), int(offset)))
+        return [_tile_from_row(r) for r in res], total
+
+    def coverage_geojson(self) -> dict[str, Any]:
+        """The indexed footprint as a GeoJSON Feature (WGS84): a MultiPolygon of rectangles, one per run of
+        consecutive grid columns in each grid row (the union of the tiles' footprints, as overlapping
+        rectangles), with the store's bbox and tile count in its properties."""
+        if self._coverage is not None:
+            return self._coverage
+        from indexer.crs import utm_to_lonlat
+
+        res = self._query("SELECT grid_i, grid_j, xmin, ymin, xmax, ymax FROM tiles ORDER BY grid_j, grid_i")
+        rects: list[tuple[float, float, float, float]] = []
+        run: list[Any] | None = None
+        for gi, gj, x0, y0, x1, y1 in res:
+            if run is not None and run[0] == gj and run[1] == gi - 1:
+                run[1] = gi
+                run[4] = x1
+            else:
+                if run is not None:
+                    rects.append((run[2], run[3], run[4], run[5]))
+                run = [gj, gi, x0, y0, x1, y1]
+        if run is not None:
+            rects.append((run[2], run[3], run[4], run[5]))
+        polys = []
+        all_lon: list[float] = []
+        all_lat: list[float] = []
+        if rects:
+            r = np.array(rects, dtype=np.float64)
+            ce = np.stack([r[:, 0], r[:, 2], r[:, 2], r[:, 0], r[:, 0]], axis=1).ravel()
+            cn = np.stack([r[:, 1], r[:, 1], r[:, 3], r[:, 3], r[:, 1]], axis=1).ravel()
+            lon, lat = utm_to_lonlat(ce, cn, self.utm_epsg)
+            lon = np.asarray(lon).reshape(-1, 5)
+            lat = np.asarray(lat).reshape(-1, 5)
+            for a in range(len(rects)):
+                polys.append([[[float(lon[a, q]), float(lat[a, q])] for q in range(5)]])
+            all_lon, all_lat = lon.ravel().tolist(), lat.ravel().tolist()
+        bbox = [min(all_lon), min(all_lat), max(all_lon), max(all_lat)] if all_lon else None
+        feat: dict[str, Any] = {
+            "type": "Feature",
+            "geometry": {"type": "MultiPolygon", "coordinates": polys},
+            "properties": {"city": self.city, "tiles": len(self), "utm_zone": self.utm_zone,
+                           "tile_size_m": self.tile_size, "stride_m": self.stride},
+        }
+        if bbox:
+            feat["bbox"] = bbox
+        self._coverage = feat
+        return feat
+
+
+# --------------------------------------------------------------------------------------------- verify
+
+
+@dataclass
+class VerifyReport:
+    """Result of :func:`verify_store`: ``ok`` and one human-readable line per check (``problems`` the failures)."""
+
+    ok: bool
+    lines: list[str]
+    problems: list[str]
+
+
+def verify_store(path: str | os.PathLike[str], *, check_sources: bool = False) -> VerifyReport:
+    """Recompute every file's size and sha256 against the manifest and cross-check the counts: descriptor rows
+    == FAISS ntotal == faiss_ids == SQLite rows == R*Tree rows == graph rows == manifest counts. With
+    ``check_sources`` also the source ALS files at their recorded paths (a missing one is a failure)."""
+    import faiss
+
+    root = Path(path)
+    lines: list[str] = []
+    problems: list[str] = []
+
+    def check(ok: bool, msg: str) -> None:
+        lines.append(("OK    " if ok else "FAIL  ") + msg)
+        if not ok:
+            problems.append(msg)
+
+    try:
+        manifest = read_manifest(root)
+    except StoreError as exc:
+        return VerifyReport(False, [f"FAIL  {exc}"], [str(exc)])
+    check(True, f"manifest: format {FORMAT_NAME} v{FORMAT_VERSION}, model {manifest['model']['name']}")
+    files = manifest.get("files") or {}
+    for rel, ent in sorted(files.items()):
+        p = root / rel
+        if not p.is_file():
+            check(False, f"{rel}: missing")
+            continue
+        size = p.stat().st_size
+        if size != int(ent["size"]):
+            check(False, f"{rel}: {size} bytes, manifest {ent['size']}")
+            continue
+        digest = sha256_file(p)
+        check(digest == ent["sha256"], f"{rel}: sha256 {'matches' if digest == ent['sha256'] else 'differs'}")
+    present = {p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file() and p.name != MANIFEST}
+    extra = sorted(present - set(files))
+    check(not extra, "no unlisted files" if not extra else f"files not in the manifest: {', '.join(extra)}")
+
+    counts = manifest.get("counts") or {}
+    m = int(counts.get("tiles", -1))
+    got: dict[str, int | None] = {"manifest tiles": m, "manifest descriptors": int(counts.get("descriptors", -1)),
+                                  "manifest faiss_ntotal": int(counts.get("faiss_ntotal", -1))}
+    try:
+        desc = np.load(root / DESCRIPTORS, mmap_mode="r")
+        got["descriptors.npy rows"] = int(desc.shape[0])
+        check(desc.ndim == 2 and desc.shape[1] == int(manifest["descriptor_dim"]) and desc.dtype == np.float32,
+              f"descriptors.npy {desc.dtype} {desc.shape}, descriptor_dim {manifest['descriptor_dim']}")
+        fids = np.load(root / FAISS_IDS, mmap_mode="r")
+        got["faiss_ids.npy rows"] = int(fids.shape[0])
+        check(bool(np.all(np.diff(fids) > 0)), "faiss ids strictly increasing")
+    except (OSError, ValueError) as exc:
+        check(False, f"descriptors unreadable: {exc}")
+        fids = None
+    try:
+        index = faiss.read_index(str(root / FAISS_INDEX), faiss.IO_FLAG_READ_ONLY)
+        got["descriptors.faiss ntotal"] = int(index.ntotal)
+        if fids is not None and hasattr(faiss, "vector_to_array") and hasattr(index, "id_map"):
+            idmap = faiss.vector_to_array(index.id_map)
+            check(bool(np.array_equal(np.sort(idmap), np.asarray(fids))), "FAISS ids == faiss_ids.npy")
+    except RuntimeError as exc:
+        check(False, f"{FAISS_INDEX} unreadable: {exc}")
+    try:
+        con = sqlite3.connect(f"{(root / TILES_DB).resolve().as_uri()}?mode=ro", uri=True)
+        try:
+            got["tiles.sqlite rows"] = int(con.execute("SELECT COUNT(*) FROM tiles").fetchone()[0])
+            got["tiles_utm_rtree rows"] = int(con.execute("SELECT COUNT(*) FROM tiles_utm_rtree").fetchone()[0])
+            got["tiles_wgs84_rtree rows"] = int(con.execute("SELECT COUNT(*) FROM tiles_wgs84_rtree").fetchone()[0])
+            if fids is not None:
+                db_ids = np.array([r[0] for r in con.execute("SELECT faiss_id FROM tiles ORDER BY row")], dtype=np.int64)
+                check(bool(np.array_equal(db_ids, np.asarray(fids))), "tiles.sqlite faiss ids == faiss_ids.npy")
+            integ = con.execute("PRAGMA integrity_check").fetchone()[0]
+            check(integ == "ok", f"tiles.sqlite integrity_check: {integ}")
+        finally:
+            con.close()
+    except sqlite3.Error as exc:
+        check(False, f"{TILES_DB} unreadable: {exc}")
+    if manifest.get("graph"):
+        got["manifest graph_rows"] = int(counts.get("graph_rows", -1))
+        try:
+            got["graph rows"] = _graph_rows(_load_graph(root / str(manifest["graph"].get("dir", GRAPH_DIR))))
+        except Exception as exc:  # noqa: BLE001 - any failure to load is a verification failure
+            check(False, f"graph unreadable: {exc}")
+    if check_sources:
+        for src in manifest.get("sources") or []:
+            sp = Path(src["path"])
+            if not sp.is_file():
+                check(False, f"source {sp}: missing")
+                continue
+            ok = sp.stat().st_size == int(src["size_bytes"]) and sha256_file(sp) == src["sha256"]
+            check(ok, f"source {sp}: sha256 {'matches' if ok else 'differs'}")
+    n_src = len(manifest.get("sources") or [])
+    check(n_src == int(counts.get("sources", -1)), f"sources: {n_src} listed, counts say {counts.get('sources')}")
+    known = {k: v for k, v in got.items() if v is not None}
+    same = len(set(known.values())) == 1
+    check(same, "counts agree: " + ", ".join(f"{k}={v}" for k, v in known.items()))
+    return VerifyReport(not problems, lines, problems)

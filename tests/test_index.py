@@ -1,0 +1,230 @@
+"""``agloc index`` / ``agloc verify``: a tiny synthetic city (three LAZ files, UTM 11N) indexed with a
+deterministic stand-in embedder; resume after a simulated ``kill -9``; append == from scratch; the real ALS
+files checked against an independent tiling computed here with laspy + pyproj."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from indexer.index_commands import configure_index, configure_verify, run_verify
+from indexer.index_pipeline import CRASH_ENV, IndexConfig, IndexJobError, run_index
+from indexer.store import MANIFEST, Store, verify_store
+
+E0, N0 = 703000.0, 5662000.0  # multiples of the 19 m stride
+GPS_T = 4.0e8  # adjusted standard GPS time (s): GPS 1.4e9 s
+TESTS = Path(__file__).resolve().parent
+
+
+class ToyEmbedder:
+    """Deterministic stand-in: a 4×4×4 occupancy histogram, seeded random projection to 16 dims, L2-normalised.
+    Each submap is embedded on its own, so the output does not depend on the batch."""
+
+    name = "toy-histogram"
+    model_hash = "0" * 63 + "1"
+    config = {"bins": 4, "dim": 16}
+    dim = 16
+
+    def __init__(self) -> None:
+        self.proj = np.random.default_rng(7).standard_normal((64, 16)).astype(np.float64)
+
+    def embed(self, points: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(points), 16), dtype=np.float32)
+        for b, p in enumerate(points):
+            q = np.clip(((p + 1.0) * 2).astype(np.int64), 0, 3)
+            h = np.bincount(q[:, 0] * 16 + q[:, 1] * 4 + q[:, 2], minlength=64).astype(np.float64)
+            v = h @ self.proj
+            out[b] = v / np.linalg.norm(v)
+        return out
+
+
+def _write_file(path: Path, x0: float, y0: float, w: float, h: float, seed: int) -> None:
+    from indexer.io import write_las
+
+    rng = np.random.default_rng(seed)
+    n = int(w * h * 0.6)
+    xy = rng.uniform((x0, y0), (x0 + w, y0 + h), (n, 2))
+    ground = rng.random(n) < 0.55
+    z = np.where(ground, 100.0 + 0.01 * (xy[:, 0] - E0), 100.0 + rng.uniform(2, 20, n))
+    cls = np.where(ground, 2, 6).astype(np.uint8)
+    write_las(path, np.column_stack([xy, z]), crs="EPSG:32611", classification=cls,
+              gps_time=GPS_T + rng.uniform(0, 600, n))
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("city")
+    _write_file(d / "a.laz", E0, N0, 150, 120, 1)
+    _write_file(d / "b.laz", E0 + 150, N0, 150, 120, 2)
+    _write_file(d / "c.laz", E0, N0 + 120, 300, 80, 3)
+    return d
+
+
+def _cfg(inputs: list[str], out: Path, **kw: object) -> IndexConfig:
+    base: dict[str, object] = {"city": "toy", "min_points": 300, "batch_size": 16, "progress": False}
+    base.update(kw)
+    return IndexConfig(inputs=inputs, out=out, **base)  # type: ignore[arg-type]
+
+
+def _same_store(a: Path, b: Path) -> None:
+    ma = json.loads((a / MANIFEST).read_text())
+    mb = json.loads((b / MANIFEST).read_text())
+    ma.pop("created_utc")
+    mb.pop("created_utc")
+    assert ma == mb
+    for name in ma["files"]:
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+
+
+def test_index_city(tmp_path: Path, city: Path) -> None:
+    out = tmp_path / "store"
+    summary = run_index(_cfg([str(city / "a.laz"), str(city / "b.laz")], out), embedder=ToyEmbedder())
+    # Centres: multiples of 19 m inside [E0, E0+300) × [N0, N0+120): 16 × 7, all dense enough.
+    assert summary.tiles == summary.embedded == 112 and not summary.skipped
+    assert "tiles written: 112" in summary.text() and "peak RSS" in summary.text()
+    with Store.open(out, expected_model_hash=ToyEmbedder.model_hash) as s:
+        assert len(s) == 112 and s.utm_zone == "11N" and s.city == "toy" and s.dim == 16
+        t = s.tile("toy-11N-703038-5662057")
+        assert t is not None and t.easting == E0 + 38 and t.northing == N0 + 57
+        assert t.source_files == ["a.laz"] and 0 < t.n_nonground < t.n_points
+        expect = (dt.datetime(1980, 1, 6) + dt.timedelta(seconds=GPS_T + 1e9 + 300)).date().isoformat()
+        assert t.acquisition_date == expect and t.date_source == "gps_time"
+        border = s.tile("toy-11N-703152-5662057")
+        assert border is not None and border.source_files == ["a.laz", "b.laz"]  # cut across the file border
+        m = s.manifest
+        assert [src["name"] for src in m["sources"]] == ["a.laz", "b.laz"]
+        assert all(len(src["sha256"]) == 64 and src["size_bytes"] > 0 for src in m["sources"])
+        assert m["model"]["name"] == "toy-histogram" and m["tile_size_m"] == 100 and m["stride_m"] == 19
+    assert verify_store(out).ok
+    with pytest.raises(IndexJobError, match="exists"):
+        run_index(_cfg([str(city / "a.laz")], out), embedder=ToyEmbedder())
+    with pytest.raises(IndexJobError, match="no tiles to write"):
+        run_index(_cfg([str(city / "a.laz")], tmp_path / "empty", min_points=10**6), embedder=ToyEmbedder())
+    par = tmp_path / "par"  # preprocessing in 2 worker processes, overlapped with embedding: same store
+    run_index(_cfg([str(city / "a.laz"), str(city / "b.laz")], par, workers=2), embedder=ToyEmbedder())
+    _same_store(out, par)
+    strips = tmp_path / "strips"  # tiled in strips of 3 grid columns: same store
+    run_index(_cfg([str(city / "a.laz"), str(city / "b.laz")], strips, strip_width=57), embedder=ToyEmbedder())
+    _same_store(out, strips)
+
+
+def test_resume_after_kill(tmp_path: Path, city: Path) -> None:
+    inputs = [str(city / "a.laz"), str(city / "b.laz")]
+    ref = tmp_path / "ref"
+    run_index(_cfg(inputs, ref), embedder=ToyEmbedder())
+    out = tmp_path / "out"
+    script = (
+        "import sys; from pathlib import Path; sys.path.insert(0, sys.argv[1]);"
+        "from test_index import ToyEmbedder, _cfg; from indexer.index_pipeline import run_index;"
+        "run_index(_cfg(sys.argv[3:], Path(sys.argv[2])), embedder=ToyEmbedder())"
+    )
+    env = dict(os.environ, **{CRASH_ENV: "3"})
+    proc = subprocess.run([sys.executable, "-c", script, str(TESTS), str(out), *inputs], env=env,
+                          cwd=str(TESTS.parent), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 137, proc.stderr
+    partial = tmp_path / "out.partial"
+    assert not out.exists() and len(list((partial / "shards").glob("*.json"))) == 3
+    (partial / "shards" / "000003.npz.tmp").write_bytes(b"torn write")  # a half-written shard is discarded
+    with pytest.raises(IndexJobError, match="different job"):
+        run_index(_cfg(inputs, out, min_points=301, resume=True), embedder=ToyEmbedder())
+    summary = run_index(_cfg(inputs, out, resume=True), embedder=ToyEmbedder())
+    assert summary.resumed_submaps == 48 and not partial.exists()
+    _same_store(ref, out)
+
+
+def test_append_equals_scratch(tmp_path: Path, city: Path) -> None:
+    ab = [str(city / "a.laz"), str(city / "b.laz")]
+    out = tmp_path / "store"
+    run_index(_cfg(ab, out), embedder=ToyEmbedder())
+    summary = run_index(_cfg([str(city)], out, append=True), embedder=ToyEmbedder())  # a directory: c.laz is new
+    # Rows n = 0..57 m (4 rows × 16) are untouched by c.laz (footprints end ≤ N0+107 < N0+120 - 1 m).
+    assert summary.kept == 64 and summary.tiles == 16 * 11 and summary.embedded == 16 * 11 - 64
+    assert (tmp_path / "store.prev").is_dir()
+    scratch = tmp_path / "scratch"
+    run_index(_cfg([str(city)], scratch), embedder=ToyEmbedder())
+    _same_store(scratch, out)
+    with pytest.raises(IndexJobError, match="already in the store"):
+        run_index(_cfg([str(city / "c.laz")], out, append=True), embedder=ToyEmbedder())
+    with pytest.raises(IndexJobError, match="--min-points 99 differs"):
+        run_index(_cfg([str(city / "c.laz")], tmp_path / "store.prev", append=True, min_points=99),
+                  embedder=ToyEmbedder())
+    # A crash between the two renames of the swap: --append --resume finishes it.
+    import shutil
+
+    shutil.copytree(out, tmp_path / "store.partial" / "store")
+    shutil.rmtree(out)
+    summary = run_index(_cfg([str(city)], out, append=True, resume=True), embedder=ToyEmbedder())
+    assert summary.tiles == 176 and not (tmp_path / "store.partial").exists()
+    _same_store(scratch, out)
+
+
+def test_cli_verify(tmp_path: Path, city: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    out = tmp_path / "store"
+    run_index(_cfg([str(city / "a.laz")], out), embedder=ToyEmbedder())
+    p = argparse.ArgumentParser()
+    configure_verify(p)
+    assert run_verify(p.parse_args([str(out), "--sources"])) == 0
+    assert "a.laz: sha256 matches" in capsys.readouterr().out
+    (out / "tiles.sqlite").write_bytes((out / "tiles.sqlite").read_bytes() + b"x")
+    assert run_verify(p.parse_args([str(out)])) == 1
+    assert "FAIL" in capsys.readouterr().out
+    pi = argparse.ArgumentParser()
+    configure_index(pi)
+    a = pi.parse_args(["x.laz", "--out", "s", "--city", "calgary", "--utm-zone", "11N", "--min-points", "50",
+                       "--resume"])
+    assert a.city == "calgary" and a.min_points == 50 and a.resume and a.tile_size == 100 and a.stride == 19
+
+
+# ------------------------------------------------------------------------------------------- real files
+
+
+def _independent(path: Path, utm_epsg: int, min_points: int) -> dict[tuple[int, int], int]:
+    """Centres (whole metres) → point count, for stride-multiple centres inside the data's UTM extent with at
+    least ``min_points`` points in their 100 m square and as many non-ground (class != 2) ones."""
+    import laspy
+    import pyproj
+
+    las = laspy.read(path)
+    cls = np.asarray(las.classification)
+    keep = ~np.isin(cls, (7, 18))
+    tr = pyproj.Transformer.from_crs(las.header.parse_crs(), f"EPSG:{utm_epsg}", always_xy=True)
+    e, n = tr.transform(np.asarray(las.x)[keep], np.asarray(las.y)[keep])
+    cls = cls[keep]
+    out = {}
+    i0, i1 = int(np.ceil(e.min() / 19)), int(np.floor(e.max() / 19))
+    j0, j1 = int(np.ceil(n.min() / 19)), int(np.floor(n.max() / 19))
+    for j in range(j0, j1 + 1):
+        for i in range(i0, i1 + 1):
+            m = (np.abs(e - i * 19) <= 50) & (np.abs(n - j * 19) <= 50)
+            if m.sum() >= min_points and (cls[m] != 2).sum() >= min_points:
+                out[(i * 19, j * 19)] = int(m.sum())
+    return out
+
+
+@pytest.mark.parametrize(("name", "min_points", "zone", "lon_range", "lat_range", "date_source"), [
+    ("autzen_trim.laz", 1000, "10N", (-123.2, -122.9), (43.9, 44.2), "header_creation_date"),
+    ("append-bug.laz", 40, "31N", (2.0, 4.0), (43.0, 44.0), "gps_time"),
+])
+def test_real_files(tmp_path: Path, als_data: Path, name: str, min_points: int, zone: str,
+                    lon_range: tuple[float, float], lat_range: tuple[float, float], date_source: str) -> None:
+    out = tmp_path / "store"
+    summary = run_index(_cfg([str(als_data / name)], out, city="real", min_points=min_points), embedder=ToyEmbedder())
+    with Store.open(out) as s:
+        assert s.utm_zone == zone
+        expect = _independent(als_data / name, s.utm_epsg, min_points)
+        tiles = s.tiles_by_rows(range(len(s)))
+        got = {(round(t.easting), round(t.northing)): t.n_points for t in tiles}
+        assert len(expect) > 5 and got == expect, summary.text()
+        for t in tiles:
+            assert lon_range[0] < t.lon < lon_range[1] and lat_range[0] < t.lat < lat_range[1]
+            assert t.date_source == date_source and t.source_files == [name]
+    assert verify_store(out).ok

@@ -1,0 +1,215 @@
+"""The geo-tagged store: round trip, determinism, refusal of mismatched model/version, (geo-filtered) search,
+IVF-PQ option and ``verify``. Random descriptors on a small grid near Calgary (UTM 11N)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from indexer import store as st
+from indexer.crs import lonlat_to_utm, utm_to_lonlat
+from indexer.tiling import faiss_id, grid_center, tile_id
+
+EPSG = 32611
+STRIDE = 19.0
+HALF = 50.0
+I0, J0 = 702150 // 19, 5662311 // 19
+
+
+def _records(ni: int, nj: int) -> list[st.TileRecord]:
+    recs = []
+    for j in range(J0, J0 + nj):
+        for i in range(I0, I0 + ni):
+            e, n = grid_center(i, j, STRIDE)
+            recs.append(st.TileRecord(
+                tile_id=tile_id("calgary", "11N", e, n), faiss_id=faiss_id(i, j, EPSG), easting=e, northing=n,
+                footprint_utm=(e - HALF, n - HALF, e + HALF, n + HALF), n_points=5000 + i % 7,
+                n_nonground=3000 + j % 5, source_files=["a.laz"], acquisition_date="2024-05-01", date_source="gps_time"))
+    return recs
+
+
+def _desc(m: int, c: int = 32, seed: int = 0) -> np.ndarray:
+    x = np.random.default_rng(seed).standard_normal((m, c)).astype(np.float32)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+MODEL = st.ModelInfo(name="test-model", config={"dim": 32}, sha256="ab" * 32, dim=32)
+
+
+def _build(out: Path, recs: list[st.TileRecord], desc: np.ndarray, **kw: object) -> Path:
+    return st.build_store(out, descriptors=desc, tiles=recs, model=MODEL, city="calgary", utm_epsg=EPSG,
+                          tile_size=100.0, stride=STRIDE, min_points=1000,
+                          sources=[{"path": "a.laz", "size_bytes": 1, "sha256": "00"}],
+                          created_utc="2026-01-01T00:00:00Z", **kw)  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[st.TileRecord], np.ndarray]:
+    recs = _records(12, 10)
+    desc = _desc(len(recs))
+    perm = np.random.default_rng(1).permutation(len(recs))  # writer must sort by faiss id
+    path = _build(tmp_path_factory.mktemp("s") / "store", [recs[k] for k in perm], desc[perm])
+    return path, recs, desc
+
+
+def test_round_trip(built: tuple[Path, list[st.TileRecord], np.ndarray]) -> None:
+    path, recs, desc = built
+    with st.Store.open(path, expected_model_hash=MODEL.sha256) as s:
+        assert len(s) == len(recs) == 120
+        assert s.utm_epsg == EPSG and s.utm_zone == "11N" and s.city == "calgary"
+        assert s.model_name == "test-model" and s.model_hash == MODEL.sha256 and s.dim == 32
+        assert s.tile_size == 100.0 and s.stride == STRIDE
+        assert not s.descriptors.flags.writeable
+        ids = np.array([r.faiss_id for r in recs])
+        order = np.argsort(ids)
+        np.testing.assert_array_equal(np.asarray(s.faiss_ids), ids[order])
+        np.testing.assert_array_equal(np.asarray(s.descriptors), desc[order])
+        r0 = recs[int(order[5])]
+        t = s.tile(r0.tile_id)
+        assert t is not None and t.row == 5 and t.faiss_id == r0.faiss_id
+        assert (t.easting, t.northing) == (r0.easting, r0.northing) and t.footprint_utm == r0.footprint_utm
+        assert t.n_points == r0.n_points and t.n_nonground == r0.n_nonground and t.source_files == ["a.laz"]
+        assert t.acquisition_date == "2024-05-01" and t.date_source == "gps_time"
+        lon, lat = utm_to_lonlat(np.array([r0.easting]), np.array([r0.northing]), EPSG)
+        assert t.lon == pytest.approx(float(lon[0])) and t.lat == pytest.approx(float(lat[0]))
+        assert -114.2 < t.lon < -113.9 and 51.0 < t.lat < 51.2
+        assert len(t.polygon_wgs84) == 5 and t.polygon_wgs84[0] == t.polygon_wgs84[-1]
+        assert s.tile("nope") is None
+        assert [x.row for x in s.tiles_by_rows([7, 3, 7])] == [7, 3, 7]
+        m = s.manifest
+        assert m["format_version"] == st.FORMAT_VERSION and m["counts"]["tiles"] == 120
+        assert set(m["files"]) >= {st.DESCRIPTORS, st.FAISS_IDS, st.FAISS_INDEX, st.TILES_DB}
+        assert s.graph is not None and st._graph_rows(s.graph) == 120
+        assert s.default_k == 30 and s.k_max == 64
+
+
+def test_deterministic_bytes(tmp_path: Path, built: tuple[Path, list[st.TileRecord], np.ndarray]) -> None:
+    path, recs, desc = built
+    other = _build(tmp_path / "again", recs, desc)
+    for name in json.loads((path / st.MANIFEST).read_text())["files"]:
+        assert (path / name).read_bytes() == (other / name).read_bytes(), name
+    assert (path / st.MANIFEST).read_bytes() == (other / st.MANIFEST).read_bytes()
+
+
+def test_search_exact(built: tuple[Path, list[st.TileRecord], np.ndarray]) -> None:
+    path, _, _ = built
+    with st.Store.open(path) as s:
+        d = np.asarray(s.descriptors)
+        q = d[[3, 50]] + 0.01 * _desc(2, seed=5)
+        dist, rows = s.search(q, 5)
+        assert dist.shape == rows.shape == (2, 5) and dist.dtype == np.float32 and rows.dtype == np.int64
+        qn = q / np.linalg.norm(q, axis=1, keepdims=True)
+        ref = np.argsort(-(qn @ d.T), axis=1)[:, :5]
+        np.testing.assert_array_equal(rows, ref)
+        np.testing.assert_allclose(dist, 1 - np.take_along_axis(qn @ d.T, ref, axis=1), atol=1e-5)
+        assert list(rows[:, 0]) == [3, 50]
+        dist, rows = s.search(d[0], 200)  # more than M: padded
+        assert (rows[0, 120:] == -1).all() and np.isinf(dist[0, 120:]).all() and (rows[0, :120] >= 0).all()
+
+
+def test_geo_filter(built: tuple[Path, list[st.TileRecord], np.ndarray], monkeypatch: pytest.MonkeyPatch) -> None:
+    path, _, _ = built
+    with st.Store.open(path) as s:
+        e0, n0 = I0 * STRIDE + 100.0, J0 * STRIDE + 80.0
+        lon, lat = utm_to_lonlat(np.array([e0]), np.array([n0]), EPSG)
+        rows = s.rows_within(float(lon[0]), float(lat[0]), 60.0)
+        tiles = s.tiles_by_rows(range(len(s)))
+        ee, nn = lonlat_to_utm(lon, lat, EPSG)
+        ref = [t.row for t in tiles if (t.easting - ee[0]) ** 2 + (t.northing - nn[0]) ** 2 <= 60.0**2]
+        assert rows.tolist() == ref and 5 < len(ref) < 40
+        assert s.rows_within(float(lon[0]) + 1.0, float(lat[0]), 60.0).size == 0
+        q = np.asarray(s.descriptors)[[0, 1]]
+        d1, r1 = s.search(q, 8, rows_allowed=rows)
+        assert set(r1[r1 >= 0].tolist()) <= set(ref)
+        sub = np.asarray(s.descriptors)[rows]
+        ref_rows = rows[np.argsort(-(q @ sub.T), axis=1)[:, :8]]
+        np.testing.assert_array_equal(r1, ref_rows)
+        np.testing.assert_array_equal(s.search_within(q, 8, float(lon[0]), float(lat[0]), 60.0)[1], r1)
+        monkeypatch.setattr(st, "EXACT_FILTER_MAX_ROWS", 0)  # the FAISS IDSelectorBatch path
+        d2, r2 = s.search(q, 8, rows_allowed=rows)
+        np.testing.assert_array_equal(r1, r2)
+        np.testing.assert_allclose(d1, d2, atol=1e-5)
+        _, r3 = s.search(q, 3, rows_allowed=np.array([], dtype=np.int64))
+        assert (r3 == -1).all()
+
+
+def test_bbox_and_coverage(built: tuple[Path, list[st.TileRecord], np.ndarray]) -> None:
+    path, _, _ = built
+    with st.Store.open(path) as s:
+        t = s.tiles_by_rows([0])[0]
+        page, total = s.tiles_in_bbox(t.lon - 1e-4, t.lat - 1e-4, t.lon + 1e-4, t.lat + 1e-4, limit=3)
+        assert total >= 1 and len(page) == min(3, total) and page[0].row == 0
+        _, all_total = s.tiles_in_bbox(-180, -90, 180, 90, limit=1)
+        assert all_total == len(s)
+        cov = s.coverage_geojson()
+        assert cov["type"] == "Feature" and cov["geometry"]["type"] == "MultiPolygon"
+        assert len(cov["geometry"]["coordinates"]) == 10  # one rectangle per grid row (contiguous runs)
+        w, so, e, n = cov["bbox"]
+        assert w < t.lon < e and so < t.lat < n
+
+
+def test_refuses_version_and_model(tmp_path: Path, built: tuple[Path, list[st.TileRecord], np.ndarray]) -> None:
+    path, _, _ = built
+    with pytest.raises(st.StoreError, match="indexed with model 'test-model'"):
+        st.Store.open(path, expected_model_hash="cd" * 32)
+    bad = tmp_path / "v2"
+    shutil.copytree(path, bad)
+    m = json.loads((bad / st.MANIFEST).read_text())
+    m["format_version"] = 2
+    (bad / st.MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(st.StoreError, match="format version 2 is not supported"):
+        st.Store.open(bad)
+    with pytest.raises(st.StoreError, match="no such store"):
+        st.Store.open(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(st.StoreError, match="not an agloc store"):
+        st.Store.open(tmp_path / "empty")
+
+
+def test_verify(tmp_path: Path, built: tuple[Path, list[st.TileRecord], np.ndarray]) -> None:
+    path, _, _ = built
+    rep = st.verify_store(path)
+    assert rep.ok, rep.problems
+    bad = tmp_path / "bad"
+    shutil.copytree(path, bad)
+    raw = bytearray((bad / st.DESCRIPTORS).read_bytes())
+    raw[-1] ^= 0xFF
+    (bad / st.DESCRIPTORS).write_bytes(bytes(raw))
+    rep = st.verify_store(bad)
+    assert not rep.ok and any("descriptors.npy: sha256 differs" in p for p in rep.problems)
+    (bad / st.TILES_DB).unlink()
+    with pytest.raises(st.StoreError, match="missing store file tiles.sqlite"):
+        st.Store.open(bad)
+
+
+def test_ivfpq_option(tmp_path: Path) -> None:
+    recs = _records(40, 25)
+    desc = _desc(len(recs), seed=3)
+    path = _build(tmp_path / "pq", recs, desc, index="ivfpq")
+    with st.Store.open(path) as s:
+        assert s.manifest["index"]["type"] == "ivfpq"
+        d = np.asarray(s.descriptors)
+        _, rows = s.search(d[:50], 10)
+        hit = np.mean([r in rows[r] for r in range(50)])
+        assert hit > 0.8
+        np.testing.assert_array_equal(d, desc[np.argsort([r.faiss_id for r in recs])])  # raw kept exact
+    assert st.verify_store(path).ok
+
+
+def test_tiny_stores(tmp_path: Path) -> None:
+    recs = _records(3, 1)
+    desc = _desc(3)
+    with st.Store.open(_build(tmp_path / "three", recs, desc)) as s:
+        assert len(s) == 3 and s.graph is not None and st._graph_rows(s.graph) == 3 and s.k_max == 2
+        _, rows = s.search(desc[1], 2)
+        assert rows[0, 0] == 1
+    with st.Store.open(_build(tmp_path / "one", recs[:1], desc[:1])) as s:
+        assert len(s) == 1 and s.graph is None
+        assert s.search(desc[0], 2)[1].tolist() == [[0, -1]]
+    assert st.verify_store(tmp_path / "one").ok
+    with pytest.raises(st.StoreError, match="not empty"):
+        _build(tmp_path / "one", recs[:1], desc[:1])
