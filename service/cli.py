@@ -47,12 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     groups: dict[str, argparse._SubParsersAction] = {}
     for words, module, configure, run, help_text in COMMANDS:
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:  # an optional piece missing from this install
-            if exc.name != module:
-                raise
-            continue
+        mod = importlib.import_module(module)
         target = sub
         if len(words) == 2:
             if words[0] not in groups:

@@ -115,8 +115,9 @@ def knn_self(x: np.ndarray, k: int, block: int = 2048) -> tuple[np.ndarray, np.n
     Returns ``(idx (N, k') int64, sims (N, k') float32)`` with ``k' = min(k, N - 1)``.
 
     Blocked GEMM over the unique rows, each symmetric block computed once and used for both its
-    rows and its columns (half of the ``U x U`` similarity), with a running top-``(k+2)`` per row;
-    memory ``O(block^2 + N k)``, never ``N x N``.
+    rows and its columns (half of the ``U x U`` similarity), with a running top-``(k+2)`` per row
+    merged block by block; memory ``O(block^2 + N k)``, never ``N x N``. Rows whose k-th neighbour
+    ties with the boundary of the kept candidates are redone exactly over all columns.
     """
     x = np.ascontiguousarray(x, dtype=np.float32)
     n = len(x)
@@ -128,53 +129,28 @@ def knn_self(x: np.ndarray, k: int, block: int = 2048) -> tuple[np.ndarray, np.n
     ux = torch.from_numpy(np.ascontiguousarray(x[first]))
     t = min(k + 2, u)
     starts = list(range(0, u, block))
-    # pass 1: a lower bound tau on each row's t-th best similarity, from its diagonal block
-    tau = torch.full((u,), -np.inf, dtype=torch.float32)
-    for a0 in starts:
-        ra = slice(a0, min(a0 + block, u))
-        if ra.stop - ra.start >= t:
-            s = ux[ra] @ ux[ra].T
-            tau[ra] = torch.topk(s, t, dim=1).values[:, -1]
-    # pass 2: symmetric blocks; keep only entries >= the row's bound (few, since the bound is tight)
-    rows_l: list[torch.Tensor] = []
-    cols_l: list[torch.Tensor] = []
-    vals_l: list[torch.Tensor] = []
+    # running top-t per row over symmetric blocks: each block product is computed once and feeds
+    # both its rows and (transposed) its columns; memory O(block^2 + U t)
+    best_v = torch.full((u, t), -np.inf, dtype=torch.float32)
+    best_i = torch.zeros((u, t), dtype=torch.int64)
+
+    def merge(rs: slice, v: torch.Tensor, i: torch.Tensor) -> None:
+        cv = torch.cat([best_v[rs], v], dim=1)
+        ci = torch.cat([best_i[rs], i], dim=1)
+        mv, mi = torch.topk(cv, t, dim=1)
+        best_v[rs] = mv
+        best_i[rs] = torch.gather(ci, 1, mi)
+
     for ai, a0 in enumerate(starts):
         ra = slice(a0, min(a0 + block, u))
         for b0 in starts[ai:]:
             rb = slice(b0, min(b0 + block, u))
             s = ux[ra] @ ux[rb].T
-            r, c = torch.nonzero(s >= tau[ra, None], as_tuple=True)
-            rows_l.append((r + a0).to(torch.int32))
-            cols_l.append((c + b0).to(torch.int32))
-            vals_l.append(s[r, c])
+            v, i = torch.topk(s, min(t, s.shape[1]), dim=1)
+            merge(ra, v, i + b0)
             if b0 != a0:
-                r, c = torch.nonzero(s >= tau[None, rb], as_tuple=True)
-                rows_l.append((c + b0).to(torch.int32))
-                cols_l.append((r + a0).to(torch.int32))
-                vals_l.append(s[r, c])
-    rows = torch.cat(rows_l).to(torch.int64)
-    cols = torch.cat(cols_l)
-    vals = torch.cat(vals_l)
-    del rows_l, cols_l, vals_l
-    order = torch.argsort(rows)
-    rows, cols, vals = rows[order], cols[order], vals[order]
-    counts = torch.bincount(rows, minlength=u)
-    start = torch.cumsum(counts, 0) - counts
-    pos = torch.arange(len(rows)) - start[rows]
-    width = int(counts.max())
-    best_v = torch.empty((u, t), dtype=torch.float32)
-    best_i = torch.empty((u, t), dtype=torch.int64)
-    for a0 in range(0, u, block):  # dense (rows, width) candidate matrix per row block
-        lo, hi = int(start[a0]), int(start[min(a0 + block, u) - 1] + counts[min(a0 + block, u) - 1])
-        dv = torch.full((min(block, u - a0), width), -np.inf, dtype=torch.float32)
-        di = torch.zeros((min(block, u - a0), width), dtype=torch.int32)
-        rr = rows[lo:hi] - a0
-        dv[rr, pos[lo:hi]] = vals[lo:hi]
-        di[rr, pos[lo:hi]] = cols[lo:hi]
-        mv, mi = torch.topk(dv, t, dim=1)
-        best_v[a0:a0 + block] = mv
-        best_i[a0:a0 + block] = torch.gather(di, 1, mi).to(torch.int64)
+                v, i = torch.topk(s.T, min(t, s.shape[0]), dim=1)
+                merge(rb, v, i + a0)
     bv, bi = best_v.numpy(), best_i.numpy()
 
     out_i = np.empty((n, k), np.int64)
