@@ -407,7 +407,8 @@ def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None) -> IndexSu
     source = None
     if embedder is None:  # first, so that a bad --model fails before any file is read
         embedder = load_embedder(cfg.model)
-        source = cfg.model
+        # what `agloc serve` loads: a shipped model's name as given, a weights path made absolute
+        source = str(Path(cfg.model).resolve()) if Path(cfg.model).suffix == ".safetensors" else cfg.model
     model = ModelInfo.from_embedder(embedder, source=source)
 
     # -- the existing store (append) ---------------------------------------------------------------

@@ -84,7 +84,10 @@ def load_resources(settings: ServiceSettings) -> Resources:
         raise ResourceError("no store configured (agloc serve STORE or AGLOC_STORE)")
     try:
         manifest = read_manifest(settings.store)
-        model_ref = settings.model or str((manifest.get("model") or {}).get("name"))
+        model_info = manifest.get("model") or {}
+        # the model the manifest names: what `agloc index --model` was given (a shipped name or a
+        # weights path), else the model's own name
+        model_ref = settings.model or str(model_info.get("source") or model_info.get("name"))
     except StoreError as exc:
         raise ResourceError(str(exc)) from exc
     try:
