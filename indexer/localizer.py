@@ -72,7 +72,7 @@ class Calibration:
 
     radius_m_90: radius (m) around the estimate that holds the truth for 90 % of held-out queries
     (key ``calibration.radius_m_90``; default :data:`model.contract.POSITIVE_RADIUS_M`).
-    separation_ref: the cosine-distance separation (see :func:`estimate_position`) that counts as
+    separation_ref: the distance separation (see :func:`model.estimate.fuse_position`) that counts as
     fully distinct (default 0.5). low_confidence: confidence below which the estimate is flagged as
     probably outside the indexed area / matching nothing (default 0.3). max_cos_distance: when set
     (e.g. the eval's 99th percentile of the rank-1 cosine distance of true matches), a rank-1 cosine
@@ -214,56 +214,44 @@ RERANKERS: tuple[str, ...] = (RERANK_ER, RERANK_NONE, "alpha_qe", "superglobal")
 
 def estimate_position(
     centers: np.ndarray,
-    cos_distances_top: np.ndarray,
-    shortlist_cos: np.ndarray,
+    distances: np.ndarray,
+    rank1_cos: float,
     *,
     tile_size: float = TILE_SIZE_M,
     calibration: Calibration | None = None,
     top_n: int = ESTIMATE_TOP_N,
 ) -> tuple[np.ndarray, float, str]:
-    """Fuse the top matches into one position, with a confidence.
+    """Fuse the shortlist into one position with a confidence and a note for people.
 
-    centers: (T, 2) UTM metres of the ranked matches (best first); cos_distances_top: (T,) their cosine
-    distances; shortlist_cos (L,): cosine distances of every searched candidate.
+    centers: (L, 2) UTM metres of the shortlist in final order (best first); distances: (L,) the
+    re-ranker's distances in that order; rank1_cos: the rank-1 cosine distance.
 
-    * Position: the 1/rank-weighted centroid of those of the top ``top_n`` matches whose centres lie
-      within ``tile_size`` of the rank-1 centre (rank 1 always counts).
-    * consistency = (1/rank weight of those consistent matches) / (weight of all top ``top_n``).
-    * separation = (d_ref - d_1) / d_ref with d_1 the rank-1 cosine distance and d_ref the median
-      cosine distance of the shortlist: how much better the best place fits than the typical
-      candidate (near 0 when the scan fits nothing better than anything else).
-    * confidence = consistency × min(1, separation / calibration.separation_ref), capped at
-      ``low_confidence / 2`` when d_1 exceeds ``calibration.max_cos_distance`` (if calibrated).
-
-    Returns (xy (2,), confidence, note).
+    Position, consistency, separation and confidence are :func:`model.estimate.fuse_position` — the
+    very function the eval calibrates ``radius_m_90`` with, on the same inputs. On top of it the
+    confidence is capped at ``low_confidence / 2`` when ``rank1_cos`` exceeds the calibrated
+    ``max_cos_distance`` (if any). Returns (xy (2,), confidence, note).
     """
+    from model.estimate import fuse_position
+
     cal = calibration or Calibration()
+    est = fuse_position(centers, distances, tile_size=tile_size, top_n=top_n, separation_ref=cal.separation_ref)
     n = min(top_n, len(centers))
-    top = np.asarray(centers[:n], dtype=np.float64)
-    w = 1.0 / np.arange(1, n + 1, dtype=np.float64)
-    near = np.linalg.norm(top - top[0], axis=1) <= tile_size
-    xy = (top[near] * w[near, None]).sum(axis=0) / w[near].sum()
-    consistency = float(w[near].sum() / w.sum())
-    d1 = float(cos_distances_top[0])
-    d_ref = float(np.median(shortlist_cos))
-    separation = max(0.0, (d_ref - d1) / d_ref) if d_ref > 1e-9 else 0.0
-    confidence = float(np.clip(consistency * min(1.0, separation / cal.separation_ref), 0.0, 1.0))
-    too_far = cal.max_cos_distance is not None and d1 > cal.max_cos_distance
-    if too_far:
+    confidence = est.confidence
+    if cal.max_cos_distance is not None and rank1_cos > cal.max_cos_distance:
         confidence = min(confidence, cal.low_confidence / 2)
         note = (
-            f"low confidence: the best match (cosine distance {d1:.3f}) is farther than true matches ever are "
-            f"(calibrated {cal.max_cos_distance:.3f}); the scan probably lies outside the indexed area"
+            f"low confidence: the best match (cosine distance {rank1_cos:.3f}) is farther than true matches ever "
+            f"are (calibrated {cal.max_cos_distance:.3f}); the scan probably lies outside the indexed area"
         )
     elif confidence < cal.low_confidence:
         note = (
             "low confidence: the scan probably lies outside the indexed area or matches nothing "
-            f"(best match barely better than the other candidates: separation {separation:.2f}, "
-            f"{int(near.sum())}/{n} top matches agree)"
+            f"(best match barely better than the other candidates: separation {est.separation:.2f}, "
+            f"{est.n_support}/{n} top matches agree)"
         )
     else:
-        note = f"{int(near.sum())}/{n} top matches agree within {tile_size:g} m; separation {separation:.2f}"
-    return xy, round(confidence, 4), note
+        note = f"{est.n_support}/{n} top matches agree within {tile_size:g} m; separation {est.separation:.2f}"
+    return est.xy, round(float(confidence), 4), note
 
 
 class Localizer:
@@ -405,11 +393,10 @@ class Localizer:
             )
             for i, j in enumerate(top)
         ]
-        ranked = order[: max(top_k, ESTIMATE_TOP_N)]
         xy, confidence, note = estimate_position(
-            centers_all[ranked],
-            cos[ranked],
-            cos,
+            centers_all[order],
+            order_dist[order],
+            float(cos[order[0]]),
             tile_size=float(getattr(self.store, "tile_size", TILE_SIZE_M)),
             calibration=self.calibration,
         )

@@ -105,17 +105,21 @@ def test_calibrated_distance_cap(loc: tuple[Localizer, Any]) -> None:
 
 
 def test_estimate_position() -> None:
-    c = np.array([[0.0, 0.0], [19.0, 0.0], [0.0, 19.0], [500.0, 500.0], [19.0, 19.0]])
-    cos = np.array([0.05, 0.08, 0.09, 0.3, 0.1])
-    xy, conf, note = estimate_position(c, cos, np.concatenate([cos, [0.5, 0.5, 0.6]]))
+    # shortlist in final order: four consistent tiles, an outlier at rank 4, two poor candidates
+    c = np.array([[0.0, 0.0], [19.0, 0.0], [0.0, 19.0], [500.0, 500.0], [19.0, 19.0], [900.0, 0.0], [0.0, 900.0]])
+    dist = np.array([0.05, 0.08, 0.09, 0.1, 0.3, 0.5, 0.6])
+    xy, conf, note = estimate_position(c, dist, 0.05)
     w = 1 / np.array([1, 2, 3, 5])
     expect = (c[[0, 1, 2, 4]] * w[:, None]).sum(0) / w.sum()
     assert xy == pytest.approx(expect)
-    assert conf > 0.8 and "agree" in note
+    assert conf > 0.5 and "agree" in note
     scattered = np.array([[0.0, 0.0], [400.0, 0.0], [0.0, 400.0], [800.0, 0.0], [0.0, 800.0]])
     flat = np.full(5, 0.5)
-    xy2, conf2, note2 = estimate_position(scattered, flat, flat)
+    xy2, conf2, note2 = estimate_position(scattered, flat, 0.5)
     assert xy2 == pytest.approx([0.0, 0.0]) and conf2 < 0.3 and note2.startswith("low confidence")
+    capped = Calibration(max_cos_distance=0.01)
+    _, conf3, note3 = estimate_position(c, dist, 0.05, calibration=capped)
+    assert conf3 <= capped.low_confidence / 2 and "outside the indexed area" in note3
 
 
 def test_calibration_sources() -> None:
