@@ -376,6 +376,16 @@ def _bar(total: int | None, desc: str, enabled: bool, unit: str) -> Any:
     return tqdm(total=total, desc=desc, unit=unit, disable=not enabled, leave=False, dynamic_ncols=True)
 
 
+def _model_er_k(embedder: Any) -> int:
+    """The ER neighbourhood the model's card chose on its validation set (``card["er_k"]["k"]``), else
+    the store default: the service re-ranks with it unless a request asks for another k."""
+    from indexer.store import DEFAULT_K
+
+    card = getattr(embedder, "card", None) or {}
+    k = (card.get("er_k") or {}).get("k") if isinstance(card, dict) else None
+    return int(k) if k else DEFAULT_K
+
+
 def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None) -> IndexSummary:
     """Run one indexing job (see the module docstring); returns its summary. ``embedder`` overrides
     ``cfg.model`` (tests pass a stand-in)."""
@@ -676,6 +686,7 @@ def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None) -> IndexSu
     build_store(partial / "store", descriptors=desc, tiles=all_recs, model=model, city=cfg.city, utm_epsg=utm_epsg,
                 tile_size=cfg.tile_size, stride=cfg.stride, min_points=cfg.min_points,
                 sources=[s.record() for s in all_source_objs], index=cfg.index,
+                default_k=_model_er_k(embedder),
                 extra={"ground": cfg.ground, "edge_policy": cfg.policy, "crs": cfg.crs, "batch_size": cfg.batch_size},
                 timings=timings)
     build_s = time.perf_counter() - t

@@ -45,7 +45,9 @@ DESIGN_CHOICES: dict[str, str] = {
     "ssl_schedule": "teacher = EMA of student (m 0.996) after warm-up (20 of 300 epochs); during warm-up the "
     "teacher is a copy of the student (m = 0); teacher in eval mode, BN statistics copied",
     "loss": "batch-hard triplet on squared L2 of L2-normalised descriptors, margin 0.3 (per query: farthest "
-    "positive, nearest negative in the batch); total = L_global + 0.1 * L_SSL",
+    "positive, nearest negative in the batch); total = L_global + 0.1 * L_SSL, where agloc's training adds "
+    "a symmetric in-batch InfoNCE term (weight 1.0, temperature 0.1) to L_global: with the triplet alone "
+    "both the SSL and the no-SSL runs collapsed to one point (runs logged in the issue note)",
     "optimiser": "AdamW lr 5e-4 (paper), weight decay 1e-4; 8 ground queries + 8 aerial positives per step",
     "regularisation": "stochastic depth per cloud (paper config 0.1, small 0); BatchNorm in convs/CPE, LayerNorm "
     "in attention/aggregator",

@@ -1,0 +1,142 @@
+"""CLI of the model side: ``agloc train``, ``agloc eval``, ``agloc model info``.
+
+Each command is a ``configure_<name>(parser)`` (arguments only; imports nothing heavy) and
+``run_<name>(args) -> int`` pair, wired by ``service/cli.py``. ``python -m model.commands
+{train,eval,info} ...`` runs them without the main CLI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+def _passive_omp() -> None:
+    # Before torch is imported: the default active OpenMP wait makes 2-thread torch ~10x slower
+    # when the cores are shared.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+# ------------------------------------------------------------------------------------------ train
+
+
+def configure_train(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``agloc train``."""
+    parser.add_argument("data", help="CS-Campus3D-layout data set root (agloc dataset output or CS-Campus3D)")
+    parser.add_argument("--out", required=True, help="run folder (checkpoint.pt, log.jsonl, final.safetensors + card)")
+    parser.add_argument("--config", default="small", choices=["paper", "small", "tiny"], help="network preset")
+    parser.add_argument("--epochs", type=int, default=10, help="epochs of the schedule (default 10)")
+    parser.add_argument("--steps-per-epoch", type=int, default=None,
+                        help="cap on steps per epoch (default: one pass over the ground queries)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-ssl", action="store_true", help="triplet loss only (the SSL ablation)")
+    parser.add_argument("--batch-queries", type=int, default=8, help="ground queries per step (+ one aerial each)")
+    parser.add_argument("--lr", type=float, default=5e-4)
+    parser.add_argument("--nce-weight", type=float, default=1.0,
+                        help="weight of the extra in-batch InfoNCE term (0 = the paper's triplet alone, which "
+                        "collapsed on our data; default 1)")
+    parser.add_argument("--nce-temperature", type=float, default=0.1)
+    parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:1, ...")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    parser.add_argument("--stop-after", type=int, default=None, help="stop after this many epochs (resume later)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """Train; prints the summary (epochs, final loss, weights path)."""
+    _passive_omp()
+    from model.train import train
+
+    s = train(args.data, args.out, config=args.config, epochs=args.epochs, seed=args.seed, ssl=not args.no_ssl,
+              batch_queries=args.batch_queries, lr=args.lr, device=args.device, resume=args.resume,
+              max_steps_per_epoch=args.steps_per_epoch, num_threads=args.threads, progress=not args.no_progress,
+              stop_after_epochs=args.stop_after, nce_weight=args.nce_weight, nce_temperature=args.nce_temperature)
+    last = s["history"][-1] if s["history"] else {}
+    print(json.dumps({k: s.get(k) for k in ("out_dir", "config", "epochs_done", "epochs", "global_step", "finished",
+                                            "wall_s", "weights", "model_hash", "best")} | {"last_epoch": last},
+                     indent=2))
+    return 0
+
+
+# ------------------------------------------------------------------------------------------- eval
+
+
+def configure_eval(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``agloc eval``."""
+    parser.add_argument("model", help="shipped model name, .safetensors path, or 'scancontext' (hand-crafted)")
+    parser.add_argument("--data", required=True, help="CS-Campus3D-layout data set root")
+    parser.add_argument("--eval-set", default="heldout",
+                        help="'heldout' (default), 'within' (first within-city set) or an index")
+    parser.add_argument("--k", default="auto",
+                        help="ER neighbourhood size, or 'auto': chosen on the within-city set (never the held-out)")
+    parser.add_argument("--k-grid", default="5,10,20,30", help="candidates for --k auto")
+    parser.add_argument("--aligned", action="store_true",
+                        help="queries in the east/north frame of the data set (default: random seeded yaw)")
+    parser.add_argument("--both", action="store_true", help="report unknown-heading and aligned queries")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the query yaws")
+    parser.add_argument("--no-baselines", action="store_true", help="skip KR / alpha-QE / SuperGlobal / ECN")
+    parser.add_argument("--no-handcrafted", action="store_true", help="skip the hand-crafted baseline embedder")
+    parser.add_argument("--also-within", action="store_true", help="also evaluate the within-city set(s)")
+    parser.add_argument("--out", required=True, help="folder for results.json and the PNG figures")
+    parser.add_argument("--write-card", action="store_true",
+                        help="write metrics and the radius calibration into the model's JSON card")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--device", default=None, help="embedding device (default: CUDA when available)")
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """Evaluate and print the table (see :func:`model.evaluate.run_full_eval`)."""
+    _passive_omp()
+    from model.evaluate import run_full_eval
+
+    run_full_eval(args.model, args.data, out_dir=args.out, eval_set=args.eval_set, k=args.k,
+                  k_grid=[int(x) for x in str(args.k_grid).split(",") if x], rotate=not args.aligned,
+                  both=args.both, seed=args.seed, baselines=not args.no_baselines,
+                  handcrafted=not args.no_handcrafted, also_within=args.also_within, write_card=args.write_card,
+                  threads=args.threads, device=args.device)
+    return 0
+
+
+# ------------------------------------------------------------------------------------- model info
+
+
+def configure_info(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``agloc model info``."""
+    parser.add_argument("--config", default="small", choices=["paper", "small", "tiny"], help="network preset")
+    parser.add_argument("--weights", default=None, help="also show the card of a model (name or .safetensors path)")
+
+
+def run_info(args: argparse.Namespace) -> int:
+    """Print the architecture summary with the parameter count (and a model card's headline)."""
+    _passive_omp()
+    from model.network.config import describe, get_config
+
+    print(describe(get_config(args.config)))
+    if args.weights:
+        from model.embed import Embedder
+
+        e = Embedder.load(args.weights, device="cpu")
+        card = e.card
+        print(f"model {e.name}: hash {e.model_hash[:16]}, parameters {card.get('parameters')}, "
+              f"trained {card.get('training', {}).get('epochs')} epochs / {card.get('training', {}).get('steps')} "
+              f"steps, ssl {card.get('training', {}).get('ssl')}")
+        if card.get("metrics"):
+            print(json.dumps(card["metrics"], indent=2)[:4000])
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m model.commands {train,eval,info} ...``."""
+    parser = argparse.ArgumentParser(prog="python -m model.commands")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    for name, conf in (("train", configure_train), ("eval", configure_eval), ("info", configure_info)):
+        conf(sub.add_parser(name))
+    args = parser.parse_args(argv)
+    return {"train": run_train, "eval": run_eval, "info": run_info}[args.cmd](args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,620 @@
+"""Training loop of the retrieval network (``agloc train``): ground queries vs aerial submaps.
+
+Data: a CS-Campus3D-layout data set (:class:`model.campus3d.Campus3D`; the synthetic cities'
+``agloc dataset`` output or the real CS-Campus3D). Every ``.bin`` is read once into float32 arrays.
+
+Per step (``batch_queries = B``): ``B`` ground queries (without replacement from a per-epoch
+permutation of the ground submaps that have an aerial positive), one random aerial positive each
+(centre distance < 100 m, same city); the ``B`` aerial submaps form the batch database. The
+``(B, B)`` positive mask is "same city and < ``positive_radius``", the negative mask "other city or
+>= ``negative_radius``" (200 m; the band between is ignored). Loss (:func:`objective_step`): the
+paper's batch-hard triplet (margin 0.3) + ``nce_weight`` x a symmetric in-batch InfoNCE (tau 0.1)
++ 0.1 x patch-level SSL with the EMA teacher (the parts of
+:class:`model.network.objective.TrainingObjective`); ``ssl=False`` drops the SSL term (the ablation;
+the SSL heads and the teacher are not built). Why the InfoNCE term: with the triplet alone
+(``nce_weight=0``, exactly ``TrainingObjective``) both the SSL and the no-SSL runs on the synthetic
+cities collapsed (every descriptor to one point, loss = margin, squared distances ~5e-4) within ~40
+steps at lr 5e-4 and ~100 steps at 1e-4; InfoNCE costs ``log B`` at collapse, so it cannot.
+
+Augmentation (ground and aerial, independently): rotation about z by a uniform random yaw (the
+service receives scans in the sensor frame with unknown heading, so the model must be heading
+invariant); after the rotation the square's corners leave ``[-1, 1]^2`` and are replaced by copies
+of the points inside, i.e. a square crop in the rotated frame, as the service crops a scan in its
+sensor frame; Gaussian jitter (sigma 0.005 = 0.25 m, clipped at 0.02); point dropout (a random
+fraction up to 20 % of the points replaced by copies of the kept ones, N stays 4096).
+
+Optimiser: AdamW (lr 5e-4, weight decay 1e-4), linear warm-up over the first 3 % of the steps then
+cosine decay to 0, gradient-norm clip 1.0. Teacher EMA: ``TrainingObjective.update_teacher(epoch)``
+after every step, with the warm-up (teacher = copy of the student) scaled to the run: the paper's 20
+of 300 epochs, i.e. ``round(epochs / 15)`` epochs (at least 1).
+
+Determinism and resume: the model is initialised from ``torch.manual_seed(seed)``; epoch ``e`` uses
+``numpy.random.default_rng([seed, e])`` for sampling and augmentation and
+``torch.manual_seed(seed * 100003 + e)``, and the learning rate is a function of the global step, so
+resuming from ``out_dir/checkpoint.pt`` (written atomically at every epoch end: model, SSL heads,
+teacher, SSL centres, optimiser, epoch, step, history) gives the same weights as an uninterrupted run.
+An "epoch" is one pass over the permuted ground queries, or ``max_steps_per_epoch`` steps if fewer.
+
+Outputs in ``out_dir``: ``log.jsonl`` (one line per step: losses, triplet distances, teacher entropy,
+lr, seconds), ``epochs.jsonl`` (per epoch: mean losses, quick validation), ``checkpoint.pt``,
+``best.safetensors`` (best quick-validation AR@1) and ``final.safetensors`` with their JSON cards.
+Quick validation: AR@1 / AR@5 of ``val_queries`` within-city test queries (rotated by seeded random
+yaws) against a ``val_database``-sized subset of that city's aerial submaps (their positives plus
+random others) — a progress monitor only (a subset database inflates recall); the held-out city is
+never looked at during training.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from model.campus3d import Campus3D, SubmapRecord
+from model.contract import POSITIVE_RADIUS_M
+from model.network.config import NetworkConfig, get_config
+from model.network.losses import batch_hard_triplet
+from model.network.model import RetrievalModel
+
+CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_FORMAT = "agloc-train-checkpoint-v1"
+
+AUGMENTATION: dict[str, Any] = {
+    "rotate_z": "uniform yaw in [0, 2 pi), ground and aerial independently; corners outside [-1,1]^2 "
+    "replaced by copies of inside points (square crop in the rotated frame)",
+    "jitter_sigma": 0.005,
+    "jitter_clip": 0.02,
+    "dropout_max": 0.2,
+}
+
+
+# ----------------------------------------------------------------------------------------- data
+
+
+@dataclass
+class CloudSet:
+    """Preloaded submaps: ``points (K, N, 3) float32``, ``xy (K, 2) float64`` (easting, northing, m),
+    ``city (K,)`` int group ids (positives/negatives only within / across a group)."""
+
+    points: np.ndarray
+    xy: np.ndarray
+    city: np.ndarray
+
+
+def _city_name(rec: SubmapRecord) -> str | None:
+    """``<city>`` from a ``<city>_aerial`` / ``<city>_ground_<traj>`` sequence folder, else None."""
+    for part in reversed(rec.path.parts[:-1]):
+        if part.endswith("_aerial"):
+            return part[: -len("_aerial")]
+        if "_ground_" in part:
+            return part.split("_ground_")[0]
+    return None
+
+
+def city_ids(*groups: list[SubmapRecord]) -> list[np.ndarray]:
+    """City group ids for several record lists, consistent across them. When the sequence names do not
+    name cities consistently (e.g. the real CS-Campus3D), everything is one group (id 0)."""
+    names = [[_city_name(r) for r in g] for g in groups]
+    flat = [n for g in names for n in g]
+    if any(n is None for n in flat):
+        return [np.zeros(len(g), np.int64) for g in groups]
+    uniq = sorted(set(flat))
+    idx = {n: i for i, n in enumerate(uniq)}
+    return [np.array([idx[n] for n in g], np.int64) for g in names]
+
+
+def load_records(records: list[SubmapRecord], cities: np.ndarray | None = None) -> CloudSet:
+    """Read every record's ``.bin`` into one float32 array."""
+    pts = np.empty((len(records), 4096, 3), np.float32)
+    for i, r in enumerate(records):
+        pts[i] = Campus3D.load(r)
+    xy = np.array([[r.easting, r.northing] for r in records], np.float64).reshape(-1, 2)
+    city = np.zeros(len(records), np.int64) if cities is None else np.asarray(cities, np.int64)
+    return CloudSet(pts, xy, city)
+
+
+def pair_masks(
+    q_xy: np.ndarray, q_city: np.ndarray, d_xy: np.ndarray, d_city: np.ndarray,
+    positive_radius: float = POSITIVE_RADIUS_M, negative_radius: float = 2 * POSITIVE_RADIUS_M,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(Q, M)`` bool positives (same city, centre distance < positive_radius) and negatives (other
+    city or distance >= negative_radius)."""
+    dist = np.linalg.norm(q_xy[:, None, :] - d_xy[None, :, :], axis=2)
+    same = q_city[:, None] == d_city[None, :]
+    return same & (dist < positive_radius), ~same | (dist >= negative_radius)
+
+
+def aerial_positives(ground: CloudSet, aerial: CloudSet, radius: float = POSITIVE_RADIUS_M) -> list[np.ndarray]:
+    """Per ground submap, the aerial rows of the same city closer than ``radius`` (sorted int64)."""
+    from scipy.spatial import cKDTree
+
+    out: list[np.ndarray] = []
+    tree = cKDTree(aerial.xy)
+    for i, cand in enumerate(tree.query_ball_point(ground.xy, r=radius)):
+        c = np.asarray(sorted(cand), np.int64)
+        if len(c):
+            c = c[(aerial.city[c] == ground.city[i]) & (np.linalg.norm(aerial.xy[c] - ground.xy[i], axis=1) < radius)]
+        out.append(c)
+    return out
+
+
+def info_nce(fq: torch.Tensor, fd: torch.Tensor, positives: torch.Tensor, negatives: torch.Tensor,
+             temperature: float = 0.1) -> torch.Tensor:
+    """Symmetric InfoNCE of paired descriptors: query ``i``'s positive is database row ``i``.
+
+    ``fq, fd (B, D)`` L2-normalised; ``positives / negatives (B, B)`` bool masks: other positives and
+    the ambiguous band (neither) are left out of the softmax denominators.
+    """
+    b = fq.shape[0]
+    eye = torch.eye(b, dtype=torch.bool, device=fq.device)
+    keep = eye | (negatives & ~positives)
+    logits = (fq @ fd.T / temperature).masked_fill(~keep, float("-inf"))
+    target = torch.arange(b, device=fq.device)
+    return 0.5 * (torch.nn.functional.cross_entropy(logits, target)
+                  + torch.nn.functional.cross_entropy(logits.T, target))
+
+
+def objective_step(objective: Any, model: RetrievalModel, q: torch.Tensor, d: torch.Tensor, pos: torch.Tensor,
+                   neg: torch.Tensor, *, margin: float, ssl_weight: float, nce_weight: float,
+                   nce_temperature: float) -> tuple[torch.Tensor, dict[str, float]]:
+    """``L = L_triplet + nce_weight * L_NCE + ssl_weight * L_SSL`` on one batch (SSL when ``objective``).
+
+    With ``nce_weight = 0`` this is exactly :class:`TrainingObjective` (or the triplet alone).
+    """
+    bq = q.shape[0]
+    if objective is not None:
+        out = model(torch.cat([q, d]), return_patches=True)
+        with torch.no_grad():
+            t_out = objective.teacher.parts[0].forward_batch(out.batch)
+        l_ssl, stats = objective.ssl(out.batch, out.patches, t_out.patches, objective.heads, objective.teacher.parts[1])
+        desc = out.descriptor
+    else:
+        desc = model(torch.cat([q, d]))
+        l_ssl, stats = None, {}
+    l_trip, s2 = batch_hard_triplet(desc[:bq], desc[bq:], pos, neg, margin=margin)
+    stats = {**stats, **s2}
+    loss = l_trip
+    if nce_weight > 0:
+        l_nce = info_nce(desc[:bq], desc[bq:], pos, neg, nce_temperature)
+        loss = loss + nce_weight * l_nce
+        stats["loss/nce"] = float(l_nce.detach())
+    stats["loss/global"] = float(loss.detach())
+    stats["loss/triplet"] = float(l_trip.detach())
+    if l_ssl is not None:
+        loss = loss + ssl_weight * l_ssl
+    stats["loss/total"] = float(loss.detach())
+    return loss, stats
+
+
+# ---------------------------------------------------------------------------------- augmentation
+
+
+def crop_resample(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Replace points outside ``[-1, 1]^2`` in xy by copies of random inside points (``(N, 3)``)."""
+    inside = np.abs(points[:, :2]).max(1) <= 1.0
+    if inside.all():
+        return points
+    if not inside.any():
+        return np.clip(points, -1.0, 1.0)
+    idx = np.nonzero(inside)[0]
+    out = points.copy()
+    bad = np.nonzero(~inside)[0]
+    out[bad] = points[rng.choice(idx, size=len(bad))]
+    return out
+
+
+def rotate_z(points: np.ndarray, yaw: float, rng: np.random.Generator) -> np.ndarray:
+    """Rotate ``(N, 3)`` points about z by ``yaw`` radians, then :func:`crop_resample`."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    out = points.copy()
+    out[:, 0] = c * points[:, 0] - s * points[:, 1]
+    out[:, 1] = s * points[:, 0] + c * points[:, 1]
+    return crop_resample(out, rng)
+
+
+def augment(points: np.ndarray, rng: np.random.Generator, *, rotate: bool = True, jitter_sigma: float = 0.005,
+            jitter_clip: float = 0.02, dropout_max: float = 0.2) -> np.ndarray:
+    """Training augmentation of one ``(N, 3)`` float32 submap in ``[-1, 1]`` (see the module docstring)."""
+    p = points
+    if rotate:
+        p = rotate_z(p, float(rng.uniform(0.0, 2.0 * math.pi)), rng)
+    if jitter_sigma > 0:
+        noise = np.clip(rng.normal(0.0, jitter_sigma, p.shape), -jitter_clip, jitter_clip)
+        p = p + noise.astype(np.float32)
+    if dropout_max > 0:
+        n = len(p)
+        n_drop = int(rng.uniform(0.0, dropout_max) * n)
+        if n_drop:
+            drop = rng.choice(n, size=n_drop, replace=False)
+            keep = np.setdiff1d(np.arange(n), drop, assume_unique=True)
+            p = p.copy()
+            p[drop] = p[rng.choice(keep, size=n_drop)]
+    return np.clip(p, -1.0, 1.0).astype(np.float32)
+
+
+def rotate_batch(points: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rotate each ``(B, N, 3)`` cloud by a seeded random yaw (evaluation's "unknown heading").
+
+    Returns ``(rotated (B, N, 3) float32, yaws (B,) radians)``.
+    """
+    rng = np.random.default_rng([seed, 7919])
+    yaws = rng.uniform(0.0, 2.0 * math.pi, len(points))
+    out = np.stack([rotate_z(p, float(y), rng) for p, y in zip(points, yaws, strict=True)]) if len(points) else points
+    return out.astype(np.float32), yaws
+
+
+# ------------------------------------------------------------------------------------ schedule
+
+
+def lr_at(step: int, total_steps: int, lr: float, warmup_frac: float = 0.03) -> float:
+    """Learning rate at global ``step`` (0-based): linear warm-up then cosine decay to 0."""
+    warm = max(1, int(round(warmup_frac * total_steps)))
+    if step < warm:
+        return lr * (step + 1) / warm
+    t = (step - warm) / max(1, total_steps - warm)
+    return lr * 0.5 * (1.0 + math.cos(math.pi * min(t, 1.0)))
+
+
+def ssl_warmup_epochs(epochs: int) -> int:
+    """Teacher warm-up epochs scaled to the run: the paper's 20 of 300 (1/15), at least 1."""
+    return max(1, int(round(epochs / 15)))
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` -> CUDA when available, else CPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+# -------------------------------------------------------------------------------- validation
+
+
+@dataclass
+class QuickVal:
+    """A fixed validation subset: rotated queries, a subset database and the positives."""
+
+    queries: np.ndarray
+    database: np.ndarray
+    positives: list[np.ndarray]
+    eval_set: int
+
+
+def make_quick_val(ds: Campus3D, eval_set: int, n_queries: int, n_database: int, seed: int) -> QuickVal | None:
+    """Pick ``n_queries`` queries (evenly spaced) of ``eval_set`` with a positive, their positives plus
+    random other aerial submaps up to ``n_database``; the queries are rotated by seeded yaws."""
+    if eval_set >= len(ds.eval_sets) or n_queries <= 0:
+        return None
+    es = ds.eval_sets[eval_set]
+    db_xy = np.array([[r.easting, r.northing] for r in es.database], np.float64).reshape(-1, 2)
+    q_xy = np.array([[r.easting, r.northing] for r in es.queries], np.float64).reshape(-1, 2)
+    from model.metrics import positives_within
+
+    if not len(db_xy) or not len(q_xy):
+        return None
+    pos = positives_within(q_xy, db_xy)
+    have = np.array([i for i, p in enumerate(pos) if len(p)], np.int64)
+    if not len(have):
+        return None
+    qi = have[np.linspace(0, len(have) - 1, min(n_queries, len(have))).round().astype(np.int64)]
+    qi = np.unique(qi)
+    rng = np.random.default_rng([seed, 31337])
+    need = np.unique(np.concatenate([pos[i] for i in qi]))
+    rest = np.setdiff1d(np.arange(len(db_xy)), need)
+    extra = rng.choice(rest, size=max(0, min(len(rest), n_database - len(need))), replace=False)
+    di = np.sort(np.concatenate([need, extra]).astype(np.int64))
+    queries = np.stack([Campus3D.load(es.queries[i]) for i in qi])
+    queries, _ = rotate_batch(queries, seed)
+    database = np.stack([Campus3D.load(es.database[i]) for i in di])
+    vpos = positives_within(q_xy[qi], db_xy[di])
+    return QuickVal(queries, database, vpos, eval_set)
+
+
+@torch.no_grad()
+def embed_points(model: RetrievalModel, points: np.ndarray, device: torch.device, batch: int = 32) -> np.ndarray:
+    """``(K, N, 3)`` -> ``(K, D)`` float32 descriptors (the model in eval mode for the call)."""
+    was = model.training
+    model.eval()
+    out = []
+    for i in range(0, len(points), batch):
+        out.append(model(torch.from_numpy(np.ascontiguousarray(points[i : i + batch])).to(device)).float().cpu().numpy())
+    model.train(was)
+    return np.concatenate(out) if out else np.zeros((0, model.config.descriptor_dim), np.float32)
+
+
+def quick_validate(model: RetrievalModel, qv: QuickVal, device: torch.device) -> dict[str, float]:
+    """AR@1 / AR@5 (fractions) on the quick-validation subset."""
+    from model.metrics import recall_at_n
+
+    fq = embed_points(model, qv.queries, device)
+    fd = embed_points(model, qv.database, device)
+    rec, _ = recall_at_n(1.0 - fq @ fd.T, qv.positives, n_max=5)
+    return {"val/ar1": float(rec[0]), "val/ar5": float(rec[4]), "val/queries": len(qv.queries),
+            "val/database": len(qv.database)}
+
+
+# ---------------------------------------------------------------------------------------- train
+
+
+def _atomic_torch_save(obj: dict, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def read_build_info(root: str | Path) -> dict[str, Any]:
+    """``build.json`` of an ``agloc dataset`` output (``{}`` when absent, e.g. the real CS-Campus3D)."""
+    p = Path(root) / "build.json"
+    return json.loads(p.read_text()) if p.is_file() else {}
+
+
+def within_city_sets(root: str | Path, n_sets: int) -> list[int]:
+    """Indices of the within-city evaluation sets (by ``build.json`` names; else ``[0]``)."""
+    info = read_build_info(root)
+    sets = [s["index"] for s in info.get("evaluation_sets", []) if "within-city" in s.get("name", "")]
+    return sets or ([0] if n_sets else [])
+
+
+def train(
+    data_root: str | Path,
+    out_dir: str | Path,
+    *,
+    config: str | NetworkConfig = "small",
+    epochs: int = 10,
+    seed: int = 0,
+    ssl: bool = True,
+    batch_queries: int = 8,
+    lr: float = 5e-4,
+    weight_decay: float = 1e-4,
+    grad_clip: float = 1.0,
+    device: str = "auto",
+    resume: bool = False,
+    max_steps_per_epoch: int | None = None,
+    num_threads: int | None = None,
+    val_queries: int = 32,
+    val_database: int = 320,
+    progress: bool = True,
+    stop_after_epochs: int | None = None,
+    augmentation: dict[str, Any] | None = None,
+    nce_weight: float = 1.0,
+    nce_temperature: float = 0.1,
+) -> dict[str, Any]:
+    """Train a retrieval network; returns a summary dict (history, paths, hyper-parameters).
+
+    ``config``: preset name or a :class:`NetworkConfig`. ``epochs``: total epochs of the schedule.
+    ``stop_after_epochs``: stop (with a checkpoint) after that many epochs of this call's run, for
+    tests of resume and for splitting a run over sessions; the schedule still spans ``epochs``.
+    ``augmentation``: keyword overrides of :func:`augment` (``rotate``, ``jitter_sigma``, ...).
+    ``nce_weight``: weight of an extra symmetric InfoNCE term on the in-batch pairs (default 1; 0 = the
+    paper's loss, whose batch-hard triplet collapsed on our data: every descriptor to one point, loss =
+    margin, within ~40 steps at lr 5e-4 and ~100 at 1e-4; see :func:`objective_step`).
+    """
+    t_start = time.time()
+    aug_kw = dict(augmentation or {})
+    if num_threads:
+        torch.set_num_threads(int(num_threads))
+    dev = resolve_device(device)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    base = get_config(config) if isinstance(config, str) else config
+    cfg = dataclasses.replace(base, epochs=int(epochs), warmup_epochs=ssl_warmup_epochs(int(epochs)), lr=float(lr),
+                              weight_decay=float(weight_decay), batch_queries=int(batch_queries))
+
+    ds = Campus3D(data_root)
+    build = read_build_info(data_root)
+    neg_r = float(build.get("params", {}).get("negative_radius", 2 * POSITIVE_RADIUS_M))
+    pos_r = float(build.get("params", {}).get("positive_radius", POSITIVE_RADIUS_M))
+    gc, ac = city_ids(ds.train_queries, ds.train_database)
+    ground = load_records(ds.train_queries, gc)
+    aerial = load_records(ds.train_database, ac)
+    positives = aerial_positives(ground, aerial, pos_r)
+    usable = np.array([i for i, p in enumerate(positives) if len(p)], np.int64)
+    if len(usable) < 2:
+        raise ValueError(f"{data_root}: fewer than 2 ground submaps with an aerial positive")
+    bq = min(int(batch_queries), len(usable))
+    steps_per_epoch = len(usable) // bq
+    if max_steps_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, int(max_steps_per_epoch))
+    total_steps = steps_per_epoch * int(epochs)
+    val_sets = within_city_sets(data_root, len(ds.eval_sets))
+    qv = make_quick_val(ds, val_sets[0], val_queries, val_database, seed) if val_sets else None
+
+    hparams = {
+        "epochs": int(epochs), "steps_per_epoch": steps_per_epoch, "total_steps": total_steps,
+        "batch_queries": bq, "clouds_per_step": 2 * bq, "lr": float(lr), "weight_decay": float(weight_decay),
+        "optimizer": "AdamW(betas=(0.9, 0.999))", "schedule": "linear warm-up 3% of steps, cosine to 0 (per step)",
+        "grad_clip": grad_clip, "triplet_margin": cfg.triplet_margin, "mining": "batch-hard (in-batch aerial "
+        f"submaps as the database; positives < {pos_r:g} m same city, negatives >= {neg_r:g} m or other city)",
+        "global_loss": "batch-hard triplet" + (f" + {nce_weight:g} x symmetric InfoNCE (tau {nce_temperature:g}, "
+                                               "in-batch pairs)" if nce_weight > 0 else ""),
+        "nce_weight": float(nce_weight), "nce_temperature": float(nce_temperature),
+        "ssl": bool(ssl), "ssl_weight": cfg.ssl_weight if ssl else 0.0, "ssl_warmup_epochs": cfg.warmup_epochs,
+        "ema_momentum": cfg.ema_momentum, "teacher_temp": cfg.teacher_temp, "student_temp": cfg.student_temp,
+        "augmentation": {**AUGMENTATION, **aug_kw}, "seed": int(seed), "device": str(dev),
+        "num_threads": torch.get_num_threads(), "positive_radius": pos_r, "negative_radius": neg_r,
+        "quick_val": {"eval_set": qv.eval_set if qv else None, "queries": len(qv.queries) if qv else 0,
+                      "database": len(qv.database) if qv else 0, "rotated": True},
+    }
+
+    torch.manual_seed(int(seed))
+    model = RetrievalModel(cfg)
+    objective = None
+    if ssl:
+        from model.network.objective import TrainingObjective
+
+        objective = TrainingObjective(model, cfg)
+        objective.to(dev)
+        params = list(objective.parameters())
+    else:
+        model.to(dev)
+        params = list(model.parameters())
+    opt = torch.optim.AdamW(params, lr=float(lr), betas=(0.9, 0.999), weight_decay=float(weight_decay))
+    trained = objective if objective is not None else model
+
+    start_epoch, global_step, history, best, wall_prev = 0, 0, [], {"val/ar1": -1.0, "epoch": -1}, 0.0
+    ck_path = out / CHECKPOINT
+    if resume and ck_path.is_file():
+        ck = torch.load(ck_path, map_location=dev, weights_only=True)
+        if ck.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{ck_path}: not an agloc training checkpoint")
+        same = {k: ck["hparams"].get(k) for k in ("epochs", "steps_per_epoch", "batch_queries", "seed", "ssl", "lr",
+                                                   "nce_weight")}
+        mine = {k: hparams[k] for k in same}
+        if same != mine or ck["config_name"] != cfg.name:
+            raise ValueError(f"{ck_path}: checkpoint of a different run ({same}, {ck['config_name']}); "
+                             f"this run: {mine}, {cfg.name}")
+        trained.load_state_dict(ck["state"])
+        opt.load_state_dict(ck["optimizer"])
+        start_epoch, global_step = int(ck["epoch"]), int(ck["global_step"])
+        history = json.loads(ck["history"])
+        best = json.loads(ck["best"])
+        wall_prev = float(ck["wall_s"])
+    elif not resume:
+        for name in ("log.jsonl", "epochs.jsonl"):
+            (out / name).unlink(missing_ok=True)
+
+    from tqdm import tqdm
+
+    log = (out / "log.jsonl").open("a")
+    elog = (out / "epochs.jsonl").open("a")
+    run_wall = time.time()
+    end_epoch = int(epochs) if stop_after_epochs is None else min(int(epochs), start_epoch + int(stop_after_epochs))
+    try:
+        for epoch in range(start_epoch, end_epoch):
+            t_epoch = time.time()
+            rng = np.random.default_rng([int(seed), epoch])
+            torch.manual_seed(int(seed) * 100003 + epoch)
+            trained.train()
+            perm = rng.permutation(usable)
+            sums: dict[str, float] = {}
+            bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{epochs}", disable=not progress,
+                       dynamic_ncols=True, leave=True)
+            for s in bar:
+                t0 = time.time()
+                qi = perm[s * bq : (s + 1) * bq]
+                pi = np.array([rng.choice(positives[i]) for i in qi], np.int64)
+                qpts = np.stack([augment(ground.points[i], rng, **aug_kw) for i in qi])
+                dpts = np.stack([augment(aerial.points[i], rng, **aug_kw) for i in pi])
+                pmask, nmask = pair_masks(ground.xy[qi], ground.city[qi], aerial.xy[pi], aerial.city[pi], pos_r, neg_r)
+                lr_now = lr_at(global_step, total_steps, float(lr))
+                for g in opt.param_groups:
+                    g["lr"] = lr_now
+                q_t = torch.from_numpy(qpts).to(dev)
+                d_t = torch.from_numpy(dpts).to(dev)
+                p_t = torch.from_numpy(pmask).to(dev)
+                n_t = torch.from_numpy(nmask).to(dev)
+                loss, stats = objective_step(objective, model, q_t, d_t, p_t, n_t, margin=cfg.triplet_margin,
+                                             ssl_weight=cfg.ssl_weight, nce_weight=float(nce_weight),
+                                             nce_temperature=float(nce_temperature))
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                gnorm = float(torch.nn.utils.clip_grad_norm_(params, grad_clip)) if grad_clip else float("nan")
+                opt.step()
+                mom = objective.update_teacher(epoch) if objective is not None else None
+                global_step += 1
+                ent = [v for k, v in stats.items() if k.startswith("ssl/teacher_entropy@")]
+                rec = {"epoch": epoch, "step": s, "global_step": global_step, "lr": lr_now, "grad_norm": gnorm,
+                       "teacher_momentum": mom, "seconds": round(time.time() - t0, 4),
+                       **{k: (round(v, 6) if isinstance(v, float) else v) for k, v in stats.items()}}
+                if ent:
+                    rec["ssl/teacher_entropy"] = float(np.mean(ent))
+                log.write(json.dumps(rec) + "\n")
+                for k in ("loss/total", "loss/global", "loss/triplet", "loss/nce", "ssl/loss", "ssl/teacher_entropy",
+                          "triplet/active", "triplet/pos_dist", "triplet/neg_dist"):
+                    if k in rec:
+                        sums[k] = sums.get(k, 0.0) + float(rec[k])
+                post = {"loss": f"{rec['loss/total']:.4f}", "trip": f"{rec['loss/triplet']:.4f}"}
+                if "loss/nce" in rec:
+                    post["nce"] = f"{rec['loss/nce']:.3f}"
+                if "ssl/loss" in rec:
+                    post["ssl"] = f"{rec['ssl/loss']:.3f}"
+                    post["H_t"] = f"{rec.get('ssl/teacher_entropy', 0.0):.2f}"
+                bar.set_postfix(post)
+            bar.close()
+            log.flush()
+            erec: dict[str, Any] = {"epoch": epoch + 1, "steps": steps_per_epoch, "global_step": global_step,
+                                    **{f"mean/{k}": v / max(1, steps_per_epoch) for k, v in sums.items()}}
+            if qv is not None:
+                erec.update(quick_validate(model, qv, dev))
+            erec["seconds"] = round(time.time() - t_epoch, 2)
+            history.append(erec)
+            elog.write(json.dumps(erec) + "\n")
+            elog.flush()
+            if progress:
+                print(json.dumps(erec), flush=True)
+            is_best = qv is not None and erec["val/ar1"] > best["val/ar1"]
+            if is_best:
+                best = {"val/ar1": erec["val/ar1"], "epoch": epoch + 1}
+            wall = wall_prev + time.time() - run_wall
+            card = _card(data_root, build, cfg, hparams, history, wall, epoch + 1, global_step, ssl, seed)
+            if is_best:
+                from model.embed import save_model
+
+                save_model(model, cfg, out / "best.safetensors", {**card, "name": f"{cfg.name}-best",
+                                                                   "selected": "best quick-validation AR@1"})
+            _atomic_torch_save({
+                "format": CHECKPOINT_FORMAT, "config_name": cfg.name, "config": cfg.to_json(),
+                "hparams": {k: v for k, v in hparams.items() if isinstance(v, int | float | str | bool)},
+                "state": trained.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
+                "global_step": global_step, "history": json.dumps(history), "best": json.dumps(best),
+                "wall_s": wall, "torch_rng": torch.get_rng_state(),
+            }, ck_path)
+    finally:
+        log.close()
+        elog.close()
+
+    wall = wall_prev + time.time() - run_wall
+    done = len(history) >= int(epochs)
+    summary: dict[str, Any] = {"out_dir": str(out), "config": cfg.name, "epochs_done": len(history),
+                               "epochs": int(epochs), "global_step": global_step, "finished": done,
+                               "history": history, "best": best, "hparams": hparams, "wall_s": round(wall, 1),
+                               "setup_s": round(run_wall - t_start, 1)}
+    if done:
+        from model.embed import save_model
+
+        card = _card(data_root, build, cfg, hparams, history, wall, len(history), global_step, ssl, seed)
+        summary["model_hash"] = save_model(model, cfg, out / "final.safetensors",
+                                           {**card, "name": cfg.name, "selected": "final epoch"})
+        summary["weights"] = str(out / "final.safetensors")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    return summary
+
+
+def _card(data_root: str | Path, build: dict, cfg: NetworkConfig, hparams: dict, history: list, wall: float,
+          epochs_done: int, steps: int, ssl: bool, seed: int) -> dict[str, Any]:
+    """Model-card fields of a training run (``save_model`` adds config, hash, parameters, design)."""
+    cities = {k: {"seed": v.get("seed"), "role": v.get("role")} for k, v in build.get("cities", {}).items()}
+    return {
+        "training": {
+            "data_root": str(data_root), "cities": cities, "train_seed": int(seed), "ssl": bool(ssl),
+            "epochs": epochs_done, "steps": steps, "wall_time_s": round(wall, 1), "hyperparameters": hparams,
+            "history": history,
+        },
+        "metrics": {},
+    }
+
+
+# --------------------------------------------------------------------------------------- helpers
+
+
+def load_checkpoint_model(path: str | Path) -> tuple[RetrievalModel, NetworkConfig, dict]:
+    """The student :class:`RetrievalModel` of a training checkpoint (``torch.load(weights_only=True)``)."""
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    cfg = NetworkConfig.from_dict(json.loads(ck["config"]))
+    model = RetrievalModel(cfg)
+    state = ck["state"]
+    if any(k.startswith("model.") for k in state):
+        state = {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")}
+    model.load_state_dict(state, strict=True)
+    return model, cfg, ck
