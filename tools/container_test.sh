@@ -50,7 +50,8 @@ for _ in $(seq 1 120); do
   sleep 1
 done
 curl -fsS "http://127.0.0.1:$PORT/readyz"; echo
-scan=$(ls "$WORK"/city/ground/*/*.ply | head -n 1)
+scans=("$WORK"/city/ground/*/*.ply)
+scan=${scans[0]}
 echo "== localize $scan through the container"
 $VENV_AGLOC localize "$scan" --url "http://127.0.0.1:$PORT"
 curl -fsS -o /dev/null -w "GET /coverage -> %{http_code}\n" "http://127.0.0.1:$PORT/coverage"
