@@ -32,7 +32,6 @@ every checksum and cross-checks the counts (``agloc verify``).
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
 import json
 import math
 import os
@@ -44,6 +43,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from model.files import sha256_file
 
 FORMAT_NAME = "agloc-store"
 FORMAT_VERSION = 1
@@ -80,18 +81,6 @@ class StoreError(Exception):
 
 
 # --------------------------------------------------------------------------------------------- helpers
-
-
-def sha256_file(path: str | os.PathLike[str], *, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file, read in ``chunk``-byte pieces."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while True:
-            b = fh.read(chunk)
-            if not b:
-                break
-            h.update(b)
-    return h.hexdigest()
 
 
 # --------------------------------------------------------------------------------------------- records

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from model.files import sha256_file
 from model.handcrafted import HandcraftedEmbedder, validate_points
 from model.network.config import NetworkConfig, count_parameters
 from model.network.model import RetrievalModel
@@ -54,15 +55,6 @@ DESIGN_CHOICES: dict[str, str] = {
 }
 
 
-def file_sha256(path: str | Path) -> str:
-    """sha256 hex digest of a file."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def save_model(model: RetrievalModel, config: NetworkConfig, path: str | Path, card: dict[str, Any] | None = None) -> str:
     """Write ``path`` (``.safetensors``) and its JSON model card beside it; returns the model hash.
 
@@ -74,7 +66,7 @@ def save_model(model: RetrievalModel, config: NetworkConfig, path: str | Path, c
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
     save_file(state, str(path), metadata={"format": CARD_FORMAT, "config": config.to_json()})
-    digest = file_sha256(path)
+    digest = sha256_file(path)
     full = dict(card or {})
     full.update(
         {
@@ -142,7 +134,7 @@ class Embedder:
         card = json.loads(card_path.read_text())
         if card.get("format") != CARD_FORMAT:
             raise ValueError(f"{card_path}: not an agloc retrieval model card (format {card.get('format')!r})")
-        digest = file_sha256(path)
+        digest = sha256_file(path)
         if card.get("model_hash") not in (None, digest):
             raise ValueError(f"{path}: weights hash {digest[:12]} does not match its card ({card['model_hash'][:12]})")
         config = NetworkConfig.from_dict(card["config"])
