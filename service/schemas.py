@@ -42,7 +42,8 @@ class MatchOut(BaseModel):
 class EstimateOut(BaseModel):
     """Position fused from the top matches: the rank-1 centre refined by the spatially consistent top
     candidates. radius_m: the truth lies within it for 90 % of held-out queries (calibrated by eval).
-    confidence in [0, 1]: low means the scan probably lies outside the indexed area or matches nothing."""
+    confidence in [0, 1]: a heuristic (agreement of the top matches x distance margin); low means the
+    answer is unreliable. It does not yet reliably detect scans from outside the indexed area."""
 
     easting: float
     northing: float
