@@ -37,3 +37,15 @@ def als_data() -> Path:
             "run `python tools/fetch_test_data.py` first (make test does)"
         )
     return d
+
+
+@pytest.fixture
+def single_torch_thread():  # noqa: ANN201
+    """One intra-op torch thread for a test: tiny tensors gain nothing from two, and under CPU
+    contention libgomp's spin-waiting makes 2-thread runs several times slower (bench/bench_model.py)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -18,15 +18,7 @@ from model.network.ssl import (
     teacher_momentum,
 )
 
-
-@pytest.fixture(autouse=True)
-def _single_thread():  # noqa: ANN202
-    """One intra-op thread: tiny tensors gain nothing from two, and under CPU contention libgomp's
-    spin-waiting makes 2-thread runs several times slower (see bench/bench_model.py)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 def _cell_centres(cells: list[tuple[int, int, int]], depth: int) -> torch.Tensor:
