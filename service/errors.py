@@ -48,6 +48,22 @@ def _format_validation(exc: RequestValidationError) -> str:
     return "; ".join(parts) or "invalid request"
 
 
+_MESSAGE_STATUS: dict[type[Exception], int] = {
+    UnsupportedFormat: 415,
+    UnsupportedMediaType: 415,
+    InvalidPointCloud: 422,  # UnsupportedFormat is a subclass; the most specific handler wins
+    LocalizeParameterError: 422,
+}
+"""Exceptions answered with their own message as the detail."""
+
+
+def _message_handler(status: int):  # noqa: ANN202
+    async def handler(_: Request, exc: Exception) -> JSONResponse:
+        return error_response(status, str(exc))
+
+    return handler
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Register the exception → status mapping on ``app``."""
 
@@ -59,21 +75,8 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
         return error_response(422, _format_validation(exc))
 
-    @app.exception_handler(UnsupportedFormat)
-    async def _unsupported(_: Request, exc: UnsupportedFormat) -> JSONResponse:
-        return error_response(415, str(exc))
-
-    @app.exception_handler(UnsupportedMediaType)
-    async def _media(_: Request, exc: UnsupportedMediaType) -> JSONResponse:
-        return error_response(415, str(exc))
-
-    @app.exception_handler(InvalidPointCloud)
-    async def _invalid(_: Request, exc: InvalidPointCloud) -> JSONResponse:
-        return error_response(422, str(exc))
-
-    @app.exception_handler(LocalizeParameterError)
-    async def _params(_: Request, exc: LocalizeParameterError) -> JSONResponse:
-        return error_response(422, str(exc))
+    for exc_type, status in _MESSAGE_STATUS.items():
+        app.add_exception_handler(exc_type, _message_handler(status))
 
     @app.exception_handler(Saturated)
     async def _saturated(request: Request, exc: Saturated) -> JSONResponse:

@@ -97,6 +97,21 @@ def _prior(lat: float | None, lon: float | None, radius_m: float | None) -> GeoP
     return GeoPrior(lat=float(lat), lon=float(lon), radius_m=float(radius_m))  # type: ignore[arg-type]
 
 
+def localize_params(
+    top_k: int = Query(10, ge=1, le=100, description="matches returned"),
+    rerank: RerankMethod = Query(RerankMethod.er, description="re-ranking method"),
+    k: int | None = Query(None, ge=1, le=10000, description="ER neighbourhood (default: the store's; at most its K_max)"),
+    prior_lat: float | None = Query(None, ge=-90, le=90, description="prior latitude, WGS84 degrees"),
+    prior_lon: float | None = Query(None, ge=-180, le=180, description="prior longitude, WGS84 degrees"),
+    prior_radius_m: float | None = Query(None, gt=0, le=1e6, description="prior radius, metres"),
+    res: Any = Depends(get_resources),
+) -> dict[str, Any]:
+    """The query parameters /localize and /localize/batch share, checked against the loaded store."""
+    prior = _prior(prior_lat, prior_lon, prior_radius_m)
+    res.localizer.check_params(top_k, rerank.value, k)
+    return {"top_k": top_k, "rerank": rerank.value, "k": k, "prior": prior}
+
+
 # -- work run in the pool ----------------------------------------------------------------------------
 def _read_upload(fileobj: BinaryIO, name: str) -> tuple[Any, float]:
     """Parse an uploaded file (bytes → PointCloud); returns (cloud, parse ms)."""
@@ -126,13 +141,12 @@ def _localize_one(localizer: Any, fileobj: BinaryIO, name: str, params: dict[str
 
 def _localize_many(localizer: Any, uploads: list[tuple[BinaryIO, str]], params: dict[str, Any]) -> dict[str, Any]:
     t0 = time.perf_counter()
+    names = [f"files[{i}] ({n})" for i, (_, n) in enumerate(uploads)]
     clouds, parse = [], []
-    for i, (fileobj, name) in enumerate(uploads):
-        label = f"files[{i}] ({name})"
+    for (fileobj, _), label in zip(uploads, names, strict=True):
         cloud, ms = _read_upload(fileobj, label)
         clouds.append(cloud)
         parse.append(ms)
-    names = [f"files[{i}] ({n})" for i, (_, n) in enumerate(uploads)]
     results = localizer.localize_batch(clouds, names=names, **params)
     out = [_with_parse(r, ms) for r, ms in zip(results, parse, strict=True)]
     total = (time.perf_counter() - t0) * 1000.0
@@ -153,21 +167,13 @@ async def localize(
     file: UploadFile = File(
         ..., description="ground scan: PLY (ASCII/binary), PCD or LAS/LAZ in the sensor's local frame (m, z up, origin at the sensor)"
     ),
-    top_k: int = Query(10, ge=1, le=100, description="matches returned"),
-    rerank: RerankMethod = Query(RerankMethod.er, description="re-ranking method"),
-    k: int | None = Query(None, ge=1, le=10000, description="ER neighbourhood (default: the store's; at most its K_max)"),
-    prior_lat: float | None = Query(None, ge=-90, le=90, description="prior latitude, WGS84 degrees"),
-    prior_lon: float | None = Query(None, ge=-180, le=180, description="prior longitude, WGS84 degrees"),
-    prior_radius_m: float | None = Query(None, gt=0, le=1e6, description="prior radius, metres"),
+    params: dict[str, Any] = Depends(localize_params),
     res: Any = Depends(get_resources),
     pool: WorkPool = Depends(get_pool),
 ) -> dict[str, Any]:
     """Embed an uploaded scan, search the store (optionally inside a prior circle), re-rank and estimate
     its position. ``distance``: d_final for ER, the re-ranker's own distance for a baseline, the cosine
     distance for ``none``."""
-    prior = _prior(prior_lat, prior_lon, prior_radius_m)
-    res.localizer.check_params(top_k, rerank.value, k)
-    params = {"top_k": top_k, "rerank": rerank.value, "k": k, "prior": prior}
     out = await pool.run(_localize_one, res.localizer, file.file, file.filename or "upload", params)
     request.app.state.metrics.observe_stages("/localize", out["timing_ms"])
     return out
@@ -184,12 +190,7 @@ async def localize(
 async def localize_batch(
     request: Request,
     files: list[UploadFile] = File(..., description="ground scans (same formats and frame as /localize)"),
-    top_k: int = Query(10, ge=1, le=100),
-    rerank: RerankMethod = Query(RerankMethod.er),
-    k: int | None = Query(None, ge=1, le=10000),
-    prior_lat: float | None = Query(None, ge=-90, le=90),
-    prior_lon: float | None = Query(None, ge=-180, le=180),
-    prior_radius_m: float | None = Query(None, gt=0, le=1e6),
+    params: dict[str, Any] = Depends(localize_params),
     res: Any = Depends(get_resources),
     pool: WorkPool = Depends(get_pool),
 ) -> dict[str, Any]:
@@ -198,9 +199,6 @@ async def localize_batch(
     limit = request.app.state.settings.max_batch_files
     if len(files) > limit:
         raise LocalizeParameterError(f"{len(files)} files; at most {limit} per batch (AGLOC_MAX_BATCH_FILES)")
-    prior = _prior(prior_lat, prior_lon, prior_radius_m)
-    res.localizer.check_params(top_k, rerank.value, k)
-    params = {"top_k": top_k, "rerank": rerank.value, "k": k, "prior": prior}
     uploads = [(f.file, f.filename or "upload") for f in files]
     out = await pool.run(_localize_many, res.localizer, uploads, params)
     for r in out["results"]:
