@@ -14,7 +14,9 @@ Pipeline for one scan (:meth:`Localizer.localize`):
    :data:`RERANKERS`). :meth:`Localizer.localize_batch` re-ranks a batch jointly (S = all queries ∪
    database, :func:`model.rerank.er_batch`), as the paper evaluates.
 5. **estimate** — :func:`estimate_position`: the rank-1 centre refined by the spatially consistent
-   top candidates, a calibrated 90 % radius and a confidence in [0, 1].
+   top candidates, a calibrated 90 % radius and a confidence in [0, 1], capped when the out-of-area
+   test (:func:`model.estimate.density_ratio` of the cosine search against the store's database
+   graph) says the scan probably lies outside the indexed area.
 
 Distances in :class:`Match`: ``d_final`` for ER, the re-ranker's own distance for a baseline, the
 cosine distance ``1 - cos`` for ``"none"``; smaller is better in every case.
@@ -32,6 +34,13 @@ import numpy as np
 
 from model.contract import POSITIVE_RADIUS_M, TILE_SIZE_M
 from model.errors import InvalidPointCloud
+from model.estimate import (
+    DEFAULT_DENSITY_K,
+    DEFAULT_LOW_CONFIDENCE,
+    DEFAULT_SEPARATION_REF,
+    density_ratio,
+    fuse_position,
+)
 
 RERANK_ER = "er"
 RERANK_NONE = "none"
@@ -74,16 +83,18 @@ class Calibration:
     (key ``calibration.radius_m_90``; default :data:`model.contract.POSITIVE_RADIUS_M`).
     separation_ref: the distance separation (see :func:`model.estimate.fuse_position`) that counts as
     fully distinct (default 0.5). low_confidence: confidence below which the estimate is flagged as
-    probably outside the indexed area / matching nothing (default 0.3). max_cos_distance: when set
-    (e.g. the eval's 99th percentile of the rank-1 cosine distance of true matches), a rank-1 cosine
-    distance above it caps the confidence at half of ``low_confidence`` (default None: no cap).
-    source: where these came from.
+    probably outside the indexed area / matching nothing (default 0.3). max_density_ratio: when set
+    (the eval's :data:`model.estimate.AREA_TEST_KEEP` quantile of the density ratio of held-out
+    queries answered correctly), a :func:`model.estimate.density_ratio` above it caps the confidence
+    at half of ``low_confidence`` (default None: no out-of-area test). density_k: the ratio's k
+    (default :data:`model.estimate.DEFAULT_DENSITY_K`). source: where these came from.
     """
 
     radius_m_90: float = POSITIVE_RADIUS_M
-    separation_ref: float = 0.5
-    low_confidence: float = 0.3
-    max_cos_distance: float | None = None
+    separation_ref: float = DEFAULT_SEPARATION_REF
+    low_confidence: float = DEFAULT_LOW_CONFIDENCE
+    max_density_ratio: float | None = None
+    density_k: int = DEFAULT_DENSITY_K
     source: str = "default"
 
     @classmethod
@@ -95,7 +106,8 @@ class Calibration:
             radius_m_90=float(data["radius_m_90"]),
             separation_ref=float(data.get("separation_ref", cls.separation_ref)),
             low_confidence=float(data.get("low_confidence", cls.low_confidence)),
-            max_cos_distance=None if data.get("max_cos_distance") is None else float(data["max_cos_distance"]),
+            max_density_ratio=None if data.get("max_density_ratio") is None else float(data["max_density_ratio"]),
+            density_k=int(data.get("density_k", cls.density_k)),
             source=source,
         )
 
@@ -215,7 +227,7 @@ RERANKERS: tuple[str, ...] = (RERANK_ER, RERANK_NONE, "alpha_qe", "superglobal")
 def estimate_position(
     centers: np.ndarray,
     distances: np.ndarray,
-    rank1_cos: float,
+    area_ratio: float | None,
     *,
     tile_size: float = TILE_SIZE_M,
     calibration: Calibration | None = None,
@@ -224,24 +236,24 @@ def estimate_position(
     """Fuse the shortlist into one position with a confidence and a note for people.
 
     centers: (L, 2) UTM metres of the shortlist in final order (best first); distances: (L,) the
-    re-ranker's distances in that order; rank1_cos: the rank-1 cosine distance.
+    re-ranker's distances in that order; area_ratio: the query's :func:`model.estimate.density_ratio`
+    (None: no out-of-area test).
 
-    Position, consistency, separation and confidence are :func:`model.estimate.fuse_position` — the
-    very function the eval calibrates ``radius_m_90`` with, on the same inputs. On top of it the
-    confidence is capped at ``low_confidence / 2`` when ``rank1_cos`` exceeds the calibrated
-    ``max_cos_distance`` (if any). Returns (xy (2,), confidence, note).
+    Position, consistency, separation, the out-of-area cap and the confidence are
+    :func:`model.estimate.fuse_position` — the very function the eval calibrates ``radius_m_90`` and
+    ``max_density_ratio`` with, on the same inputs. Returns (xy (2,), confidence, note).
     """
-    from model.estimate import fuse_position
-
     cal = calibration or Calibration()
-    est = fuse_position(centers, distances, tile_size=tile_size, top_n=top_n, separation_ref=cal.separation_ref)
+    est = fuse_position(centers, distances, tile_size=tile_size, top_n=top_n, separation_ref=cal.separation_ref,
+                        density_ratio=area_ratio, max_density_ratio=cal.max_density_ratio,
+                        low_confidence=cal.low_confidence)
     n = min(top_n, len(centers))
     confidence = est.confidence
-    if cal.max_cos_distance is not None and rank1_cos > cal.max_cos_distance:
-        confidence = min(confidence, cal.low_confidence / 2)
+    if est.out_of_area:
         note = (
-            f"low confidence: the best match (cosine distance {rank1_cos:.3f}) is farther than true matches ever "
-            f"are (calibrated {cal.max_cos_distance:.3f}); the scan probably lies outside the indexed area"
+            f"low confidence: the scan probably lies outside the indexed area (it lies {area_ratio:.1f}x farther "
+            f"from its nearest tiles than they lie from their neighbours; correct answers on the held-out city "
+            f"mostly stay below {cal.max_density_ratio:.1f}x)"
         )
     elif confidence < cal.low_confidence:
         note = (
@@ -356,6 +368,14 @@ class Localizer:
         fn = self._baselines[method]
         return np.asarray(fn(self._normalised_db()[rows], desc), dtype=np.float32)
 
+    def _area_ratio(self, cos: np.ndarray, rows: np.ndarray) -> float | None:
+        """Out-of-area statistic (:func:`model.estimate.density_ratio`) of one query from its cosine
+        distances ``cos (L,)`` to rows ``rows (L,)``, ascending; None without a database graph."""
+        graph = getattr(self.store, "graph", None)
+        if graph is None or len(rows) == 0:
+            return None
+        return density_ratio(cos, rows, graph.sims, self.calibration.density_k)
+
     def _finish(
         self,
         rows: np.ndarray,
@@ -367,8 +387,10 @@ class Localizer:
         timing: dict[str, float],
         rerank: str,
         k: int,
+        area_ratio: float | None = None,
     ) -> LocalizationResult:
-        """Sort candidates (rows (L,), re-ranked distances (L,), cosine (L,), initial ranks (L,)) and estimate."""
+        """Sort candidates (rows (L,), re-ranked distances (L,), cosine (L,), initial ranks (L,)) and estimate;
+        ``area_ratio``: the query's out-of-area statistic (see :meth:`_area_ratio`)."""
         t0 = time.perf_counter()
         if len(rows) == 0:
             timing["estimate"] = _ms(t0)
@@ -396,7 +418,7 @@ class Localizer:
         xy, confidence, note = estimate_position(
             centers_all[order],
             order_dist[order],
-            float(cos[order[0]]),
+            area_ratio,
             tile_size=float(getattr(self.store, "tile_size", TILE_SIZE_M)),
             calibration=self.calibration,
         )
@@ -469,7 +491,7 @@ class Localizer:
         t0 = time.perf_counter()
         final = cos if rerank == RERANK_NONE or len(rows) == 0 else self._rerank_shortlist(rerank, desc, rows, k)
         timing["rerank"] = _ms(t0)
-        return self._finish(rows, final, cos, initial, top_k, stats, timing, rerank, k)
+        return self._finish(rows, final, cos, initial, top_k, stats, timing, rerank, k, self._area_ratio(cos, rows))
 
     def localize_batch(
         self,
@@ -528,7 +550,9 @@ class Localizer:
             initial[init_order] = np.arange(1, len(cand) + 1)
             # candidates for the estimate's statistics: the best n_short by final distance
             best = np.lexsort((initial, final_all[i, cand]))[:n_short]
-            res = self._finish(cand[best], final_all[i, cand[best]], cos_i[best], initial[best], top_k, p.stats, timing, rerank, k_eff)
+            nearest = init_order[: self.calibration.density_k]
+            res = self._finish(cand[best], final_all[i, cand[best]], cos_i[best], initial[best], top_k, p.stats, timing,
+                               rerank, k_eff, self._area_ratio(cos_i[nearest], cand[nearest]))
             res.timing_ms["total"] = sum(v for kk, v in res.timing_ms.items() if kk != "total")
             results.append(res)
         batch_ms = _ms(t_total)

@@ -14,13 +14,20 @@ city's aerial submaps) and one embedder (a trained model or the hand-crafted bas
   100 m, AR@1 within 25 m and 50 m, the AR@N curve N = 1..25;
 * the position estimate (:func:`model.estimate.fuse_position` on the single-query ER shortlist) and
   its error; :func:`model.estimate.calibrate_radius` gives the 90 % radius;
+* the out-of-area test (:func:`model.estimate.density_ratio` of each query's cosine search against
+  the database graph): its threshold ``max_density_ratio`` is the
+  :data:`model.estimate.AREA_TEST_KEEP` quantile of the ratio of held-out queries whose rank-1
+  (single-query ER) answer is correct; every confidence reported after calibration is capped by it
+  (:func:`model.estimate.area_capped`), as the service does;
 * figures: the AR@N curves of every ranking, and recall maps (query positions coloured by the rank of
   their first true match: 1, ≤5, ≤10, ≤15, ≤20, ≤25, >25) for initial vs ER, as the paper's figures.
 
 :func:`run_full_eval` is the CLI: k chosen on the within-city set (never the held-out city), the
 held-out city as the headline (unknown heading, and aligned with ``both``), the hand-crafted embedder
-on the same queries, the within-city set(s), out-of-area queries (held-out scans against another
-city's database: their confidence should be low), results.json + PNGs, and optionally the model card.
+on the same queries, the within-city set(s), the out-of-area tests (:func:`out_of_area_split`: the
+held-out city with half of its database indexed, scans from the other half; and, with the within-city
+sets, held-out scans against a training city's database), results.json + PNGs, and optionally the
+model card.
 """
 
 from __future__ import annotations
@@ -39,7 +46,19 @@ import numpy as np
 
 from model.campus3d import Campus3D
 from model.contract import POSITIVE_RADIUS_M
-from model.estimate import DEFAULT_TOP_N, calibrate_radius, coverage_of, fuse_position
+from model.estimate import (
+    AREA_TEST_KEEP,
+    DEFAULT_DENSITY_K,
+    DEFAULT_LOW_CONFIDENCE,
+    DEFAULT_SEPARATION_REF,
+    DEFAULT_TOP_N,
+    area_capped,
+    calibrate_radius,
+    coverage_of,
+    coverage_quantile,
+    density_ratio,
+    fuse_position,
+)
 from model.metrics import mean_average_precision, positives_within, ranking_from_distances, recall_at_n
 
 SHORTLIST: int = 100
@@ -61,8 +80,9 @@ LABELS: dict[str, str] = {
     "ecn": "ECN",
 }
 RANK_BINS: tuple[int, ...] = (1, 5, 10, 15, 20, 25)
-LOW_CONFIDENCE: float = 0.3
-"""The service's default "probably outside the indexed area" threshold (``Calibration.low_confidence``)."""
+OUTSIDE_MARGIN_M: float = 150.0
+"""In :func:`out_of_area_split`, a scan lies outside the indexed half when every indexed tile centre is
+farther than this (m); scans with a true match (< 100 m) are in area, those in between are left out."""
 
 
 # ------------------------------------------------------------------------------------ data sets
@@ -238,6 +258,51 @@ def auroc(scores: np.ndarray, labels: np.ndarray) -> float | None:
     return float((r[labels].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
 
 
+def density_ratios(cos_dist: np.ndarray, graph: Any, k: int = DEFAULT_DENSITY_K) -> np.ndarray:
+    """``(Q,)`` :func:`model.estimate.density_ratio` of each query from its ``(Q, M)`` cosine distances
+    and the database graph (its ``sims``); NaN where undefined."""
+    top = ranking_from_distances(cos_dist, top=min(int(k), cos_dist.shape[1]))
+    vals = [density_ratio(cos_dist[i, top[i]], top[i], graph.sims, k) for i in range(len(cos_dist))]
+    return np.array([np.nan if v is None else v for v in vals], np.float64)
+
+
+def capped_confidences(confidence: np.ndarray, ratios: np.ndarray, max_ratio: float | None) -> np.ndarray:
+    """``(Q,)`` fusion confidences after the out-of-area test (:func:`model.estimate.area_capped`)."""
+    return np.array([area_capped(float(c), None if np.isnan(r) else float(r), max_ratio)
+                     for c, r in zip(confidence, ratios, strict=True)], np.float64)
+
+
+def confidence_figures(confidence: np.ndarray, rank1_ok: np.ndarray) -> dict[str, Any]:
+    """Mean confidence of rank-1-correct / wrong queries, the AUROC of confidence for "rank 1 correct"
+    and the share below :data:`model.estimate.DEFAULT_LOW_CONFIDENCE` (``(Q,)`` inputs)."""
+    c, ok = np.asarray(confidence, np.float64), np.asarray(rank1_ok, bool)
+    return {
+        "confidence_mean_rank1_correct": float(c[ok].mean()) if ok.any() else None,
+        "confidence_mean_rank1_wrong": float(c[~ok].mean()) if (~ok).any() else None,
+        "confidence_auroc_rank1_correct": auroc(c, ok),
+        "fraction_low_confidence": float(np.mean(c < DEFAULT_LOW_CONFIDENCE)) if len(c) else None,
+        "fraction_low_confidence_rank1_correct": float(np.mean(c[ok] < DEFAULT_LOW_CONFIDENCE)) if ok.any() else None,
+    }
+
+
+def calibrate_area_test(ratios: np.ndarray, rank1_ok: np.ndarray, keep: float = AREA_TEST_KEEP) -> float | None:
+    """``max_density_ratio``: the ``keep`` quantile of the density ratios of the rank-1-correct queries
+    (None when there are none)."""
+    r = np.asarray(ratios, np.float64)[np.asarray(rank1_ok, bool)]
+    r = r[np.isfinite(r)]
+    return coverage_quantile(r, keep) if len(r) else None
+
+
+def area_test_figures(inside: np.ndarray, outside: np.ndarray, prefix: str = "") -> dict[str, Any]:
+    """Share below :data:`model.estimate.DEFAULT_LOW_CONFIDENCE` of in-area and out-of-area confidences
+    and the AUROC of confidence for "in area"."""
+    a, b = np.asarray(inside, np.float64), np.asarray(outside, np.float64)
+    return {f"{prefix}fraction_low_confidence_outside": float(np.mean(b < DEFAULT_LOW_CONFIDENCE)) if len(b) else None,
+            f"{prefix}fraction_low_confidence_inside": float(np.mean(a < DEFAULT_LOW_CONFIDENCE)) if len(a) else None,
+            f"{prefix}auroc_inside_vs_outside": auroc(np.concatenate([a, b]), np.r_[np.ones(len(a), bool),
+                                                                                  np.zeros(len(b), bool)])}
+
+
 # -------------------------------------------------------------------------------------- evaluate
 
 
@@ -246,6 +311,54 @@ def embed_points(embedder: Any, points: np.ndarray, batch: int = 32) -> np.ndarr
     if len(points) == 0:
         return np.zeros((0, int(embedder.descriptor_dim)), np.float32)
     return np.concatenate([embedder.embed(points[i : i + batch]) for i in range(0, len(points), batch)])
+
+
+def _dataset(data_root: str | Path, cache: dict[Any, Any]) -> Campus3D:
+    key = ("ds", str(data_root))
+    if key not in cache:
+        cache[key] = Campus3D(data_root)
+    return cache[key]
+
+
+def _eval_set(data_root: str | Path, idx: int, cache: dict[Any, Any]) -> EvalSetData:
+    ds = _dataset(data_root, cache)
+    if ("set", idx) not in cache:
+        cache[("set", idx)] = load_eval_set(ds, idx, set_names(data_root, len(ds.eval_sets))[idx])
+    return cache[("set", idx)]
+
+
+def _database_descriptors(embedder: Any, data: EvalSetData, cache: dict[Any, Any]) -> np.ndarray:
+    """``(M, C)`` normalised descriptors of a set's database (cached per embedder and set)."""
+    key = ("db", getattr(embedder, "model_hash", id(embedder)), data.index)
+    if key not in cache:
+        cache[key] = _normalise(embed_points(embedder, data.database))
+    return cache[key]
+
+
+def _query_descriptors(embedder: Any, data: EvalSetData, rotate: bool, seed: int, cache: dict[Any, Any]) -> np.ndarray:
+    """``(Q, C)`` normalised descriptors of a set's queries, rotated by the seeded yaws or aligned (cached)."""
+    key = ("fq", getattr(embedder, "model_hash", id(embedder)), data.index, bool(rotate), int(seed))
+    if key not in cache:
+        pts = data.queries
+        if rotate:
+            from model.train import rotate_batch
+
+            qkey = ("qrot", data.index, seed)
+            if qkey not in cache:
+                cache[qkey] = rotate_batch(data.queries, seed)[0]
+            pts = cache[qkey]
+        cache[key] = _normalise(embed_points(embedder, pts))
+    return cache[key]
+
+
+def _database_graph(embedder: Any, data: EvalSetData, fd: np.ndarray, k: int, cache: dict[Any, Any]) -> Any:
+    """The ER database graph of a set's database (``k_max = max(64, k)``, cached)."""
+    from model.rerank import build_database_graph
+
+    key = ("graph", getattr(embedder, "model_hash", id(embedder)), data.index, int(k))
+    if key not in cache:
+        cache[key] = build_database_graph(fd, k_max=max(64, int(k)), k_default=int(k))
+    return cache[key]
 
 
 def evaluate(
@@ -269,44 +382,24 @@ def evaluate(
     Writes ``<tag>.json``, ``<tag>_recall_curve.png`` and ``<tag>_recall_map.png`` into ``out_dir``.
     """
     cache = {} if cache is None else cache
-    ds = cache.get(("ds", str(data_root)))
-    if ds is None:
-        ds = cache[("ds", str(data_root))] = Campus3D(data_root)
+    ds = _dataset(data_root, cache)
     idx = resolve_eval_set(data_root, eval_set, len(ds.eval_sets))
-    name = set_names(data_root, len(ds.eval_sets))[idx]
-    data = cache.get(("set", idx))
-    if data is None:
-        data = cache[("set", idx)] = load_eval_set(ds, idx, name)
+    data = _eval_set(data_root, idx, cache)
+    name = data.name
     emb_key = getattr(embedder, "model_hash", id(embedder))
     t0 = time.time()
-    fd = cache.get(("db", emb_key, idx))
-    if fd is None:
-        fd = cache[("db", emb_key, idx)] = _normalise(embed_points(embedder, data.database))
+    fd = _database_descriptors(embedder, data, cache)
     t_db = time.time() - t0
-    if rotate_queries:
-        from model.train import rotate_batch
-
-        qkey = ("qrot", idx, seed)
-        if qkey not in cache:
-            cache[qkey] = rotate_batch(data.queries, seed)[0]
-        qpts = cache[qkey]
-    else:
-        qpts = data.queries
     t0 = time.time()
-    fq = _normalise(embed_points(embedder, qpts))
+    fq = _query_descriptors(embedder, data, rotate_queries, seed, cache)
     t_q = time.time() - t0
-    from model.rerank import build_database_graph
-
-    gkey = ("graph", emb_key, idx, int(k))
-    if gkey not in cache:
-        cache[gkey] = build_database_graph(fd, k_max=max(64, int(k)), k_default=int(k))
-    dists, secs = method_distances(fq, fd, k, baselines=baselines, shortlist=shortlist, graph=cache[gkey])
+    graph = _database_graph(embedder, data, fd, k, cache)
+    dists, secs = method_distances(fq, fd, k, baselines=baselines, shortlist=shortlist, graph=graph)
     methods = {m: rank_metrics(d, data.q_xy, data.d_xy) for m, d in dists.items()}
     est = position_estimates(dists["er_single"], data.d_xy, data.q_xy, shortlist=shortlist)
     est_init = position_estimates(dists["initial"], data.d_xy, data.q_xy, shortlist=shortlist)
-    r1_ok = np.array([h == 1 for h in methods["er_single"]["first_hit"]])
-    rank1_cos = dists["initial"][np.arange(len(fq)), np.argmin(dists["initial"], axis=1)] if len(fq) else np.zeros(0)
-    init_ok = np.array([h == 1 for h in methods["initial"]["first_hit"]])
+    r1_ok = np.array([h == 1 for h in methods["er_single"]["first_hit"]], bool)
+    ratios = density_ratios(dists["initial"], graph) if len(fq) else np.zeros(0)
     radius = calibrate_radius(est["error_m"], 0.9) if len(fq) else float("nan")
     result: dict[str, Any] = {
         "embedder": getattr(embedder, "name", "?"), "model_hash": str(emb_key), "eval_set": idx, "eval_set_name": name,
@@ -323,13 +416,17 @@ def evaluate(
             "radius_m_90": radius,
             "coverage_at_radius": coverage_of(est["error_m"], radius) if len(fq) else None,
             "coverage_at_100m": coverage_of(est["error_m"], 100.0) if len(fq) else None,
-            "confidence_mean_rank1_correct": float(est["confidence"][r1_ok].mean()) if r1_ok.any() else None,
-            "confidence_mean_rank1_wrong": float(est["confidence"][~r1_ok].mean()) if (~r1_ok).any() else None,
-            "confidence_auroc_rank1_correct": auroc(est["confidence"], r1_ok),
-            "fraction_low_confidence": float(np.mean(est["confidence"] < LOW_CONFIDENCE)) if len(fq) else None,
-            "max_cos_distance_p99": float(np.quantile(rank1_cos[init_ok], 0.99)) if init_ok.any() else None,
+            "max_density_ratio": None,
+            **confidence_figures(est["confidence"], r1_ok),
+            "density_ratio_median_rank1_correct": float(np.nanmedian(ratios[r1_ok])) if r1_ok.any() else None,
+            "density_ratio_median_rank1_wrong": float(np.nanmedian(ratios[~r1_ok])) if (~r1_ok).any() else None,
         },
-        "per_query": {"error_m": est["error_m"].round(2).tolist(), "confidence": est["confidence"].round(4).tolist()},
+        # full precision: the out-of-area calibration and figures are computed from these lists
+        "per_query": {"error_m": est["error_m"].round(2).tolist(),
+                      "fusion_confidence": est["confidence"].tolist(),
+                      "confidence": est["confidence"].tolist(),
+                      "density_ratio": [None if np.isnan(r) else float(r) for r in ratios],
+                      "rank1_correct": r1_ok.tolist()},
     }
     if out_dir is not None:
         out = Path(out_dir)
@@ -350,43 +447,163 @@ def evaluate(
     return result
 
 
+def _per_query_ratios(result: dict[str, Any]) -> np.ndarray:
+    return np.array([np.nan if r is None else r for r in result["per_query"]["density_ratio"]], np.float64)
+
+
+def apply_area_test(result: dict[str, Any], max_ratio: float | None, out_dir: str | Path | None = None) -> None:
+    """Cap an :func:`evaluate` result's confidences with the calibrated ``max_ratio`` (in place): the
+    per-query ``confidence`` and the estimate's confidence figures; rewrites ``<tag>.json`` in ``out_dir``."""
+    pq = result["per_query"]
+    conf = capped_confidences(np.asarray(pq["fusion_confidence"], np.float64), _per_query_ratios(result), max_ratio)
+    pq["confidence"] = conf.tolist()
+    result["estimate"]["max_density_ratio"] = max_ratio
+    result["estimate"].update(confidence_figures(conf, np.asarray(pq["rank1_correct"], bool)))
+    if out_dir is not None and result.get("tag"):
+        (Path(out_dir) / f"{result['tag']}.json").write_text(json.dumps(result, indent=1) + "\n")
+
+
+def _confidence_inputs(fq: np.ndarray, fd: np.ndarray, d_xy: np.ndarray, q_xy: np.ndarray, graph: Any,
+                       k: int) -> dict[str, np.ndarray]:
+    """Per query of ``fq (Q, C)`` against ``fd (M, C)`` (centres ``d_xy (M, 2)``, truth ``q_xy (Q, 2)``, m):
+    the service's fusion confidence (single-query ER shortlist), density ratio and whether the rank-1
+    centre lies within the true-match radius."""
+    est = position_estimates(er_single_distances(fq, fd, k, graph=graph), d_xy, q_xy)
+    return {"confidence": est["confidence"], "density_ratio": density_ratios(1.0 - fq @ fd.T, graph),
+            "rank1_ok": est["rank1_error_m"] < POSITIVE_RADIUS_M}
+
+
+def out_of_area_split(embedder: Any, data_root: str | Path, eval_set: int, *, k: int, seed: int = 0,
+                      margin_m: float = OUTSIDE_MARGIN_M, cache: dict[Any, Any] | None = None) -> dict[str, Any]:
+    """Out-of-area test inside one (held-out) city: four folds, each indexing the west, east, south or
+    north half of its database (split at the median centre). Scans (rotated, ``seed``) with a true match
+    among the indexed tiles are *in area*; scans farther than ``margin_m`` from every indexed centre lie
+    *outside*. Returns the pooled per-query fusion confidences and density ratios of both groups
+    (``inside``: also ``rank1_ok``) and the per-fold counts."""
+    from model.rerank import build_database_graph
+
+    cache = {} if cache is None else cache
+    data = _eval_set(data_root, eval_set, cache)
+    fd = _database_descriptors(embedder, data, cache)
+    fq = _query_descriptors(embedder, data, True, seed, cache)
+    inside: list[dict[str, np.ndarray]] = []
+    outside: list[dict[str, np.ndarray]] = []
+    folds = []
+    for axis, side, label in ((0, 1, "west"), (0, -1, "east"), (1, 1, "south"), (1, -1, "north")):
+        keep = (data.d_xy[:, axis] - np.median(data.d_xy[:, axis])) * side <= 0
+        if keep.sum() < 2:
+            continue
+        nearest = np.min(np.linalg.norm(data.q_xy[:, None] - data.d_xy[keep][None], axis=-1), axis=1)
+        q_in, q_out = nearest < POSITIVE_RADIUS_M, nearest > margin_m
+        if not q_in.any() or not q_out.any():
+            continue
+        graph = build_database_graph(fd[keep], k_max=max(64, int(k)), k_default=int(k))
+        for sel, acc in ((q_in, inside), (q_out, outside)):
+            acc.append(_confidence_inputs(fq[sel], fd[keep], data.d_xy[keep], data.q_xy[sel], graph, k))
+        folds.append({"indexed": label, "n_database": int(keep.sum()), "n_inside": int(q_in.sum()),
+                      "n_outside": int(q_out.sum())})
+
+    def pool(parts: list[dict[str, np.ndarray]], keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+        return {key: np.concatenate([p[key] for p in parts]) if parts else np.zeros(0) for key in keys}
+
+    return {"eval_set": data.name, "margin_m": margin_m, "folds": folds,
+            "inside": pool(inside, ("confidence", "density_ratio", "rank1_ok")),
+            "outside": pool(outside, ("confidence", "density_ratio"))}
+
+
 def ood_confidence(embedder: Any, data_root: str | Path, query_set: int, database_set: int, *, k: int,
                    seed: int = 0, cache: dict[Any, Any] | None = None) -> dict[str, Any]:
     """Queries of ``query_set`` (rotated) against the database of another city (``database_set``): every
-    answer is wrong (the scan lies outside the indexed area); returns the confidence statistics."""
+    answer is wrong (the scan lies outside the indexed area); returns their fusion confidences and
+    density ratios."""
     cache = {} if cache is None else cache
-    ds = cache.get(("ds", str(data_root))) or Campus3D(data_root)
-    cache[("ds", str(data_root))] = ds
-    names = set_names(data_root, len(ds.eval_sets))
-    for i in (query_set, database_set):
-        if ("set", i) not in cache:
-            cache[("set", i)] = load_eval_set(ds, i, names[i])
-    emb_key = getattr(embedder, "model_hash", id(embedder))
-    dkey = ("db", emb_key, database_set)
-    if dkey not in cache:
-        cache[dkey] = _normalise(embed_points(embedder, cache[("set", database_set)].database))
-    from model.train import rotate_batch
+    qdata, ddata = _eval_set(data_root, query_set, cache), _eval_set(data_root, database_set, cache)
+    fq = _query_descriptors(embedder, qdata, True, seed, cache)
+    fd = _database_descriptors(embedder, ddata, cache)
+    graph = _database_graph(embedder, ddata, fd, k, cache)
+    inp = _confidence_inputs(fq, fd, ddata.d_xy, np.zeros((len(fq), 2)), graph, k)
+    return {"query_set": qdata.name, "database_set": ddata.name, "n_queries": len(fq),
+            "confidence": inp["confidence"], "density_ratio": inp["density_ratio"]}
 
-    qkey = ("qrot", query_set, seed)
-    if qkey not in cache:
-        cache[qkey] = rotate_batch(cache[("set", query_set)].queries, seed)[0]
-    fq = _normalise(embed_points(embedder, cache[qkey]))
-    fd = cache[dkey]
-    from model.rerank import build_database_graph
 
-    gkey = ("graph", emb_key, database_set, int(k))
-    if gkey not in cache:
-        cache[gkey] = build_database_graph(fd, k_max=max(64, int(k)), k_default=int(k))
-    dist = er_single_distances(fq, fd, k, graph=cache[gkey])
-    d_xy = cache[("set", database_set)].d_xy
-    conf = np.array([fuse_position(d_xy[r], dist[i, r]).confidence
-                     for i, r in enumerate(ranking_from_distances(dist, top=min(SHORTLIST, len(fd))))])
-    rank1_cos = (1.0 - fq @ fd.T).min(1)
-    return {"query_set": names[query_set], "database_set": names[database_set], "n_queries": len(fq),
-            "confidence_mean": float(conf.mean()), "confidence_median": float(np.median(conf)),
-            "fraction_low_confidence": float(np.mean(conf < LOW_CONFIDENCE)),
-            "rank1_cos_distance_median": float(np.median(rank1_cos)), "confidence": conf.round(4).tolist(),
-            "rank1_cos_distance": rank1_cos.round(5).tolist()}
+def _ratio_scores(ratios: np.ndarray) -> np.ndarray:
+    """Higher = more in area: minus the density ratio (undefined ratios count as in area)."""
+    return -np.nan_to_num(np.asarray(ratios, np.float64), nan=0.0)
+
+
+def out_of_area_figures(embedder: Any, data_root: str | Path, test_idx: int, head: dict[str, Any],
+                        max_ratio: float | None, *, k: int, seed: int = 0, cache: dict[Any, Any] | None = None,
+                        other_city: int | None = None) -> dict[str, Any]:
+    """The out-of-area test's figures under the calibrated ``max_ratio``: on :func:`out_of_area_split` of
+    the held-out set (``split``) and, with ``other_city``, held-out scans against that city's database
+    (``other_city``: in-area = the held-out run ``head``); each with the fusion confidence alone for
+    comparison (``*_fusion_only``)."""
+    out: dict[str, Any] = {"statistic": "density_ratio (model.estimate): query's k-th cosine distance / median "
+                                        "k-th neighbour distance of its k nearest database rows",
+                           "k": DEFAULT_DENSITY_K, "max_density_ratio": max_ratio, "keep": AREA_TEST_KEEP,
+                           "calibrated_on": f"{head['eval_set_name']}, {head['heading']}: rank-1 correct queries",
+                           "n_rank1_correct": int(np.sum(head["per_query"]["rank1_correct"]))}
+    sp = out_of_area_split(embedder, data_root, test_idx, k=k, seed=seed, cache=cache)
+    ins, outs = sp["inside"], sp["outside"]
+    c_in = capped_confidences(ins["confidence"], ins["density_ratio"], max_ratio)
+    c_out = capped_confidences(outs["confidence"], outs["density_ratio"], max_ratio)
+    ok = ins["rank1_ok"].astype(bool)
+    out["split"] = {
+        "eval_set": sp["eval_set"], "margin_m": sp["margin_m"], "folds": sp["folds"], "n_inside": len(c_in),
+        "n_outside": len(c_out), "n_inside_rank1_correct": int(ok.sum()),
+        **area_test_figures(c_in, c_out),
+        "fraction_low_confidence_inside_rank1_correct": float(np.mean(c_in[ok] < DEFAULT_LOW_CONFIDENCE)) if ok.any()
+        else None,
+        "auroc_rank1_correct_vs_outside": area_test_figures(c_in[ok], c_out)["auroc_inside_vs_outside"],
+        "ratio_auroc_inside_vs_outside": area_test_figures(_ratio_scores(ins["density_ratio"]),
+                                                           _ratio_scores(outs["density_ratio"]))["auroc_inside_vs_outside"],
+        **area_test_figures(ins["confidence"], outs["confidence"], prefix="fusion_only_"),
+    }
+    if other_city is not None:
+        ood = ood_confidence(embedder, data_root, test_idx, other_city, k=k, seed=seed, cache=cache)
+        c_head = np.asarray(head["per_query"]["confidence"], np.float64)
+        c_o = capped_confidences(ood["confidence"], ood["density_ratio"], max_ratio)
+        out["other_city"] = {
+            "query_set": ood["query_set"], "database_set": ood["database_set"], "n_outside": ood["n_queries"],
+            "note": "the database is a training city's: the model has seen its aerial tiles",
+            **area_test_figures(c_head, c_o),
+            "ratio_auroc_inside_vs_outside": area_test_figures(_ratio_scores(_per_query_ratios(head)),
+                                                               _ratio_scores(ood["density_ratio"]))["auroc_inside_vs_outside"],
+            **area_test_figures(np.asarray(head["per_query"]["fusion_confidence"], np.float64), ood["confidence"],
+                                prefix="fusion_only_"),
+        }
+    return out
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f} %"
+
+
+def _num(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.3f}"
+
+
+def area_test_text(area: dict[str, Any]) -> str:
+    """The out-of-area test's figures in words (for table.txt)."""
+    thr = area["max_density_ratio"]
+    sp = area["split"]
+    lines = [f"out-of-area test (density ratio, k {area['k']}): threshold "
+             f"{'none (no rank-1-correct held-out query)' if thr is None else f'{thr:.3f}'} "
+             f"({100 * area['keep']:.0f} % of the {area['n_rank1_correct']} rank-1-correct held-out queries at or below)",
+             f"  {sp['eval_set']} with half its database indexed ({len(sp['folds'])} folds), scans > {sp['margin_m']:g} m "
+             f"outside it: {_pct(sp['fraction_low_confidence_outside'])} of {sp['n_outside']} outside scans below "
+             f"confidence {DEFAULT_LOW_CONFIDENCE} (fusion confidence alone: "
+             f"{_pct(sp['fusion_only_fraction_low_confidence_outside'])}); in area {_pct(sp['fraction_low_confidence_inside'])}"
+             f" of {sp['n_inside']} ({_pct(sp['fraction_low_confidence_inside_rank1_correct'])} of the "
+             f"{sp['n_inside_rank1_correct']} rank-1-correct); AUROC in area vs outside {_num(sp['auroc_inside_vs_outside'])} "
+             f"(rank-1-correct vs outside {_num(sp['auroc_rank1_correct_vs_outside'])}; ratio alone {_num(sp['ratio_auroc_inside_vs_outside'])})"]
+    if "other_city" in area:
+        o = area["other_city"]
+        lines.append(f"  {o['query_set']} scans vs the {o['database_set']} database ({o['note']}): "
+                     f"{_pct(o['fraction_low_confidence_outside'])} of {o['n_outside']} below {DEFAULT_LOW_CONFIDENCE} "
+                     f"(fusion alone {_pct(o['fusion_only_fraction_low_confidence_outside'])}); AUROC vs the held-out "
+                     f"in-area queries {_num(o['auroc_inside_vs_outside'])} (ratio alone {_num(o['ratio_auroc_inside_vs_outside'])})")
+    return "\n".join(lines)
 
 
 def select_k(embedder: Any, data_root: str | Path, ks: list[int], *, eval_set: str | int = "within",
@@ -586,24 +803,27 @@ def run_full_eval(
             runs[f"within{i}"] = r
             tables.append(f"== {names[i]}, {r['heading']}, k={k_val}, {r['n_queries']} queries x "
                           f"{r['n_database']} db ==\n" + format_table(result_rows(r)) + "\n" + chance_line(r))
-        if within:
-            ood = ood_confidence(emb, data_root, test_idx, within[0], k=k_val, seed=seed, cache=cache)
-            summary["out_of_area"] = {k2: v for k2, v in ood.items() if k2 not in ("confidence", "rank1_cos_distance")}
-            cap = runs[f"heldout_{'unknown_heading' if variants[0] else 'aligned'}"]["estimate"]["max_cos_distance_p99"]
-            if cap is not None:  # the service's cap: rank-1 cosine distance above the p99 of true matches
-                summary["out_of_area"]["max_cos_distance_cap"] = cap
-                summary["out_of_area"]["fraction_above_cap"] = float(np.mean(np.asarray(ood["rank1_cos_distance"]) > cap))
     head = runs[f"heldout_{'unknown_heading' if variants[0] else 'aligned'}"]
     est = head["estimate"]
+    max_ratio = calibrate_area_test(_per_query_ratios(head), np.asarray(head["per_query"]["rank1_correct"], bool))
+    for name, r in runs.items():
+        if not name.endswith("handcrafted"):  # the threshold belongs to the evaluated embedder
+            apply_area_test(r, max_ratio, out)
+    area = out_of_area_figures(emb, data_root, test_idx, head, max_ratio, k=k_val, seed=seed, cache=cache,
+                               other_city=within[0] if also_within and within else None)
+    summary["out_of_area"] = area
     summary["calibration"] = {
         "radius_m_90": round(float(est["radius_m_90"]), 2), "coverage": est["coverage_at_radius"],
         "n_queries": head["n_queries"], "eval_set": head["eval_set_name"], "heading": head["heading"],
-        "estimator": est["method"], "separation_ref": 0.5, "low_confidence": LOW_CONFIDENCE,
-        "max_cos_distance": est["max_cos_distance_p99"], "median_error_m": est["median_error_m"],
+        "estimator": est["method"], "separation_ref": DEFAULT_SEPARATION_REF, "low_confidence": DEFAULT_LOW_CONFIDENCE,
+        "max_density_ratio": max_ratio, "density_k": DEFAULT_DENSITY_K, "area_test_keep": AREA_TEST_KEEP,
+        "median_error_m": est["median_error_m"],
         "confidence_auroc_rank1_correct": est["confidence_auroc_rank1_correct"],
+        "fraction_low_confidence": est["fraction_low_confidence"],
+        "fraction_low_confidence_rank1_correct": est["fraction_low_confidence_rank1_correct"],
+        "out_of_area_fraction_low_confidence": area["split"]["fraction_low_confidence_outside"],
+        "out_of_area": area,
     }
-    if "out_of_area" in summary:
-        summary["calibration"]["out_of_area_fraction_low_confidence"] = summary["out_of_area"]["fraction_low_confidence"]
     w_runs = [r for name, r in runs.items() if name.startswith("within")]
     if w_runs:  # cross-check: a radius calibrated on the within-city set, its coverage on the held-out city
         r_w = calibrate_radius(np.asarray(w_runs[0]["per_query"]["error_m"]), 0.9)
@@ -618,18 +838,13 @@ def run_full_eval(
     text += (f"\n\nposition estimate ({est['method']}): median error {est['median_error_m']:.1f} m "
              f"(rank-1 centre {est['median_rank1_error_m']:.1f} m); 90 % radius {c['radius_m_90']:.1f} m, coverage "
              f"{100 * c['coverage']:.1f} % of {c['n_queries']} queries; confidence AUROC (rank-1 correct) "
-             f"{est['confidence_auroc_rank1_correct']}")
+             f"{_num(est['confidence_auroc_rank1_correct'])}, {_pct(est['fraction_low_confidence'])} of the queries "
+             f"below {DEFAULT_LOW_CONFIDENCE} ({_pct(est['fraction_low_confidence_rank1_correct'])} of the rank-1-correct)")
     if "cross_check" in c:
         x = c["cross_check"]
         text += (f"\ncross-check: 90 % radius calibrated on {x['calibrated_on']}: {x['radius_m_90_within_city']:.1f} m, "
                  f"coverage on the held-out city {100 * x['coverage_on_heldout']:.1f} %")
-    if "out_of_area" in summary:
-        o = summary["out_of_area"]
-        text += (f"\nout-of-area ({o['query_set']} scans vs {o['database_set']} database): mean confidence "
-                 f"{o['confidence_mean']:.3f}, {100 * o['fraction_low_confidence']:.1f} % below {LOW_CONFIDENCE}")
-        if "fraction_above_cap" in o:
-            text += (f"; {100 * o['fraction_above_cap']:.1f} % have a rank-1 cosine distance above the held-out "
-                     f"true matches' p99 ({o['max_cos_distance_cap']:.4f}, the service's cap)")
+    text += "\n" + area_test_text(area)
     (out / "table.txt").write_text(text + "\n")
     print(text)
     if write_card and isinstance(emb, Embedder):

@@ -42,8 +42,12 @@ class MatchOut(BaseModel):
 class EstimateOut(BaseModel):
     """Position fused from the top matches: the rank-1 centre refined by the spatially consistent top
     candidates. radius_m: the truth lies within it for 90 % of held-out queries (calibrated by eval).
-    confidence in [0, 1]: a heuristic (agreement of the top matches x distance margin); low means the
-    answer is unreliable. It does not yet reliably detect scans from outside the indexed area."""
+    confidence in [0, 1]: agreement of the top matches x distance margin, capped at 0.15 when the
+    out-of-area test (the scan's distance to its nearest tiles over those tiles' own neighbour distances,
+    threshold calibrated by eval) says the scan probably lies outside the indexed area or matches
+    nothing; below 0.3 the note says so. On a held-out synthetic city with half of it indexed it flags
+    72 % of the scans from outside and 22 % of the correct answers; scans against a wrong city's
+    database are flagged far less reliably (README)."""
 
     easting: float
     northing: float

@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.estimate import calibrate_radius, coverage_of, fuse_position
+from model.estimate import (
+    DEFAULT_LOW_CONFIDENCE,
+    area_capped,
+    calibrate_radius,
+    coverage_of,
+    coverage_quantile,
+    density_ratio,
+    fuse_position,
+)
 
 
 def test_consistent_candidates_refine_rank1() -> None:
@@ -47,3 +55,53 @@ def test_calibrate_radius() -> None:
     assert calibrate_radius(np.array([3.0]), 0.9) == 3.0
     with pytest.raises(ValueError):
         calibrate_radius(np.zeros(0))
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return (x / np.linalg.norm(x, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def test_density_ratio_flags_out_of_area_query() -> None:
+    from model.rerank import build_database_graph
+
+    rng = np.random.default_rng(0)
+    centre = np.eye(8)[0]
+    db = _unit(centre + 0.1 * rng.normal(size=(200, 8)))  # the indexed area: one dense blob of tiles
+    graph = build_database_graph(db, k_max=32, k_default=5)
+    inside = _unit(db[3] + 0.02 * rng.normal(size=8))  # a scan of an indexed place
+    outside = _unit(centre + np.eye(8)[1] + 0.1 * rng.normal(size=8))  # a place the database does not hold
+
+    def ratio(q: np.ndarray, k: int = 20) -> float:
+        d = 1.0 - db @ q
+        order = np.argsort(d)
+        r = density_ratio(d[order], order, graph.sims, k)
+        assert r is not None
+        return r
+
+    r_in, r_out = ratio(inside), ratio(outside)
+    assert r_in < 2.0 < 5.0 < r_out
+    # by hand: k-th query distance over the median k-th neighbour distance of the query's k nearest rows
+    d = 1.0 - db @ outside
+    order = np.argsort(d)
+    assert r_out == pytest.approx(d[order[19]] / np.median(1.0 - graph.sims[order[:20], 19]), rel=1e-5)
+    assert ratio(outside, k=500) == pytest.approx(d[order[31]] / np.median(1.0 - graph.sims[order[:32], 31]), rel=1e-5)
+    centres = rng.uniform(0, 50, size=(10, 2))
+    e_in = fuse_position(centres, d[:10], density_ratio=r_in, max_density_ratio=3.0)
+    e_out = fuse_position(centres, d[:10], density_ratio=r_out, max_density_ratio=3.0)
+    assert not e_in.out_of_area and e_out.out_of_area and e_out.density_ratio == r_out
+    assert e_out.confidence <= DEFAULT_LOW_CONFIDENCE / 2 < e_in.confidence
+
+
+def test_area_cap_is_the_fusion_confidence_capped() -> None:
+    centres = np.array([[0.0, 0.0], [20.0, 0.0], [0.0, 20.0], [40.0, 0.0]])
+    dist = np.array([0.05, 0.3, 0.35, 0.4])
+    plain = fuse_position(centres, dist)
+    assert plain.confidence > 0.3 and plain.density_ratio is None and not plain.out_of_area
+    for ratio, limit in ((1.5, 2.0), (2.5, 2.0), (2.5, None), (None, 2.0)):
+        e = fuse_position(centres, dist, density_ratio=ratio, max_density_ratio=limit, low_confidence=0.4)
+        assert e.confidence == area_capped(plain.confidence, ratio, limit, 0.4)
+        assert e.out_of_area == (ratio == 2.5 and limit == 2.0)
+    assert area_capped(0.9, 2.5, 2.0, 0.4) == 0.2 and area_capped(0.1, 2.5, 2.0, 0.4) == 0.1
+    assert density_ratio(np.zeros(0), np.zeros(0, np.int64), np.zeros((3, 2), np.float32)) is None
+    assert density_ratio(np.array([0.1]), np.array([0]), np.ones((3, 2), np.float32)) is None  # duplicate tiles
+    assert coverage_quantile(np.array([3.0, 1.0, 2.0, 4.0]), 0.75) == 3.0

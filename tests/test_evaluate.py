@@ -83,4 +83,12 @@ def test_run_full_eval_writes_card(tiny_root: Path, tmp_path: Path) -> None:
     cal = card["calibration"]
     assert cal["n_queries"] == 20 and cal["coverage"] >= 0.9 and "radius_m_90" in cal
     assert "heldout_unknown_heading" in card["metrics"] and "out_of_area" in s
+    # the out-of-area test: calibrated on the held-out city, measured on its split and the other city
+    area = s["out_of_area"]
+    assert cal["density_k"] == 20 and cal["max_density_ratio"] == area["max_density_ratio"]
+    assert cal["max_density_ratio"] is None or cal["max_density_ratio"] > 0
+    assert area["split"]["n_outside"] > 0 and area["split"]["folds"] and "other_city" in area
+    head = s["runs"]["heldout_unknown_heading"]["estimate"]
+    assert head["max_density_ratio"] == cal["max_density_ratio"]
+    assert "out-of-area test" in (tmp_path / "ev" / "table.txt").read_text()
     assert (tmp_path / "ev" / "results.json").is_file() and (tmp_path / "ev" / "table.txt").is_file()

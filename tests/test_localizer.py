@@ -96,30 +96,46 @@ def test_too_sparse(loc: tuple[Localizer, Any]) -> None:
         lz.localize(PointCloud(xyz=few))
 
 
-def test_calibrated_distance_cap(loc: tuple[Localizer, Any]) -> None:
+def test_calibrated_area_test(loc: tuple[Localizer, Any]) -> None:
+    from model.estimate import density_ratio
+
     lz, world = loc
-    cal = Calibration(radius_m_90=30.0, max_cos_distance=1e-9, source="test")
-    capped = Localizer(lz.store, lz.embedder, calibration=cal)
-    est = capped.localize(_cloud(world, 3), rerank="none").estimate
-    assert est.radius_m == 30.0 and est.confidence <= 0.15 and est.note.startswith("low confidence")
+    cloud = _cloud(world, 3)
+    free = lz.localize(cloud, rerank="none").estimate
+    desc = lz._embed(lz.prepare(cloud).points[None])
+    cos, rows = lz.store.search(desc, 20)
+    ratio = density_ratio(cos[0], rows[0], lz.store.graph.sims, 20)
+    assert ratio is not None and ratio > 0
+    for limit, flagged in ((ratio * 0.99, True), (ratio * 1.01, False)):
+        cal = Calibration(radius_m_90=30.0, max_density_ratio=limit, source="test")
+        lzc = Localizer(lz.store, lz.embedder, calibration=cal)
+        single, batch = lzc.localize(cloud, rerank="none").estimate, lzc.localize_batch([cloud])[0].estimate
+        assert single.radius_m == batch.radius_m == 30.0
+        # the batch path computes the same ratio from its own cosine distances
+        assert ("outside the indexed area" in single.note) == ("outside the indexed area" in batch.note) == flagged
+        if flagged:
+            assert single.confidence <= 0.15 and batch.confidence <= 0.15
+        else:
+            assert single.confidence == free.confidence
 
 
 def test_estimate_position() -> None:
     # shortlist in final order: four consistent tiles, an outlier at rank 4, two poor candidates
     c = np.array([[0.0, 0.0], [19.0, 0.0], [0.0, 19.0], [500.0, 500.0], [19.0, 19.0], [900.0, 0.0], [0.0, 900.0]])
     dist = np.array([0.05, 0.08, 0.09, 0.1, 0.3, 0.5, 0.6])
-    xy, conf, note = estimate_position(c, dist, 0.05)
+    xy, conf, note = estimate_position(c, dist, None)
     w = 1 / np.array([1, 2, 3, 5])
     expect = (c[[0, 1, 2, 4]] * w[:, None]).sum(0) / w.sum()
     assert xy == pytest.approx(expect)
     assert conf > 0.5 and "agree" in note
     scattered = np.array([[0.0, 0.0], [400.0, 0.0], [0.0, 400.0], [800.0, 0.0], [0.0, 800.0]])
     flat = np.full(5, 0.5)
-    xy2, conf2, note2 = estimate_position(scattered, flat, 0.5)
+    xy2, conf2, note2 = estimate_position(scattered, flat, None)
     assert xy2 == pytest.approx([0.0, 0.0]) and conf2 < 0.3 and note2.startswith("low confidence")
-    capped = Calibration(max_cos_distance=0.01)
-    _, conf3, note3 = estimate_position(c, dist, 0.05, calibration=capped)
-    assert conf3 <= capped.low_confidence / 2 and "outside the indexed area" in note3
+    capped = Calibration(max_density_ratio=4.0)
+    _, conf3, note3 = estimate_position(c, dist, 6.0, calibration=capped)
+    assert conf3 <= capped.low_confidence / 2 and "outside the indexed area" in note3 and "6.0x" in note3
+    assert estimate_position(c, dist, 3.0, calibration=capped)[1] == conf
 
 
 def test_calibration_sources() -> None:
@@ -130,6 +146,9 @@ def test_calibration_sources() -> None:
         config: dict = {"calibration": {"radius_m_90": 77.0}}
 
     assert Calibration.resolve(S()).radius_m_90 == 33.0 and Calibration.resolve(S()).low_confidence == 0.2
+    S.manifest = {"calibration": {"radius_m_90": 33.0, "max_density_ratio": 7.5, "density_k": 10}}
+    assert (Calibration.resolve(S()).max_density_ratio, Calibration.resolve(S()).density_k) == (7.5, 10)
+    assert Calibration.resolve(S()).separation_ref == 0.5 and Calibration().max_density_ratio is None
     S.manifest = {"extra": {"calibration": {"radius_m_90": 44.0}}}
     assert Calibration.resolve(S()).radius_m_90 == 44.0
     S.manifest = {}
