@@ -293,14 +293,19 @@ def calibrate_area_test(ratios: np.ndarray, rank1_ok: np.ndarray, keep: float = 
     return coverage_quantile(r, keep) if len(r) else None
 
 
+def auroc_inside_vs_outside(inside: np.ndarray, outside: np.ndarray) -> float | None:
+    """AUROC of a score (higher = more in area) for telling ``inside (A,)`` from ``outside (B,)``."""
+    a, b = np.asarray(inside, np.float64), np.asarray(outside, np.float64)
+    return auroc(np.concatenate([a, b]), np.r_[np.ones(len(a), bool), np.zeros(len(b), bool)])
+
+
 def area_test_figures(inside: np.ndarray, outside: np.ndarray, prefix: str = "") -> dict[str, Any]:
     """Share below :data:`model.estimate.DEFAULT_LOW_CONFIDENCE` of in-area and out-of-area confidences
     and the AUROC of confidence for "in area"."""
     a, b = np.asarray(inside, np.float64), np.asarray(outside, np.float64)
     return {f"{prefix}fraction_low_confidence_outside": float(np.mean(b < DEFAULT_LOW_CONFIDENCE)) if len(b) else None,
             f"{prefix}fraction_low_confidence_inside": float(np.mean(a < DEFAULT_LOW_CONFIDENCE)) if len(a) else None,
-            f"{prefix}auroc_inside_vs_outside": auroc(np.concatenate([a, b]), np.r_[np.ones(len(a), bool),
-                                                                                  np.zeros(len(b), bool)])}
+            f"{prefix}auroc_inside_vs_outside": auroc_inside_vs_outside(a, b)}
 
 
 # -------------------------------------------------------------------------------------- evaluate
@@ -554,9 +559,9 @@ def out_of_area_figures(embedder: Any, data_root: str | Path, test_idx: int, hea
         **area_test_figures(c_in, c_out),
         "fraction_low_confidence_inside_rank1_correct": float(np.mean(c_in[ok] < DEFAULT_LOW_CONFIDENCE)) if ok.any()
         else None,
-        "auroc_rank1_correct_vs_outside": area_test_figures(c_in[ok], c_out)["auroc_inside_vs_outside"],
-        "ratio_auroc_inside_vs_outside": area_test_figures(_ratio_scores(ins["density_ratio"]),
-                                                           _ratio_scores(outs["density_ratio"]))["auroc_inside_vs_outside"],
+        "auroc_rank1_correct_vs_outside": auroc_inside_vs_outside(c_in[ok], c_out),
+        "ratio_auroc_inside_vs_outside": auroc_inside_vs_outside(_ratio_scores(ins["density_ratio"]),
+                                                                 _ratio_scores(outs["density_ratio"])),
         **area_test_figures(ins["confidence"], outs["confidence"], prefix="fusion_only_"),
     }
     if other_city is not None:
@@ -567,8 +572,8 @@ def out_of_area_figures(embedder: Any, data_root: str | Path, test_idx: int, hea
             "query_set": ood["query_set"], "database_set": ood["database_set"], "n_outside": ood["n_queries"],
             "note": "the database is a training city's: the model has seen its aerial tiles",
             **area_test_figures(c_head, c_o),
-            "ratio_auroc_inside_vs_outside": area_test_figures(_ratio_scores(_per_query_ratios(head)),
-                                                               _ratio_scores(ood["density_ratio"]))["auroc_inside_vs_outside"],
+            "ratio_auroc_inside_vs_outside": auroc_inside_vs_outside(_ratio_scores(_per_query_ratios(head)),
+                                                                     _ratio_scores(ood["density_ratio"])),
             **area_test_figures(np.asarray(head["per_query"]["fusion_confidence"], np.float64), ood["confidence"],
                                 prefix="fusion_only_"),
         }
