@@ -167,7 +167,17 @@ def _fill_nearest(grid: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 
 def _fast_ground(xyz: np.ndarray, p: FastGroundParams) -> np.ndarray:
-    """Progressive morphological ground filter on a 2-D grid (vectorised numpy/scipy).
+    """Ground mask of the ``fast`` filter: a point is ground when it lies at most ``tolerance`` above
+    the ground surface of :func:`fast_ground_surface`."""
+    if len(xyz) == 0:
+        return np.zeros(0, dtype=bool)
+    return xyz[:, 2] <= fast_ground_surface(xyz, p) + p.tolerance
+
+
+def fast_ground_surface(xyz: np.ndarray, p: FastGroundParams | None = None) -> np.ndarray:
+    """(N,) float64 ground height (m) under each point of ``xyz`` ((N, 3) float64, metres).
+
+    Progressive morphological filter on a 2-D grid (vectorised numpy/scipy):
 
     1. lowest z per ``cell`` (empty cells take their nearest occupied neighbour's value);
     2. cells more than ``low_outlier`` below their 3×3 grey closing are noise pits, replaced by it;
@@ -175,12 +185,12 @@ def _fast_ground(xyz: np.ndarray, p: FastGroundParams) -> np.ndarray:
        ``min(dh0 + slope * window / 2, dh_max)`` above the opened surface is off-ground (roofs, cars,
        canopy without ground beneath); the threshold grows with the window so rolling terrain and
        slopes survive;
-    4. the ground surface is the lowest z of the remaining cells, nearest-filled elsewhere; a point is
-       ground when it lies at most ``tolerance`` above its cell's surface value.
+    4. the ground surface is the lowest z of the remaining cells, nearest-filled elsewhere.
     """
+    p = p or FastGroundParams()
     n = len(xyz)
     if n == 0:
-        return np.zeros(0, dtype=bool)
+        return np.zeros(0, dtype=np.float64)
     inv = 1.0 / p.cell
     x0, y0 = float(xyz[:, 0].min()), float(xyz[:, 1].min())
     ix = ((xyz[:, 0] - x0) * inv).astype(np.int64)  # non-negative: truncation == floor
@@ -208,8 +218,7 @@ def _fast_ground(xyz: np.ndarray, p: FastGroundParams) -> np.ndarray:
     good = occupied & ~flagged & ~low
     if not good.any():
         good = occupied
-    ground_surface = _fill_nearest(z0, good).ravel()
-    return xyz[:, 2] <= ground_surface[lin] + p.tolerance
+    return _fill_nearest(z0, good).ravel()[lin]
 
 
 _CSF_LOCK = threading.Lock()

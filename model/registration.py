@@ -1,0 +1,543 @@
+"""Registration of a ground scan to the ALS height rasters: the sensor's easting, northing and heading.
+
+A ground scanner sees façades, walls, poles and tree trunks from the street; from the air those are
+the **edges** of everything that stands above the ground. Registration aligns the two in plan view:
+
+1. **Scan structure** (:func:`scan_structure`): the scan's own ground surface
+   (:func:`model.preprocess.fast_ground_surface`); points ``structure_min_m`` … ``structure_max_m``
+   above it and within ``scan_radius_m`` of the sensor are structure; their occupied cells on the
+   ``fine_res_m`` grid are kept as (K, 2) sensor-frame xy (metres). Occupancy, not point counts, so
+   the score does not depend on the scanner's density or accumulation.
+2. **Map structure** (:func:`edge_band`): cells of the nDSM (height above ground) window above
+   ``map_structure_m`` that touch a cell below it — the outline of buildings, crowns and walls —
+   dilated by ``band_m``; max-pooled to the coarse grid so no edge is lost.
+3. **Coarse search** (:func:`correlate`): for every yaw on a ``coarse_yaw_step_deg`` grid over the
+   full circle the structure cells are rotated (exactly, as points) and rasterised into a square
+   template of side ``2 * scan_radius_m`` centred on the sensor; the template's zero-normalised
+   cross-correlation (ZNCC) with the band at every translation comes from one FFT of the window and
+   one per yaw. On binary images ZNCC is the phi coefficient of "scan cell is structure" and "map
+   cell is edge" over the template's square, so it lies in [-1, 1], 0 meaning no better than a
+   random placement, whatever the city's density or the scanner.
+4. **Fine search**: the best ``refine_top`` coarse peaks (at least ``exclusion_m`` apart) are
+   searched again on the ``fine_res_m`` grid, ``±fine_yaw_span_deg`` in ``fine_yaw_step_deg`` steps
+   and ``±fine_shift_m``, then the peak is refined to sub-cell precision by a parabola through its
+   neighbours in x and y.
+
+Scores (:class:`Registration`): ``score`` is the fine ZNCC at the answer; ``peak_ratio`` is the best
+coarse ZNCC over the best coarse ZNCC of any place at least ``exclusion_m`` away (any yaw) within
+the same search — 1 means an equally good second place (ambiguous), larger is more distinctive.
+Whether a pose is trusted (``verified``) is a threshold on both, calibrated on held-out data by the
+eval; this module only measures.
+
+Frames: scan xyz in the sensor frame (metres, z up, origin at the sensor); a pose maps it to UTM
+as ``p_utm = R(yaw) p + (easting, northing)``, yaw counter-clockwise from east (radians). The
+compass heading of the sensor's +x axis is ``(90 - degrees(yaw)) mod 360``.
+Raster windows are :class:`MapWindow` (north-up, row 0 at the north edge), read through a
+``read_window(bounds, res) -> MapWindow`` callable, so any raster source (the store's COGs, an
+in-memory array in tests) serves.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import fft as sfft
+from scipy import ndimage
+
+Bounds = tuple[float, float, float, float]
+"""(x_min, y_min, x_max, y_max), metres, UTM."""
+
+
+@dataclass(frozen=True)
+class MapWindow:
+    """A north-up raster window in UTM metres.
+
+    values: (H, W) float32, NaN where there is no data; ``values[r, c]`` covers easting
+    ``[x_min + c * res, x_min + (c + 1) * res)`` and northing ``(y_max - (r + 1) * res, y_max - r * res]``.
+    res: cell size, metres.
+    """
+
+    values: np.ndarray
+    x_min: float
+    y_max: float
+    res: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (int(self.values.shape[0]), int(self.values.shape[1]))
+
+    @property
+    def bounds(self) -> Bounds:
+        """(x_min, y_min, x_max, y_max), metres UTM."""
+        h, w = self.shape
+        return (self.x_min, self.y_max - h * self.res, self.x_min + w * self.res, self.y_max)
+
+
+ReadWindow = Callable[[Bounds, float], MapWindow]
+"""``read_window(bounds, res)``: the nDSM (metres above ground) covering ``bounds`` at cell ``res``."""
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """Parameters of :func:`register` (metres and degrees)."""
+
+    structure_min_m: float = 1.5
+    structure_max_m: float = 40.0
+    map_structure_m: float = 2.5
+    scan_radius_m: float = 60.0
+    min_structure_cells: int = 40
+    band_m: float = 0.5
+    coarse_res_m: float = 2.0
+    coarse_yaw_step_deg: float = 5.0
+    fine_res_m: float = 0.5
+    fine_yaw_step_deg: float = 1.0
+    fine_yaw_span_deg: float = 4.0
+    fine_shift_m: float = 4.0
+    refine_top: int = 3
+    exclusion_m: float = 10.0
+
+
+DEFAULT_REGISTRATION = RegistrationConfig()
+
+
+@dataclass(frozen=True)
+class Registration:
+    """One registration result: the sensor's pose in UTM and how well it fits.
+
+    easting/northing: metres UTM; yaw_rad: counter-clockwise from east; score: fine ZNCC in [-1, 1];
+    peak_ratio: best coarse ZNCC / best coarse ZNCC of another place (≥ 1; inf when there is none);
+    coarse_score: the coarse ZNCC of this peak; n_structure: structure cells of the scan used.
+    """
+
+    easting: float
+    northing: float
+    yaw_rad: float
+    score: float
+    peak_ratio: float
+    coarse_score: float
+    n_structure: int
+
+    @property
+    def heading_deg(self) -> float:
+        """Compass heading of the sensor's +x axis, degrees clockwise from north, in [0, 360)."""
+        return float((90.0 - math.degrees(self.yaw_rad)) % 360.0)
+
+
+@dataclass(frozen=True)
+class ScanStructure:
+    """The scan's structure cells: xy (K, 2) float64, metres, sensor frame (cell centres on the fine grid)."""
+
+    xy: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.xy)
+
+
+# ------------------------------------------------------------------------------------------ features
+def scan_structure(xyz: np.ndarray, cfg: RegistrationConfig = DEFAULT_REGISTRATION) -> ScanStructure:
+    """Structure cells of a scan (``xyz`` (N, 3) float64, metres, sensor frame), see the module doc."""
+    from model.preprocess import fast_ground_surface
+
+    xyz = np.asarray(xyz, dtype=np.float64)
+    r = np.hypot(xyz[:, 0], xyz[:, 1])
+    near = (r <= cfg.scan_radius_m) & (r >= 1.0)
+    pts = xyz[near]
+    if len(pts) == 0:
+        return ScanStructure(np.zeros((0, 2)))
+    hag = pts[:, 2] - fast_ground_surface(pts)
+    s = pts[(hag >= cfg.structure_min_m) & (hag <= cfg.structure_max_m), :2]
+    cells = np.unique(np.floor(s / cfg.fine_res_m).astype(np.int64), axis=0)
+    return ScanStructure((cells + 0.5) * cfg.fine_res_m)
+
+
+def edge_band(ndsm: np.ndarray, res: float, cfg: RegistrationConfig = DEFAULT_REGISTRATION) -> np.ndarray:
+    """(H, W) float32 in {0, 1}: cells on the outline of what stands ``map_structure_m`` above the ground
+    (``ndsm`` (H, W) metres, NaN = no data, counts as ground), dilated by ``band_m``."""
+    tall = np.nan_to_num(ndsm, nan=0.0) > cfg.map_structure_m
+    edge = tall & ~ndimage.binary_erosion(tall, border_value=1)
+    k = int(round(cfg.band_m / res))
+    if k > 0:
+        edge = ndimage.binary_dilation(edge, iterations=k)
+    return edge.astype(np.float32)
+
+
+def _block_max(a: np.ndarray, f: int) -> np.ndarray:
+    """Max-pool (H, W) by an integer factor ``f`` (trailing partial blocks padded with 0)."""
+    if f == 1:
+        return a
+    h, w = a.shape
+    hp, wp = -(-h // f) * f, -(-w // f) * f
+    pad = np.zeros((hp, wp), dtype=a.dtype)
+    pad[:h, :w] = a
+    return pad.reshape(hp // f, f, wp // f, f).max(axis=(1, 3))
+
+
+# ------------------------------------------------------------------------------------------ templates
+def _template_stack(xy: np.ndarray, yaws: np.ndarray, res: float, half: int) -> np.ndarray:
+    """(Y, 2 half + 1, 2 half + 1) float32 binary templates: ``xy`` (K, 2) rotated by each yaw (radians)
+    and rasterised north-up with the sensor at the centre cell ``(half, half)``."""
+    n = 2 * half + 1
+    c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
+    ex = c * xy[None, :, 0] - s * xy[None, :, 1]
+    ny = s * xy[None, :, 0] + c * xy[None, :, 1]
+    col = np.floor(half + 0.5 + ex / res).astype(np.int64)
+    row = np.floor(half + 0.5 - ny / res).astype(np.int64)
+    ok = (col >= 0) & (col < n) & (row >= 0) & (row < n)
+    t = np.zeros((len(yaws), n * n), dtype=np.float32)
+    yi = np.broadcast_to(np.arange(len(yaws))[:, None], col.shape)
+    t[yi[ok], (row * n + col)[ok]] = 1.0
+    return t.reshape(len(yaws), n, n)
+
+
+@dataclass(frozen=True)
+class CorrelationMap:
+    """ZNCC of a template stack over a window: zncc (Y, P, Q) at template top-left offsets (p, q), the
+    sensor at window cell (p + half, q + half)."""
+
+    zncc: np.ndarray
+    yaws: np.ndarray
+    half: int
+    window: MapWindow
+
+    def position(self, p: float, q: float) -> tuple[float, float]:
+        """UTM (easting, northing) of the sensor for (possibly fractional) offset (p, q)."""
+        w = self.window
+        return (w.x_min + (q + self.half + 0.5) * w.res, w.y_max - (p + self.half + 0.5) * w.res)
+
+    def offset(self, easting: float, northing: float) -> tuple[float, float]:
+        """Inverse of :meth:`position`."""
+        w = self.window
+        return ((w.y_max - northing) / w.res - self.half - 0.5, (easting - w.x_min) / w.res - self.half - 0.5)
+
+
+# ------------------------------------------------------------------------------------------ search
+def _band_window(read_window: ReadWindow, bounds: Bounds, res: float, cfg: RegistrationConfig) -> MapWindow:
+    """The edge band covering ``bounds`` on the ``res`` grid (computed at ``fine_res_m``, max-pooled)."""
+    fine = read_window(bounds, cfg.fine_res_m)
+    band = edge_band(fine.values, fine.res, cfg)
+    f = max(1, int(round(res / fine.res)))
+    return MapWindow(_block_max(band, f), fine.x_min, fine.y_max, fine.res * f)
+
+
+def _peaks(zmax: np.ndarray, allowed: np.ndarray, count: int, radius_cells: float) -> list[tuple[int, int]]:
+    """Up to ``count`` (p, q) maxima of ``zmax`` (H, W) inside ``allowed`` (H, W) bool, at least
+    ``radius_cells`` apart (greedy non-maximum suppression)."""
+    score = np.where(allowed, zmax, -np.inf)
+    pp, qq = np.ogrid[0 : score.shape[0], 0 : score.shape[1]]
+    out: list[tuple[int, int]] = []
+    for _ in range(count):
+        p, q = divmod(int(np.argmax(score)), score.shape[1])
+        if not np.isfinite(score[p, q]):
+            break
+        out.append((p, q))
+        score[(pp - p) ** 2 + (qq - q) ** 2 <= radius_cells**2] = -np.inf
+    return out
+
+
+def _vertex(a: float, b: float, c: float) -> float:
+    """Offset in [-0.5, 0.5] of the vertex of the parabola through (-1, a), (0, b), (1, c)."""
+    d = a - 2 * b + c
+    return 0.0 if d >= 0 else float(np.clip(0.5 * (a - c) / d, -0.5, 0.5))
+
+
+def _subcell(z: np.ndarray, p: int, q: int) -> tuple[float, float]:
+    """Parabolic sub-cell peak of the 2-D map ``z`` around integer (p, q)."""
+    dp = _vertex(z[p - 1, q], z[p, q], z[p + 1, q]) if 0 < p < z.shape[0] - 1 else 0.0
+    dq = _vertex(z[p, q - 1], z[p, q], z[p, q + 1]) if 0 < q < z.shape[1] - 1 else 0.0
+    return p + dp, q + dq
+
+
+@dataclass(frozen=True)
+class Peak:
+    """A coarse hypothesis: sensor at (easting, northing) UTM metres, ``yaw`` radians, coarse ZNCC."""
+
+    easting: float
+    northing: float
+    yaw: float
+    zncc: float
+
+
+class EdgeMap:
+    """The map side of the registration: edge bands read through ``read_window``, with the coarse
+    blocks' FFTs and box statistics cached (they do not depend on the scan). Thread-safe; one per
+    raster source, shared by all queries. ``max_blocks``: cached coarse blocks (LRU), each about
+    ``BLOCK_FFT² × 6`` bytes.
+    """
+
+    BLOCK_FFT: int = 192
+    """FFT edge (cells) of a coarse block: its sensor positions plus the template's margins."""
+
+    def __init__(self, read_window: ReadWindow, cfg: RegistrationConfig = DEFAULT_REGISTRATION,
+                 max_blocks: int = 1024) -> None:
+        import threading
+        from collections import OrderedDict
+
+        self.read_window, self.cfg, self.max_blocks = read_window, cfg, int(max_blocks)
+        self.half = int(math.ceil(cfg.scan_radius_m / cfg.coarse_res_m))
+        self.block = self.BLOCK_FFT - 2 * self.half
+        self._cache: OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def fine_band(self, bounds: Bounds) -> MapWindow:
+        """The edge band covering ``bounds`` at ``fine_res_m``."""
+        return _band_window(self.read_window, bounds, self.cfg.fine_res_m, self.cfg)
+
+    def coarse_block(self, bi: int, bj: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Block (bi, bj) of the coarse grid: (rfft2 of its band (L, L // 2 + 1) complex64, band mean
+        under the template box (B, B), its standard deviation (B, B)); row 0 north. Block (bi, bj) holds
+        the sensor cells u in [bj B, (bj + 1) B), v in [bi B, (bi + 1) B) of the global grid whose cell
+        (u, v) is centred at ((u + 0.5) res, (v + 0.5) res) UTM."""
+        key = (bi, bj)
+        with self._lock:
+            if key in self._cache:
+                self._cache.move_to_end(key)
+                return self._cache[key]
+        res, b, h, n, size = self.cfg.coarse_res_m, self.block, self.half, 2 * self.half + 1, self.BLOCK_FFT
+        x_min, y_max = (bj * b - h) * res, ((bi + 1) * b + h) * res
+        band = _band_window(self.read_window, (x_min, y_max - size * res, x_min + size * res, y_max), res, self.cfg)
+        v = np.zeros((size, size), np.float32)
+        vb = band.values[:size, :size]
+        v[: vb.shape[0], : vb.shape[1]] = vb
+        ii = np.pad(v.astype(np.float64), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+        mu = (ii[n:, n:] - ii[:-n, n:] - ii[n:, :-n] + ii[:-n, :-n])[:b, :b] / (n * n)
+        out = (sfft.rfft2(v, workers=-1).astype(np.complex64), mu.astype(np.float32),
+               np.sqrt(np.maximum(mu - mu**2, 0.0)).astype(np.float32))
+        with self._lock:
+            self._cache[key] = out
+            while len(self._cache) > self.max_blocks:
+                self._cache.popitem(last=False)
+        return out
+
+
+class Registrar:
+    """Registration of one scan (its :class:`ScanStructure`) against the map, reusable across regions.
+
+    The coarse search runs on a global grid of square blocks of sensor positions (``block`` cells of
+    ``coarse_res_m`` per side, aligned to UTM multiples), so that the FFTs of the rotated templates are
+    computed once per scan and a block shared by several candidate regions is searched once.
+    """
+
+    def __init__(self, structure: ScanStructure, edges: EdgeMap) -> None:
+        self.structure, self.edges, self.cfg = structure, edges, edges.cfg
+        self.half, self.block = edges.half, edges.block
+        self.yaws = np.radians(np.arange(0.0, 360.0, self.cfg.coarse_yaw_step_deg))
+        self._ft: np.ndarray | None = None
+        self._t_scale: tuple[np.ndarray, np.ndarray] | None = None
+        self._blocks: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    @property
+    def usable(self) -> bool:
+        """Enough structure to register at all."""
+        return len(self.structure) >= self.cfg.min_structure_cells
+
+    # -- coarse ---------------------------------------------------------------------------------
+    def _templates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Conjugate FFTs (Y, L, L // 2 + 1) of the rotated templates, and per yaw the scale ``a`` and
+        offset ``c`` with ZNCC = (a * hits - c * mu_b) / sd_b."""
+        if self._ft is None:
+            t = _template_stack(self.structure.xy, self.yaws, self.cfg.coarse_res_m, self.half)
+            size = self.edges.BLOCK_FFT
+            self._ft = np.conj(sfft.rfft2(t, s=(size, size), axes=(1, 2), workers=-1)).astype(np.complex64)
+            nn = float(t.shape[1] * t.shape[2])
+            mu = t.reshape(len(t), -1).mean(axis=1).astype(np.float64)
+            sd = np.maximum(np.sqrt(np.maximum(mu - mu**2, 0.0)), 1e-9)
+            self._t_scale = ((1.0 / (nn * sd)).astype(np.float32), (mu / sd).astype(np.float32))
+        assert self._t_scale is not None
+        return self._ft, *self._t_scale
+
+    def _block(self, bi: int, bj: int) -> tuple[np.ndarray, np.ndarray]:
+        """(yaw-max ZNCC (B, B) float32, argmax yaw index (B, B) int16) of block (bi, bj); row 0 north."""
+        key = (bi, bj)
+        if key not in self._blocks:
+            fb, mu_b, sd_b = self.edges.coarse_block(bi, bj)
+            ft, a, c = self._templates()
+            b, size = self.block, self.edges.BLOCK_FFT
+            z = sfft.irfft2(fb[None] * ft, s=(size, size), axes=(1, 2), workers=-1)[:, :b, :b]
+            z *= a[:, None, None]
+            z -= c[:, None, None] * mu_b[None]
+            arg = z.argmax(axis=0)
+            zmax = np.take_along_axis(z, arg[None], axis=0)[0]
+            ok = sd_b > 1e-6
+            zmax = np.where(ok, zmax / np.where(ok, sd_b, 1.0), 0.0).astype(np.float32)
+            self._blocks[key] = (zmax, arg.astype(np.int16))
+        return self._blocks[key]
+
+    def _cells(self, region: Bounds) -> tuple[int, int, int, int]:
+        """Global coarse sensor-cell index range (u0, u1, v0, v1), inclusive, of a UTM region."""
+        res = self.cfg.coarse_res_m
+        return (int(math.floor(region[0] / res)), int(math.ceil(region[2] / res)) - 1,
+                int(math.floor(region[1] / res)), int(math.ceil(region[3] / res)) - 1)
+
+    def coarse_map(self, region: Bounds) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """Yaw-max coarse ZNCC over the sensor cells of ``region``: (zmax (H, W), yaw index (H, W),
+        x of column 0's cell centre, y of row 0's cell centre); row 0 is the northernmost."""
+        res, b = self.cfg.coarse_res_m, self.block
+        u0, u1, v0, v1 = self._cells(region)
+        zmax = np.full((v1 - v0 + 1, u1 - u0 + 1), -np.inf, dtype=np.float32)
+        yarg = np.zeros(zmax.shape, dtype=np.int16)
+        for bi in range(v0 // b, v1 // b + 1):
+            for bj in range(u0 // b, u1 // b + 1):
+                zb, yb = self._block(bi, bj)
+                bv0, bu0 = bi * b, bj * b  # block's southernmost row, westernmost column (global)
+                ua, ub = max(u0, bu0), min(u1, bu0 + b - 1)
+                va, vb = max(v0, bv0), min(v1, bv0 + b - 1)
+                # block row p holds v = bv0 + b - 1 - p; region row r holds v = v1 - r
+                zmax[v1 - vb : v1 - va + 1, ua - u0 : ub - u0 + 1] = zb[bv0 + b - 1 - vb : bv0 + b - va, ua - bu0 : ub - bu0 + 1]
+                yarg[v1 - vb : v1 - va + 1, ua - u0 : ub - u0 + 1] = yb[bv0 + b - 1 - vb : bv0 + b - va, ua - bu0 : ub - bu0 + 1]
+        return zmax, yarg, (u0 + 0.5) * res, (v1 + 0.5) * res
+
+    def coarse_peaks(self, region: Bounds, count: int, mask: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+                     ) -> list[Peak]:
+        """Up to ``count`` coarse peaks with the sensor in ``region`` (and ``mask(x, y)`` true, if given),
+        at least ``exclusion_m`` apart, best first."""
+        zmax, yarg, x0, y0 = self.coarse_map(region)
+        res = self.cfg.coarse_res_m
+        xs = x0 + np.arange(zmax.shape[1]) * res
+        ys = y0 - np.arange(zmax.shape[0]) * res
+        allowed = np.ones(zmax.shape, bool) if mask is None else mask(xs[None, :], ys[:, None])
+        peaks = _peaks(zmax, allowed & np.isfinite(zmax), count, self.cfg.exclusion_m / res)
+        return [Peak(float(xs[q]), float(ys[p]), float(self.yaws[yarg[p, q]]), float(zmax[p, q])) for p, q in peaks]
+
+    # -- fine -----------------------------------------------------------------------------------
+    def refine(self, peak: Peak) -> tuple[float, float, float, float]:
+        """Fine search around a coarse peak; returns (easting, northing, yaw radians, fine ZNCC)."""
+        cfg = self.cfg
+        half = int(math.ceil(cfg.scan_radius_m / cfg.fine_res_m))
+        m = cfg.fine_shift_m + cfg.scan_radius_m + cfg.fine_res_m
+        snap = lambda v: round(v / cfg.fine_res_m) * cfg.fine_res_m  # noqa: E731
+        e0, n0 = snap(peak.easting), snap(peak.northing)
+        band = self.edges.fine_band((e0 - m, n0 - m, e0 + m, n0 + m))
+        span = np.arange(-cfg.fine_yaw_span_deg, cfg.fine_yaw_span_deg + 1e-9, cfg.fine_yaw_step_deg)
+        yaws = peak.yaw + np.radians(span)
+        cmap = correlate(band, _template_stack(self.structure.xy, yaws, cfg.fine_res_m, half), yaws)
+        zmax, yarg = cmap.zncc.max(axis=0), cmap.zncc.argmax(axis=0)
+        p0, q0 = cmap.offset(e0, n0)
+        r = cfg.fine_shift_m / cfg.fine_res_m
+        pp, qq = np.ogrid[0 : zmax.shape[0], 0 : zmax.shape[1]]
+        allowed = (np.abs(pp - p0) <= r + 1e-6) & (np.abs(qq - q0) <= r + 1e-6)
+        (p, q), = _peaks(zmax, allowed, 1, 0.0)
+        yi = int(yarg[p, q])
+        ps, qs = _subcell(cmap.zncc[yi], p, q)
+        e, n = cmap.position(ps, qs)
+        yaw = float(yaws[yi])
+        if 0 < yi < len(yaws) - 1:
+            a, b, c = (float(cmap.zncc[j, p, q]) for j in (yi - 1, yi, yi + 1))
+            yaw += _vertex(a, b, c) * math.radians(cfg.fine_yaw_step_deg)
+        return e, n, float(np.angle(np.exp(1j * yaw))), float(zmax[p, q])
+
+    def best(self, peaks: list[Peak]) -> Registration | None:
+        """Refine the first ``refine_top`` of ``peaks`` (best first) and return the best fine fit, with
+        ``peak_ratio`` = peaks[0] / peaks[1] (coarse)."""
+        if not peaks:
+            return None
+        second = peaks[1].zncc if len(peaks) > 1 else 0.0
+        ratio = peaks[0].zncc / second if second > 1e-6 else math.inf
+        out: Registration | None = None
+        for pk in peaks[: self.cfg.refine_top]:
+            e, n, yaw, z = self.refine(pk)
+            if out is None or z > out.score:
+                out = Registration(e, n, yaw, z, float(ratio), pk.zncc, len(self.structure))
+        return out
+
+
+def correlate(band: MapWindow, templates: np.ndarray, yaws: np.ndarray) -> CorrelationMap:
+    """ZNCC of each binary template (Y, n, n) at every offset where it lies inside the binary ``band``
+    window (H, W), by FFT (see the module doc)."""
+    b = band.values.astype(np.float32)
+    h, w = b.shape
+    n = templates.shape[1]
+    ph, pw = h - n + 1, w - n + 1
+    if ph <= 0 or pw <= 0:
+        raise ValueError(f"window {h}x{w} smaller than the template {n}x{n}")
+    shape = (sfft.next_fast_len(h, True), sfft.next_fast_len(w, True))
+    fb = sfft.rfft2(b, s=shape, workers=-1)
+    ft = sfft.rfft2(templates.astype(np.float32), s=shape, axes=(1, 2), workers=-1)
+    hits = sfft.irfft2(fb[None] * np.conj(ft), s=shape, axes=(1, 2), workers=-1)[:, :ph, :pw]
+    cnt = n * n
+    ii = np.pad(b.astype(np.float64), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+    mu_b = (ii[n:, n:] - ii[:-n, n:] - ii[n:, :-n] + ii[:-n, :-n]) / cnt
+    sd_b = np.sqrt(np.maximum(mu_b - mu_b**2, 0.0))
+    mu_t = templates.reshape(len(templates), -1).mean(axis=1).astype(np.float64)
+    sd_t = np.sqrt(np.maximum(mu_t - mu_t**2, 0.0))
+    num = hits / cnt - mu_t[:, None, None] * mu_b[None]
+    den = sd_t[:, None, None] * sd_b[None]
+    zncc = np.where(den > 1e-9, num / np.maximum(den, 1e-12), 0.0)
+    return CorrelationMap(zncc.astype(np.float32), yaws, (n - 1) // 2, band)
+
+
+def register(structure: ScanStructure, region: Bounds, read_window: ReadWindow,
+             cfg: RegistrationConfig = DEFAULT_REGISTRATION) -> Registration | None:
+    """Register a scan's structure with the sensor anywhere in ``region`` (UTM bounds, metres), full
+    circle of yaw. None when the scan has fewer than ``min_structure_cells`` structure cells."""
+    reg = Registrar(structure, EdgeMap(read_window, cfg))
+    if not reg.usable:
+        return None
+    return reg.best(reg.coarse_peaks(region, max(cfg.refine_top, 2)))
+
+
+def array_reader(values: np.ndarray, x_min: float, y_max: float, res: float) -> ReadWindow:
+    """A :data:`ReadWindow` over an in-memory north-up raster (``values`` (H, W) metres, NaN = no data,
+    cell ``res``): windows at integer multiples of ``res``, max-pooled, NaN outside (tests, in-memory
+    evaluation sets)."""
+    src = np.asarray(values, dtype=np.float32)
+
+    def read(bounds: Bounds, out_res: float) -> MapWindow:
+        f = max(1, int(round(out_res / res)))
+        r_out = res * f
+        c0, c1 = math.floor((bounds[0] - x_min) / r_out), math.ceil((bounds[2] - x_min) / r_out)
+        r0, r1 = math.floor((y_max - bounds[3]) / r_out), math.ceil((y_max - bounds[1]) / r_out)
+        a = np.full(((r1 - r0) * f, (c1 - c0) * f), np.nan, np.float32)
+        h, w = src.shape
+        sr0, sr1, sc0, sc1 = max(r0 * f, 0), min(r1 * f, h), max(c0 * f, 0), min(c1 * f, w)
+        if sr1 > sr0 and sc1 > sc0:
+            a[sr0 - r0 * f : sr1 - r0 * f, sc0 - c0 * f : sc1 - c0 * f] = src[sr0:sr1, sc0:sc1]
+        if f > 1:
+            blocks = a.reshape(r1 - r0, f, c1 - c0, f)
+            a = np.where(np.isnan(blocks).all(axis=(1, 3)), np.nan, np.nan_to_num(blocks, nan=-np.inf).max(axis=(1, 3)))
+        return MapWindow(a.astype(np.float32), x_min + c0 * r_out, y_max - r0 * r_out, r_out)
+
+    return read
+
+
+def _merge_peaks(lists: list[list[Peak]], exclusion_m: float) -> list[Peak]:
+    """All peaks best first, dropping any within ``exclusion_m`` of a better one."""
+    out: list[Peak] = []
+    for pk in sorted((p for ps in lists for p in ps), key=lambda p: -p.zncc):
+        if all(math.hypot(pk.easting - o.easting, pk.northing - o.northing) >= exclusion_m for o in out):
+            out.append(pk)
+    return out
+
+
+def register_candidates(
+    structure: ScanStructure, edges: EdgeMap, centers: np.ndarray, half_size: float
+) -> tuple[list[Peak | None], Registration | None]:
+    """Register a scan against candidate places: the sensor within ``half_size`` metres (a square) of
+    each of ``centers`` (K, 2) UTM metres.
+
+    Returns each candidate's best coarse peak (None for all when the scan has too little structure)
+    and the refined best pose over all candidates, whose ``peak_ratio`` compares the best place with
+    the best other place (≥ ``exclusion_m`` away) anywhere in the union of the candidates' squares.
+    """
+    reg = Registrar(structure, edges)
+    if not reg.usable or len(centers) == 0:
+        return [None] * len(centers), None
+    per = [reg.coarse_peaks((x - half_size, y - half_size, x + half_size, y + half_size), 2)
+           for x, y in np.asarray(centers, dtype=np.float64)]
+    best = [p[0] if p else None for p in per]
+    return best, reg.best(_merge_peaks(per, edges.cfg.exclusion_m))
+
+
+def register_prior(structure: ScanStructure, edges: EdgeMap, center: tuple[float, float], radius_m: float
+                   ) -> Registration | None:
+    """Register a scan with the sensor anywhere within ``radius_m`` of ``center`` (UTM metres)."""
+    reg = Registrar(structure, edges)
+    if not reg.usable:
+        return None
+    cx, cy = center
+    r2 = radius_m * radius_m
+    peaks = reg.coarse_peaks((cx - radius_m, cy - radius_m, cx + radius_m, cy + radius_m),
+                             max(edges.cfg.refine_top, 2), mask=lambda x, y: (x - cx) ** 2 + (y - cy) ** 2 <= r2)
+    return reg.best(peaks)
