@@ -5,9 +5,14 @@
 
 Each city is generated once under ``--workdir`` (kept for reruns), then indexed in a fresh subprocess (so
 the peak RSS, ``ru_maxrss``, is that of one indexing run). Printed per city: tiles, seconds per stage
-(read+tile, ground+preprocess, embed, graph, write), total, tiles/s, peak RSS (MiB) over the whole run and
-before the final build of FAISS, SQLite and the kNN graph (the streaming part, which should stay flat as the
-city grows).
+(probe, read+tile, ground+preprocess, embed, raster, graph, write), total, tiles/s, peak RSS (MiB) over the
+whole run, while streaming tiles and after the raster pass (both before the final build of FAISS, SQLite and the
+kNN graph; they should stay flat as the city grows), and the store's size with its rasters' share.
+
+Rasters (``--raster-res``, default 0.5 m; 0 = none): the cities listed in ``--compare-sizes`` (default 1) are
+indexed a second time without rasters, and the cost of the raster layer is printed (time and store size, with
+vs without). ``--rasters-only`` runs only the raster pass (``indexer.raster.build_rasters`` over the city's
+files, in a fresh subprocess each) and prints its time, size and peak RSS per city.
 
 Data (``--synth``): ``city`` = ``indexer.synth.generate_city`` (ray-cast ALS, slow to generate for 9 km²);
 ``boxes`` = LAZ tiles of 500 m with a rolling ground (class 2), random box buildings (class 6) and trees
@@ -139,7 +144,12 @@ def prepare(workdir: Path, km2: float, synth: str, density: float, seed: int) ->
     return d / "als", kind, time.perf_counter() - t
 
 
-def run_one(als: str, out: str, model: str, batch_size: int, workers: int, min_points: int) -> dict:
+def _dir_bytes(root: Path) -> int:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+
+
+def run_one(als: str, out: str, model: str, batch_size: int, workers: int, min_points: int,
+            raster_res: float) -> dict:
     """Index ``als`` into ``out`` in this process; returns the summary as a dict (for the parent)."""
     import shutil
 
@@ -150,10 +160,49 @@ def run_one(als: str, out: str, model: str, batch_size: int, workers: int, min_p
             shutil.rmtree(p)
     emb, which = make_embedder(model)
     cfg = IndexConfig(inputs=[als], out=Path(out), city="bench", batch_size=batch_size, workers=workers,
-                      min_points=min_points, model=model, progress=False)
+                      min_points=min_points, model=model, progress=False, raster_res=raster_res)
     s = run_index(cfg, embedder=emb)  # type: ignore[arg-type]
     return {"embedder": which, "tiles": s.tiles, "skipped": s.skipped, "seconds": s.seconds, "total_s": s.total_s,
-            "peak_rss_mib": s.peak_rss_mib, "peak_rss_stream_mib": s.peak_rss_stream_mib, "summary": s.text()}
+            "peak_rss_mib": s.peak_rss_mib, "peak_rss_stream_mib": s.peak_rss_stream_mib,
+            "peak_rss_raster_mib": s.peak_rss_raster_mib, "store_bytes": _dir_bytes(Path(out)),
+            "raster_bytes": s.raster_bytes, "raster_res": raster_res, "summary": s.text()}
+
+
+def run_rasters(als: str, out: str, raster_res: float) -> dict:
+    """The raster pass alone over ``als`` into ``out``, in this process: seconds, bytes, peak RSS (MiB)."""
+    import resource
+    import shutil
+
+    from indexer.raster import RasterParams, build_rasters, las_sources
+
+    if Path(out).exists():
+        shutil.rmtree(out)
+    files = sorted(Path(als).glob("*.la[sz]"))
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    t = time.perf_counter()
+    sec = build_rasters(las_sources(files, utm_epsg=32611), out, utm_epsg=32611, params=RasterParams(res=raster_res))
+    return {"seconds": time.perf_counter() - t, "bytes": _dir_bytes(Path(out)), "width": sec["width"],
+            "height": sec["height"], "rss_before_mib": rss0,
+            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+def rasters_only(work: Path, sizes: list[float], a: argparse.Namespace) -> int:
+    """``--rasters-only``: the raster pass per city, each in a fresh subprocess."""
+    print("| km² | raster m | cells | seconds | rasters MiB | RSS before MiB | peak RSS MiB |")
+    print("|---|---|---|---|---|---|---|")
+    for km2 in sizes:
+        als, _, _ = prepare(work, km2, a.synth, a.density, a.seed)
+        out = work / f"rasters-{km2:g}km2"
+        proc = subprocess.run([sys.executable, __file__, "--_run-rasters", str(als), str(out), "--raster-res",
+                               str(a.raster_res)], capture_output=True, text=True, cwd=str(REPO))
+        line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("BENCH_JSON ")), None)
+        if proc.returncode != 0 or line is None:
+            print(proc.stdout[-2000:], proc.stderr[-4000:], file=sys.stderr)
+            return 1
+        r = json.loads(line[len("BENCH_JSON "):])
+        print(f"| {km2:g} | {a.raster_res:g} | {r['width']} × {r['height']} | {r['seconds']:.1f}"
+              f" | {r['bytes'] / 2**20:.1f} | {r['rss_before_mib']:.0f} | {r['peak_rss_mib']:.0f} |", flush=True)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -166,40 +215,74 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--min-points", type=int, default=1000)
+    ap.add_argument("--raster-res", type=float, default=0.5, help="raster cell, m (0 = no rasters; default 0.5)")
+    ap.add_argument("--compare-sizes", default="1",
+                    help="city areas (km²) also indexed without rasters, to price the raster layer (default 1)")
     ap.add_argument("--workdir", default=str(REPO / "bench" / "out" / "index"))
+    ap.add_argument("--rasters-only", action="store_true", help="only the raster pass, per city (time, size, RSS)")
     ap.add_argument("--_run-one", nargs=2, metavar=("ALS", "OUT"), help=argparse.SUPPRESS)
+    ap.add_argument("--_run-rasters", nargs=2, metavar=("ALS", "OUT"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a._run_rasters:
+        print("BENCH_JSON " + json.dumps(run_rasters(a._run_rasters[0], a._run_rasters[1], a.raster_res)))
+        return 0
     if a._run_one:
-        res = run_one(a._run_one[0], a._run_one[1], a.model, a.batch_size, a.workers, a.min_points)
+        res = run_one(a._run_one[0], a._run_one[1], a.model, a.batch_size, a.workers, a.min_points, a.raster_res)
         print("BENCH_JSON " + json.dumps(res))
         return 0
     work = Path(a.workdir)
     work.mkdir(parents=True, exist_ok=True)
+    if a.rasters_only:
+        return rasters_only(work, [float(s) for s in a.sizes.split(",") if s.strip()], a)
     rows = []
+    compare = {float(s) for s in a.compare_sizes.split(",") if s.strip()} if a.raster_res > 0 else set()
     for km2 in [float(s) for s in a.sizes.split(",") if s.strip()]:
         als, kind, gen_s = prepare(work, km2, a.synth, a.density, a.seed)
         print(f"[{km2:g} km²] data: {kind} ({gen_s:.0f} s to generate/reuse) in {als}", flush=True)
-        out = work / f"store-{kind}-{km2:g}km2"
-        cmd = [sys.executable, __file__, "--_run-one", str(als), str(out), "--model", a.model,
-               "--batch-size", str(a.batch_size), "--workers", str(a.workers), "--min-points", str(a.min_points)]
-        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=str(REPO))
-        line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("BENCH_JSON ")), None)
-        if proc.returncode != 0 or line is None:
-            print(proc.stdout[-2000:], proc.stderr[-4000:], file=sys.stderr)
-            return 1
-        res = json.loads(line[len("BENCH_JSON "):])
-        print(f"embedder: {res['embedder']}\n{res['summary']}\n", flush=True)
-        rows.append((km2, res))
-    stages = ["read+tile", "ground+preprocess", "embed", "graph", "write"]
-    print("| km² | tiles | " + " | ".join(f"{s} s" for s in stages)
-          + " | total s | tiles/s | peak RSS MiB | streaming peak RSS MiB |")
-    print("|---" * (len(stages) + 6) + "|")
+        for rr in ([a.raster_res, 0.0] if km2 in compare else [a.raster_res]):
+            out = work / f"store-{kind}-{km2:g}km2-r{rr:g}"
+            cmd = [sys.executable, __file__, "--_run-one", str(als), str(out), "--model", a.model,
+                   "--batch-size", str(a.batch_size), "--workers", str(a.workers), "--min-points", str(a.min_points),
+                   "--raster-res", str(rr)]
+            proc = subprocess.run(cmd, capture_output=True, text=True, cwd=str(REPO))
+            line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("BENCH_JSON ")), None)
+            if proc.returncode != 0 or line is None:
+                print(proc.stdout[-2000:], proc.stderr[-4000:], file=sys.stderr)
+                return 1
+            res = json.loads(line[len("BENCH_JSON "):])
+            print(f"embedder: {res['embedder']}\n{res['summary']}\n", flush=True)
+            rows.append((km2, res))
+    _print_table(rows)
+    _print_raster_cost(rows)
+    return 0
+
+
+def _print_table(rows: list[tuple[float, dict]]) -> None:
+    stages = ["probe", "read+tile", "ground+preprocess", "embed", "raster", "graph", "write"]
+    print("| km² | raster m | tiles | " + " | ".join(f"{s} s" for s in stages) + " | total s | tiles/s"
+          " | peak RSS MiB | streaming peak RSS MiB | after rasters RSS MiB | store MiB | rasters MiB |")
+    print("|---" * (len(stages) + 10) + "|")
     for km2, r in rows:
         sec = r["seconds"]
-        print(f"| {km2:g} | {r['tiles']} | " + " | ".join(f"{sec.get(s, 0.0):.1f}" for s in stages)
+        print(f"| {km2:g} | {r['raster_res']:g} | {r['tiles']} | " + " | ".join(f"{sec.get(s, 0.0):.1f}" for s in stages)
               + f" | {r['total_s']:.1f} | {r['tiles'] / max(r['total_s'], 1e-9):.1f} | {r['peak_rss_mib']:.0f}"
-              + f" | {r['peak_rss_stream_mib']:.0f} |")
-    return 0
+              + f" | {r['peak_rss_stream_mib']:.0f} | {r['peak_rss_raster_mib']:.0f}"
+              + f" | {r['store_bytes'] / 2**20:.1f} | {r['raster_bytes'] / 2**20:.1f} |")
+
+
+def _print_raster_cost(rows: list[tuple[float, dict]]) -> None:
+    """Indexing time and store size with vs without rasters, for the cities indexed both ways."""
+    by: dict[float, dict[bool, dict]] = {}
+    for km2, r in rows:
+        by.setdefault(km2, {})[r["raster_res"] > 0] = r
+    for km2, pair in sorted(by.items()):
+        if True in pair and False in pair:
+            w, wo = pair[True], pair[False]
+            dt = 100.0 * (w["total_s"] / max(wo["total_s"], 1e-9) - 1.0)
+            ds = 100.0 * (w["store_bytes"] / max(wo["store_bytes"], 1) - 1.0)
+            print(f"raster layer at {km2:g} km² ({w['raster_res']:g} m): indexing {wo['total_s']:.1f} s → "
+                  f"{w['total_s']:.1f} s ({dt:+.1f} %; raster pass {w['seconds'].get('raster', 0.0):.1f} s), store "
+                  f"{wo['store_bytes'] / 2**20:.1f} → {w['store_bytes'] / 2**20:.1f} MiB ({ds:+.1f} %)")
 
 
 if __name__ == "__main__":

@@ -157,6 +157,87 @@ def bench_handcrafted() -> None:
     print(f"[scancontext] batch 1 p50 {pct(t1, 0.5):.1f} ms; batch 32 {32 / statistics.median(t):.0f} submaps/s")
 
 
+def bench_train_variants(name: str, reps: int, device: torch.device) -> None:
+    """``agloc train``'s step (:func:`model.train.objective_step` + AdamW) with SSL on / off, triplet +
+    InfoNCE vs multi-similarity, 0 / 8 extra hard negatives; then bf16 autocast: forward time of the
+    16-cloud training batch (fp32 vs bf16) and descriptor agreement, and whether a bf16 step runs."""
+    from model.network.objective import TrainingObjective
+    from model.train import GlobalLoss, objective_step
+
+    cfg = get_config(name)
+    q = torch.from_numpy(synthetic_submaps(8, 4096, seed=1)).to(device)
+    d_all = torch.from_numpy(synthetic_submaps(16, 4096, seed=2)).to(device)
+    pos_all = torch.zeros(8, 16, dtype=torch.bool, device=device)
+    pos_all[:, :8] = torch.eye(8, dtype=torch.bool, device=device)
+
+    def step_fn(ssl: bool, kind: str, n_hard: int, bf16: bool) -> Callable[[], float]:
+        torch.manual_seed(0)
+        model = RetrievalModel(cfg).to(device).train()
+        obj = TrainingObjective(model, cfg).to(device).train() if ssl else None
+        opt = torch.optim.AdamW(list(obj.parameters() if obj is not None else model.parameters()), lr=cfg.lr)
+        d, pos = d_all[: 8 + n_hard], pos_all[:, : 8 + n_hard]
+
+        def step() -> float:
+            loss, _, _ = objective_step(obj, model, q, d, pos, ~pos, margin=cfg.triplet_margin,
+                                        ssl_weight=cfg.ssl_weight, nce_weight=1.0 if kind == "triplet" else 0.0,
+                                        nce_temperature=0.1, global_loss=GlobalLoss(kind=kind), bf16=bf16)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if obj is not None:
+                obj.update_teacher(5)
+            return float(loss.detach())
+        return step
+
+    for ssl, kind, n_hard in ((True, "triplet", 0), (False, "triplet", 0), (False, "ms", 0), (False, "ms", 8)):
+        tt = timeit(step_fn(ssl, kind, n_hard, False), reps, warmup=1)
+        print(f"[{name}] agloc-train step, {'SSL + ' if ssl else ''}{kind}{' + InfoNCE' if kind == 'triplet' else ''}, "
+              f"8 + 8{f' + {n_hard} hard' if n_hard else ''} clouds, fp32: {statistics.median(tt):.2f} s "
+              f"(median of {reps}) {cpu_note()}")
+    torch.manual_seed(0)
+    model = RetrievalModel(cfg).to(device).train()
+    batch = torch.cat([q, d_all[:8]])
+    with torch.no_grad():
+        for bf16 in (False, True):
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+                tt = timeit(lambda: model(batch), reps, warmup=1)
+            print(f"[{name}] training-mode forward of 16 clouds, {'bf16 autocast' if bf16 else 'fp32'}: "
+                  f"{statistics.median(tt):.2f} s (median of {reps}) {cpu_note()}")
+        a = model(batch).float()
+        with torch.autocast(device.type, dtype=torch.bfloat16):
+            b = model(batch).float()
+    cos = (torch.nn.functional.normalize(a, dim=1) * torch.nn.functional.normalize(b, dim=1)).sum(1)
+    print(f"[{name}] bf16 vs fp32 descriptors, same weights: cosine min {float(cos.min()):.4f}, "
+          f"mean {float(cos.mean()):.4f}")
+    try:
+        step_fn(False, "ms", 0, True)()
+        print(f"[{name}] bf16 training step: runs")
+    except RuntimeError as e:
+        print(f"[{name}] bf16 training step fails: {str(e).splitlines()[0]}")
+
+
+def bench_erank(models: list[str], data: str, sets: list[int]) -> None:
+    """Effective rank (``exp`` of the entropy of the normalised singular values) of each model's
+    database and query descriptors (queries rotated by the eval's seeded yaws) on the given sets."""
+    from model.campus3d import Campus3D
+    from model.embed import Embedder
+    from model.network.losses import effective_rank
+    from model.train import rotate_batch
+
+    ds = Campus3D(data)
+    for name in models:
+        emb = Embedder.load(name, device="cpu")
+        for k in sets:
+            es = ds.eval_sets[k]
+            db = np.stack([Campus3D.load(r) for r in es.database])
+            qs, _ = rotate_batch(np.stack([Campus3D.load(r) for r in es.queries]), 0)
+            fd, fq = emb.embed(db), emb.embed(qs)
+            sv = np.linalg.svd(fd - fd.mean(0), compute_uv=False)
+            print(f"[erank] {name} set {k}: database {effective_rank(torch.from_numpy(fd)):.2f} ({len(fd)}), "
+                  f"queries {effective_rank(torch.from_numpy(fq)):.2f} ({len(fq)}); top singular direction holds "
+                  f"{100 * sv[0] ** 2 / (sv ** 2).sum():.1f} % of the database variance", flush=True)
+
+
 def main() -> None:
     """CLI."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -165,12 +246,26 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=40, help="batch-1 runs (paper: a quarter)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--no-ops", action="store_true")
+    ap.add_argument("--erank", nargs="+", default=None, metavar="MODEL",
+                    help="only the descriptors' effective rank of these models on --data's --sets")
+    ap.add_argument("--data", default="data/ds-plan1", help="data set of --erank")
+    ap.add_argument("--sets", nargs="+", type=int, default=[0], help="evaluation sets of --erank")
+    ap.add_argument("--train-variants", action="store_true",
+                    help="only the agloc-train step variants (fp32/bf16, triplet/MS, hard negatives) and bf16 parity")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {device}, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, "
           f"load average before: {os.getloadavg()[0]:.2f} (CPUs: {os.cpu_count()})")
+    if args.erank:
+        bench_erank(args.erank, args.data, args.sets)
+        return
+    if args.train_variants:
+        for name in args.configs:
+            bench_train_variants(name, 3, device)
+        print(f"load average after: {os.getloadavg()[0]:.2f}")
+        return
     for name in args.configs:
         big = name == "paper"
         bench_config(name, max(3, args.reps // 4) if big else args.reps, 1 if big else 3, 1 if big else 3, device)

@@ -26,6 +26,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from model.metrics import mean_average_precision, positives_within, recall_at_n  # noqa: E402
+from model.pipeline import InMemoryDatabase, QueryConfig  # noqa: E402
+from model.pipeline import rerank as rerank_stage  # noqa: E402
+from model.pipeline import search as search_stage  # noqa: E402
 from model.rerank import build_database_graph, er_batch, er_single, expanded_reciprocal  # noqa: E402
 from model.rerank.baselines import alpha_qe, ecn, k_reciprocal, superglobal  # noqa: E402
 from model.rerank.knn import l2_normalize  # noqa: E402
@@ -150,10 +153,10 @@ def main() -> None:
             s = fd @ fqn[i]
             lat_fs.append(time.perf_counter() - t)
         t = time.perf_counter()
-        out = er_single(graph, db, query[i], k, n_short=100, fd=fd, sims=s)
+        out = er_single(graph, db, query[i], k, n_short=QueryConfig.shortlist, fd=fd, sims=s)
         lat.append(time.perf_counter() - t)
         t = time.perf_counter()
-        out2 = er_single(graph, db, query[i], k, n_short=100, fd=fd)
+        out2 = er_single(graph, db, query[i], k, n_short=QueryConfig.shortlist, fd=fd)
         lat_full.append(time.perf_counter() - t)
         if i < 3:  # exact against entry 2 with S = {q} ∪ D (entry 2 == entry 1, checked above)
             ref = er_batch(graph, db, query[i:i + 1], k)[0]
@@ -164,10 +167,21 @@ def main() -> None:
         v = np.array(x) * 1e3
         return f"p50 {np.percentile(v, 50):6.2f} ms  p95 {np.percentile(v, 95):6.2f} ms"
 
-    print(f"entry 3  er_single, L=100, per query       : {pct(lat)}  on top of the first search "
+    print(f"entry 3  er_single, L={QueryConfig.shortlist}, per query       : {pct(lat)}  on top of the first search "
           f"(target <= 5 ms), over {nsq} queries; max err vs entry 2 (Q=1) = {err:.2e}")
     print(f"         first search (M,) GEMV alone      : {pct(lat_fs)};  er_single computing it itself: {pct(lat_full)}")
     t_e3 = float(np.median(lat))
+    # the same through the query pipeline's search + rerank stages (what /localize and agloc eval run),
+    # the dense first search single-threaded like the GEMV above
+    mem = InMemoryDatabase(fd, graph=graph, default_k=k)
+    lat_pipe = []
+    for i in range(nsq):
+        t = time.perf_counter()
+        with threadpool_limits(1):
+            [cand] = search_stage(mem, fqn[i:i + 1], QueryConfig.shortlist)
+        rerank_stage(mem, cand, fqn[i], "er", k)
+        lat_pipe.append(time.perf_counter() - t)
+    print(f"         pipeline search + rerank stages   : {pct(lat_pipe)}  (InMemoryDatabase, L={QueryConfig.shortlist})")
 
     # literal reference on a small size
     sys.path.insert(0, str(REPO / "tests"))

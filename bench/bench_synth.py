@@ -1,6 +1,7 @@
 """Benchmark the synthetic city: simulation time per km² and Embree rays/s.
 
     .venv/bin/python bench/bench_synth.py [--size 1000] [--density 14] [--trajectory-km 3]
+                                          [--scanner vlp16] [--style mixed] [--difficulty none]
 
 With ``--size`` below 1000 the per-km² figure is scaled linearly from the measured city (ALS and
 ground walk length both scale with area at a fixed ``--trajectory-km`` per km²); the output says so.
@@ -42,18 +43,25 @@ def main() -> int:
     ap.add_argument("--density", type=float, default=14.0, help="ALS pulses per m²")
     ap.add_argument("--trajectory-km", type=float, default=3.0, help="ground walk length per km²")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scanner", default="vlp16", help="ground scanner profile (indexer/synth/config.py)")
+    ap.add_argument("--style", default="mixed", help="town style")
+    ap.add_argument("--difficulty", default="none", help="difficulty preset (none, hard)")
     args = ap.parse_args()
 
-    from indexer.synth import generate_city
+    from indexer.synth import CityConfig, difficulty_preset, generate_city, scanner_profile
 
     km2 = (args.size / 1000.0) ** 2
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
-        info = generate_city(Path(tmp) / "city", seed=args.seed, size_m=args.size, als_density=args.density,
-                             trajectory_km=args.trajectory_km * km2)
+        cfg = CityConfig(size_m=args.size, trajectory_km=args.trajectory_km * km2, style=args.style,
+                         scanner=args.scanner, difficulty_preset=args.difficulty,
+                         ground=scanner_profile(args.scanner), difficulty=difficulty_preset(args.difficulty))
+        cfg.als.density = args.density
+        info = generate_city(Path(tmp) / "city", seed=args.seed, config=cfg)
         total = time.perf_counter() - t
     sim = sum(v for k, v in info.timings_s.items() if k != "render")
-    print(f"city {args.size:.0f} m ({km2:.3f} km²), density {args.density}/m², walks {args.trajectory_km * km2:.2f} km")
+    print(f"city {args.size:.0f} m ({km2:.3f} km²), density {args.density}/m², walks {args.trajectory_km * km2:.2f} km, "
+          f"scanner {args.scanner}, style {args.style}, difficulty {args.difficulty}")
     print("stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in info.timings_s.items()))
     print(f"ALS points {info.n_als_points:,}; ground scans {info.n_scans}; rays cast {info.rays:,}")
     scaled = "" if km2 >= 1.0 else f" (scaled from {km2:.3f} km², linear in area)"

@@ -36,6 +36,10 @@ def configure_index(parser: argparse.ArgumentParser) -> None:
                         help="which grid centres near the data's edge get a submap (see indexer.tiling)")
     parser.add_argument("--strip-width", type=float, default=1000.0,
                         help="tile the city in strips of this width, m, to bound memory (0 = one strip; default 1000)")
+    parser.add_argument("--raster-res", type=float, default=0.5,
+                        help="cell of the DTM/DSM/nDSM raster layer, m (default 0.5; 0 = no rasters)")
+    parser.add_argument("--skip-bad-files", action="store_true",
+                        help="skip unreadable/corrupt ALS files (listed in the manifest) instead of stopping")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run (STORE.partial/)")
     parser.add_argument("--append", action="store_true", help="add new files to an existing store")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -54,7 +58,7 @@ def run_index(args: argparse.Namespace) -> int:
         tile_size=args.tile_size, stride=args.stride, min_points=args.min_points, model=args.model,
         batch_size=max(1, args.batch_size), workers=max(1, args.workers), resume=args.resume, append=args.append,
         ground=args.ground, index=args.index, policy=args.edge_policy, strip_width=args.strip_width,
-        progress=not args.no_progress and sys.stderr.isatty(),
+        raster_res=args.raster_res, skip_bad_files=args.skip_bad_files, progress=not args.no_progress and sys.stderr.isatty(),
     )
     try:
         summary = _run(cfg)

@@ -13,6 +13,16 @@ embedded in batches and written to checkpoint shards; at the end the shards are 
 overlaps the embedding of the previous batch (same result; on the 2-core development machine ``workers=1`` was
 faster).
 
+Bad files. Before anything is written, each new input is decoded in full in a sandboxed child process
+(``indexer.sandbox.run_sandboxed``, memory and time limits; :func:`probe_inputs`), so a corrupt file can neither
+abort the job with a Rust abort nor hang it mid-way: by default the job stops naming the file and the problem;
+with ``skip_bad_files`` the file is left out and listed in the manifest's ``skipped_sources``.
+
+Rasters. After the tiles, one more streaming pass over the same files writes the raster layer (DTM, DSM, nDSM
+COGs; ``indexer.raster``) into ``STORE.partial/rasters`` (reused by ``--resume`` once complete), which
+``build_store`` links into ``STORE/rasters``. An append recomputes only the raster blocks near the new files and
+copies the others from the old store, with the same result as a from-scratch build. ``raster_res`` 0: none.
+
 Memory. While streaming, the job holds no per-tile state (descriptors and records go to the shards) and the
 tiler buffers only the points inside the current strip's squares, so the peak RSS is set by the strip width and
 the input files' size, not by the city's area. With glibc, the heap is kept from fragmenting with the length of
@@ -108,7 +118,11 @@ class IndexJobError(Exception):
 
 @dataclass
 class IndexConfig:
-    """Parameters of one indexing job (the ``agloc index`` options). Lengths in metres."""
+    """Parameters of one indexing job (the ``agloc index`` options). Lengths in metres; ``raster_res`` is the
+    cell of the raster layer (``indexer.raster``; 0 = no rasters). Each new input is first decoded in a sandboxed
+    child (``indexer.sandbox``) with ``probe_memory_mb`` of address space and ``probe_timeout_s`` s plus 1 s per
+    MB of file; a file that fails stops the job (``skip_bad_files`` false) or is skipped and listed in the
+    manifest's ``skipped_sources``."""
 
     inputs: list[str]
     out: Path
@@ -129,6 +143,10 @@ class IndexConfig:
     progress: bool = True
     chunk_size: int = 1_000_000
     strip_width: float = 1000.0
+    raster_res: float = 0.5
+    skip_bad_files: bool = False
+    probe_memory_mb: int = 4096
+    probe_timeout_s: float = 60.0
 
 
 @dataclass
@@ -145,6 +163,9 @@ class IndexSummary:
     peak_rss_mib: float = 0.0
     resumed_submaps: int = 0
     peak_rss_stream_mib: float = 0.0
+    peak_rss_raster_mib: float = 0.0
+    raster_bytes: int = 0
+    skipped_files: list[str] = field(default_factory=list)
 
     def text(self) -> str:
         """A human-readable summary (the CLI prints it)."""
@@ -154,10 +175,15 @@ class IndexSummary:
             lines.append("skipped: " + ", ".join(f"{n} {why}" for why, n in sorted(self.skipped.items())))
         else:
             lines.append("skipped: none")
+        if self.skipped_files:
+            lines.append("skipped files (unreadable): " + "; ".join(self.skipped_files))
         lines.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items()) + f"; total {self.total_s:.1f} s")
         rate = self.embedded / self.total_s if self.total_s > 0 else 0.0
         lines.append(f"throughput: {rate:.1f} tiles/s; peak RSS {self.peak_rss_mib:.0f} MiB"
-                     f" ({self.peak_rss_stream_mib:.0f} MiB before the final build of FAISS, graph and SQLite)")
+                     f" ({self.peak_rss_stream_mib:.0f} MiB while streaming tiles, {self.peak_rss_raster_mib:.0f} MiB"
+                     " after the rasters, before the final build of FAISS, graph and SQLite)")
+        if self.raster_bytes:
+            lines.append(f"rasters: {self.raster_bytes / 2**20:.1f} MiB")
         return "\n".join(lines)
 
 
@@ -319,6 +345,56 @@ def _tile_dates(gps_time: np.ndarray | None, srcs: Sequence[SourceFile]) -> tupl
         return None, None
     best = max(dates.values())
     return min(d for d, c in dates.items() if c == best), "header_creation_date"
+
+
+def probe_file(path: str) -> int:
+    """Decode every point of a LAS/LAZ/COPC file (run in a sandboxed child by :func:`probe_inputs`); returns the
+    number of points. Raises ``InvalidPointCloud`` for an unreadable file or a point count that differs from the
+    header's."""
+    from indexer.io import iter_las_chunks, las_info
+    from model.errors import InvalidPointCloud
+
+    info = las_info(path)
+    n = 0
+    for pc in iter_las_chunks(path, chunk_size=1_000_000, drop_classes=()):
+        n += len(pc)
+    if n != info.point_count:
+        raise InvalidPointCloud(f"{path}: the header says {info.point_count} points, {n} could be decoded")
+    return n
+
+
+def probe_inputs(paths: Sequence[Path], cfg: IndexConfig) -> tuple[list[Path], list[dict[str, str]]]:
+    """Probe each file in a child process with memory and time limits (:func:`probe_file`), so that a corrupt
+    file can neither abort (a Rust abort in lazrs) nor hang the job mid-way. Returns ``(good paths, skipped
+    [{"path", "name", "reason"}])``; without ``skip_bad_files`` the first bad file raises
+    :class:`IndexJobError` naming it and its problem, before anything is written."""
+    from indexer.sandbox import SandboxLimit, run_sandboxed
+    from model.errors import InvalidPointCloud
+
+    good: list[Path] = []
+    bad: list[dict[str, str]] = []
+    bar = _bar(len(paths), "checking", cfg.progress, "file")
+    for p in paths:
+        bar.update(1)
+        timeout = float(cfg.probe_timeout_s) + p.stat().st_size / 1e6
+        try:
+            run_sandboxed(probe_file, str(p), memory_mb=int(cfg.probe_memory_mb), timeout_s=timeout)
+        except SandboxLimit as exc:
+            why = f"decoding hit the {exc.kind} limit ({exc})"
+        except InvalidPointCloud as exc:
+            why = str(exc).removeprefix(f"{p}: ")
+        except (OSError, RuntimeError) as exc:
+            why = f"unreadable ({exc})"
+        else:
+            good.append(p)
+            continue
+        if not cfg.skip_bad_files:
+            bar.close()
+            raise IndexJobError(f"{p}: {why}; fix or remove the file, or pass --skip-bad-files to index the others")
+        print(f"agloc index: skipping {p}: {why}", file=sys.stderr)
+        bad.append({"path": str(p), "name": p.name, "reason": why})
+    bar.close()
+    return good, bad
 
 
 # --------------------------------------------------------------------------------------------- embedder
@@ -516,6 +592,51 @@ def _model_er_k(embedder: Any) -> int:
     return int(k) if k else DEFAULT_K
 
 
+def _raster_pass(cfg: IndexConfig, partial: Path, sources: Sequence[SourceFile], new_sources: Sequence[SourceFile],
+                 old: Any, extent: tuple[float, float, float, float], utm_epsg: int) -> Path | None:
+    """The raster layer (``indexer.raster``) of the job into ``partial/rasters`` (None with ``raster_res`` 0): one
+    streaming pass over the sources. For an append, only the blocks whose halo touches a new file (or that lie
+    outside the old grid) are computed; the others are copied from the old store. A finished layer (``done``
+    marker) is reused by ``--resume``."""
+    from indexer.raster import RasterError, RasterParams, build_rasters, las_sources
+
+    if cfg.raster_res <= 0:
+        return None
+    out = partial / "rasters"
+    if (out / "done").is_file():
+        return out
+    if out.exists():
+        shutil.rmtree(out)
+    try:
+        params = RasterParams(res=float(cfg.raster_res))
+        if cfg.strip_width <= 0:  # one strip, as for the tiles
+            params = RasterParams(res=float(cfg.raster_res), strip_width_m=1e9)
+    except RasterError as exc:
+        raise IndexJobError(f"--raster-res: {exc}") from exc
+    old_layer = old.rasters if old is not None else None
+    if old_layer is not None and abs(old_layer.res - params.res) > 1e-9:
+        raise IndexJobError(f"--append: --raster-res {params.res} differs from the store's {old_layer.res}")
+    bm, hm = params.block_m, params.halo * params.res + 1.0
+
+    def recompute(bx: int, by: int) -> bool:
+        box = (bx * bm - hm, by * bm - hm, (bx + 1) * bm + hm, (by + 1) * bm + hm)
+        return any(_touches(box, s.utm_bounds) for s in new_sources)
+
+    bar = _bar(None, "rasters", cfg.progress, "block")
+    try:
+        with _large_blocks_mmapped():
+            build_rasters(las_sources([s.path for s in sources], utm_epsg=utm_epsg, crs=cfg.crs,
+                                      chunk_size=cfg.chunk_size),
+                          out, utm_epsg=utm_epsg, extent=extent, params=params, old=old_layer, recompute=recompute,
+                          progress=bar.update)
+    except RasterError as exc:
+        raise IndexJobError(f"rasters: {exc}") from exc
+    finally:
+        bar.close()
+    _atomic_bytes(out / "done", b"ok\n")
+    return out
+
+
 def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None) -> IndexSummary:
     """Run one indexing job (see the module docstring); returns its summary. ``embedder`` overrides
     ``cfg.model`` (tests pass a stand-in)."""
@@ -523,7 +644,7 @@ def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None) -> IndexSu
     from indexer.tiling import TilingReport, faiss_id, grid_index, iter_submaps, submap_centers, tile_id
 
     t_start = time.perf_counter()
-    secs = {"read+tile": 0.0, "ground+preprocess": 0.0, "embed": 0.0, "graph": 0.0, "write": 0.0}
+    secs = {"probe": 0.0, "read+tile": 0.0, "ground+preprocess": 0.0, "embed": 0.0, "raster": 0.0, "graph": 0.0, "write": 0.0}
     out = Path(cfg.out).resolve()
     if cfg.ground not in GROUND_CHOICES:
         raise IndexJobError(f"--ground {cfg.ground!r}: expected one of {', '.join(GROUND_CHOICES)}")
@@ -575,6 +696,15 @@ def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None) -> IndexSu
         new_paths = [p for p in new_paths if str(p) not in known]
         if not new_paths:
             raise IndexJobError("--append: all given files are already in the store")
+    t_probe = time.perf_counter()
+    new_paths, bad_files = probe_inputs(new_paths, cfg)
+    secs["probe"] += time.perf_counter() - t_probe
+    if not new_paths:
+        raise IndexJobError("no readable input files (skipped: " + ", ".join(b["name"] for b in bad_files) + ")")
+    prior = [b for b in (old.manifest.get("skipped_sources") or []) if Path(b["path"]) not in new_paths] \
+        if old is not None else []
+    skipped_sources = sorted({b["path"]: b for b in prior + bad_files}.values(), key=lambda b: b["path"])
+    if old is not None:
         utm_epsg: int | None = old.utm_epsg
         given = parse_utm_zone(cfg.utm_zone)
         if given is not None and given != utm_epsg:
@@ -594,7 +724,7 @@ def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None) -> IndexSu
     else:
         utm_epsg = parse_utm_zone(cfg.utm_zone)
     new_sources, utm_epsg = describe_sources(new_paths, cfg.crs, utm_epsg, progress=cfg.progress)
-    secs["read+tile"] += time.perf_counter() - t0
+    secs["read+tile"] += time.perf_counter() - t0 - secs["probe"]
 
     from indexer.crs import utm_zone_label
 
@@ -639,14 +769,14 @@ def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None) -> IndexSu
         "append_base": old.manifest["files"] if old is not None else None,
         "utm_epsg": utm_epsg, "city": cfg.city, "tile_size": cfg.tile_size, "stride": cfg.stride,
         "min_points": cfg.min_points, "ground": cfg.ground, "policy": cfg.policy, "batch_size": cfg.batch_size,
-        "strip_width": cfg.strip_width,
+        "strip_width": cfg.strip_width, "raster_res": cfg.raster_res,
         "index": cfg.index, "model": model.sha256, "crs": cfg.crs, "job_format": JOB_FORMAT,
     }
     shard_dir = partial / "shards"
     if partial.exists():
         if cfg.resume and (partial / "job.json").is_file():
-            prev = json.loads((partial / "job.json").read_text())
-            if prev != json.loads(json.dumps(fingerprint)):
+            job_prev = json.loads((partial / "job.json").read_text())
+            if job_prev != json.loads(json.dumps(fingerprint)):
                 raise IndexJobError(f"--resume: {partial} belongs to a different job (inputs, parameters or model "
                                   "differ); delete it or run without --resume")
         else:
@@ -798,6 +928,11 @@ def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None) -> IndexSu
     rss_stream = _peak_rss_mib()
     trimmer.now()
     t = time.perf_counter()
+    raster_dir = _raster_pass(cfg, partial, all_source_objs, new_sources, old, extent, utm_epsg)
+    secs["raster"] += time.perf_counter() - t
+    trimmer.now()
+    rss_raster = _peak_rss_mib()
+    t = time.perf_counter()
     shard_desc, recs, shard_skipped = _read_shards(shard_dir, seq)
     secs["write"] += time.perf_counter() - t
     skipped.update(shard_skipped)
@@ -829,7 +964,7 @@ def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None) -> IndexSu
         tile_size=cfg.tile_size, stride=cfg.stride, min_points=cfg.min_points,
         sources=[s.record() for s in all_source_objs], index=cfg.index, default_k=_model_er_k(embedder),
         extra={"ground": cfg.ground, "edge_policy": cfg.policy, "crs": cfg.crs, "batch_size": cfg.batch_size},
-        timings=timings))
+        timings=timings, rasters=raster_dir, skipped_sources=skipped_sources))
     build_s = time.perf_counter() - t
     secs["graph"] += timings.get("graph", 0.0)
     secs["write"] += build_s - timings.get("graph", 0.0)
@@ -844,5 +979,7 @@ def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None) -> IndexSu
     summary = IndexSummary(store=out, tiles=len(all_recs), embedded=n_embedded, kept=kept,
                            skipped=dict(skipped), seconds={k: round(v, 3) for k, v in secs.items()},
                            total_s=time.perf_counter() - t_start, peak_rss_mib=_peak_rss_mib(),
-                           resumed_submaps=resumed, peak_rss_stream_mib=rss_stream)
+                           resumed_submaps=resumed, peak_rss_stream_mib=rss_stream, peak_rss_raster_mib=rss_raster,
+                           raster_bytes=sum(f.stat().st_size for f in (out / "rasters").glob("*.tif")),
+                           skipped_files=[f"{b['name']}: {b['reason']}" for b in bad_files])
     return summary

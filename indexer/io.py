@@ -27,6 +27,17 @@ Errors
     NaN/inf coordinates: the file is refused (never silently dropped) since they mean a broken export;
     note that organized ROS clouds that mark missing returns with NaN must be made dense first.
 
+Header validation (untrusted input)
+    Before any decoder runs, the header's counts and offsets are checked against the bytes present
+    (microseconds, no allocation in proportion to a claimed count): LAS version, header size, point
+    data offset, point format and record length, point count × record length (LAS), every VLR and
+    EVLR inside the file, the LAZ chunk table's offset, version and count (at most one chunk per point
+    and per record length of chunk data), the point count against what the chunk table holds, and
+    each LAZ 1.4 chunk's layer sizes against its bytes; PLY element counts × row sizes and a complete
+    header in the first 64 KiB; PCD FIELDS/SIZE/TYPE/COUNT consistency, POINTS × row size (binary),
+    values × 2 bytes (ASCII) and the binary_compressed size words (LZF expands at most 90×). What
+    still gets through is contained by :mod:`indexer.sandbox` (the service decodes uploads there).
+
 Drop-class policy
     ASPRS noise classes ``model.contract.NOISE_CLASSES`` (7 low noise, 18 high noise) are dropped at
     read time by default; ``drop_classes`` replaces that set (pass ``(*NOISE_CLASSES, 12)`` to drop
@@ -52,7 +63,8 @@ from __future__ import annotations
 import datetime as _dt
 import io
 import os
-from collections.abc import Iterable, Iterator
+import struct
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -341,34 +353,278 @@ def _record_to_cloud(points: Any, has_gps: bool) -> PointCloud:
     )
 
 
-def _check_uncompressed_size(header: laspy.LasHeader, size: int | None, src: str) -> None:
-    if size is None or header.are_points_compressed:
-        return
-    need = int(header.offset_to_point_data) + int(header.point_count) * int(header.point_format.size)
-    if need > size:
-        have = max(0, (size - int(header.offset_to_point_data)) // int(header.point_format.size))
+# ----------------------------------------------------------------------------------------------------
+# header validation before any decoder allocates (LAS/LAZ/COPC): struct reads of the raw header
+
+
+ReadAt = Callable[[int, int], bytes]
+"""``read_at(offset, n)``: up to ``n`` bytes of the source from byte ``offset``."""
+
+_LAS_MIN_RECORD = {0: 20, 1: 28, 2: 26, 3: 34, 4: 57, 5: 63, 6: 30, 7: 36, 8: 38, 9: 59, 10: 67}
+_LAS_MIN_HEADER = {0: 227, 1: 227, 2: 227, 3: 235, 4: 375}
+_VLR_HEADER = 54
+_EVLR_HEADER = 60
+_LASZIP_USER = b"laszip encoded"
+_LASZIP_RECORD = 22204
+_LASZIP_VARIABLE_CHUNK = 0xFFFFFFFF
+
+
+@dataclass
+class _LasHead:
+    """The raw LAS public-header fields the checks need (byte offsets and counts, as in the file)."""
+
+    version: tuple[int, int]
+    header_size: int
+    data_offset: int
+    n_vlrs: int
+    point_format: int
+    compressed: bool
+    record_length: int
+    point_count: int
+    evlr_start: int = 0
+    n_evlrs: int = 0
+
+
+def _read_at(source: Source, data: bytes | None) -> ReadAt:
+    if data is not None:
+        return lambda off, n: data[off : off + n]
+
+    def read(off: int, n: int) -> bytes:
+        with open(source, "rb") as fh:  # type: ignore[arg-type]
+            fh.seek(off)
+            return fh.read(n)
+
+    return read
+
+
+def _parse_las_head(raw: bytes, size: int, src: str) -> _LasHead:
+    if len(raw) < 227:
+        raise InvalidPointCloud(f"{src}: truncated LAS header ({size} bytes; a LAS header needs at least 227)")
+    major, minor = raw[24], raw[25]
+    if major != 1 or minor not in _LAS_MIN_HEADER:
+        raise InvalidPointCloud(f"{src}: unsupported LAS version {major}.{minor} (supported: 1.0 to 1.4)")
+    header_size, data_offset, n_vlrs, fmt_byte, record_length, legacy = struct.unpack_from("<HIIBHI", raw, 94)
+    head = _LasHead((major, minor), header_size, data_offset, n_vlrs, fmt_byte & 0x3F, bool(fmt_byte & 0xC0),
+                    record_length, legacy)
+    if header_size < _LAS_MIN_HEADER[minor]:
         raise InvalidPointCloud(
-            f"{src}: truncated LAS file (header says {header.point_count} points, "
-            f"only {have} fit in its {size} bytes)"
+            f"{src}: corrupt LAS header (header size {header_size} bytes; LAS 1.{minor} needs at least "
+            f"{_LAS_MIN_HEADER[minor]})"
         )
+    if minor >= 4:
+        if len(raw) < 255:
+            raise InvalidPointCloud(f"{src}: truncated LAS 1.4 header ({size} bytes)")
+        head.evlr_start, head.n_evlrs, count64 = struct.unpack_from("<QIQ", raw, 235)
+        head.point_count = count64 or legacy
+    return head
 
 
-def _check_laz_chunk_table(stream: BinaryIO, header: laspy.LasHeader, size: int, src: str) -> None:
-    """LAZ point data starts with the int64 offset of the chunk table; past the end of file = truncated."""
-    pos = stream.tell()
-    try:
-        stream.seek(int(header.offset_to_point_data))
-        raw = stream.read(8)
-    finally:
-        stream.seek(pos)
+def _check_las_layout(head: _LasHead, size: int, src: str) -> None:
+    """Header size, point-data offset, point format and point count × record length against ``size``."""
+    if head.header_size > size or head.data_offset > size:
+        raise InvalidPointCloud(
+            f"{src}: truncated LAS file ({size} bytes, but its header says the point data starts at byte "
+            f"{head.data_offset})"
+        )
+    if head.data_offset < head.header_size:
+        raise InvalidPointCloud(
+            f"{src}: corrupt LAS header (point data offset {head.data_offset} lies inside the "
+            f"{head.header_size}-byte header)"
+        )
+    least = _LAS_MIN_RECORD.get(head.point_format)
+    if least is None:
+        raise InvalidPointCloud(f"{src}: unsupported LAS point format {head.point_format} (supported: 0 to 10)")
+    if head.record_length < least:
+        raise InvalidPointCloud(
+            f"{src}: corrupt LAS header (point record length {head.record_length} bytes; point format "
+            f"{head.point_format} needs at least {least})"
+        )
+    if not head.compressed:
+        need = head.data_offset + head.point_count * head.record_length
+        if need > size:
+            have = max(0, (size - head.data_offset) // head.record_length)
+            raise InvalidPointCloud(
+                f"{src}: truncated LAS file (header says {head.point_count} points, only {have} fit in its "
+                f"{size} bytes)"
+            )
+
+
+def _walk_vlrs(head: _LasHead, read_at: ReadAt, src: str) -> dict[tuple[bytes, int], bytes]:
+    """Check that the VLRs fit between header and point data; return their bodies by (user id, record id)."""
+    room = head.data_offset - head.header_size
+    if head.n_vlrs * _VLR_HEADER > room:
+        raise InvalidPointCloud(
+            f"{src}: corrupt LAS header ({head.n_vlrs} VLRs cannot fit in the {room} bytes between the "
+            f"header and the point data)"
+        )
+    raw = read_at(head.header_size, room)
+    found: dict[tuple[bytes, int], bytes] = {}
+    pos = 0
+    for i in range(head.n_vlrs):
+        if pos + _VLR_HEADER > len(raw):
+            raise InvalidPointCloud(f"{src}: corrupt LAS file (VLR {i + 1} of {head.n_vlrs} runs past the point data)")
+        user = raw[pos + 2 : pos + 18].rstrip(b"\0")
+        record_id, length = struct.unpack_from("<HH", raw, pos + 18)
+        end = pos + _VLR_HEADER + length
+        if end > len(raw):
+            raise InvalidPointCloud(
+                f"{src}: corrupt LAS file (VLR {i + 1} of {head.n_vlrs} is {length} bytes long and runs past "
+                f"the start of the point data)"
+            )
+        found.setdefault((user, record_id), raw[pos + _VLR_HEADER : end])
+        pos = end
+    return found
+
+
+def _check_evlrs(head: _LasHead, read_at: ReadAt, size: int, src: str) -> None:
+    """LAS 1.4 extended VLRs: start offset inside the file and every record within it."""
+    if head.n_evlrs == 0:
+        return
+    if head.evlr_start < head.data_offset or head.evlr_start + head.n_evlrs * _EVLR_HEADER > size:
+        raise InvalidPointCloud(
+            f"{src}: corrupt LAS header ({head.n_evlrs} EVLRs at byte {head.evlr_start} do not fit in the "
+            f"{size}-byte file)"
+        )
+    pos = head.evlr_start
+    for i in range(head.n_evlrs):
+        raw = read_at(pos, _EVLR_HEADER)
+        if len(raw) < _EVLR_HEADER:
+            raise InvalidPointCloud(f"{src}: truncated LAS file (EVLR {i + 1} of {head.n_evlrs} is cut off)")
+        (length,) = struct.unpack_from("<Q", raw, 20)
+        pos += _EVLR_HEADER + length
+        if pos > size:
+            raise InvalidPointCloud(
+                f"{src}: truncated LAS file (EVLR {i + 1} of {head.n_evlrs} is {length} bytes long and runs "
+                f"past the end of the {size}-byte file)"
+            )
+
+
+def _laszip_chunk_size(vlrs: dict[tuple[bytes, int], bytes], src: str) -> int:
+    """The chunk size of the LASzip VLR (points per chunk; 0xFFFFFFFF = variable)."""
+    body = vlrs.get((_LASZIP_USER, _LASZIP_RECORD))
+    if body is None:
+        raise InvalidPointCloud(f"{src}: corrupt LAZ file (compressed points but no LASzip VLR)")
+    if len(body) < 34:
+        raise InvalidPointCloud(f"{src}: corrupt LAZ file (LASzip VLR of {len(body)} bytes, at least 34 needed)")
+    (chunk_size,) = struct.unpack_from("<I", body, 12)
+    (n_items,) = struct.unpack_from("<H", body, 32)
+    if len(body) < 34 + 6 * n_items or n_items == 0:
+        raise InvalidPointCloud(f"{src}: corrupt LAZ file (LASzip VLR lists {n_items} items in {len(body)} bytes)")
+    if chunk_size == 0:
+        raise InvalidPointCloud(f"{src}: corrupt LAZ file (LASzip chunk size 0)")
+    return int(chunk_size)
+
+
+def _check_chunk_table(head: _LasHead, chunk_size: int, read_at: ReadAt, size: int, src: str) -> int:
+    """The chunk table: its offset after the point data start and inside the file, a plausible count;
+    returns the table's byte offset."""
+    raw = read_at(head.data_offset, 8)
     if len(raw) < 8:
         raise InvalidPointCloud(f"{src}: truncated LAZ file (it ends inside its header, at byte {size})")
-    table = int.from_bytes(raw, "little", signed=True)
-    if table > size:
+    (table,) = struct.unpack("<q", raw)
+    if table == -1:  # written as a stream: the offset is in the last 8 bytes
+        (table,) = struct.unpack("<q", read_at(size - 8, 8).rjust(8, b"\0"))
+    if table > size - 8:
         raise InvalidPointCloud(
-            f"{src}: truncated LAZ file (header says {header.point_count} points; the file is {size} bytes "
+            f"{src}: truncated LAZ file (header says {head.point_count} points; the file is {size} bytes "
             f"but its chunk table lies at byte {table})"
         )
+    if table < head.data_offset + 8:
+        raise InvalidPointCloud(f"{src}: corrupt LAZ file (chunk table offset {table} precedes the point data)")
+    version, n_chunks = struct.unpack("<II", read_at(table, 8))
+    most = min(head.point_count, (table - head.data_offset - 8) // head.record_length)  # first point is raw
+    if chunk_size != _LASZIP_VARIABLE_CHUNK:
+        most = min(most, -(-head.point_count // chunk_size))
+    if version != 0 or n_chunks > max(most, 1):
+        raise InvalidPointCloud(
+            f"{src}: corrupt LAZ file (its chunk table at byte {table} claims {n_chunks} chunks, version "
+            f"{version}; at most {max(most, 1)} chunks fit {head.point_count} points in {size} bytes)"
+        )
+    return table
+
+
+# layers per LAZ 1.4 item type (point 14, RGB 14, RGB+NIR 14, wave packet 14); extra bytes (14): one per byte
+_LAZ_LAYERS = {10: 9, 11: 1, 12: 2, 13: 1}
+
+
+def _laz_items(body: bytes) -> list[tuple[int, int]]:
+    """(item type, size) of each item of a LASzip VLR body (already checked to hold them)."""
+    (n_items,) = struct.unpack_from("<H", body, 32)
+    return [struct.unpack_from("<HH", body, 34 + 6 * i) for i in range(n_items)]
+
+
+def _check_laz_layers(
+    head: _LasHead, body: bytes, table: int, chunks: list[tuple[int, int]], read_at: ReadAt, src: str
+) -> None:
+    """LAZ 1.4 (layered) chunks: the layer sizes each chunk announces must fit in that chunk's bytes.
+
+    lazrs allocates (and zero-fills) every layer size it reads before reading the layer, so one
+    flipped size word costs up to 4 GB per layer; here it costs a 4-byte read per layer.
+    """
+    items = _laz_items(body)
+    if not any(t in _LAZ_LAYERS or t == 14 for t, _ in items):
+        return
+    n_layers = sum(_LAZ_LAYERS.get(t, size if t == 14 else 0) for t, size in items)
+    raw_first = sum(size for _, size in items)
+    pos = head.data_offset + 8
+    for i, (_, nbytes) in enumerate(chunks):
+        if pos + nbytes > table:
+            raise InvalidPointCloud(f"{src}: corrupt LAZ file (chunk {i + 1} of {len(chunks)} runs past the chunk table)")
+        raw = read_at(pos + raw_first + 4, 4 * n_layers)
+        if nbytes == 0:
+            continue
+        if len(raw) < 4 * n_layers:
+            raise InvalidPointCloud(f"{src}: truncated LAZ file (chunk {i + 1} of {len(chunks)} is cut off)")
+        layers = sum(struct.unpack(f"<{n_layers}I", raw))
+        room = nbytes - raw_first - 4 - 4 * n_layers
+        if layers > room:
+            raise InvalidPointCloud(
+                f"{src}: corrupt LAZ data (chunk {i + 1} of {len(chunks)} announces {layers} bytes of layers "
+                f"in {max(room, 0)} bytes)"
+            )
+        pos += nbytes
+
+
+def _laz_chunk_table(head: _LasHead, body: bytes, source: Source, data: bytes | None, src: str) -> list[tuple[int, int]]:
+    """(points, bytes) per chunk, decoded by lazrs (after the table's offset and count were checked)."""
+    import lazrs
+
+    stream = _open_binary(source, data)
+    try:
+        with _converting(src, "corrupt LAZ chunk table"):
+            stream.seek(head.data_offset)
+            return [(int(c[0]), int(c[1])) for c in lazrs.read_chunk_table(stream, lazrs.LazVlr(body))]
+    finally:
+        stream.close()
+
+
+def _check_las_header(source: Source, data: bytes | None, size: int, src: str) -> None:
+    """Refuse, in microseconds and before laspy/lazrs allocate anything, a LAS/LAZ/COPC file whose
+    header counts and offsets (point count × record length, VLRs, EVLRs, LAZ chunk table) do not fit
+    the ``size`` bytes present."""
+    if data is None:
+        with open(source, "rb") as fh:  # type: ignore[arg-type]
+            return _check_las_header_with(lambda off, n: (fh.seek(off), fh.read(n))[1], source, data, size, src)
+    return _check_las_header_with(_read_at(source, data), source, data, size, src)
+
+
+def _check_las_header_with(read_at: ReadAt, source: Source, data: bytes | None, size: int, src: str) -> None:
+    head = _parse_las_head(read_at(0, 375), size, src)
+    _check_las_layout(head, size, src)
+    vlrs = _walk_vlrs(head, read_at, src)
+    _check_evlrs(head, read_at, size, src)
+    if head.compressed and head.point_count > 0:
+        table = _check_chunk_table(head, _laszip_chunk_size(vlrs, src), read_at, size, src)
+        body = vlrs[(_LASZIP_USER, _LASZIP_RECORD)]
+        chunks = _laz_chunk_table(head, body, source, data, src)
+        held = sum(n for n, _ in chunks)
+        if head.point_count > held:  # decoding past the last chunk reads the table as point data
+            raise InvalidPointCloud(
+                f"{src}: the LAZ point data ends before the {head.point_count} points its header promises "
+                f"(its chunk table has room for {held}; truncated or corrupt file, or a header point count "
+                f"larger than the file)"
+            )
+        _check_laz_layers(head, body, table, chunks, read_at, src)
 
 
 def _iter_las(
@@ -384,13 +640,13 @@ def _iter_las(
 ) -> Iterator[PointCloud]:
     """Yield filtered chunks; raises InvalidPointCloud when fewer points than promised could be read."""
     size = len(data) if data is not None else Path(source).stat().st_size  # type: ignore[arg-type]
+    _check_las_header(source, data, size, src)
     stream = _open_binary(source, data)
     try:
         with _converting(src, f"not a readable {fmt.upper()} file"):
             reader = laspy.open(stream, mode="r", laz_backend=_LAZ, closefd=False)
         with reader:
             header = reader.header
-            _check_uncompressed_size(header, size, src)
             file_crs, crs_error = _file_crs(header)
             meta = _las_meta(header, fmt, src)
             if crs_error:
@@ -403,8 +659,6 @@ def _iter_las(
             expected = int(header.point_count)
             if expected == 0:
                 raise InvalidPointCloud(f"{src}: the file holds no points (header point count is 0)")
-            if header.are_points_compressed:
-                _check_laz_chunk_table(stream, header, size, src)
             read = dropped = 0
             what = "corrupt LAZ data" if header.are_points_compressed else "corrupt LAS data"
             it = reader.chunk_iterator(chunk_size)
@@ -491,6 +745,7 @@ def _read_copc(
 ) -> PointCloud:
     if bounds is None:
         return _read_las(source, data, src, "copc", drop, None, crs)
+    _check_las_header(source, data, len(data) if data is not None else Path(source).stat().st_size, src)  # type: ignore[arg-type]
     stream = _open_binary(source, data)
     try:
         with _converting(src, "not a readable COPC file"):
@@ -578,8 +833,10 @@ _PLY_SIZES = {
 def _check_ply_size(head: bytes, size: int, src: str) -> None:
     """Refuse a PLY whose header promises more rows than its body can hold (before any allocation)."""
     end = head.find(b"end_header")
+    if end < 0 and size > len(head):
+        raise InvalidPointCloud(f"{src}: corrupt PLY file (no end_header in its first {len(head)} bytes)")
     if end < 0:
-        return  # no complete header in the first bytes: let plyfile report it
+        return  # no complete header in a small file: let plyfile report it
     body_start = head.find(b"\n", end)
     if body_start < 0:
         return
@@ -595,7 +852,11 @@ def _check_ply_size(head: bytes, size: int, src: str) -> None:
             continue
         if parts[0] == "format" and len(parts) > 1:
             ascii_fmt = parts[1] == "ascii"
-        elif parts[0] == "element" and len(parts) >= 3 and parts[2].isdigit():
+        elif parts[0] == "element" and len(parts) >= 3:
+            if not parts[2].isdigit():
+                raise InvalidPointCloud(
+                    f"{src}: corrupt PLY header (element {parts[1]!r} count {parts[2]!r} is not a non-negative integer)"
+                )
             if name:
                 elements.append((name, count, per_row))
             name, count, per_row = parts[1], int(parts[2]), 0
@@ -678,9 +939,102 @@ def _read_ply(
     return _finish_plain(xyz, intensity, src, "ply", bounds, crs, extra)
 
 
+_PCD_HEADER_LINES = 10  # pypcd4 stops reading the header after DATA or this many non-comment lines
+_PCD_SIZES = (1, 2, 4, 8)
+_PCD_MAX_COUNT = 1 << 16  # values per field
+_LZF_MAX_RATIO = 90  # an LZF back-reference (3 bytes) expands to at most 264 bytes
+
+
+def _pcd_header(head: bytes, size: int, src: str) -> tuple[dict[str, list[str]], int] | None:
+    """PCD header keys → values and the byte offset where the data starts; None when a small file
+    ends inside its header (pypcd4 reports it). Refuses a header without DATA where pypcd4 looks."""
+    keys: dict[str, list[str]] = {}
+    pos = lines = 0
+    while lines < _PCD_HEADER_LINES:
+        nl = head.find(b"\n", pos)
+        if nl < 0:
+            if size > len(head):
+                raise InvalidPointCloud(f"{src}: corrupt PCD header (no DATA line in its first {len(head)} bytes)")
+            return None
+        line = head[pos:nl].decode("utf-8", "replace").strip()
+        pos = nl + 1
+        if not line or line.startswith("#"):
+            continue
+        lines += 1
+        parts = line.split()
+        keys[parts[0].upper()] = parts[1:]
+        if parts[0].upper() == "DATA":
+            return keys, pos
+    raise InvalidPointCloud(f"{src}: corrupt PCD header (no DATA line among its first {_PCD_HEADER_LINES} header lines)")
+
+
+def _pcd_ints(keys: dict[str, list[str]], name: str, default: list[int] | None, src: str) -> list[int]:
+    if name not in keys:
+        if default is None:
+            raise InvalidPointCloud(f"{src}: corrupt PCD header (no {name} line)")
+        return default
+    try:
+        values = [int(v) for v in keys[name]]
+    except ValueError:
+        raise InvalidPointCloud(f"{src}: corrupt PCD header ({name} {' '.join(keys[name])!r} is not integers)") from None
+    if any(v < 0 for v in values):
+        raise InvalidPointCloud(f"{src}: corrupt PCD header (negative {name})")
+    return values
+
+
+def _pcd_layout(keys: dict[str, list[str]], src: str) -> tuple[int, int, int]:
+    """(points, bytes per point, values per point) from a PCD header, checked for consistency."""
+    fields = keys.get("FIELDS", [])
+    sizes = _pcd_ints(keys, "SIZE", None, src)
+    counts = _pcd_ints(keys, "COUNT", [1] * len(fields), src)
+    if not fields or not (len(fields) == len(sizes) == len(counts) == len(keys.get("TYPE", []))):
+        raise InvalidPointCloud(
+            f"{src}: corrupt PCD header (FIELDS, SIZE, TYPE and COUNT must list the same number of entries: "
+            f"{len(fields)}, {len(sizes)}, {len(keys.get('TYPE', []))}, {len(counts)})"
+        )
+    if any(s not in _PCD_SIZES for s in sizes) or any(not 1 <= c <= _PCD_MAX_COUNT for c in counts):
+        raise InvalidPointCloud(f"{src}: corrupt PCD header (SIZE {sizes} or COUNT {counts} out of range)")
+    width = _pcd_ints(keys, "WIDTH", [0], src)[:1] or [0]
+    height = _pcd_ints(keys, "HEIGHT", [1], src)[:1] or [1]
+    points = (_pcd_ints(keys, "POINTS", [width[0] * height[0]], src)[:1] or [0])[0]
+    return points, sum(s * c for s, c in zip(sizes, counts, strict=True)), sum(counts)
+
+
+def _check_pcd_header(head: bytes, read_at: ReadAt, size: int, src: str) -> None:
+    """Refuse a PCD whose POINTS × row size (or compressed sizes) do not fit the bytes present."""
+    parsed = _pcd_header(head, size, src)
+    if parsed is None:
+        return  # no DATA line where pypcd4 looks: pypcd4 reports it
+    keys, start = parsed
+    points, row, values = _pcd_layout(keys, src)
+    body = size - start
+    encoding = (keys.get("DATA") or [""])[0].lower()
+    if encoding == "binary" and points * row > body:
+        raise InvalidPointCloud(
+            f"{src}: truncated PCD data (header says {points} points, only {max(body, 0) // max(row, 1)} fit in "
+            f"the {max(body, 0)} bytes that follow the header)"
+        )
+    if encoding == "ascii" and points * values * 2 - 1 > body:
+        raise InvalidPointCloud(
+            f"{src}: truncated PCD data (header says {points} points of {values} values, only {body} bytes follow)"
+        )
+    if encoding == "binary_compressed" and points > 0:
+        raw = read_at(start, 8)
+        if len(raw) < 8:
+            raise InvalidPointCloud(f"{src}: truncated PCD data (no compressed-size words after the header)")
+        packed, unpacked = struct.unpack("<II", raw)
+        if packed > body - 8 or unpacked < points * row or unpacked > packed * _LZF_MAX_RATIO + 64:
+            raise InvalidPointCloud(
+                f"{src}: corrupt PCD data (binary_compressed: {packed} compressed bytes of {body - 8} present "
+                f"should hold {unpacked} bytes, and {points} points need {points * row})"
+            )
+
+
 def _read_pcd(
     source: Source, data: bytes | None, src: str, bounds: BoundsXY | None, crs: pyproj.CRS | None
 ) -> PointCloud:
+    size = len(data) if data is not None else Path(source).stat().st_size  # type: ignore[arg-type]
+    _check_pcd_header(_head(source, data, 65536), _read_at(source, data), size, src)
     stream = _open_binary(source, data)
     try:
         with _converting(src, "not a readable PCD file (corrupt or truncated)"):
@@ -807,6 +1161,7 @@ def las_info(path: str | os.PathLike) -> LasInfo:
     fmt = sniff_format(_head(p, None))
     if fmt not in ("las", "laz", "copc"):
         raise UnsupportedFormat(f"{src}: not a LAS/LAZ/COPC file")
+    _check_las_header(p, None, p.stat().st_size, src)
     with _converting(src, f"not a readable {fmt.upper()} header"):
         with laspy.open(p, mode="r", laz_backend=_LAZ) as reader:
             h = reader.header

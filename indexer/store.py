@@ -1,12 +1,13 @@
 """The geo-tagged store: one directory, no server.
 
-Layout of a store directory (``FORMAT_VERSION`` 1)::
+Layout of a store directory (``FORMAT_VERSION`` 2)::
 
     STORE/
       manifest.json        format + version, model (name, config, sha256 of weights), descriptor size,
                            UTM zone/EPSG, tile size and stride, counts, source files (size + sha256),
                            creation time, FAISS index kind, graph parameters, and "files": the size and
-                           sha256 of every other file of the store (the manifest itself excluded)
+                           sha256 of every other file of the store (the manifest itself excluded), "rasters"
+                           (see rasters/), "skipped_sources": inputs left out as unreadable (``--skip-bad-files``)
       descriptors.npy      (M, C) float32, the raw descriptors in row order (``np.load(mmap_mode="r")``)
       faiss_ids.npy        (M,) int64, the FAISS id of each row, strictly increasing (rows are sorted by id)
       descriptors.faiss    ``IndexIDMap2`` over ``IndexFlatIP`` (exact inner product) on the L2-normalised
@@ -18,6 +19,15 @@ Layout of a store directory (``FORMAT_VERSION`` 1)::
                            ``tiles_wgs84_rtree`` (degrees); the R*Tree ``id`` is the row.
       graph/               the database kNN graph, whatever ``model.rerank.DatabaseGraph.save`` writes
                            (absent, and ``manifest["graph"]`` null, for a store of fewer than 2 tiles)
+      rasters/             dtm.tif, dsm.tif, ndsm.tif: city-wide height rasters in the store's UTM zone as Cloud
+                           Optimized GeoTIFFs (format in ``indexer.raster``); ``manifest["rasters"]`` holds their
+                           res, epsg, bands, bounds, size, transform and overviews. A store built without ALS
+                           points (``build_store`` without ``rasters=``, e.g. the service tests' stores, or
+                           ``agloc index --raster-res 0``) has no ``rasters/``, ``manifest["rasters"]`` null and
+                           ``Store.rasters`` None.
+
+Version 2 added the raster layer; :meth:`Store.open` refuses a version-1 store with a message that says how to
+rebuild it (``agloc index ALS... --out STORE``).
 
 Rows are ordered by FAISS id, so the same tiles always give byte-identical files (``created_utc`` in the
 manifest aside). A tile's FAISS id packs its UTM zone and grid indices (``indexer.tiling.faiss_id``), so ids
@@ -45,10 +55,11 @@ from typing import Any
 import numpy as np
 
 from model.files import sha256_file
+from model.rerank.er import DEFAULT_K, DEFAULT_K_MAX
 
 FORMAT_NAME = "agloc-store"
-FORMAT_VERSION = 1
-"""Bumped on any incompatible change of the layout; :meth:`Store.open` refuses other versions."""
+FORMAT_VERSION = 2
+"""Bumped on any incompatible change of the layout; :meth:`Store.open` refuses other versions (2: rasters/)."""
 
 MANIFEST = "manifest.json"
 DESCRIPTORS = "descriptors.npy"
@@ -56,6 +67,7 @@ FAISS_IDS = "faiss_ids.npy"
 FAISS_INDEX = "descriptors.faiss"
 TILES_DB = "tiles.sqlite"
 GRAPH_DIR = "graph"
+RASTER_DIR = "rasters"
 
 IVFPQ_AUTO_MIN_TILES = 200_000
 """With ``index="auto"``, stores with at least this many tiles get an IVF-PQ first-stage index."""
@@ -64,13 +76,6 @@ EXACT_FILTER_MAX_ROWS = 16_384
 """Geo-filtered searches over at most this many allowed rows are done as an exact numpy dot product over
 those rows of ``descriptors.npy`` (faster than a FAISS selector for small sets, and exact even with IVF-PQ);
 larger allowed sets go through FAISS with an ``IDSelectorBatch``."""
-
-DEFAULT_K = 30
-"""Default ER neighbourhood size ``k`` (the paper's best AR@1 on the urban data set is at k = 35, mAP at 50;
-30 is the value its tables report for CS-Urban-Scenes)."""
-
-DEFAULT_K_MAX = 64
-"""Neighbours per row kept in the database kNN graph (upper bound for ``k``)."""
 
 DEFAULT_NPROBE = 16
 """IVF lists visited per IVF-PQ search."""
@@ -341,6 +346,28 @@ def _atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def _add_rasters(out: Path, src_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """Link (else copy) the COGs of ``src_dir`` into ``out/rasters/``; returns the manifest's ``rasters`` section."""
+    from indexer.raster import BANDS, RasterError, describe_rasters
+
+    dst = out / RASTER_DIR
+    dst.mkdir()
+    for b in BANDS:
+        f = Path(src_dir) / f"{b}.tif"
+        if not f.is_file():
+            raise StoreError(f"{src_dir}: missing raster {f.name}")
+        try:
+            os.link(f, dst / f.name)
+        except OSError:
+            import shutil
+
+            shutil.copy2(f, dst / f.name)
+    try:
+        return describe_rasters(dst, RASTER_DIR)
+    except RasterError as exc:
+        raise StoreError(str(exc)) from exc
+
+
 def build_store(
     out_dir: str | os.PathLike[str],
     *,
@@ -359,6 +386,8 @@ def build_store(
     extra: dict[str, Any] | None = None,
     created_utc: str | None = None,
     timings: dict[str, float] | None = None,
+    rasters: str | os.PathLike[str] | None = None,
+    skipped_sources: Sequence[dict[str, Any]] = (),
 ) -> Path:
     """Write a complete store into ``out_dir`` (created; must be empty or absent) and return its path.
 
@@ -366,7 +395,10 @@ def build_store(
     ``sources``: one JSON-safe dict per source file (path, size_bytes, sha256, crs, ...), recorded as given.
     ``index``: "flat" | "ivfpq" | "auto" (IVF-PQ from :data:`IVFPQ_AUTO_MIN_TILES` tiles).
     The manifest is written last, so a directory without one is never a store. ``timings``, when given, receives
-    seconds per step (``faiss``, ``sqlite``, ``graph``, ``checksums``).
+    seconds per step (``faiss``, ``sqlite``, ``graph``, ``checksums``). ``rasters``: a directory written by
+    ``indexer.raster.build_rasters``; its COGs are hard-linked (else copied) into ``rasters/`` (None: no raster
+    layer, ``manifest["rasters"]`` null). ``skipped_sources``: input files left out as unreadable (path, name,
+    reason), recorded as given in ``manifest["skipped_sources"]``.
     """
     import time
 
@@ -440,6 +472,9 @@ def build_store(
     t3 = time.perf_counter()
     tm["graph"] = t3 - t2
 
+    raster_info = _add_rasters(out, rasters) if rasters is not None else None
+    if raster_info is not None and int(raster_info["epsg"]) != int(utm_epsg):
+        raise StoreError(f"rasters are in EPSG:{raster_info['epsg']}, the store in EPSG:{utm_epsg}")
     n_src = len(sources)
     manifest: dict[str, Any] = {
         "format": FORMAT_NAME,
@@ -458,9 +493,11 @@ def build_store(
                    "graph_rows": graph_info["rows"] if graph_info else 0, "sources": n_src},
         "index": index_info,
         "graph": graph_info,
+        "rasters": raster_info,
         "rerank": {"default_k": int(graph_info["k_default"] if graph_info else default_k),
                    "k_max": graph_info["k_max"] if graph_info else 0},
         "sources": [dict(s) for s in sources],
+        "skipped_sources": [dict(s) for s in skipped_sources],
         "extra": extra or {},
         "files": _file_entries(out),
     }
@@ -487,12 +524,40 @@ def read_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
         raise StoreError(f"{root}: not an agloc store (manifest format is {manifest.get('format')!r})")
     ver = manifest.get("format_version")
+    if isinstance(ver, int) and ver < FORMAT_VERSION:
+        raise StoreError(
+            f"{root}: store format version {ver} is older than this agloc's version {FORMAT_VERSION} (which adds the"
+            f" raster layer); rebuild the store from its ALS files: agloc index ALS_FILES... --out {root}.v{FORMAT_VERSION}"
+            " (the same --city/--model options; the source files are listed in its manifest.json)"
+        )
     if ver != FORMAT_VERSION:
         raise StoreError(
             f"{root}: store format version {ver} is not supported by this agloc (it reads version {FORMAT_VERSION});"
             " re-index the city with this version"
         )
     return manifest
+
+
+def _open_rasters(root: Path, manifest: dict[str, Any]) -> Any:
+    """The store's ``RasterLayer`` (None when ``manifest["rasters"]`` is null), checked against the manifest."""
+    sec = manifest.get("rasters")
+    if not sec:
+        return None
+    from indexer.raster import RasterError, RasterLayer
+
+    try:
+        layer = RasterLayer.open(root / str(sec.get("dir", RASTER_DIR)))
+    except RasterError as exc:
+        raise StoreError(f"{root}: {exc}") from exc
+    got = layer.section(str(sec.get("dir", RASTER_DIR)))
+    for key in ("epsg", "res", "width", "height", "transform"):
+        if got[key] != sec.get(key):
+            layer.close()
+            raise StoreError(f"{root}: rasters {key} {got[key]} differs from the manifest's {sec.get(key)}")
+    if int(sec["epsg"]) != int(manifest["utm_epsg"]):
+        layer.close()
+        raise StoreError(f"{root}: rasters are in EPSG:{sec['epsg']}, the store in EPSG:{manifest['utm_epsg']}")
+    return layer
 
 
 def _tile_from_row(r: sqlite3.Row | tuple[Any, ...]) -> Tile:
@@ -509,12 +574,15 @@ _TILE_COLS = ("row, faiss_id, tile_id, grid_i, grid_j, easting, northing, xmin, 
 class Store:
     """A store opened read-only (see the module docstring for the layout).
 
-    Thread-safe for concurrent searches and tile look-ups (SQLite access is serialised by a lock).
+    Thread-safe for concurrent searches, tile look-ups and raster windows (SQLite access is serialised by a lock;
+    the raster layer lends each reader its own GDAL handle). ``rasters``: the ``indexer.raster.RasterLayer``, or None
+    for a store without rasters.
     """
 
     def __init__(self, path: Path, manifest: dict[str, Any], descriptors: np.ndarray, faiss_ids: np.ndarray,
-                 index: Any, con: sqlite3.Connection, graph: Any) -> None:
+                 index: Any, con: sqlite3.Connection, graph: Any, rasters: Any = None) -> None:
         self.path = path
+        self.rasters = rasters
         self.manifest = manifest
         self.descriptors = descriptors
         self.faiss_ids = faiss_ids
@@ -610,12 +678,28 @@ class Store:
                 con.close()
                 raise StoreError(f"{root}: missing the kNN graph directory {gdir.name}/")
             graph = _load_graph(gdir)
-        return cls(root, manifest, desc, fids, index, con, graph)
+        try:
+            rasters = _open_rasters(root, manifest)
+        except StoreError:
+            con.close()
+            raise
+        return cls(root, manifest, desc, fids, index, con, graph, rasters)
 
     def close(self) -> None:
-        """Close the SQLite connection (the memory maps go with the object)."""
+        """Close the SQLite connection and the raster handles (the memory maps go with the object)."""
         with self._lock:
             self._con.close()
+        if self.rasters is not None:
+            self.rasters.close()
+
+    def raster_window(self, bounds: tuple[float, float, float, float], res: float, band: str = "ndsm") -> Any:
+        """``indexer.raster.RasterLayer.window``: a ``model.registration.MapWindow`` of ``band`` over ``bounds``
+        (x_min, y_min, x_max, y_max; metres, the store's UTM zone) at ``res`` metres. ``StoreError`` for a store
+        without rasters."""
+        if self.rasters is None:
+            raise StoreError(f"{self.path}: this store has no raster layer (indexed with --raster-res 0 or built"
+                             " without ALS points)")
+        return self.rasters.window(bounds, res, band)
 
     def __enter__(self) -> Store:
         return self
@@ -891,6 +975,17 @@ def verify_store(path: str | os.PathLike[str], *, check_sources: bool = False) -
             got["graph rows"] = _graph_rows(_load_graph(root / str(manifest["graph"].get("dir", GRAPH_DIR))))
         except Exception as exc:  # noqa: BLE001 - any failure to load is a verification failure
             check(False, f"graph unreadable: {exc}")
+    sec = manifest.get("rasters")
+    if sec:
+        from indexer.raster import check_rasters
+
+        if int(sec.get("epsg", -1)) != int(manifest["utm_epsg"]):
+            check(False, f"rasters: EPSG:{sec.get('epsg')} in the manifest, the store is EPSG:{manifest['utm_epsg']}")
+        for b, ent in sorted((sec.get("bands") or {}).items()):
+            if str(ent.get("path")) not in files:
+                check(False, f"{ent.get('path')}: raster band {b} not listed in the manifest's files")
+        for ok, msg in check_rasters(root, sec):
+            check(ok, msg)
     if check_sources:
         for src in manifest.get("sources") or []:
             sp = Path(src["path"])

@@ -38,6 +38,12 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
                         help="weight of the extra in-batch InfoNCE term (0 = the paper's triplet alone, which "
                         "collapsed on our data; default 1)")
     parser.add_argument("--nce-temperature", type=float, default=0.1)
+    parser.add_argument("--loss", default="triplet", choices=["triplet", "ms"],
+                        help="scene-level loss: the paper's batch-hard triplet or multi-similarity (default triplet)")
+    parser.add_argument("--hard-negatives", type=int, default=0,
+                        help="extra aerial submaps per step, geographically distant, mined from a descriptor bank")
+    parser.add_argument("--init", default=None,
+                        help="start from these weights (shipped name or .safetensors of the same config)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:1, ...")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
@@ -53,7 +59,8 @@ def run_train(args: argparse.Namespace) -> int:
     s = train(args.data, args.out, config=args.config, epochs=args.epochs, seed=args.seed, ssl=not args.no_ssl,
               batch_queries=args.batch_queries, lr=args.lr, device=args.device, resume=args.resume,
               max_steps_per_epoch=args.steps_per_epoch, num_threads=args.threads, progress=not args.no_progress,
-              stop_after_epochs=args.stop_after, nce_weight=args.nce_weight, nce_temperature=args.nce_temperature)
+              stop_after_epochs=args.stop_after, nce_weight=args.nce_weight, nce_temperature=args.nce_temperature,
+              global_loss=args.loss, hard_negatives=args.hard_negatives, init=args.init)
     last = s["history"][-1] if s["history"] else {}
     print(json.dumps({k: s.get(k) for k in ("out_dir", "config", "epochs_done", "epochs", "global_step", "finished",
                                             "wall_s", "weights", "model_hash", "best")} | {"last_epoch": last},

@@ -27,29 +27,31 @@ indexed place. When ``ratio > max_density_ratio`` (calibrated by the eval: the `
 of held-out queries whose rank-1 answer is correct) the confidence is capped at
 ``low_confidence / 2`` (:func:`area_capped`).
 
-The same definitions as ``indexer.localizer.estimate_position`` (which the service uses), so a
-radius and threshold calibrated here apply there. :func:`calibrate_radius` is the ``coverage``
+:func:`fuse_and_explain` is what the query pipeline (:func:`model.pipeline.estimate`, used by the service
+and the eval alike) runs: :func:`fuse_position` under a :class:`Calibration`, with the radius and a note. :func:`calibrate_radius` is the ``coverage``
 quantile of the estimate errors on held-out queries (the model card's ``calibration.radius_m_90``);
 :func:`coverage_quantile` gives ``max_density_ratio`` the same way.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
-from model.contract import TILE_SIZE_M
+from model.contract import POSITIVE_RADIUS_M, TILE_SIZE_M
 
 DEFAULT_TOP_N: int = 5
-"""Candidates fused (as the service's ``ESTIMATE_TOP_N``)."""
+"""Candidates fused (``model.pipeline.QueryConfig.estimate_top_n``)."""
 
 DEFAULT_SEPARATION_REF: float = 0.5
-"""Separation that counts as fully distinct (as the service's ``Calibration.separation_ref``)."""
+"""Separation that counts as fully distinct (:attr:`Calibration.separation_ref`)."""
 
 DEFAULT_LOW_CONFIDENCE: float = 0.3
 """Confidence below which an answer is flagged as probably outside the indexed area / matching nothing
-(the service's ``Calibration.low_confidence``)."""
+(:attr:`Calibration.low_confidence`)."""
 
 DEFAULT_DENSITY_K: int = 20
 """Neighbours of the out-of-area density ratio (:func:`density_ratio`)."""
@@ -61,9 +63,11 @@ calibrates ``max_density_ratio``)."""
 
 @dataclass(frozen=True)
 class Estimate:
-    """``xy (2,)`` metres (the candidates' frame, e.g. UTM easting/northing), ``confidence`` in
-    ``[0, 1]``, ``n_support`` candidates fused, ``consistency``, ``separation``, ``density_ratio``
-    (None: not given) and ``out_of_area`` (the ratio exceeded the threshold; see the module)."""
+    """The one position estimate: ``xy (2,)`` metres (the candidates' frame, e.g. UTM easting/northing),
+    ``confidence`` in ``[0, 1]``, ``n_support`` candidates fused, ``consistency``, ``separation``,
+    ``density_ratio`` (None: not given), ``out_of_area`` (the ratio exceeded the threshold; see the
+    module), ``radius_m`` (the calibrated 90 % radius, metres; None from :func:`fuse_position` alone)
+    and ``note`` (the confidence in words; set by :func:`fuse_and_explain`)."""
 
     xy: np.ndarray
     confidence: float
@@ -72,6 +76,145 @@ class Estimate:
     separation: float
     density_ratio: float | None = None
     out_of_area: bool = False
+    radius_m: float | None = None
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class PoseCalibration:
+    """Thresholds and error quantiles of the registration's pose, measured by ``agloc eval-pose`` on a held-out
+    synthetic city (model card ``calibration.pose``; :func:`calibrate_pose`).
+
+    min_score / min_ratio: a pose is ``verified`` when its ZNCC ``score`` and ``peak_ratio`` (see
+    :mod:`model.registration`) both reach them. radius_m_90 / heading_deg_90: 90 % of the verified
+    held-out poses lie within them of the truth (metres, degrees). source: where these came from.
+    """
+
+    min_score: float = 0.15
+    min_ratio: float = 1.3
+    radius_m_90: float = 2.0
+    heading_deg_90: float = 3.0
+    source: str = "default"
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any] | None, source: str) -> PoseCalibration:
+        """Read the ``calibration.pose`` mapping; the defaults when absent."""
+        if not data:
+            return cls()
+        return cls(min_score=float(data["min_score"]), min_ratio=float(data["min_ratio"]),
+                   radius_m_90=float(data["radius_m_90"]), heading_deg_90=float(data["heading_deg_90"]),
+                   source=source)
+
+    def to_mapping(self) -> dict[str, float]:
+        """The ``calibration.pose`` mapping of a model card."""
+        return {"min_score": round(self.min_score, 4), "min_ratio": round(self.min_ratio, 4),
+                "radius_m_90": round(self.radius_m_90, 3), "heading_deg_90": round(self.heading_deg_90, 3)}
+
+
+@dataclass(frozen=True)
+class Pose:
+    """The sensor's metric pose from registration: ``easting`` / ``northing`` metres (the database's frame,
+    UTM), ``yaw_rad`` counter-clockwise from east, ``score`` / ``peak_ratio`` as in
+    :class:`model.registration.Registration`, ``verified`` against a :class:`PoseCalibration`,
+    ``radius_m`` / ``heading_sigma_deg`` its calibrated 90 % bounds (for an unverified pose: the
+    retrieval's radius and 180), ``mode`` ``"candidates"`` or ``"prior"``."""
+
+    easting: float
+    northing: float
+    yaw_rad: float
+    score: float
+    peak_ratio: float
+    verified: bool
+    radius_m: float
+    heading_sigma_deg: float
+    mode: str
+
+    @property
+    def heading_deg(self) -> float:
+        """Compass heading of the sensor's +x axis, degrees clockwise from north, in [0, 360)."""
+        return float((90.0 - np.degrees(self.yaw_rad)) % 360.0)
+
+
+def calibrate_pose(score: np.ndarray, ratio: np.ndarray, err_m: np.ndarray, heading_err_deg: np.ndarray,
+                   outside_score: np.ndarray, outside_ratio: np.ndarray, *, wrong_m: float = 10.0,
+                   max_wrong: float = 0.005, max_outside: float = 0.01, coverage: float = 0.9) -> PoseCalibration:
+    """Fit :class:`PoseCalibration` on held-out answers.
+
+    score, ratio, err_m, heading_err_deg: ``(Q,)`` of in-area poses (err inf / score -inf when none);
+    outside_score, outside_ratio: ``(R,)`` of scans from outside the indexed area. Among the
+    (min_score, min_ratio) pairs on a grid of the observed values, the one verifying the most in-area
+    poses while verified-but-wrong (error > ``wrong_m``) stays ≤ ``max_wrong`` of the in-area scans and
+    verified outside scans ≤ ``max_outside`` of the outside scans; then the ``coverage`` quantiles of
+    the verified poses' errors. Raises ValueError when no pair meets the bounds.
+    """
+    s, r, e = (np.asarray(a, np.float64) for a in (score, ratio, err_m))
+    os_, or_ = np.asarray(outside_score, np.float64), np.asarray(outside_ratio, np.float64)
+    best: tuple[int, float, float] | None = None
+    for ts in np.unique(np.round(np.concatenate([s[np.isfinite(s)], os_]), 3)):
+        for tr in (1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.8, 2.0):
+            v = (s >= ts) & (r >= tr)
+            wrong = float(np.mean(v & (e > wrong_m))) if len(v) else 0.0
+            out = float(np.mean((os_ >= ts) & (or_ >= tr))) if len(os_) else 0.0
+            if wrong <= max_wrong and out <= max_outside and (best is None or v.sum() > best[0]):
+                best = (int(v.sum()), float(ts), float(tr))
+    if best is None or best[0] == 0:
+        raise ValueError("no verification threshold keeps wrong and outside answers within bounds")
+    v = (s >= best[1]) & (r >= best[2])
+    h = np.asarray(heading_err_deg, np.float64)[v]
+    return PoseCalibration(min_score=best[1], min_ratio=best[2], radius_m_90=float(np.quantile(e[v], coverage)),
+                           heading_deg_90=float(np.quantile(h, coverage)), source="calibrate_pose")
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Numbers the eval measures on the held-out synthetic city; read from the store or the model card.
+
+    radius_m_90: radius (m) around the estimate that holds the truth for 90 % of held-out queries
+    (key ``calibration.radius_m_90``; default :data:`model.contract.POSITIVE_RADIUS_M`).
+    separation_ref: the distance separation (see :func:`fuse_position`) that counts as fully distinct.
+    low_confidence: confidence below which the estimate is flagged as probably outside the indexed area /
+    matching nothing. max_density_ratio: when set (the eval's :data:`AREA_TEST_KEEP` quantile of the
+    density ratio of held-out queries answered correctly), a :func:`density_ratio` above it caps the
+    confidence at half of ``low_confidence`` (None: no out-of-area test). density_k: the ratio's k.
+    source: where these came from. pose: the registration's :class:`PoseCalibration` (key ``calibration.pose``).
+    """
+
+    radius_m_90: float = POSITIVE_RADIUS_M
+    separation_ref: float = DEFAULT_SEPARATION_REF
+    low_confidence: float = DEFAULT_LOW_CONFIDENCE
+    max_density_ratio: float | None = None
+    density_k: int = DEFAULT_DENSITY_K
+    source: str = "default"
+    pose: PoseCalibration = field(default_factory=PoseCalibration)
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any] | None, source: str) -> Calibration | None:
+        """Build from a ``calibration`` mapping; None when it holds no ``radius_m_90``."""
+        if not data or data.get("radius_m_90") is None:
+            return None
+        return cls(
+            radius_m_90=float(data["radius_m_90"]),
+            separation_ref=float(data.get("separation_ref", cls.separation_ref)),
+            low_confidence=float(data.get("low_confidence", cls.low_confidence)),
+            max_density_ratio=None if data.get("max_density_ratio") is None else float(data["max_density_ratio"]),
+            density_k=int(data.get("density_k", cls.density_k)),
+            source=source,
+            pose=PoseCalibration.from_mapping(data.get("pose"), source),
+        )
+
+    @classmethod
+    def resolve(cls, store: Any, embedder: Any = None) -> Calibration:
+        """The store manifest's ``calibration`` (top level or under ``extra``), else the model card's
+        (``embedder.card`` or a mapping ``embedder.config``), else the defaults."""
+        manifest = getattr(store, "manifest", None) or {}
+        found = cls.from_mapping(manifest.get("calibration"), "store manifest") or cls.from_mapping(
+            (manifest.get("extra") or {}).get("calibration"), "store manifest"
+        )
+        for attr in ("card", "config"):
+            card = getattr(embedder, attr, None)
+            if found is None and isinstance(card, Mapping):
+                found = cls.from_mapping(card.get("calibration"), "model card")
+        return found or cls()
 
 
 def fuse_position(
@@ -121,6 +264,37 @@ def fuse_position(
     return Estimate(xy=xy, confidence=area_capped(conf, density_ratio, max_density_ratio, low_confidence),
                     n_support=int(near.sum()), consistency=consistency, separation=float(separation),
                     density_ratio=density_ratio, out_of_area=outside)
+
+
+def fuse_and_explain(centers_xy: np.ndarray, distances: np.ndarray, area_ratio: float | None, *,
+                     tile_size: float = TILE_SIZE_M, calibration: Calibration | None = None,
+                     top_n: int = DEFAULT_TOP_N) -> Estimate:
+    """:func:`fuse_position` under ``calibration`` (default :class:`Calibration`), with its ``radius_m_90``
+    and a note for people.
+
+    centers_xy: ``(L, 2)`` metres, the shortlist in final order (best first); distances: ``(L,)`` the
+    re-ranker's distances in that order; area_ratio: the query's :func:`density_ratio` (None: no test).
+    """
+    cal = calibration or Calibration()
+    est = fuse_position(centers_xy, distances, tile_size=tile_size, top_n=top_n, separation_ref=cal.separation_ref,
+                        density_ratio=area_ratio, max_density_ratio=cal.max_density_ratio,
+                        low_confidence=cal.low_confidence)
+    n = min(int(top_n), len(np.asarray(distances).reshape(-1)))
+    if est.out_of_area:
+        note = (
+            f"low confidence: the scan probably lies outside the indexed area (it lies {area_ratio:.1f}x farther "
+            f"from its nearest tiles than they lie from their neighbours; correct answers on the held-out city "
+            f"mostly stay below {cal.max_density_ratio:.1f}x)"
+        )
+    elif est.confidence < cal.low_confidence:
+        note = (
+            "low confidence: the scan probably lies outside the indexed area or matches nothing "
+            f"(best match barely better than the other candidates: separation {est.separation:.2f}, "
+            f"{est.n_support}/{n} top matches agree)"
+        )
+    else:
+        note = f"{est.n_support}/{n} top matches agree within {tile_size:g} m; separation {est.separation:.2f}"
+    return replace(est, radius_m=float(cal.radius_m_90), note=note)
 
 
 def density_ratio(query_dist: np.ndarray, rows: np.ndarray, db_sims: np.ndarray,

@@ -5,17 +5,18 @@ city's aerial submaps) and one embedder (a trained model or the hand-crafted bas
 
 * queries are rotated about z by seeded random yaws (``rotate_queries``; "unknown heading": the
   service receives scans in the sensor frame) or left in the data set's east/north frame ("aligned");
-* rankings: ``initial`` (cosine), ``er_single`` (single-query ER, S = {q} ∪ D on the database graph,
-  what ``/localize`` does: the ``shortlist`` = 100 nearest by cosine re-ranked by d_final, the rest
-  after them in the initial order), ``er_joint`` (joint ER over all test queries, S = Q ∪ D, what the
-  paper and the batch endpoint do) and the baselines ``kr`` (k-reciprocal, k1 20, k2 6, lambda 0.3),
-  ``alpha_qe`` (k 2, alpha 3), ``superglobal`` (M 400, K 9, beta 0.15) and ``ecn`` (t 3, q 8);
+* rankings: ``initial`` (cosine), ``er_single`` (single-query ER, S = {q} ∪ D on the database graph:
+  :class:`model.pipeline.Pipeline` over an :class:`model.pipeline.InMemoryDatabase`, the code
+  ``/localize`` runs: the ``shortlist`` = 100 nearest by cosine re-ranked by d_final, the rest
+  after them in the initial order), ``er_joint`` (joint ER over all test queries, S = Q ∪ D, computed
+  from scratch: what the paper and the batch endpoint do) and the baselines ``kr`` (k-reciprocal, k1 20, k2 6, lambda 0.3), ``alpha_qe`` (k 2, alpha 3),
+  ``superglobal`` (M 400, K 9, beta 0.15) and ``ecn`` (t 3, q 8);
 * metrics (:mod:`model.metrics`): AR@1, AR@5, AR@10, AR@25, AR@1% and mAP with true matches within
   100 m, AR@1 within 25 m and 50 m, the AR@N curve N = 1..25;
-* the position estimate (:func:`model.estimate.fuse_position` on the single-query ER shortlist) and
+* the position estimate (the pipeline's estimate stage on the single-query ER shortlist) and
   its error; :func:`model.estimate.calibrate_radius` gives the 90 % radius;
-* the out-of-area test (:func:`model.estimate.density_ratio` of each query's cosine search against
-  the database graph): its threshold ``max_density_ratio`` is the
+* the out-of-area test (the pipeline's :func:`model.estimate.density_ratio` of each query's cosine
+  search against the database graph): its threshold ``max_density_ratio`` is the
   :data:`model.estimate.AREA_TEST_KEEP` quantile of the ratio of held-out queries whose rank-1
   (single-query ER) answer is correct; every confidence reported after calibration is capped by it
   (:func:`model.estimate.area_capped`), as the service does;
@@ -52,6 +53,7 @@ from model.estimate import (
     DEFAULT_LOW_CONFIDENCE,
     DEFAULT_SEPARATION_REF,
     DEFAULT_TOP_N,
+    Estimate,
     area_capped,
     calibrate_radius,
     coverage_of,
@@ -60,9 +62,14 @@ from model.estimate import (
     fuse_position,
 )
 from model.metrics import mean_average_precision, positives_within, ranking_from_distances, recall_at_n
+from model.pipeline import Candidates, InMemoryDatabase, Pipeline, QueryConfig
+from model.rerank.er import DEFAULT_K_MAX
 
-SHORTLIST: int = 100
-"""Rows re-ranked by single-query ER (as the service's ``DEFAULT_SHORTLIST``)."""
+SHORTLIST: int = QueryConfig.shortlist
+"""Rows re-ranked by single-query ER (the pipeline's :attr:`model.pipeline.QueryConfig.shortlist`)."""
+
+Answer = tuple[Candidates, Estimate | None]
+"""One query's answer from :meth:`model.pipeline.Pipeline.locate`: its shortlist and estimate."""
 
 BASELINES: dict[str, dict[str, float]] = {
     "kr": {"k1": 20, "k2": 6, "lambda_value": 0.3},
@@ -148,40 +155,62 @@ def _normalise(x: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------- rankings
 
 
-def er_single_distances(fq: np.ndarray, fd: np.ndarray, k: int, shortlist: int = SHORTLIST,
-                        graph: Any = None) -> np.ndarray:
-    """``(Q, M)`` distances of single-query ER: the ``shortlist`` nearest (cosine) rows get d_final,
-    every other row ``10 + cosine distance`` (after the shortlist, initial order)."""
-    from model.rerank import build_database_graph, er_single
+def single_query_answers(fq: np.ndarray, fd: np.ndarray, k: int, shortlist: int = SHORTLIST, graph: Any = None,
+                         centers: np.ndarray | None = None) -> list[Answer]:
+    """The pipeline's single-query ER answers (what ``/localize`` runs) of ``fq (Q, C)`` against the
+    in-memory database ``fd (M, C)`` (centres ``(M, 2)`` metres; None: estimates at the origin)."""
+    from model.rerank import build_database_graph
 
     fq, fd = _normalise(fq), _normalise(fd)
     if graph is None:
-        graph = build_database_graph(fd, k_max=max(64, int(k)), k_default=int(k))
-    sims = fq @ fd.T
-    out = (11.0 - sims).astype(np.float32)
-    n_short = min(int(shortlist), len(fd))
-    for i in range(len(fq)):
-        short = ranking_from_distances(-sims[i : i + 1], top=n_short)[0]
-        out[i, short] = er_single(graph, fd, fq[i], int(k), shortlist=short, fd=fd, sims=sims[i])
+        graph = build_database_graph(fd, k_max=max(DEFAULT_K_MAX, int(k)), k_default=int(k))
+    pipe = Pipeline(InMemoryDatabase(fd, centers, graph), config=QueryConfig(top_k=1, er_k=int(k),
+                                                                             shortlist=int(shortlist)))
+    return pipe.locate(fq, pipe.resolve())
+
+
+def answers_distances(answers: list[Answer], n_database: int) -> np.ndarray:
+    """``(Q, M)`` distances of pipeline answers: each shortlist row its re-ranked distance, every other
+    row ``10 + cosine distance`` (after the shortlist, initial order)."""
+    out = np.full((len(answers), n_database), 11.0, np.float32)
+    for i, (cand, _) in enumerate(answers):
+        if cand.sims is not None:
+            out[i] = (11.0 - cand.sims).astype(np.float32)
+        out[i, cand.rows] = cand.distance
     return out
 
 
-def method_distances(fq: np.ndarray, fd: np.ndarray, k: int, *, baselines: bool = True,
-                     shortlist: int = SHORTLIST, graph: Any = None) -> tuple[dict[str, np.ndarray], dict[str, float]]:
-    """``{method: (Q, M) distances}`` and ``{method: seconds}`` for every ranking of the module docstring."""
+def er_single_distances(fq: np.ndarray, fd: np.ndarray, k: int, shortlist: int = SHORTLIST,
+                        graph: Any = None) -> np.ndarray:
+    """``(Q, M)`` distances of single-query ER (:func:`single_query_answers`, :func:`answers_distances`)."""
+    return answers_distances(single_query_answers(fq, fd, k, shortlist, graph), len(fd))
+
+
+def method_distances(fq: np.ndarray, fd: np.ndarray, k: int, *, baselines: bool = True, shortlist: int = SHORTLIST,
+                     graph: Any = None, centers: np.ndarray | None = None
+                     ) -> tuple[dict[str, np.ndarray], dict[str, float], list[Answer]]:
+    """``{method: (Q, M) distances}``, ``{method: seconds}`` for every ranking of the module docstring,
+    and the pipeline's single-query answers (database centres ``centers (M, 2)`` metres)."""
     from model.rerank import expanded_reciprocal
 
     fq, fd = _normalise(fq), _normalise(fd)
     dists: dict[str, np.ndarray] = {}
     secs: dict[str, float] = {}
+    answers: list[Answer] = []
 
     def timed(name: str, fn: Any) -> None:
         t = time.time()
         dists[name] = np.asarray(fn(), np.float32)
         secs[name] = round(time.time() - t, 3)
 
+    def single() -> np.ndarray:
+        answers.extend(single_query_answers(fq, fd, k, shortlist, graph, centers))
+        return answers_distances(answers, len(fd))
+
     timed("initial", lambda: 1.0 - fq @ fd.T)
-    timed("er_single", lambda: er_single_distances(fq, fd, k, shortlist, graph))
+    timed("er_single", single)
+    # ER entry 1 from scratch (the paper's protocol); the batch endpoint's joint stage
+    # (model.pipeline.joint_distances, entry 2 on the graph) agrees to ~1e-7, which flips near-ties
     timed("er_joint", lambda: expanded_reciprocal(fq, fd, int(k)))
     if baselines:
         from model.rerank import baselines as bl
@@ -190,7 +219,7 @@ def method_distances(fq: np.ndarray, fd: np.ndarray, k: int, *, baselines: bool 
         timed("alpha_qe", lambda: bl.alpha_qe(fq, fd, **BASELINES["alpha_qe"]))
         timed("superglobal", lambda: bl.superglobal(fq, fd, **BASELINES["superglobal"]))
         timed("ecn", lambda: bl.ecn(fq, fd, **BASELINES["ecn"]))
-    return dists, secs
+    return dists, secs, answers
 
 
 def rank_metrics(dist: np.ndarray, q_xy: np.ndarray, d_xy: np.ndarray, n_max: int = 25) -> dict[str, Any]:
@@ -233,7 +262,8 @@ def chance_recall(positives: list[np.ndarray], n_database: int, n: int) -> float
 
 def position_estimates(dist: np.ndarray, d_xy: np.ndarray, q_xy: np.ndarray, *, shortlist: int = SHORTLIST,
                        top_n: int = DEFAULT_TOP_N) -> dict[str, np.ndarray]:
-    """Per query: fused position error (m), rank-1 centre error (m), confidence, support size."""
+    """Per query of a ``(Q, M)`` ranking: fused position error (m), rank-1 centre error (m), confidence,
+    support size (:func:`model.estimate.fuse_position` on the ``shortlist`` best rows)."""
     n_short = min(int(shortlist), dist.shape[1])
     top = ranking_from_distances(dist, top=n_short)
     err, err1, conf, sup = (np.zeros(len(dist)) for _ in range(4))
@@ -244,6 +274,21 @@ def position_estimates(dist: np.ndarray, d_xy: np.ndarray, q_xy: np.ndarray, *, 
         err1[i] = np.linalg.norm(d_xy[rows[0]] - q_xy[i])
         conf[i], sup[i] = e.confidence, e.n_support
     return {"error_m": err, "rank1_error_m": err1, "confidence": conf, "n_support": sup}
+
+
+def answer_estimates(answers: list[Answer], d_xy: np.ndarray, q_xy: np.ndarray) -> dict[str, np.ndarray]:
+    """Per pipeline answer: fused position error (m), rank-1 centre error (m), confidence (before the
+    calibrated out-of-area cap), support size and density ratio (NaN: undefined); truth ``q_xy (Q, 2)``."""
+    q = len(answers)
+    err, err1, conf, sup, ratio = (np.full(q, np.nan) for _ in range(5))
+    for i, (cand, e) in enumerate(answers):
+        if e is None:
+            continue
+        err[i] = np.linalg.norm(e.xy - q_xy[i])
+        err1[i] = np.linalg.norm(d_xy[cand.rows[cand.order()[0]]] - q_xy[i])
+        conf[i], sup[i] = e.confidence, e.n_support
+        ratio[i] = np.nan if cand.area_ratio is None else cand.area_ratio
+    return {"error_m": err, "rank1_error_m": err1, "confidence": conf, "n_support": sup, "density_ratio": ratio}
 
 
 def auroc(scores: np.ndarray, labels: np.ndarray) -> float | None:
@@ -362,7 +407,7 @@ def _database_graph(embedder: Any, data: EvalSetData, fd: np.ndarray, k: int, ca
 
     key = ("graph", getattr(embedder, "model_hash", id(embedder)), data.index, int(k))
     if key not in cache:
-        cache[key] = build_database_graph(fd, k_max=max(64, int(k)), k_default=int(k))
+        cache[key] = build_database_graph(fd, k_max=max(DEFAULT_K_MAX, int(k)), k_default=int(k))
     return cache[key]
 
 
@@ -399,11 +444,13 @@ def evaluate(
     fq = _query_descriptors(embedder, data, rotate_queries, seed, cache)
     t_q = time.time() - t0
     graph = _database_graph(embedder, data, fd, k, cache)
-    dists, secs = method_distances(fq, fd, k, baselines=baselines, shortlist=shortlist, graph=graph)
+    dists, secs, answers = method_distances(fq, fd, k, baselines=baselines, shortlist=shortlist, graph=graph,
+                                            centers=data.d_xy)
     methods = {m: rank_metrics(d, data.q_xy, data.d_xy) for m, d in dists.items()}
-    est = position_estimates(dists["er_single"], data.d_xy, data.q_xy, shortlist=shortlist)
+    est = answer_estimates(answers, data.d_xy, data.q_xy)
     est_init = position_estimates(dists["initial"], data.d_xy, data.q_xy, shortlist=shortlist)
     r1_ok = np.array([h == 1 for h in methods["er_single"]["first_hit"]], bool)
+    # the pipeline's density_ratio, on the eval's own cosine matrix (the same rows; keeps its float bits)
     ratios = density_ratios(dists["initial"], graph) if len(fq) else np.zeros(0)
     radius = calibrate_radius(est["error_m"], 0.9) if len(fq) else float("nan")
     result: dict[str, Any] = {
@@ -471,9 +518,9 @@ def apply_area_test(result: dict[str, Any], max_ratio: float | None, out_dir: st
 def _confidence_inputs(fq: np.ndarray, fd: np.ndarray, d_xy: np.ndarray, q_xy: np.ndarray, graph: Any,
                        k: int) -> dict[str, np.ndarray]:
     """Per query of ``fq (Q, C)`` against ``fd (M, C)`` (centres ``d_xy (M, 2)``, truth ``q_xy (Q, 2)``, m):
-    the service's fusion confidence (single-query ER shortlist), density ratio and whether the rank-1
+    the pipeline's fusion confidence (single-query ER shortlist), density ratio and whether the rank-1
     centre lies within the true-match radius."""
-    est = position_estimates(er_single_distances(fq, fd, k, graph=graph), d_xy, q_xy)
+    est = answer_estimates(single_query_answers(fq, fd, k, graph=graph, centers=d_xy), d_xy, q_xy)
     return {"confidence": est["confidence"], "density_ratio": density_ratios(1.0 - fq @ fd.T, graph),
             "rank1_ok": est["rank1_error_m"] < POSITIVE_RADIUS_M}
 
@@ -502,7 +549,7 @@ def out_of_area_split(embedder: Any, data_root: str | Path, eval_set: int, *, k:
         q_in, q_out = nearest < POSITIVE_RADIUS_M, nearest > margin_m
         if not q_in.any() or not q_out.any():
             continue
-        graph = build_database_graph(fd[keep], k_max=max(64, int(k)), k_default=int(k))
+        graph = build_database_graph(fd[keep], k_max=max(DEFAULT_K_MAX, int(k)), k_default=int(k))
         for sel, acc in ((q_in, inside), (q_out, outside)):
             acc.append(_confidence_inputs(fq[sel], fd[keep], data.d_xy[keep], data.q_xy[sel], graph, k))
         folds.append({"indexed": label, "n_database": int(keep.sum()), "n_inside": int(q_in.sum()),

@@ -1,4 +1,8 @@
-"""Place-recognition metrics: Average Recall@N, Recall@1% and mAP.
+"""Place-recognition metrics (Average Recall@N, Recall@1%, mAP) and metric-pose figures.
+
+Pose figures (:func:`pose_figures`): position error (m) and heading error (degrees) of each answer
+against the true pose; success within 1/2/5 m and within 2 m and 2°/5°; the verified share and
+the verified-but-wrong rate (verified with an error over ``wrong_m``, 10 m, over all answers).
 
 Conventions (as CrossLoc3D / HOTFormerLoc evaluate):
 - a database item is a positive of a query when their centres are closer than ``radius`` metres
@@ -105,3 +109,39 @@ def mean_average_precision(distances: np.ndarray, positives: list[np.ndarray]) -
     r = ranking_from_distances(distances)
     aps = [average_precision(r[i], p) for i, p in enumerate(positives) if len(p)]
     return float(np.mean(aps)) if aps else 0.0
+
+
+WRONG_M: float = 10.0
+"""A pose farther than this from the truth (metres) is a wrong answer."""
+
+
+def heading_error_deg(a_deg: np.ndarray, b_deg: np.ndarray) -> np.ndarray:
+    """Absolute angular difference in [0, 180] degrees, elementwise."""
+    d = (np.asarray(a_deg, np.float64) - np.asarray(b_deg, np.float64) + 180.0) % 360.0 - 180.0
+    return np.abs(d)
+
+
+def pose_figures(pos_err_m: np.ndarray, heading_err_deg: np.ndarray, verified: np.ndarray,
+                 wrong_m: float = WRONG_M) -> dict[str, float | int]:
+    """Figures of a set of pose answers: ``pos_err_m (Q,)`` metres (inf: no pose), ``heading_err_deg (Q,)``,
+    ``verified (Q,)`` bool. Shares are fractions of all Q answers."""
+    e = np.asarray(pos_err_m, np.float64)
+    h = np.asarray(heading_err_deg, np.float64)
+    v = np.asarray(verified, bool)
+    q = len(e)
+    if q == 0:
+        return {"n": 0}
+    finite = np.isfinite(e)
+    share = lambda m: float(np.mean(m))  # noqa: E731
+    return {
+        "n": int(q),
+        "median_m": float(np.median(e)),
+        "p90_m": float(np.percentile(e, 90)),
+        "median_heading_deg": float(np.median(np.where(finite, h, 180.0))),
+        "within_1m": share(e <= 1.0), "within_2m": share(e <= 2.0), "within_5m": share(e <= 5.0),
+        "within_2m_2deg": share((e <= 2.0) & (h <= 2.0)), "within_2m_3deg": share((e <= 2.0) & (h <= 3.0)),
+        "within_2m_5deg": share((e <= 2.0) & (h <= 5.0)),
+        "verified": share(v),
+        "verified_wrong": share(v & (e > wrong_m)),
+        "verified_median_m": float(np.median(e[v])) if v.any() else float("nan"),
+    }

@@ -23,8 +23,8 @@ the **edges** of everything that stands above the ground. Registration aligns th
    and ``±fine_shift_m``, then the peak is refined to sub-cell precision by a parabola through its
    neighbours in x and y.
 
-Scores (:class:`Registration`): ``score`` is the fine ZNCC at the answer; ``peak_ratio`` is the best
-coarse ZNCC over the best coarse ZNCC of any place at least ``exclusion_m`` away (any yaw) within
+Scores (:class:`Registration`): ``score`` is the fine ZNCC at the answer; ``peak_ratio`` is that
+over the fine ZNCC of the best other refined place at least ``exclusion_m`` away (any yaw) within
 the same search — 1 means an equally good second place (ambiguous), larger is more distinctive.
 Whether a pose is trusted (``verified``) is a threshold on both, calibrated on held-out data by the
 eval; this module only measures.
@@ -90,13 +90,13 @@ class RegistrationConfig:
     scan_radius_m: float = 60.0
     min_structure_cells: int = 40
     band_m: float = 0.5
-    coarse_res_m: float = 2.0
-    coarse_yaw_step_deg: float = 5.0
+    coarse_res_m: float = 3.0
+    coarse_yaw_step_deg: float = 7.5
     fine_res_m: float = 0.5
     fine_yaw_step_deg: float = 1.0
     fine_yaw_span_deg: float = 4.0
     fine_shift_m: float = 4.0
-    refine_top: int = 3
+    refine_top: int = 5
     exclusion_m: float = 10.0
 
 
@@ -108,7 +108,7 @@ class Registration:
     """One registration result: the sensor's pose in UTM and how well it fits.
 
     easting/northing: metres UTM; yaw_rad: counter-clockwise from east; score: fine ZNCC in [-1, 1];
-    peak_ratio: best coarse ZNCC / best coarse ZNCC of another place (≥ 1; inf when there is none);
+    peak_ratio: fine ZNCC / fine ZNCC of the best other place (≥ 1 for the best; see :meth:`Registrar.best`);
     coarse_score: the coarse ZNCC of this peak; n_structure: structure cells of the scan used.
     """
 
@@ -267,7 +267,7 @@ class EdgeMap:
     ``BLOCK_FFT² × 6`` bytes.
     """
 
-    BLOCK_FFT: int = 192
+    BLOCK_FFT: int = 128
     """FFT edge (cells) of a coarse block: its sensor positions plus the template's margins."""
 
     def __init__(self, read_window: ReadWindow, cfg: RegistrationConfig = DEFAULT_REGISTRATION,
@@ -371,6 +371,13 @@ class Registrar:
         return (int(math.floor(region[0] / res)), int(math.ceil(region[2] / res)) - 1,
                 int(math.floor(region[1] / res)), int(math.ceil(region[3] / res)) - 1)
 
+    def blocks_of(self, region: Bounds) -> list[Bounds]:
+        """UTM bounds of the sensor cells of every coarse block that ``region`` touches."""
+        u0, u1, v0, v1 = self._cells(region)
+        b, res = self.block, self.cfg.coarse_res_m
+        return [(bj * b * res, bi * b * res, (bj + 1) * b * res, (bi + 1) * b * res)
+                for bi in range(v0 // b, v1 // b + 1) for bj in range(u0 // b, u1 // b + 1)]
+
     def coarse_map(self, region: Bounds) -> tuple[np.ndarray, np.ndarray, float, float]:
         """Yaw-max coarse ZNCC over the sensor cells of ``region``: (zmax (H, W), yaw index (H, W),
         x of column 0's cell centre, y of row 0's cell centre); row 0 is the northernmost."""
@@ -429,18 +436,20 @@ class Registrar:
         return e, n, float(np.angle(np.exp(1j * yaw))), float(zmax[p, q])
 
     def best(self, peaks: list[Peak]) -> Registration | None:
-        """Refine the first ``refine_top`` of ``peaks`` (best first) and return the best fine fit, with
-        ``peak_ratio`` = peaks[0] / peaks[1] (coarse)."""
+        """Refine the first ``refine_top`` of ``peaks`` (best first, distinct places) and return the best
+        fine fit. ``peak_ratio``: its fine ZNCC over the best fine ZNCC of the refined fits at least
+        ``exclusion_m`` away; with no such fit, the coarse ratio of ``peaks[0]`` to the next peak (1.0
+        when there is none: nothing shows the place is distinct)."""
         if not peaks:
             return None
-        second = peaks[1].zncc if len(peaks) > 1 else 0.0
-        ratio = peaks[0].zncc / second if second > 1e-6 else math.inf
-        out: Registration | None = None
-        for pk in peaks[: self.cfg.refine_top]:
-            e, n, yaw, z = self.refine(pk)
-            if out is None or z > out.score:
-                out = Registration(e, n, yaw, z, float(ratio), pk.zncc, len(self.structure))
-        return out
+        fits = [(pk, *self.refine(pk)) for pk in peaks[: self.cfg.refine_top]]
+        pk, e, n, yaw, z = max(fits, key=lambda f: f[4])
+        others = [f[4] for f in fits if math.hypot(f[1] - e, f[2] - n) >= self.cfg.exclusion_m]
+        if others:
+            ratio = z / max(others) if max(others) > 1e-6 else math.inf
+        else:
+            ratio = peaks[0].zncc / peaks[1].zncc if len(peaks) > 1 and peaks[1].zncc > 1e-6 else 1.0
+        return Registration(e, n, yaw, z, float(ratio), pk.zncc, len(self.structure))
 
 
 def correlate(band: MapWindow, templates: np.ndarray, yaws: np.ndarray) -> CorrelationMap:
@@ -511,33 +520,34 @@ def _merge_peaks(lists: list[list[Peak]], exclusion_m: float) -> list[Peak]:
     return out
 
 
-def register_candidates(
-    structure: ScanStructure, edges: EdgeMap, centers: np.ndarray, half_size: float
-) -> tuple[list[Peak | None], Registration | None]:
-    """Register a scan against candidate places: the sensor within ``half_size`` metres (a square) of
-    each of ``centers`` (K, 2) UTM metres.
+def register_candidates(reg: Registrar, centers: np.ndarray, half_size: float, *, extent: Bounds | None = None,
+                        max_blocks: int = 64) -> tuple[list[Peak | None], Registration | None]:
+    """Register a scan (its :class:`Registrar`) against candidate places: the sensor within ``half_size``
+    metres (a square) of each of ``centers`` (K, 2) UTM metres.
 
-    Returns each candidate's best coarse peak (None for all when the scan has too little structure)
-    and the refined best pose over all candidates, whose ``peak_ratio`` compares the best place with
-    the best other place (≥ ``exclusion_m`` away) anywhere in the union of the candidates' squares.
+    Returns each candidate's best coarse peak within its square (None for all when the scan has too
+    little structure) and the refined best pose, searched over every coarse block of ``extent`` (the
+    map's bounds) when it spans at most ``max_blocks`` blocks, else over the blocks the squares touch
+    (their correlation is computed anyway), at most ``max_blocks`` in candidate order. Its
+    ``peak_ratio`` compares the best place with the best other place (≥ ``exclusion_m`` away) found.
     """
-    reg = Registrar(structure, edges)
     if not reg.usable or len(centers) == 0:
         return [None] * len(centers), None
-    per = [reg.coarse_peaks((x - half_size, y - half_size, x + half_size, y + half_size), 2)
-           for x, y in np.asarray(centers, dtype=np.float64)]
-    best = [p[0] if p else None for p in per]
-    return best, reg.best(_merge_peaks(per, edges.cfg.exclusion_m))
+    squares = [(x - half_size, y - half_size, x + half_size, y + half_size) for x, y in np.asarray(centers, np.float64)]
+    best = [next(iter(reg.coarse_peaks(sq, 1)), None) for sq in squares]
+    blocks = reg.blocks_of(extent) if extent is not None else []
+    if not blocks or len(blocks) > max_blocks:
+        blocks = list(dict.fromkeys(b for sq in squares for b in reg.blocks_of(sq)))[:max_blocks]
+    peaks = _merge_peaks([reg.coarse_peaks(b, 3) for b in blocks], reg.cfg.exclusion_m)
+    return best, reg.best(peaks)
 
 
-def register_prior(structure: ScanStructure, edges: EdgeMap, center: tuple[float, float], radius_m: float
-                   ) -> Registration | None:
+def register_prior(reg: Registrar, center: tuple[float, float], radius_m: float) -> Registration | None:
     """Register a scan with the sensor anywhere within ``radius_m`` of ``center`` (UTM metres)."""
-    reg = Registrar(structure, edges)
     if not reg.usable:
         return None
     cx, cy = center
     r2 = radius_m * radius_m
     peaks = reg.coarse_peaks((cx - radius_m, cy - radius_m, cx + radius_m, cy + radius_m),
-                             max(edges.cfg.refine_top, 2), mask=lambda x, y: (x - cx) ** 2 + (y - cy) ** 2 <= r2)
+                             max(reg.cfg.refine_top, 2), mask=lambda x, y: (x - cx) ** 2 + (y - cy) ** 2 <= r2)
     return reg.best(peaks)

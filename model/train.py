@@ -15,6 +15,15 @@ the SSL heads and the teacher are not built). Why the InfoNCE term: with the tri
 (``nce_weight=0``, exactly ``TrainingObjective``) both the SSL and the no-SSL runs on the synthetic
 cities collapsed (every descriptor to one point, loss = margin, squared distances ~5e-4) within ~40
 steps at lr 5e-4 and ~100 steps at 1e-4; InfoNCE costs ``log B`` at collapse, so it cannot.
+``global_loss="ms"`` (``agloc train --loss ms``) replaces the triplet by the multi-similarity loss
+(:func:`model.network.losses.multi_similarity`), which at collapse mines every negative and pushes it
+with weight ``~exp(beta (1 - base))``, so it needs no InfoNCE crutch (``--nce-weight 0``).
+``hard_negatives = H`` adds ``H`` aerial submaps per step that are negatives of every query of the batch
+(other city or ``>= negative_radius``), chosen among those whose last descriptor (a per-submap bank,
+updated from every batch, saved in the checkpoint) is most similar to the batch's positives: the
+geographically distant look-alikes the in-batch database rarely contains. Logged per epoch: the quick
+validation's AR@20 and the effective rank (``exp`` of the entropy of the normalised singular values) of
+its query and database descriptors.
 
 Augmentation (ground and aerial, independently): rotation about z by a uniform random yaw (the
 service receives scans in the sensor frame with unknown heading, so the model must be heading
@@ -64,7 +73,7 @@ import torch
 from model.campus3d import Campus3D, SubmapRecord
 from model.contract import POSITIVE_RADIUS_M
 from model.network.config import NetworkConfig, get_config
-from model.network.losses import batch_hard_triplet
+from model.network.losses import batch_hard_triplet, effective_rank, multi_similarity
 from model.network.model import RetrievalModel
 
 CHECKPOINT = "checkpoint.pt"
@@ -153,36 +162,73 @@ def info_nce(fq: torch.Tensor, fd: torch.Tensor, positives: torch.Tensor, negati
              temperature: float = 0.1) -> torch.Tensor:
     """Symmetric InfoNCE of paired descriptors: query ``i``'s positive is database row ``i``.
 
-    ``fq, fd (B, D)`` L2-normalised; ``positives / negatives (B, B)`` bool masks: other positives and
-    the ambiguous band (neither) are left out of the softmax denominators.
+    ``fq (B, D), fd (M, D)`` L2-normalised, ``M >= B``: rows ``B..M`` are extra negatives (hard
+    negatives), used in the query->database direction only; ``positives / negatives (B, M)`` bool
+    masks: other positives and the ambiguous band (neither) are left out of the softmax denominators.
     """
-    b = fq.shape[0]
-    eye = torch.eye(b, dtype=torch.bool, device=fq.device)
+    b, m = fq.shape[0], fd.shape[0]
+    eye = torch.zeros(b, m, dtype=torch.bool, device=fq.device)
+    eye[:, :b] = torch.eye(b, dtype=torch.bool, device=fq.device)
     keep = eye | (negatives & ~positives)
     logits = (fq @ fd.T / temperature).masked_fill(~keep, float("-inf"))
     target = torch.arange(b, device=fq.device)
     return 0.5 * (torch.nn.functional.cross_entropy(logits, target)
-                  + torch.nn.functional.cross_entropy(logits.T, target))
+                  + torch.nn.functional.cross_entropy(logits[:, :b].T, target))
+
+
+@dataclass(frozen=True)
+class GlobalLoss:
+    """The scene-level metric loss: ``kind`` ``"triplet"`` (the paper's batch-hard triplet, margin from
+    the network config) or ``"ms"`` (:func:`model.network.losses.multi_similarity` with ``ms_alpha``,
+    ``ms_beta``, ``ms_base`` (cosine similarity) and ``ms_eps`` (mining margin))."""
+
+    kind: str = "triplet"
+    ms_alpha: float = 2.0
+    ms_beta: float = 50.0
+    ms_base: float = 0.5
+    ms_eps: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("triplet", "ms"):
+            raise ValueError(f"global loss must be 'triplet' or 'ms', got {self.kind!r}")
+
+    def __call__(self, fq: torch.Tensor, fd: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor,
+                 margin: float) -> tuple[torch.Tensor, dict[str, float]]:
+        """``(Q, D), (M, D), (Q, M), (Q, M)`` -> ``(loss, stats)``."""
+        if self.kind == "ms":
+            return multi_similarity(fq, fd, pos, neg, alpha=self.ms_alpha, beta=self.ms_beta, base=self.ms_base,
+                                    mining_eps=self.ms_eps)
+        return batch_hard_triplet(fq, fd, pos, neg, margin=margin)
 
 
 def objective_step(objective: Any, model: RetrievalModel, q: torch.Tensor, d: torch.Tensor, pos: torch.Tensor,
                    neg: torch.Tensor, *, margin: float, ssl_weight: float, nce_weight: float,
-                   nce_temperature: float) -> tuple[torch.Tensor, dict[str, float]]:
-    """``L = L_triplet + nce_weight * L_NCE + ssl_weight * L_SSL`` on one batch (SSL when ``objective``).
+                   nce_temperature: float, global_loss: GlobalLoss | None = None,
+                   bf16: bool = False) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
+    """``L = L_global + nce_weight * L_NCE + ssl_weight * L_SSL`` on one batch (SSL when ``objective``).
 
-    With ``nce_weight = 0`` this is exactly :class:`TrainingObjective` (or the triplet alone).
+    ``q (B, N, 3)``, ``d (M, N, 3)`` with ``M >= B`` (rows ``B..M`` extra negatives); ``L_global`` is
+    ``global_loss`` (default the batch-hard triplet; logged as ``loss/triplet`` either way). ``bf16``:
+    the forward passes under CPU/CUDA bfloat16 autocast, the losses in float32. With ``nce_weight = 0``
+    and the triplet this is exactly :class:`TrainingObjective`. Returns ``(loss, descriptors (B + M, D)
+    detached float32, stats)``.
     """
     bq = q.shape[0]
-    if objective is not None:
-        out = model(torch.cat([q, d]), return_patches=True)
-        with torch.no_grad():
-            t_out = objective.teacher.parts[0].forward_batch(out.batch)
-        l_ssl, stats = objective.ssl(out.batch, out.patches, t_out.patches, objective.heads, objective.teacher.parts[1])
-        desc = out.descriptor
-    else:
-        desc = model(torch.cat([q, d]))
-        l_ssl, stats = None, {}
-    l_trip, s2 = batch_hard_triplet(desc[:bq], desc[bq:], pos, neg, margin=margin)
+    gl = global_loss or GlobalLoss()
+    with torch.autocast(q.device.type, dtype=torch.bfloat16, enabled=bool(bf16)):
+        if objective is not None:
+            out = model(torch.cat([q, d]), return_patches=True)
+            with torch.no_grad():
+                t_out = objective.teacher.parts[0].forward_batch(out.batch)
+            l_ssl, stats = objective.ssl(out.batch, out.patches, t_out.patches, objective.heads,
+                                         objective.teacher.parts[1])
+            desc = out.descriptor
+        else:
+            desc = model(torch.cat([q, d]))
+            l_ssl, stats = None, {}
+    desc = desc.float()
+    l_ssl = l_ssl.float() if l_ssl is not None else None
+    l_trip, s2 = gl(desc[:bq], desc[bq:], pos, neg, margin)
     stats = {**stats, **s2}
     loss = l_trip
     if nce_weight > 0:
@@ -194,7 +240,49 @@ def objective_step(objective: Any, model: RetrievalModel, q: torch.Tensor, d: to
     if l_ssl is not None:
         loss = loss + ssl_weight * l_ssl
     stats["loss/total"] = float(loss.detach())
-    return loss, stats
+    return loss, desc.detach(), stats
+
+
+# ------------------------------------------------------------------------------ hard negatives
+
+
+def distant_mask(aerial: CloudSet, q_xy: np.ndarray, q_city: np.ndarray, negative_radius: float) -> np.ndarray:
+    """``(K,)`` bool: aerial submaps that are negatives of every query (other city or ``>=
+    negative_radius`` metres from each of the ``(Q, 2)`` query centres of the same city)."""
+    ok = np.ones(len(aerial.xy), bool)
+    for xy, c in zip(q_xy, q_city, strict=True):
+        ok &= (aerial.city != c) | (np.linalg.norm(aerial.xy - xy, axis=1) >= negative_radius)
+    return ok
+
+
+def pick_hard_negatives(bank: np.ndarray, seen: np.ndarray, anchors: np.ndarray, allowed: np.ndarray, n: int,
+                        rng: np.random.Generator, pool: int = 8) -> np.ndarray:
+    """``n`` distinct aerial rows to add to a batch as hard negatives.
+
+    ``bank (K, D)`` last descriptors of the aerial submaps (valid where ``seen``), ``anchors (A,)`` the
+    batch's aerial positives, ``allowed (K,)`` the geographically distant rows (:func:`distant_mask`).
+    Anchor ``j`` in turn (cyclically) takes one row at random among the ``pool`` allowed, seen rows whose
+    bank descriptor is most similar to the anchor's (random allowed rows while the bank is empty).
+    """
+    cand = np.nonzero(allowed)[0]
+    if n <= 0 or not len(cand):
+        return np.zeros(0, np.int64)
+    chosen: list[int] = []
+    known = cand[seen[cand]]
+    sims = bank[known] @ bank[anchors].T if len(known) else np.zeros((0, len(anchors)), np.float32)
+    for j in range(n):
+        a = j % len(anchors)
+        if len(known) and seen[anchors[a]]:
+            order = np.argsort(-sims[:, a], kind="stable")
+            top = [int(known[i]) for i in order[: pool + len(chosen)] if int(known[i]) not in chosen][:pool]
+            if top:
+                chosen.append(top[int(rng.integers(len(top)))])
+                continue
+        rest = np.setdiff1d(cand, np.asarray(chosen, np.int64))
+        if not len(rest):
+            break
+        chosen.append(int(rng.choice(rest)))
+    return np.asarray(chosen, np.int64)
 
 
 # ---------------------------------------------------------------------------------- augmentation
@@ -339,9 +427,12 @@ def quick_validate(model: RetrievalModel, qv: QuickVal, device: torch.device) ->
 
     fq = embed_points(model, qv.queries, device)
     fd = embed_points(model, qv.database, device)
-    rec, _ = recall_at_n(1.0 - fq @ fd.T, qv.positives, n_max=5)
-    return {"val/ar1": float(rec[0]), "val/ar5": float(rec[4]), "val/queries": len(qv.queries),
-            "val/database": len(qv.database)}
+    n_max = min(20, len(qv.database))
+    rec, _ = recall_at_n(1.0 - fq @ fd.T, qv.positives, n_max=n_max)
+    return {"val/ar1": float(rec[0]), "val/ar5": float(rec[min(4, n_max - 1)]), "val/ar20": float(rec[n_max - 1]),
+            "val/erank_db": round(effective_rank(torch.from_numpy(fd)), 3),
+            "val/erank_q": round(effective_rank(torch.from_numpy(fq)), 3),
+            "val/queries": len(qv.queries), "val/database": len(qv.database)}
 
 
 # ---------------------------------------------------------------------------------------- train
@@ -389,6 +480,9 @@ def train(
     augmentation: dict[str, Any] | None = None,
     nce_weight: float = 1.0,
     nce_temperature: float = 0.1,
+    global_loss: GlobalLoss | str = "triplet",
+    hard_negatives: int = 0,
+    init: str | Path | None = None,
 ) -> dict[str, Any]:
     """Train a retrieval network; returns a summary dict (history, paths, hyper-parameters).
 
@@ -399,8 +493,17 @@ def train(
     ``nce_weight``: weight of an extra symmetric InfoNCE term on the in-batch pairs (default 1; 0 = the
     paper's loss, whose batch-hard triplet collapsed on our data: every descriptor to one point, loss =
     margin, within ~40 steps at lr 5e-4 and ~100 at 1e-4; see :func:`objective_step`).
+    ``global_loss``: :class:`GlobalLoss` or its kind (``"triplet"``, ``"ms"``). ``hard_negatives``: extra
+    aerial submaps per step, geographically distant from every query of the batch and mined by the
+    similarity of their last descriptors to the batch's positives (:func:`pick_hard_negatives`; the
+    descriptor bank is part of the checkpoint). ``init``: start the network from these weights (a
+    shipped name or a ``.safetensors`` path of the same config) instead of the seed's random init.
+    bf16 autocast is not offered: the octree ops' hand-written backward (``model/network/ops.py``) mixes
+    dtypes under it, and its forward gain was 8 % CPU time (``bench/bench_model.py --train-variants``).
     """
     t_start = time.time()
+    gl = GlobalLoss(kind=global_loss) if isinstance(global_loss, str) else global_loss
+    n_hard = max(0, int(hard_negatives))
     aug_kw = dict(augmentation or {})
     if num_threads:
         torch.set_num_threads(int(num_threads))
@@ -436,8 +539,12 @@ def train(
         "optimizer": "AdamW(betas=(0.9, 0.999))", "schedule": "linear warm-up 3% of steps, cosine to 0 (per step)",
         "grad_clip": grad_clip, "triplet_margin": cfg.triplet_margin, "mining": "batch-hard (in-batch aerial "
         f"submaps as the database; positives < {pos_r:g} m same city, negatives >= {neg_r:g} m or other city)",
-        "global_loss": "batch-hard triplet" + (f" + {nce_weight:g} x symmetric InfoNCE (tau {nce_temperature:g}, "
-                                               "in-batch pairs)" if nce_weight > 0 else ""),
+        "global_loss": ("batch-hard triplet" if gl.kind == "triplet" else
+                        f"multi-similarity (alpha {gl.ms_alpha:g}, beta {gl.ms_beta:g}, base {gl.ms_base:g}, "
+                        f"eps {gl.ms_eps:g})")
+        + (f" + {nce_weight:g} x symmetric InfoNCE (tau {nce_temperature:g}, in-batch pairs)" if nce_weight > 0 else ""),
+        "loss_kind": gl.kind, "ms": dataclasses.asdict(gl), "hard_negatives": n_hard,
+        "init": _init_label(init),
         "nce_weight": float(nce_weight), "nce_temperature": float(nce_temperature),
         "ssl": bool(ssl), "ssl_weight": cfg.ssl_weight if ssl else 0.0, "ssl_warmup_epochs": cfg.warmup_epochs,
         "ema_momentum": cfg.ema_momentum, "teacher_temp": cfg.teacher_temp, "student_temp": cfg.student_temp,
@@ -449,6 +556,8 @@ def train(
 
     torch.manual_seed(int(seed))
     model = RetrievalModel(cfg)
+    if init is not None:
+        _load_init(model, cfg, init)
     objective = None
     if ssl:
         from model.network.objective import TrainingObjective
@@ -463,13 +572,16 @@ def train(
     trained = objective if objective is not None else model
 
     start_epoch, global_step, history, best, wall_prev = 0, 0, [], {"val/ar1": -1.0, "epoch": -1}, 0.0
+    bank = np.zeros((len(aerial.xy), cfg.descriptor_dim), np.float32)  # last descriptor per aerial submap
+    seen = np.zeros(len(aerial.xy), bool)
     ck_path = out / CHECKPOINT
     if resume and ck_path.is_file():
         ck = torch.load(ck_path, map_location=dev, weights_only=True)
         if ck.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{ck_path}: not an agloc training checkpoint")
-        same = {k: ck["hparams"].get(k) for k in ("epochs", "steps_per_epoch", "batch_queries", "seed", "ssl", "lr",
-                                                   "nce_weight")}
+        old = {"loss_kind": "triplet", "hard_negatives": 0, "init": "random"}  # before these options existed
+        same = {k: ck["hparams"].get(k, old.get(k)) for k in ("epochs", "steps_per_epoch", "batch_queries", "seed",
+                                                              "ssl", "lr", "nce_weight", *old)}
         mine = {k: hparams[k] for k in same}
         if same != mine or ck["config_name"] != cfg.name:
             raise ValueError(f"{ck_path}: checkpoint of a different run ({same}, {ck['config_name']}); "
@@ -480,6 +592,8 @@ def train(
         history = json.loads(ck["history"])
         best = json.loads(ck["best"])
         wall_prev = float(ck["wall_s"])
+        if "bank" in ck:
+            bank, seen = ck["bank"].numpy().copy(), ck["bank_seen"].numpy().copy()
     elif not resume:
         for name in ("log.jsonl", "epochs.jsonl"):
             (out / name).unlink(missing_ok=True)
@@ -504,6 +618,9 @@ def train(
                 t0 = time.time()
                 qi = perm[s * bq : (s + 1) * bq]
                 pi = np.array([rng.choice(positives[i]) for i in qi], np.int64)
+                if n_hard:
+                    allowed = distant_mask(aerial, ground.xy[qi], ground.city[qi], neg_r)
+                    pi = np.concatenate([pi, pick_hard_negatives(bank, seen, pi, allowed, n_hard, rng)])
                 qpts = np.stack([augment(ground.points[i], rng, **aug_kw) for i in qi])
                 dpts = np.stack([augment(aerial.points[i], rng, **aug_kw) for i in pi])
                 pmask, nmask = pair_masks(ground.xy[qi], ground.city[qi], aerial.xy[pi], aerial.city[pi], pos_r, neg_r)
@@ -514,9 +631,11 @@ def train(
                 d_t = torch.from_numpy(dpts).to(dev)
                 p_t = torch.from_numpy(pmask).to(dev)
                 n_t = torch.from_numpy(nmask).to(dev)
-                loss, stats = objective_step(objective, model, q_t, d_t, p_t, n_t, margin=cfg.triplet_margin,
-                                             ssl_weight=cfg.ssl_weight, nce_weight=float(nce_weight),
-                                             nce_temperature=float(nce_temperature))
+                loss, desc, stats = objective_step(objective, model, q_t, d_t, p_t, n_t, margin=cfg.triplet_margin,
+                                                   ssl_weight=cfg.ssl_weight, nce_weight=float(nce_weight),
+                                                   nce_temperature=float(nce_temperature), global_loss=gl)
+                bank[pi] = desc[len(qi):].cpu().numpy()
+                seen[pi] = True
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 gnorm = float(torch.nn.utils.clip_grad_norm_(params, grad_clip)) if grad_clip else float("nan")
@@ -531,7 +650,7 @@ def train(
                     rec["ssl/teacher_entropy"] = float(np.mean(ent))
                 log.write(json.dumps(rec) + "\n")
                 for k in ("loss/total", "loss/global", "loss/triplet", "loss/nce", "ssl/loss", "ssl/teacher_entropy",
-                          "triplet/active", "triplet/pos_dist", "triplet/neg_dist"):
+                          "triplet/active", "triplet/pos_dist", "triplet/neg_dist", "ms/pos_sim", "ms/neg_sim"):
                     if k in rec:
                         sums[k] = sums.get(k, 0.0) + float(rec[k])
                 post = {"loss": f"{rec['loss/total']:.4f}", "trip": f"{rec['loss/triplet']:.4f}"}
@@ -569,6 +688,7 @@ def train(
                 "state": trained.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
                 "global_step": global_step, "history": json.dumps(history), "best": json.dumps(best),
                 "wall_s": wall, "torch_rng": torch.get_rng_state(),
+                "bank": torch.from_numpy(bank), "bank_seen": torch.from_numpy(seen),
             }, ck_path)
     finally:
         log.close()
@@ -589,6 +709,26 @@ def train(
         summary["weights"] = str(out / "final.safetensors")
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return summary
+
+
+def _init_label(init: str | Path | None) -> str:
+    """``"random"`` or ``"<name or path> sha256:<first 16 hex digits>"`` of the initial weights."""
+    if init is None:
+        return "random"
+    from model.embed import resolve_weights
+    from model.files import sha256_file
+
+    return f"{init} sha256:{sha256_file(resolve_weights(init))[:16]}"
+
+
+def _load_init(model: RetrievalModel, cfg: NetworkConfig, init: str | Path) -> None:
+    """Copy the weights of ``init`` (same config name and shapes) into ``model``."""
+    from model.embed import Embedder
+
+    emb = Embedder.load(init, device="cpu")
+    if emb.config.name != cfg.name:
+        raise ValueError(f"--init {init}: config {emb.config.name!r}, this run trains {cfg.name!r}")
+    model.load_state_dict(emb.model.state_dict(), strict=True)
 
 
 def _card(data_root: str | Path, build: dict, cfg: NetworkConfig, hparams: dict, history: list, wall: float,

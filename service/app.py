@@ -1,12 +1,15 @@
 """The FastAPI application: :func:`create_app` builds one from :class:`service.settings.ServiceSettings`.
 
 At start-up the lifespan loads the store and then the model its manifest names (or ``settings.model``),
-and refuses weights whose sha256 differs from the manifest's. Until both are loaded, or when loading
-failed, every endpoint but ``/healthz`` answers 503 with the reason (``/readyz`` included) — the service
-never half-serves. Tests and the CLI can pass ready :class:`Resources` (dependency injection).
+and refuses weights, or a store file, whose sha256 differs from the manifest's. Until both are loaded,
+or when loading failed, every endpoint but ``/healthz`` answers 503 with the reason (``/readyz``
+included) — the service never half-serves. Tests and the CLI can pass ready :class:`Resources`
+(dependency injection).
 
-Middleware, outermost first: metrics (counts every answer) → API keys (before any body byte is read)
-→ upload size limit (on the bytes received) → routes.
+Middleware, outermost first: metrics (counts every answer) → CORS (only when AGLOC_CORS_ORIGINS is
+set) → API keys and rate limit (before any body byte is read) → upload size limit (on the bytes
+received) → routes. The lifespan also starts the upload-decoding sandbox processes
+(:func:`service.uploads.start_parse_sandbox`, unless ``parse_sandbox`` is off) and stops them.
 """
 
 from __future__ import annotations
@@ -16,18 +19,19 @@ import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
 
 from indexer.localizer import Localizer
-from service.auth import ApiKeyMiddleware
+from service.auth import ApiKeyMiddleware, RateLimiter
 from service.errors import install_error_handlers
 from service.metrics import Metrics, MetricsMiddleware
 from service.pool import WorkPool
 from service.routes import router
 from service.settings import ServiceSettings
-from service.uploads import BodySizeLimitMiddleware
+from service.uploads import BodySizeLimitMiddleware, start_parse_sandbox, stop_parse_sandbox
 
 log = logging.getLogger("agloc.service")
 
@@ -37,9 +41,11 @@ and a position estimate.
 **Scan convention.** A scan is given in the sensor's local frame: metres, z up, origin at the sensor;
 no CRS is needed. Formats: PLY (ASCII or binary), PCD, LAS/LAZ.
 
-**Errors** are `{"detail": "..."}` with the status code: 401 (API key), 413 (upload too large), 415
-(not a point-cloud format), 422 (bad parameters or an unusable scan), 503 (not ready, or busy: retry
-after `Retry-After` seconds).
+**Errors** are `{"detail": "..."}` with the status code: 401 (API key), 413 (upload too large, or it
+needs more memory to decode than `AGLOC_PARSE_MEMORY_MB`), 415 (not a point-cloud format), 422 (bad
+parameters or an unusable scan, incl. one whose decoding overran `AGLOC_PARSE_TIMEOUT_S` or crashed
+the decoder), 429 (rate limit, only when `AGLOC_RATE_LIMIT_PER_MIN` is set: retry after `Retry-After`
+seconds), 503 (not ready, or busy: retry after `Retry-After` seconds).
 """
 
 
@@ -98,7 +104,34 @@ def load_resources(settings: ServiceSettings) -> Resources:
         store = Store.open(settings.store, expected_model_hash=str(embedder.model_hash))
     except StoreError as exc:
         raise ResourceError(str(exc)) from exc
+    try:
+        _check_checksums(store.path, manifest)
+    except ResourceError:
+        store.close()
+        raise
     return Resources(store, embedder, Localizer(store, embedder, shortlist=settings.shortlist))
+
+
+def _check_checksums(root: Path, manifest: dict[str, Any]) -> None:
+    """Every store file's sha256 against the manifest (``Store.open`` checks sizes only); a
+    :class:`ResourceError` naming the first file that differs (a flipped bit, a replaced file)."""
+    from model.files import sha256_file
+
+    for rel, ent in sorted((manifest.get("files") or {}).items()):
+        if sha256_file(root / rel) != ent.get("sha256"):
+            raise ResourceError(f"{root}: {rel}: sha256 differs from the manifest (a corrupt store file; "
+                                "see agloc verify)")
+
+
+def _start_sandbox(settings: ServiceSettings) -> Any:
+    """The upload-decoding processes (None when ``parse_sandbox`` is off)."""
+    if not settings.parse_sandbox:
+        return None
+    return start_parse_sandbox(
+        size=settings.parse_workers or settings.workers,
+        memory_mb=settings.parse_memory_mb,
+        timeout_s=settings.parse_timeout_s,
+    )
 
 
 def create_app(
@@ -114,6 +147,7 @@ def create_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.pool = WorkPool(settings.workers, settings.queue, retry_after_s=settings.retry_after_s)
+        app.state.parse_sandbox = await asyncio.to_thread(_start_sandbox, settings)
         owned = resources is None
         if resources is not None:
             app.state.resources = resources
@@ -127,6 +161,8 @@ def create_app(
             yield
         finally:
             app.state.pool.shutdown()
+            if app.state.parse_sandbox is not None:
+                stop_parse_sandbox(app.state.parse_sandbox)
             if owned and app.state.resources is not None:
                 app.state.resources.close()
 
@@ -141,12 +177,24 @@ def create_app(
     app.state.metrics = metrics
     app.state.resources = None
     app.state.pool = None
+    app.state.parse_sandbox = None
     app.state.not_ready = "starting: store and model not loaded yet"
     install_error_handlers(app)
     app.include_router(router)
     app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_upload_bytes, linger_s=settings.linger_s)
-    app.add_middleware(
-        ApiKeyMiddleware, keys=settings.api_keys, max_drain_bytes=settings.max_upload_bytes, linger_s=settings.linger_s
+    limiter = (
+        RateLimiter(settings.rate_limit_per_min, settings.rate_limit_burst) if settings.rate_limit_per_min > 0 else None
     )
+    app.add_middleware(
+        ApiKeyMiddleware, keys=settings.api_keys, max_drain_bytes=settings.max_upload_bytes, linger_s=settings.linger_s,
+        rate_limiter=limiter,
+    )
+    if settings.cors_origins:
+        from fastapi.middleware.cors import CORSMiddleware
+
+        app.add_middleware(
+            CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
+            allow_headers=["X-API-Key", "Authorization", "Content-Type"], expose_headers=["Retry-After"],
+        )
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     return app

@@ -27,6 +27,8 @@ COMMANDS: list[tuple[tuple[str, ...], str, str, str, str]] = [
     (("train",), "model.commands", "configure_train", "run_train", "train the retrieval network"),
     (("eval",), "model.commands", "configure_eval", "run_eval",
      "evaluate a model (initial vs ER re-ranking, baselines) on a data set"),
+    (("eval-pose",), "service.pose_commands", "configure_eval_pose", "run_eval_pose",
+     "metric-pose figures of the service's pipeline on a synthetic city's ground scans"),
     (("model", "info"), "model.commands", "configure_info", "run_info",
      "print a network configuration and its parameter count"),
     (("index",), "indexer.index_commands", "configure_index", "run_index",

@@ -5,6 +5,8 @@
 | :class:`model.errors.UnsupportedFormat` (not PLY/PCD/LAS/LAZ by its bytes) | 415 |
 | :class:`model.errors.InvalidPointCloud` (corrupt, empty, NaN, too sparse, ...) | 422 |
 | :class:`indexer.localizer.LocalizeParameterError`, request validation | 422 |
+| :class:`indexer.sandbox.SandboxLimit` ``kind == "memory"`` (decoding hit AGLOC_PARSE_MEMORY_MB) | 413 |
+| :class:`indexer.sandbox.SandboxLimit` ``"timeout"`` / ``"crash"`` (AGLOC_PARSE_TIMEOUT_S, decoder died) | 422 |
 | :class:`service.pool.Saturated` | 503 + ``Retry-After`` |
 | :class:`NotReady` (store or model not loaded) | 503 |
 | HTTPException (404, 413, 401, ...) | its own |
@@ -21,6 +23,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from indexer.localizer import LocalizeParameterError
+from indexer.sandbox import SandboxLimit
 from model.errors import InvalidPointCloud, UnsupportedFormat
 from service.pool import Saturated
 
@@ -56,6 +59,9 @@ _MESSAGE_STATUS: dict[type[Exception], int] = {
 }
 """Exceptions answered with their own message as the detail."""
 
+SANDBOX_LIMIT_STATUS: dict[str, int] = {"memory": 413, "timeout": 422, "crash": 422}
+"""Status of a :class:`SandboxLimit` by its ``kind`` (the message says which limit was hit)."""
+
 
 def _message_handler(status: int):  # noqa: ANN202
     async def handler(_: Request, exc: Exception) -> JSONResponse:
@@ -77,6 +83,10 @@ def install_error_handlers(app: FastAPI) -> None:
 
     for exc_type, status in _MESSAGE_STATUS.items():
         app.add_exception_handler(exc_type, _message_handler(status))
+
+    @app.exception_handler(SandboxLimit)
+    async def _sandbox_limit(_: Request, exc: SandboxLimit) -> JSONResponse:
+        return error_response(SANDBOX_LIMIT_STATUS[exc.kind], str(exc))
 
     @app.exception_handler(Saturated)
     async def _saturated(request: Request, exc: Saturated) -> JSONResponse:

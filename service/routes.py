@@ -103,26 +103,30 @@ def localize_params(
     k: int | None = Query(None, ge=1, le=10000, description="ER neighbourhood (default: the store's; at most its K_max)"),
     prior_lat: float | None = Query(None, ge=-90, le=90, description="prior latitude, WGS84 degrees"),
     prior_lon: float | None = Query(None, ge=-180, le=180, description="prior longitude, WGS84 degrees"),
-    prior_radius_m: float | None = Query(None, gt=0, le=1e6, description="prior radius, metres"),
+    prior_radius_m: float | None = Query(None, gt=0, le=1e6, description="prior radius, metres; up to"
+                                         " max_prior_radius_m (500) the pose is registered over the whole circle"),
+    verify: bool = Query(True, description="register the scan against the ALS rasters and answer with a metric"
+                         " pose; false: retrieval only (the matches in ER order, no pose)"),
+    verify_top: int = Query(20, ge=1, le=50, description="matches registered and re-ranked by their fit"),
     res: Any = Depends(get_resources),
 ) -> dict[str, Any]:
     """The query parameters /localize and /localize/batch share, checked against the loaded store."""
     prior = _prior(prior_lat, prior_lon, prior_radius_m)
     res.localizer.check_params(top_k, rerank.value, k)
-    return {"top_k": top_k, "rerank": rerank.value, "k": k, "prior": prior}
+    return {"top_k": top_k, "rerank": rerank.value, "k": k, "prior": prior, "verify": verify, "verify_top": verify_top}
 
 
 # -- work run in the pool ----------------------------------------------------------------------------
 def _read_upload(fileobj: BinaryIO, name: str) -> tuple[Any, float]:
-    """Parse an uploaded file (bytes → PointCloud); returns (cloud, parse ms)."""
-    from indexer.io import read_point_cloud
+    """Parse an uploaded file (bytes → PointCloud) in the parse sandbox; returns (cloud, parse ms)."""
+    from service.uploads import parse_upload
 
     t0 = time.perf_counter()
     fileobj.seek(0)
     data = fileobj.read()
     if not data:
         raise InvalidPointCloud(f"{name}: empty upload (0 bytes)")
-    cloud = read_point_cloud(data, name=name)
+    cloud = parse_upload(data, name)
     return cloud, (time.perf_counter() - t0) * 1000.0
 
 

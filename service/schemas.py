@@ -23,6 +23,16 @@ class ErrorResponse(BaseModel):
     detail: str = Field(..., examples=["scan.ply: 12 non-ground points; at least 1000 needed"])
 
 
+class RegistrationOut(BaseModel):
+    """The best coarse fit of the scan within a matched tile: the sensor at the tile centre + (dx, dy)."""
+
+    dx: float = Field(..., description="sensor easting minus tile centre easting, metres")
+    dy: float = Field(..., description="sensor northing minus tile centre northing, metres")
+    yaw_deg: float = Field(..., description="scan x axis, degrees counter-clockwise from east")
+    score: float = Field(..., ge=-1, le=1, description="coarse ZNCC of scan structure and ALS edges; the matches"
+                         " are re-ranked by it")
+
+
 class MatchOut(BaseModel):
     """A retrieved tile, best first. distance: d_final for ER, the re-ranker's distance for a baseline,
     the cosine distance 1 - cos for ``none`` (smaller is better)."""
@@ -37,6 +47,35 @@ class MatchOut(BaseModel):
     utm_zone: str
     lat: float
     lon: float
+    registration: RegistrationOut | None = Field(
+        None, description="the scan registered against this tile's ALS rasters (only the first verify_top matches)")
+
+
+class PoseOut(BaseModel):
+    """The sensor's metric pose from registering the full-resolution scan to the ALS rasters.
+
+    score: ZNCC in [-1, 1] of the scan's structure cells with the ALS outline band at the pose (0 = no
+    better than a random placement); peak_ratio: the best place's coarse ZNCC over that of the best
+    other place at least 10 m away (1 = ambiguous). verified: both above thresholds calibrated on a
+    held-out synthetic city (model card ``calibration.pose``) so that wrong and out-of-area answers are
+    rarely verified. radius_m / heading_sigma_deg: 90 % of verified held-out answers lie within them;
+    for an unverified pose they are the retrieval's radius and 180.
+    """
+
+    easting: float = Field(..., description="metres, UTM")
+    northing: float = Field(..., description="metres, UTM")
+    epsg: int
+    lat: float
+    lon: float
+    heading_deg: float = Field(..., ge=0, lt=360, description="compass heading of the scan's +x axis, degrees"
+                               " clockwise from north")
+    radius_m: float
+    heading_sigma_deg: float
+    score: float
+    peak_ratio: float
+    verified: bool
+    mode: str = Field(..., description="'candidates' (registered over the re-ranked matches) or 'prior' (over"
+                      " the prior circle)")
 
 
 class EstimateOut(BaseModel):
@@ -72,6 +111,8 @@ class LocalizeResponse(BaseModel):
 
     matches: list[MatchOut]
     estimate: EstimateOut | None
+    pose: PoseOut | None = Field(None, description="metric pose; null with verify=false, without rasters in the"
+                                 " store, or when the scan holds too little structure to register")
     query: QueryOut
     timing_ms: dict[str, float] = Field(
         ...,

@@ -12,6 +12,13 @@
 | model | ``AGLOC_MODEL`` | none = the model the store manifest names |
 | shortlist | ``AGLOC_SHORTLIST`` | 100 (rows re-ranked per query) |
 | linger_s | ``AGLOC_LINGER_S`` | 5 (seconds spent discarding the rest of an oversized upload) |
+| parse_memory_mb | ``AGLOC_PARSE_MEMORY_MB`` | 2048 (address-space cap of an upload-decoding process, MiB) |
+| parse_timeout_s | ``AGLOC_PARSE_TIMEOUT_S`` | 20 (wall-clock budget to decode one upload) |
+| parse_sandbox | ``AGLOC_PARSE_SANDBOX`` | true (decode uploads in sandbox processes; false = in the server) |
+| parse_workers | ``AGLOC_PARSE_WORKERS`` | none = ``workers`` (pre-started decoding processes) |
+| rate_limit_per_min | ``AGLOC_RATE_LIMIT_PER_MIN`` | 0 = off (requests per minute per API key, or per client address) |
+| rate_limit_burst | ``AGLOC_RATE_LIMIT_BURST`` | 10 (requests allowed at once above the steady rate) |
+| cors_origins | ``AGLOC_CORS_ORIGINS`` | empty = no CORS headers; comma-separated origins, ``*`` for any |
 """
 
 from __future__ import annotations
@@ -40,11 +47,18 @@ class ServiceSettings(BaseSettings):
     model: str | None = Field(None, description="model name or path; default: the store manifest's")
     shortlist: int = Field(100, ge=1, le=10000)
     linger_s: float = Field(5.0, ge=0, description="max seconds discarding an oversized upload after 413")
+    parse_memory_mb: int = Field(2048, ge=256, description="address-space cap of an upload-decoding process, MiB")
+    parse_timeout_s: float = Field(20.0, gt=0, le=3600, description="wall-clock seconds to decode one upload")
+    parse_sandbox: bool = Field(True, description="decode uploads in sandbox processes (false: in the server)")
+    parse_workers: int | None = Field(None, ge=1, le=64, description="decoding processes; default: workers")
+    rate_limit_per_min: float = Field(0.0, ge=0, description="requests per minute per key/client; 0 = off")
+    rate_limit_burst: int = Field(10, ge=1, description="requests allowed at once above the steady rate")
+    cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
 
-    @field_validator("api_keys", mode="before")
+    @field_validator("api_keys", "cors_origins", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:
-        """Accept ``"k1,k2"`` (env form) as well as a list; blanks are dropped."""
+        """Accept ``"a,b"`` (env form) as well as a list; blanks are dropped."""
         if value is None:
             return []
         if isinstance(value, str):

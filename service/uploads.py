@@ -6,17 +6,27 @@ limit) and the request fails with 413 as soon as the count crosses the limit. Th
 is then read and discarded for at most ``linger_s`` seconds / ``max_bytes`` more bytes before the
 response completes — like nginx's lingering close — so a client still sending can read the 413
 instead of seeing a reset connection. Nothing beyond the limit is kept.
+
+Uploads are decoded by :func:`parse_upload` in sandbox processes (:mod:`indexer.sandbox`: memory cap
+``AGLOC_PARSE_MEMORY_MB``, time budget ``AGLOC_PARSE_TIMEOUT_S``), started and stopped with the app.
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
+import threading
 import time
 from collections.abc import Awaitable, Callable, MutableMapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from starlette.exceptions import HTTPException
+
+from indexer.sandbox import SandboxLimit, SandboxPool
+
+if TYPE_CHECKING:
+    from indexer.io import PointCloud
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -141,3 +151,62 @@ class BodySizeLimitMiddleware:
             await send(message)
 
         await self.app(scope, counting_receive, lingering_send)
+
+
+# ----------------------------------------------------------------------------------------------------
+# decoding uploads in the sandbox (indexer.sandbox): one active pool per process
+
+
+_PARSE_SETTING = {"memory": "AGLOC_PARSE_MEMORY_MB", "timeout": "AGLOC_PARSE_TIMEOUT_S", "crash": ""}
+_active_pools: list[SandboxPool] = []
+_active_lock = threading.Lock()
+
+
+def start_parse_sandbox(*, size: int, memory_mb: int, timeout_s: float) -> SandboxPool:
+    """Start ``size`` decoding processes and make them the ones :func:`parse_upload` uses.
+
+    One service per process is the deployed case; when several apps run in one process (tests), the
+    most recently started pool that is still open serves every app.
+    """
+    pool = SandboxPool(size, memory_mb=memory_mb, timeout_s=timeout_s)
+    with _active_lock:
+        _active_pools.append(pool)
+    return pool
+
+
+def stop_parse_sandbox(pool: SandboxPool) -> None:
+    """Stop ``pool``'s processes; :func:`parse_upload` falls back to the previous pool, if any."""
+    with _active_lock:
+        if pool in _active_pools:
+            _active_pools.remove(pool)
+    pool.close()
+
+
+def _active_pool() -> SandboxPool | None:
+    with _active_lock:
+        return _active_pools[-1] if _active_pools else None
+
+
+def _child_parser(name: str) -> Callable[[bytes], PointCloud]:
+    """What a sandbox child runs on the upload's bytes (picklable: a module-level function + name)."""
+    from indexer.io import read_point_cloud
+
+    return functools.partial(read_point_cloud, name=name)
+
+
+def parse_upload(data: bytes, name: str) -> PointCloud:
+    """Decode an upload (bytes) to a PointCloud in the active sandbox, else in this process.
+
+    Raises InvalidPointCloud (from the decoder) or SandboxLimit whose message names the upload and
+    the setting whose limit was hit.
+    """
+    from indexer.io import read_point_cloud
+
+    pool = _active_pool()
+    if pool is None:
+        return read_point_cloud(data, name=name)
+    try:
+        return pool.run(_child_parser(name), data)
+    except SandboxLimit as exc:
+        setting = _PARSE_SETTING[exc.kind]
+        raise SandboxLimit(exc.kind, f"{name}: {exc}" + (f" ({setting})" if setting else "")) from None

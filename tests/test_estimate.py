@@ -1,4 +1,4 @@
-"""Position fusion and radius calibration on hand-made cases."""
+"""Position fusion, its calibration and its note on hand-made cases."""
 
 from __future__ import annotations
 
@@ -7,11 +7,13 @@ import pytest
 
 from model.estimate import (
     DEFAULT_LOW_CONFIDENCE,
+    Calibration,
     area_capped,
     calibrate_radius,
     coverage_of,
     coverage_quantile,
     density_ratio,
+    fuse_and_explain,
     fuse_position,
 )
 
@@ -105,3 +107,39 @@ def test_area_cap_is_the_fusion_confidence_capped() -> None:
     assert density_ratio(np.zeros(0), np.zeros(0, np.int64), np.zeros((3, 2), np.float32)) is None
     assert density_ratio(np.array([0.1]), np.array([0]), np.ones((3, 2), np.float32)) is None  # duplicate tiles
     assert coverage_quantile(np.array([3.0, 1.0, 2.0, 4.0]), 0.75) == 3.0
+
+
+def test_fuse_and_explain() -> None:
+    # shortlist in final order: four consistent tiles, an outlier at rank 4, two poor candidates
+    c = np.array([[0.0, 0.0], [19.0, 0.0], [0.0, 19.0], [500.0, 500.0], [19.0, 19.0], [900.0, 0.0], [0.0, 900.0]])
+    dist = np.array([0.05, 0.08, 0.09, 0.1, 0.3, 0.5, 0.6])
+    e = fuse_and_explain(c, dist, None, calibration=Calibration(radius_m_90=42.0))
+    w = 1 / np.array([1, 2, 3, 5])
+    expect = (c[[0, 1, 2, 4]] * w[:, None]).sum(0) / w.sum()
+    assert e.xy == pytest.approx(expect) and e.radius_m == 42.0
+    assert e.confidence > 0.5 and "4/5 top matches agree" in e.note
+    scattered = np.array([[0.0, 0.0], [400.0, 0.0], [0.0, 400.0], [800.0, 0.0], [0.0, 800.0]])
+    e2 = fuse_and_explain(scattered, np.full(5, 0.5), None)
+    assert e2.xy == pytest.approx([0.0, 0.0]) and e2.confidence < 0.3 and e2.note.startswith("low confidence")
+    capped = Calibration(max_density_ratio=4.0)
+    e3 = fuse_and_explain(c, dist, 6.0, calibration=capped)
+    assert e3.confidence <= capped.low_confidence / 2 and "outside the indexed area" in e3.note and "6.0x" in e3.note
+    assert fuse_and_explain(c, dist, 3.0, calibration=capped).confidence == e.confidence
+
+
+def test_calibration_sources() -> None:
+    class S:
+        manifest: dict = {"calibration": {"radius_m_90": 33.0, "low_confidence": 0.2}}
+
+    class E:
+        config: dict = {"calibration": {"radius_m_90": 77.0}}
+
+    assert Calibration.resolve(S()).radius_m_90 == 33.0 and Calibration.resolve(S()).low_confidence == 0.2
+    S.manifest = {"calibration": {"radius_m_90": 33.0, "max_density_ratio": 7.5, "density_k": 10}}
+    assert (Calibration.resolve(S()).max_density_ratio, Calibration.resolve(S()).density_k) == (7.5, 10)
+    assert Calibration.resolve(S()).separation_ref == 0.5 and Calibration().max_density_ratio is None
+    S.manifest = {"extra": {"calibration": {"radius_m_90": 44.0}}}
+    assert Calibration.resolve(S()).radius_m_90 == 44.0
+    S.manifest = {}
+    assert Calibration.resolve(S(), E()).radius_m_90 == 77.0 and Calibration.resolve(S(), E()).source == "model card"
+    assert Calibration.resolve(S()).radius_m_90 == 100.0 and Calibration.resolve(S()).source == "default"

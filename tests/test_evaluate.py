@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -44,11 +47,91 @@ def test_evaluate_handcrafted(tiny_root: Path, tmp_path: Path) -> None:
     for f in r["figures"].values():
         assert Path(f).is_file() and Path(f).stat().st_size > 1000
     assert (tmp_path / "hc.json").is_file()
-    # same seed -> same rotated queries -> same numbers; aligned differs in the heading label only
+    # same seed -> same rotated queries -> same numbers, bit for bit (not only er_joint's mAP: the
+    # message then says whether the descriptors, the cosine ranking or only ER differ); aligned
+    # differs in the heading label only
     r2 = evaluate(HandcraftedEmbedder(), tiny_root, eval_set="heldout", k=5, seed=1, baselines=False)
-    assert r2["methods"]["er_joint"]["mAP"] == r["methods"]["er_joint"]["mAP"]
+    assert r2["methods"]["er_joint"]["mAP"] == r["methods"]["er_joint"]["mAP"], _differences(r, r2)
+    assert not _differences(r, r2), _differences(r, r2)
     a = evaluate(HandcraftedEmbedder(), tiny_root, eval_set="heldout", k=5, rotate_queries=False, baselines=False)
     assert a["heading"].startswith("aligned")
+
+
+REPRODUCIBLE_METHODS: tuple[str, ...] = ("initial", "er_single", "er_joint")
+"""The rankings every :func:`model.evaluate.evaluate` call computes (the baselines are optional)."""
+
+
+def _reproducible_part(result: dict) -> dict:
+    """What two ``evaluate`` calls on the same data, seed and k must agree on bit for bit: the rankings of
+    :data:`REPRODUCIBLE_METHODS` (metrics, curves, per-query first hits), the estimate figures and the
+    per-query lists (density ratios at full precision: they change with any bit of the descriptors).
+    Timings, paths, tags and baselines are left out. JSON-normalised (what ``<tag>.json`` holds)."""
+    part = {"methods": {m: result["methods"][m] for m in REPRODUCIBLE_METHODS},
+            "estimate": result["estimate"], "per_query": result["per_query"]}
+    return json.loads(json.dumps(part))
+
+
+def _differences(a: dict, b: dict, limit: int = 8) -> str:
+    """Where :func:`_reproducible_part` of two results differs ('' when equal; NaN equals NaN): the parts
+    that differ, then the first ``limit`` values, e.g. ``methods.er_joint.first_hit[3]: 1 != 2``. A
+    difference in ``methods.initial`` or ``per_query.density_ratio`` (cosine search) means the descriptors
+    or the data read differ; one only in the ER rows means the re-ranking does."""
+    diffs: list[tuple[str, str]] = []
+
+    def walk(x: object, y: object, path: str) -> None:
+        if isinstance(x, dict) and isinstance(y, dict):
+            for key in [*x, *(k for k in y if k not in x)]:
+                walk(x.get(key, "<missing>"), y.get(key, "<missing>"), f"{path}.{key}" if path else str(key))
+        elif isinstance(x, list) and isinstance(y, list) and len(x) == len(y):
+            for i, (u, v) in enumerate(zip(x, y, strict=True)):
+                walk(u, v, f"{path}[{i}]")
+        elif isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y):
+            return
+        elif x != y or type(x) is not type(y):
+            head = path.split("[")[0].split(".")
+            diffs.append((".".join(head[:1] if head[0] == "estimate" else head[:2]), f"{path}: {x!r} != {y!r}"))
+
+    walk(_reproducible_part(a), _reproducible_part(b), "")
+    if not diffs:
+        return ""
+    parts = list(dict.fromkeys(p for p, _ in diffs))
+    return f"{len(diffs)} values differ, in {', '.join(parts)}; first: " + "; ".join(d for _, d in diffs[:limit])
+
+
+_FRESH_PROCESS_EVAL = """
+import json, sys
+from pathlib import Path
+from model.evaluate import evaluate
+from model.handcrafted import HandcraftedEmbedder
+root, out = sys.argv[1], Path(sys.argv[2])
+evaluate(HandcraftedEmbedder(), root, eval_set="heldout", k=5, seed=1, out_dir=out, tag="first")
+second = evaluate(HandcraftedEmbedder(), root, eval_set="heldout", k=5, seed=1, baselines=False)
+(out / "second.json").write_text(json.dumps(second))
+"""
+
+
+@pytest.mark.slow
+def test_evaluate_is_independent_of_process_history(tiny_root: Path, tmp_path: Path) -> None:
+    """``test_evaluate_handcrafted``'s two calls as a brand-new machine makes them (a fresh interpreter,
+    empty HOME: no matplotlib font cache, no XDG caches, an empty temp dir) equal each other and, bit for
+    bit, a call made in this process after other evaluations and test modules ran (issue 13: that test
+    once flipped on a fresh machine's first ``make test``)."""
+    from model.evaluate import evaluate
+    from model.handcrafted import HandcraftedEmbedder
+
+    home = tmp_path / "home"
+    env = dict(os.environ, HOME=str(home), XDG_CACHE_HOME=str(home / ".cache"), XDG_CONFIG_HOME=str(home / ".config"),
+               MPLCONFIGDIR=str(home / ".config" / "matplotlib"), TMPDIR=str(tmp_path / "tmp"))
+    for d in (home, tmp_path / "tmp"):
+        d.mkdir()
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", _FRESH_PROCESS_EVAL, str(tiny_root), str(tmp_path / "fresh")],
+                          cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    first, second = (json.loads((tmp_path / "fresh" / f).read_text()) for f in ("first.json", "second.json"))
+    assert not _differences(first, second), "fresh process, first vs second call: " + _differences(first, second)
+    here = evaluate(HandcraftedEmbedder(), tiny_root, eval_set="heldout", k=5, seed=1, baselines=False)
+    assert not _differences(first, here), "fresh process vs this process: " + _differences(first, here)
 
 
 def test_er_single_matches_reference_for_one_query() -> None:
@@ -64,6 +147,26 @@ def test_er_single_matches_reference_for_one_query() -> None:
         short = np.argsort(d[i])[:10]
         assert np.allclose(d[i, short], ref[short], atol=1e-5)
         assert (np.delete(d[i], short) > 9).all()
+
+
+def test_eval_estimates_are_the_pipeline_order() -> None:
+    """The eval ranks its (Q, M) matrix with ties by row; the pipeline's order must be that ranking, so the
+    eval's estimate figures describe what the service answers (duplicate rows make d_final ties)."""
+    from model.evaluate import answer_estimates, answers_distances, position_estimates, single_query_answers
+
+    rng = np.random.default_rng(3)
+    base = rng.normal(size=(20, 16)).astype(np.float32)
+    fd = np.concatenate([base, base[:8]])  # rows 20..27 duplicate rows 0..7: exact ties
+    d_xy = rng.uniform(0, 400, size=(len(fd), 2))
+    fq = (fd[[1, 4, 9, 13]] + 0.2 * rng.normal(size=(4, 16))).astype(np.float32)
+    q_xy = d_xy[[1, 4, 9, 13]] + 5.0
+    answers = single_query_answers(fq, fd, 4, shortlist=12, centers=d_xy)
+    dist = answers_distances(answers, len(fd))
+    assert all(len(c.rows) == 12 for c, _ in answers) and (np.sort(dist, axis=1)[:, 12:] > 9).all()
+    assert any(len(np.unique(c.distance)) < len(c.distance) for c, _ in answers)  # ties present
+    a, m = answer_estimates(answers, d_xy, q_xy), position_estimates(dist, d_xy, q_xy, shortlist=12)
+    for key in ("error_m", "rank1_error_m", "confidence", "n_support"):
+        assert np.array_equal(a[key], m[key]), key
 
 
 def test_run_full_eval_writes_card(tiny_root: Path, tmp_path: Path) -> None:

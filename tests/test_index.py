@@ -165,6 +165,62 @@ def test_append_equals_scratch(tmp_path: Path, city: Path) -> None:
     _same_store(scratch, out)
 
 
+def test_append_resume_after_kill(tmp_path: Path, city: Path) -> None:
+    """``--append`` killed after its first shard, then ``--append --resume``: the swap (``STORE`` → ``STORE.prev``)
+    runs and the store equals a from-scratch build (regression: ``prev`` was rebound to the job dict)."""
+    out = tmp_path / "store"
+    run_index(_cfg([str(city / "a.laz"), str(city / "b.laz")], out), embedder=ToyEmbedder())
+    script = (
+        "import sys; from pathlib import Path; sys.path.insert(0, sys.argv[1]);"
+        "from test_index import ToyEmbedder, _cfg; from indexer.index_pipeline import run_index;"
+        "run_index(_cfg([sys.argv[3]], Path(sys.argv[2]), append=True), embedder=ToyEmbedder())"
+    )
+    env = dict(os.environ, **{CRASH_ENV: "1"})
+    proc = subprocess.run([sys.executable, "-c", script, str(TESTS), str(out), str(city)], env=env,
+                          cwd=str(TESTS.parent), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 137, proc.stderr
+    assert (tmp_path / "store.partial" / "job.json").is_file() and not (tmp_path / "store.prev").exists()
+    summary = run_index(_cfg([str(city)], out, append=True, resume=True), embedder=ToyEmbedder())
+    assert summary.resumed_submaps > 0 and summary.tiles == 176 and summary.kept == 64
+    assert (tmp_path / "store.prev").is_dir() and not (tmp_path / "store.partial").exists()
+    scratch = tmp_path / "scratch"
+    run_index(_cfg([str(city)], scratch), embedder=ToyEmbedder())
+    _same_store(scratch, out)
+
+
+def test_bad_file_stops_or_is_skipped(tmp_path: Path, city: Path, als_data: Path,
+                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """A truncated real LAZ among the inputs: by default the job stops before writing anything, naming the file
+    and the problem; with ``skip_bad_files`` it is listed in the manifest and the others are indexed. A decoder
+    that dies in the sandbox (a Rust abort) is reported the same way."""
+    import shutil
+
+    d = tmp_path / "in"
+    d.mkdir()
+    shutil.copy(city / "a.laz", d / "a.laz")
+    raw = (als_data / "autzen_trim.laz").read_bytes()
+    (d / "bad.laz").write_bytes(raw[: len(raw) // 2])
+    out = tmp_path / "store"
+    with pytest.raises(IndexJobError, match=r"bad\.laz: truncated LAZ file.*--skip-bad-files"):
+        run_index(_cfg([str(d)], out), embedder=ToyEmbedder())
+    assert not out.exists() and not (tmp_path / "store.partial").exists()
+    summary = run_index(_cfg([str(d)], out, skip_bad_files=True), embedder=ToyEmbedder())
+    m = json.loads((out / MANIFEST).read_text())
+    assert [s["name"] for s in m["sources"]] == ["a.laz"] and summary.tiles > 0
+    assert "skipped files (unreadable): bad.laz: truncated LAZ file" in summary.text()
+    (bad,) = m["skipped_sources"]
+    assert bad["name"] == "bad.laz" and bad["path"] == str(d / "bad.laz") and "truncated" in bad["reason"]
+    assert verify_store(out).ok
+    import indexer.sandbox
+
+    def crash(*args: object, **kw: object) -> None:
+        raise indexer.sandbox.SandboxLimit("crash", "the decoder process died (signal 6)")
+
+    monkeypatch.setattr(indexer.sandbox, "run_sandboxed", crash)
+    with pytest.raises(IndexJobError, match=r"a\.laz: decoding hit the crash limit .*signal 6"):
+        run_index(_cfg([str(d / "a.laz")], tmp_path / "s2"), embedder=ToyEmbedder())
+
+
 def test_gps_to_utc_leap_seconds() -> None:
     from indexer.synth.als import adjusted_gps_time
 
@@ -228,6 +284,9 @@ def test_cli_verify(tmp_path: Path, city: Path, capsys: pytest.CaptureFixture[st
     a = pi.parse_args(["x.laz", "--out", "s", "--city", "calgary", "--utm-zone", "11N", "--min-points", "50",
                        "--resume"])
     assert a.city == "calgary" and a.min_points == 50 and a.resume and a.tile_size == 100 and a.stride == 19
+    assert a.raster_res == 0.5 and not a.skip_bad_files
+    a = pi.parse_args(["x.laz", "--out", "s", "--raster-res", "1", "--skip-bad-files"])
+    assert a.raster_res == 1.0 and a.skip_bad_files
 
 
 # ------------------------------------------------------------------------------------------- real files
@@ -273,4 +332,11 @@ def test_real_files(tmp_path: Path, als_data: Path, name: str, min_points: int, 
         for t in tiles:
             assert lon_range[0] < t.lon < lon_range[1] and lat_range[0] < t.lat < lat_range[1]
             assert t.date_source == date_source and t.source_files == [name]
+        x0, y0, x1, y1 = s.manifest["sources"][0]["utm_bounds"]  # the raster layer, z in metres (autzen: feet)
+        dtm = s.raster_window((x0, y0, x1, y1), 1.0, "dtm").values
+        ndsm = s.raster_window((x0, y0, x1, y1), 1.0, "ndsm").values
+        assert np.isfinite(dtm).any() and np.nanmin(ndsm) >= 0.0
+        if name == "autzen_trim.laz":  # Eugene, Oregon: ground ≈ 125 m; houses and trees
+            assert np.isfinite(dtm).mean() > 0.95 and 110.0 < np.nanmedian(dtm) < 140.0
+            assert np.nanpercentile(ndsm, 99) > 10.0
     assert verify_store(out).ok

@@ -376,7 +376,7 @@ def test_truncated_laz(als_data: Path, tmp_path: Path, frac: float) -> None:
 def test_truncated_las_and_header_count(als_data: Path, tmp_path: Path) -> None:
     data = (als_data / "simple.las").read_bytes()
     _raises(data[: len(data) // 2], r"truncated LAS file \(header says 1065 points, only \d+ fit")
-    _raises(data[:100], "not a readable LAS file")
+    _raises(data[:100], r"truncated LAS header \(100 bytes")
     big = bytearray(data)
     big[107:111] = struct.pack("<I", 1_000_000)  # legacy point count
     _raises(bytes(big), r"header says 1000000 points")
@@ -386,7 +386,7 @@ def test_laz_header_count_larger_than_file(als_data: Path) -> None:
     big = bytearray((als_data / "autzen_trim.laz").read_bytes())
     big[107:111] = struct.pack("<I", 200_000)
     err = _raises(bytes(big), r"ends before the 200000 points its header promises", name="big.laz")
-    assert "big.laz" in str(err) and "decoding failed after 100000" in str(err)
+    assert "big.laz" in str(err) and "chunk table has room for 150000" in str(err)
 
 
 @pytest.mark.parametrize("seed", [0, 1])

@@ -1,4 +1,5 @@
-"""Unit tests of indexer.localizer (no HTTP): parameters, prior, batch, estimate and calibration."""
+"""Unit tests of the query pipeline (model.pipeline) through indexer.localizer (no HTTP): parameters, prior,
+batch, the database protocol over a store and in memory, the verify slot and the out-of-area test."""
 
 from __future__ import annotations
 
@@ -10,10 +11,21 @@ import pytest
 from service_fixtures import ground_scan, shared_world_and_store, tile_centers
 
 from indexer.io import PointCloud
-from indexer.localizer import Calibration, GeoPrior, LocalizeParameterError, Localizer, estimate_position
+from indexer.localizer import Calibration, GeoPrior, LocalizeParameterError, Localizer, StoreDatabase
 from indexer.store import Store
 from model.errors import TooSparse
 from model.handcrafted import HandcraftedEmbedder
+from model.pipeline import (
+    Candidates,
+    InMemoryDatabase,
+    Pipeline,
+    Query,
+    QueryConfig,
+    Verification,
+    dense_search,
+    embed,
+    preprocess,
+)
 
 
 @pytest.fixture(scope="module")
@@ -26,6 +38,11 @@ def loc() -> Iterator[tuple[Localizer, Any]]:
 
 def _cloud(world: Any, i: int) -> PointCloud:
     return PointCloud(xyz=ground_scan(world, *tile_centers(world)[i]))
+
+
+def _desc(lz: Localizer, cloud: PointCloud) -> np.ndarray:
+    """(C,) descriptor of a scan through the pipeline's preprocess and embed stages."""
+    return embed(lz.embedder, preprocess(Query(xyz=cloud.xyz)).points[None])[0]
 
 
 def test_check_params(loc: tuple[Localizer, Any]) -> None:
@@ -56,8 +73,7 @@ def test_er_single_matches_shortlist_reference(loc: tuple[Localizer, Any]) -> No
 
     lz, world = loc
     res = lz.localize(_cloud(world, 10), top_k=25, rerank="er", k=5)
-    prep = lz.prepare(_cloud(world, 10))
-    desc = lz._embed(prep.points[None])[0]
+    desc = _desc(lz, _cloud(world, 10))
     rows = np.arange(len(lz.store))
     ref = er_single(lz.store.graph, lz.store.descriptors, desc, 5, rows)
     by_id = {t.tile_id: float(ref[t.row]) for t in lz.store.tiles_by_rows(rows)}
@@ -102,7 +118,7 @@ def test_calibrated_area_test(loc: tuple[Localizer, Any]) -> None:
     lz, world = loc
     cloud = _cloud(world, 3)
     free = lz.localize(cloud, rerank="none").estimate
-    desc = lz._embed(lz.prepare(cloud).points[None])
+    desc = _desc(lz, cloud)[None]
     cos, rows = lz.store.search(desc, 20)
     ratio = density_ratio(cos[0], rows[0], lz.store.graph.sims, 20)
     assert ratio is not None and ratio > 0
@@ -119,38 +135,87 @@ def test_calibrated_area_test(loc: tuple[Localizer, Any]) -> None:
             assert single.confidence == free.confidence
 
 
-def test_estimate_position() -> None:
-    # shortlist in final order: four consistent tiles, an outlier at rank 4, two poor candidates
-    c = np.array([[0.0, 0.0], [19.0, 0.0], [0.0, 19.0], [500.0, 500.0], [19.0, 19.0], [900.0, 0.0], [0.0, 900.0]])
-    dist = np.array([0.05, 0.08, 0.09, 0.1, 0.3, 0.5, 0.6])
-    xy, conf, note = estimate_position(c, dist, None)
-    w = 1 / np.array([1, 2, 3, 5])
-    expect = (c[[0, 1, 2, 4]] * w[:, None]).sum(0) / w.sum()
-    assert xy == pytest.approx(expect)
-    assert conf > 0.5 and "agree" in note
-    scattered = np.array([[0.0, 0.0], [400.0, 0.0], [0.0, 400.0], [800.0, 0.0], [0.0, 800.0]])
-    flat = np.full(5, 0.5)
-    xy2, conf2, note2 = estimate_position(scattered, flat, None)
-    assert xy2 == pytest.approx([0.0, 0.0]) and conf2 < 0.3 and note2.startswith("low confidence")
-    capped = Calibration(max_density_ratio=4.0)
-    _, conf3, note3 = estimate_position(c, dist, 6.0, calibration=capped)
-    assert conf3 <= capped.low_confidence / 2 and "outside the indexed area" in note3 and "6.0x" in note3
-    assert estimate_position(c, dist, 3.0, calibration=capped)[1] == conf
+def test_in_memory_database_gives_the_store_answers(loc: tuple[Localizer, Any]) -> None:
+    lz, world = loc
+    store_db = lz.pipeline.db
+    mem = InMemoryDatabase(store_db.normalised, store_db.centers, lz.store.graph, default_k=lz.store.default_k)
+    descs = np.stack([_desc(lz, _cloud(world, i)) for i in (2, 9, 15)])
+    for rerank in ("er", "none", "alpha_qe"):
+        cfg = lz.pipeline.resolve(rerank=rerank, shortlist=12)
+        a = lz.pipeline.locate(descs, cfg)
+        b = Pipeline(mem, calibration=lz.calibration).locate(descs, cfg)
+        for (ca, ea), (cb, eb) in zip(a, b, strict=True):
+            assert ca.sims is None and cb.sims is not None and len(ca.rows) == 12
+            assert ca.rows[ca.order()].tolist() == cb.rows[cb.order()].tolist()
+            assert ca.distance[ca.order()] == pytest.approx(cb.distance[cb.order()], abs=1e-5)
+            assert ea is not None and eb is not None and ea.xy == pytest.approx(eb.xy)
+            assert ea.confidence == pytest.approx(eb.confidence, abs=1e-5)
+            assert ca.area_ratio == pytest.approx(cb.area_ratio, rel=1e-4)
 
 
-def test_calibration_sources() -> None:
-    class S:
-        manifest: dict = {"calibration": {"radius_m_90": 33.0, "low_confidence": 0.2}}
+def test_batch_er_reranks_the_database_search_shortlists(loc: tuple[Localizer, Any]) -> None:
+    from model.rerank import er_batch
 
-    class E:
-        config: dict = {"calibration": {"radius_m_90": 77.0}}
+    lz, world = loc
+    calls: list[int] = []
 
-    assert Calibration.resolve(S()).radius_m_90 == 33.0 and Calibration.resolve(S()).low_confidence == 0.2
-    S.manifest = {"calibration": {"radius_m_90": 33.0, "max_density_ratio": 7.5, "density_k": 10}}
-    assert (Calibration.resolve(S()).max_density_ratio, Calibration.resolve(S()).density_k) == (7.5, 10)
-    assert Calibration.resolve(S()).separation_ref == 0.5 and Calibration().max_density_ratio is None
-    S.manifest = {"extra": {"calibration": {"radius_m_90": 44.0}}}
-    assert Calibration.resolve(S()).radius_m_90 == 44.0
-    S.manifest = {}
-    assert Calibration.resolve(S(), E()).radius_m_90 == 77.0 and Calibration.resolve(S(), E()).source == "model card"
-    assert Calibration.resolve(S()).radius_m_90 == 100.0 and Calibration.resolve(S()).source == "default"
+    class Counting(StoreDatabase):
+        def search(self, query: np.ndarray, k: int, *, rows_allowed: np.ndarray | None = None):
+            calls.append(len(query))
+            return super().search(query, k, rows_allowed=rows_allowed)
+
+    lz6 = Localizer(lz.store, lz.embedder, shortlist=6)
+    lz6.pipeline.db = Counting(lz.store)
+    clouds = [_cloud(world, i) for i in (4, 11)]
+    res = lz6.localize_batch(clouds, top_k=6, k=5)
+    assert calls == [2]  # one search of the store for the whole batch (flat or IVF-PQ), no dense scan
+    descs = np.stack([_desc(lz, c) for c in clouds])
+    _, rows = lz.store.search(descs, 6)
+    joint = er_batch(lz.store.graph, lz.store.descriptors, descs, 5)
+    for i, r in enumerate(res):
+        got = [t.row for t in lz.store.tiles_by_rows(rows[i])]
+        by_id = {t.tile_id: t.row for t in lz.store.tiles_by_rows(got)}
+        assert {by_id[m.tile_id] for m in r.matches} == set(got)  # the shortlist of the store's search
+        assert [m.distance for m in r.matches] == pytest.approx([float(joint[i, by_id[m.tile_id]]) for m in r.matches],
+                                                                abs=1e-5)
+
+
+def test_dense_search_pads_and_filters() -> None:
+    sims = np.array([[0.1, 0.9, 0.5, 0.9], [0.2, 0.3, 0.4, 0.0]], np.float32)
+    dist, rows = dense_search(sims, 3)
+    assert rows.tolist() == [[1, 3, 2], [2, 1, 0]]  # ties by row
+    assert dist[0] == pytest.approx([0.1, 0.1, 0.5])
+    dist, rows = dense_search(sims, 3, rows_allowed=np.array([0, 2]))
+    assert rows.tolist() == [[2, 0, -1], [2, 0, -1]] and np.isinf(dist[:, 2]).all()
+    mem = InMemoryDatabase(np.eye(4, dtype=np.float32), np.array([[0.0, 0.0], [10, 0], [20, 0], [30, 0]]))
+    with pytest.raises(LocalizeParameterError):
+        mem.rows_within(0.0, 0.0, 5.0)  # no coordinate reference
+    near = InMemoryDatabase(mem.descriptors, mem.centers, lonlat_to_xy=lambda lon, lat: (lon, lat))
+    assert near.rows_within(12.0, 0.0, 9.0).tolist() == [1, 2] and near.raster_window((0, 0, 1, 1), 1.0, "dsm") is None
+
+
+def test_verify_stage_sees_the_full_scan(loc: tuple[Localizer, Any]) -> None:
+    lz, world = loc
+    cloud = _cloud(world, 7)
+    seen: list[tuple[int, int]] = []
+
+    def verify(db: Any, query: Query, cand: Candidates, config: QueryConfig, prior: Any) -> Candidates:
+        seen.append((len(query.xyz), config.verify_top))
+        assert db.raster_window((0.0, 0.0, 10.0, 10.0), 1.0, "dsm") is None  # the test store has no rasters
+        order = cand.order()
+        # verification promotes the last shortlisted tile to rank 1
+        cand.verification = Verification(fits={}, order=np.concatenate([order[-1:], order[:-1]]), pose=None)
+        return cand
+
+    lzv = Localizer(lz.store, lz.embedder, calibration=lz.calibration, shortlist=8)
+    assert lzv.pipeline.verify is None  # no rasters in the store: no registration stage
+    plain = lzv.localize(cloud, rerank="none", top_k=8)
+    lzv.pipeline.verify = verify
+    got = lzv.localize(cloud, rerank="none", top_k=8, verify_top=5)
+    assert seen == [(len(cloud.xyz), 5)] and "verify" in got.timing_ms and got.pose is None
+    assert got.matches[0].tile_id == plain.matches[-1].tile_id and got.matches[0].initial_rank == 8
+    assert [m.tile_id for m in got.matches[1:]] == [m.tile_id for m in plain.matches[:-1]]
+    assert got.estimate is not None and got.estimate.xy == pytest.approx(plain.estimate.xy)  # retrieval's, unchanged
+    off = lzv.localize(cloud, rerank="none", top_k=8, verify=False)
+    assert len(seen) == 1 and [m.tile_id for m in off.matches] == [m.tile_id for m in plain.matches]
+    assert QueryConfig().n_short == 100 and QueryConfig(shortlist=3, top_k=8).n_short == 8

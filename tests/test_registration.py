@@ -6,7 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from towns import ORIGIN, SIZE_M, town, town_reader, wall_scan
 
+from model.estimate import Calibration, PoseCalibration
+from model.pipeline import GeoPrior, InMemoryDatabase, Pipeline, Query, QueryConfig, RegistrationStage
 from model.registration import (
     DEFAULT_REGISTRATION,
     EdgeMap,
@@ -19,54 +22,6 @@ from model.registration import (
     register_prior,
     scan_structure,
 )
-
-RES = 0.5
-ORIGIN = (500_000.0, 5_000_000.0)  # SW corner of the synthetic raster, UTM metres
-SIZE_M = 400.0
-
-
-def _town(seed: int) -> tuple[np.ndarray, list[tuple[float, float, float, float, float]]]:
-    """A north-up nDSM (H, W) of random box buildings (UTM rectangles x0, y0, x1, y1, height)."""
-    rng = np.random.default_rng(seed)
-    n = int(SIZE_M / RES)
-    ndsm = np.zeros((n, n), np.float32)
-    boxes = []
-    for _ in range(70):
-        w, d = rng.uniform(8, 30, 2)
-        x0 = ORIGIN[0] + rng.uniform(0, SIZE_M - w)
-        y0 = ORIGIN[1] + rng.uniform(0, SIZE_M - d)
-        hgt = float(rng.uniform(4, 20))
-        boxes.append((x0, y0, x0 + w, y0 + d, hgt))
-        c0, c1 = int((x0 - ORIGIN[0]) / RES), int((x0 + w - ORIGIN[0]) / RES)
-        r0, r1 = int((ORIGIN[1] + SIZE_M - (y0 + d)) / RES), int((ORIGIN[1] + SIZE_M - y0) / RES)
-        ndsm[r0:r1, c0:c1] = np.maximum(ndsm[r0:r1, c0:c1], hgt)
-    return ndsm, boxes
-
-
-def _scan(boxes, sensor: tuple[float, float], yaw: float, seed: int, radius: float = 55.0) -> np.ndarray:
-    """Points on the walls of ``boxes`` within ``radius`` of the sensor plus a ground plane 2 m below it,
-    in the sensor frame (no occlusion)."""
-    rng = np.random.default_rng(seed)
-    pts = []
-    for x0, y0, x1, y1, h in boxes:
-        for (ax, ay), (bx, by) in (((x0, y0), (x1, y0)), ((x1, y0), (x1, y1)), ((x1, y1), (x0, y1)), ((x0, y1), (x0, y0))):
-            m = int(math.hypot(bx - ax, by - ay) * 12)
-            t = rng.uniform(0, 1, m)
-            p = np.column_stack([ax + t * (bx - ax), ay + t * (by - ay), rng.uniform(0, min(h, 12), m) - 2.0])
-            pts.append(p)
-    wall = np.concatenate(pts)
-    ground = np.column_stack([rng.uniform(-radius, radius, (20000, 2)) + sensor, np.full(20000, -2.0)])
-    world = np.concatenate([wall, ground])
-    rel = world[:, :2] - sensor
-    keep = np.hypot(rel[:, 0], rel[:, 1]) <= radius
-    rel, z = rel[keep], world[keep, 2]
-    c, s = math.cos(yaw), math.sin(yaw)
-    local = np.column_stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], z])
-    return local + rng.normal(0, 0.03, local.shape)
-
-
-def _reader(ndsm: np.ndarray):
-    return array_reader(ndsm, ORIGIN[0], ORIGIN[1] + SIZE_M, RES)
 
 
 def _yaw_err(a: float, b: float) -> float:
@@ -82,8 +37,8 @@ def test_edge_band_marks_outlines_only():
 
 
 def test_scan_structure_keeps_walls_drops_ground():
-    _, boxes = _town(1)
-    xyz = _scan(boxes, (ORIGIN[0] + 200, ORIGIN[1] + 200), 0.3, seed=2)
+    _, boxes = town(1)
+    xyz = wall_scan(boxes, (ORIGIN[0] + 200, ORIGIN[1] + 200), 0.3, seed=2)
     st = scan_structure(xyz)
     assert len(st) > 100
     assert np.hypot(st.xy[:, 0], st.xy[:, 1]).max() <= DEFAULT_REGISTRATION.scan_radius_m + 1
@@ -93,14 +48,14 @@ def test_scan_structure_keeps_walls_drops_ground():
 
 @pytest.mark.parametrize("seed", [3, 4, 5])
 def test_register_recovers_pose(seed):
-    ndsm, boxes = _town(seed)
+    ndsm, boxes = town(seed)
     rng = np.random.default_rng(seed)
     sensor = (ORIGIN[0] + rng.uniform(120, 280), ORIGIN[1] + rng.uniform(120, 280))
     yaw = float(rng.uniform(-math.pi, math.pi))
-    xyz = _scan(boxes, sensor, yaw, seed)
+    xyz = wall_scan(boxes, sensor, yaw, seed)
     off = rng.uniform(-40, 40, 2)
     cx, cy = sensor[0] + off[0], sensor[1] + off[1]
-    reg = register(scan_structure(xyz), (cx - 50, cy - 50, cx + 50, cy + 50), _reader(ndsm))
+    reg = register(scan_structure(xyz), (cx - 50, cy - 50, cx + 50, cy + 50), town_reader(ndsm))
     assert isinstance(reg, Registration)
     assert math.hypot(reg.easting - sensor[0], reg.northing - sensor[1]) < 0.5
     assert _yaw_err(reg.yaw_rad, yaw) < 1.0
@@ -109,34 +64,34 @@ def test_register_recovers_pose(seed):
 
 
 def test_scan_from_another_town_scores_low():
-    ndsm, _ = _town(6)
-    _, other = _town(7)
-    xyz = _scan(other, (ORIGIN[0] + 200, ORIGIN[1] + 200), 1.0, seed=8)
+    ndsm, _ = town(6)
+    _, other = town(7)
+    xyz = wall_scan(other, (ORIGIN[0] + 200, ORIGIN[1] + 200), 1.0, seed=8)
     reg = register(scan_structure(xyz), (ORIGIN[0] + 150, ORIGIN[1] + 150, ORIGIN[0] + 250, ORIGIN[1] + 250),
-                   _reader(ndsm))
-    ndsm_true, boxes = _town(7)
+                   town_reader(ndsm))
+    ndsm_true, boxes = town(7)
     true = register(scan_structure(xyz), (ORIGIN[0] + 150, ORIGIN[1] + 150, ORIGIN[0] + 250, ORIGIN[1] + 250),
-                    _reader(ndsm_true))
+                    town_reader(ndsm_true))
     assert reg is not None and true is not None
     assert true.score > 2 * reg.score
     assert true.peak_ratio > reg.peak_ratio
 
 
 def test_too_little_structure_gives_none():
-    ndsm, _ = _town(9)
+    ndsm, _ = town(9)
     flat = np.column_stack([np.random.default_rng(0).uniform(-30, 30, (5000, 2)), np.full(5000, -2.0)])
     assert register(scan_structure(flat), (ORIGIN[0] + 100, ORIGIN[1] + 100, ORIGIN[0] + 200, ORIGIN[1] + 200),
-                    _reader(ndsm)) is None
+                    town_reader(ndsm)) is None
 
 
 def test_blocks_shared_between_regions_give_the_same_map():
     """The coarse map of a region does not depend on which other regions were searched before."""
-    ndsm, boxes = _town(10)
+    ndsm, boxes = town(10)
     sensor = (ORIGIN[0] + 210, ORIGIN[1] + 190)
-    st = scan_structure(_scan(boxes, sensor, 0.7, seed=11))
+    st = scan_structure(wall_scan(boxes, sensor, 0.7, seed=11))
     region = (sensor[0] - 50, sensor[1] - 50, sensor[0] + 50, sensor[1] + 50)
-    a = Registrar(st, EdgeMap(_reader(ndsm))).coarse_map(region)[0]
-    warm = Registrar(st, EdgeMap(_reader(ndsm)))
+    a = Registrar(st, EdgeMap(town_reader(ndsm))).coarse_map(region)[0]
+    warm = Registrar(st, EdgeMap(town_reader(ndsm)))
     warm.coarse_map((sensor[0] - 150, sensor[1] - 20, sensor[0] - 60, sensor[1] + 80))
     b = warm.coarse_map(region)[0]
     np.testing.assert_array_equal(a, b)
@@ -153,23 +108,74 @@ def test_array_reader_windows_and_pooling():
 
 
 def test_register_candidates_ranks_the_true_place_first():
-    ndsm, boxes = _town(12)
+    ndsm, boxes = town(12)
     sensor = (ORIGIN[0] + 190, ORIGIN[1] + 230)
-    st = scan_structure(_scan(boxes, sensor, -2.0, seed=13))
+    st = scan_structure(wall_scan(boxes, sensor, -2.0, seed=13))
     centers = np.array([[ORIGIN[0] + 80, ORIGIN[1] + 90], [sensor[0] + 30, sensor[1] - 20], [ORIGIN[0] + 320, ORIGIN[1] + 70]])
-    peaks, best = register_candidates(st, EdgeMap(_reader(ndsm)), centers, 50.0)
+    peaks, best = register_candidates(Registrar(st, EdgeMap(town_reader(ndsm))), centers, 50.0)
     assert best is not None and math.hypot(best.easting - sensor[0], best.northing - sensor[1]) < 0.5
     scores = [p.zncc for p in peaks]
     assert int(np.argmax(scores)) == 1
 
 
 def test_register_prior_searches_a_circle():
-    ndsm, boxes = _town(14)
+    ndsm, boxes = town(14)
     sensor = (ORIGIN[0] + 150, ORIGIN[1] + 260)
-    st = scan_structure(_scan(boxes, sensor, 2.5, seed=15))
-    edges = EdgeMap(_reader(ndsm))
-    reg = register_prior(st, edges, (sensor[0] + 60, sensor[1] - 40), 100.0)
+    st = scan_structure(wall_scan(boxes, sensor, 2.5, seed=15))
+    edges = EdgeMap(town_reader(ndsm))
+    reg = register_prior(Registrar(st, edges), (sensor[0] + 60, sensor[1] - 40), 100.0)
     assert reg is not None and math.hypot(reg.easting - sensor[0], reg.northing - sensor[1]) < 0.5
     # the true place outside the circle: the answer stays inside it
-    far = register_prior(st, edges, (sensor[0] + 120, sensor[1]), 50.0)
+    far = register_prior(Registrar(st, edges), (sensor[0] + 120, sensor[1]), 50.0)
     assert far is None or math.hypot(far.easting - sensor[0] - 120, far.northing - sensor[1]) <= 52.0
+
+
+class _ConstantEmbedder:
+    """Every scan gets the same descriptor: retrieval is useless, registration alone must find the place."""
+
+    def embed(self, points: np.ndarray) -> np.ndarray:
+        return np.tile(np.eye(1, 8, 3, dtype=np.float32), (len(points), 1))
+
+
+def _town_db(ndsm: np.ndarray) -> InMemoryDatabase:
+    g = np.arange(50.0, SIZE_M - 49.0, 19.0)
+    centers = np.array([(ORIGIN[0] + x, ORIGIN[1] + y) for y in g for x in g])
+    desc = np.random.default_rng(0).normal(size=(len(centers), 8)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    return InMemoryDatabase(desc, centers, ndsm=town_reader(ndsm),
+                            lonlat_to_xy=lambda lon, lat: (ORIGIN[0] + 1000 * lon, ORIGIN[1] + 1000 * lat))
+
+
+def test_pipeline_registers_reranks_and_answers_a_pose():
+    ndsm, boxes = town(20)
+    sensor, yaw = (ORIGIN[0] + 233.0, ORIGIN[1] + 171.0), 0.9
+    xyz = wall_scan(boxes, sensor, yaw, seed=21)
+    pipe = Pipeline(_town_db(ndsm), _ConstantEmbedder())
+    assert isinstance(pipe.verify, RegistrationStage)
+    res = pipe.run(Query(xyz=xyz), QueryConfig(rerank="none", top_k=5))
+    pose = res.pose
+    assert pose is not None and pose.verified and pose.mode == "candidates"
+    assert math.hypot(pose.easting - sensor[0], pose.northing - sensor[1]) < 0.5 and _yaw_err(pose.yaw_rad, yaw) < 1
+    assert pose.radius_m == pipe.calibration.pose.radius_m_90
+    first = pipe.db.centers[res.rows[0]]
+    nearest = np.hypot(*(pipe.db.centers - [pose.easting, pose.northing]).T).min()
+    assert math.hypot(*(first - [pose.easting, pose.northing])) == pytest.approx(nearest)
+    assert "verify" in res.query.timing_ms
+    plain = pipe.run(Query(xyz=xyz), QueryConfig(rerank="none", top_k=5, verify=False))
+    assert plain.pose is None and plain.estimate is not None
+    np.testing.assert_allclose(plain.estimate.xy, res.estimate.xy)  # the retrieval estimate is verification-free
+
+
+def test_pipeline_prior_mode_and_a_scan_from_elsewhere():
+    ndsm, boxes = town(22)
+    sensor = (ORIGIN[0] + 160.0, ORIGIN[1] + 240.0)
+    # box towns are alike (rectangles everywhere): thresholds for them, not the synthetic city's card
+    cal = Calibration(pose=PoseCalibration(min_score=0.35, min_ratio=1.0, radius_m_90=1.0, heading_deg_90=1.0))
+    pipe = Pipeline(_town_db(ndsm), _ConstantEmbedder(), calibration=cal)
+    prior = GeoPrior(lat=0.2, lon=0.2, radius_m=150.0)  # (ORIGIN + 200, ORIGIN + 200): 57 m from the sensor
+    res = pipe.run(Query(xyz=wall_scan(boxes, sensor, -1.2, seed=23)), QueryConfig(rerank="none"), prior)
+    assert res.pose is not None and res.pose.mode == "prior" and res.pose.verified
+    assert math.hypot(res.pose.easting - sensor[0], res.pose.northing - sensor[1]) < 0.5
+    _, elsewhere = town(24)
+    out = pipe.run(Query(xyz=wall_scan(elsewhere, sensor, 0.4, seed=25)), QueryConfig(rerank="none"))
+    assert out.pose is not None and not out.pose.verified and out.pose.heading_sigma_deg == 180.0

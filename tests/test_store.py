@@ -85,6 +85,9 @@ def test_round_trip(built: tuple[Path, list[st.TileRecord], np.ndarray]) -> None
         assert set(m["files"]) >= {st.DESCRIPTORS, st.FAISS_IDS, st.FAISS_INDEX, st.TILES_DB}
         assert s.graph is not None and st._graph_rows(s.graph) == 120
         assert s.default_k == 30 and s.k_max == 64
+        assert m["rasters"] is None and s.rasters is None  # built without ALS points: no raster layer
+        with pytest.raises(st.StoreError, match="no raster layer"):
+            s.raster_window((0.0, 0.0, 10.0, 10.0), 1.0)
 
 
 def test_deterministic_bytes(tmp_path: Path, built: tuple[Path, list[st.TileRecord], np.ndarray]) -> None:
@@ -159,9 +162,13 @@ def test_refuses_version_and_model(tmp_path: Path, built: tuple[Path, list[st.Ti
     bad = tmp_path / "v2"
     shutil.copytree(path, bad)
     m = json.loads((bad / st.MANIFEST).read_text())
-    m["format_version"] = 2
+    m["format_version"] = st.FORMAT_VERSION + 1
     (bad / st.MANIFEST).write_text(json.dumps(m))
-    with pytest.raises(st.StoreError, match="format version 2 is not supported"):
+    with pytest.raises(st.StoreError, match=f"format version {st.FORMAT_VERSION + 1} is not supported"):
+        st.Store.open(bad)
+    m["format_version"] = 1  # before the raster layer: refused with how to rebuild
+    (bad / st.MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(st.StoreError, match=r"version 1 is older.*rebuild.*agloc index ALS_FILES\.\.\. --out"):
         st.Store.open(bad)
     with pytest.raises(st.StoreError, match="no such store"):
         st.Store.open(tmp_path / "missing")
@@ -184,6 +191,16 @@ def test_verify(tmp_path: Path, built: tuple[Path, list[st.TileRecord], np.ndarr
     (bad / st.TILES_DB).unlink()
     with pytest.raises(st.StoreError, match="missing store file tiles.sqlite"):
         st.Store.open(bad)
+
+
+def test_rasters_in_another_zone_refused(tmp_path: Path) -> None:
+    from indexer.raster import build_rasters, memory_source
+
+    xyz = np.random.default_rng(0).uniform((702150, 5662311, 100), (702250, 5662411, 110), (2000, 3))
+    build_rasters([memory_source(xyz, np.full(2000, 2))], tmp_path / "r", utm_epsg=32612)
+    recs = _records(3, 1)
+    with pytest.raises(st.StoreError, match="EPSG:32612"):
+        _build(tmp_path / "s", recs, _desc(3), rasters=tmp_path / "r")
 
 
 def test_ivfpq_option(tmp_path: Path) -> None:

@@ -230,3 +230,150 @@ def test_cli_train_and_info(tiny_root: Path, tmp_path: Path, capsys: pytest.Capt
     assert run_info(p.parse_args(["--config", "tiny", "--weights", str(tmp_path / "cli" / "final.safetensors")])) == 0
     out = capsys.readouterr().out
     assert "parameters (retrieval network)" in out and "ssl False" in out
+
+
+def test_multi_similarity_value_and_gradient_sign() -> None:
+    from model.network.losses import multi_similarity
+
+    q = torch.tensor([[1.0, 0.0]], requires_grad=True)
+    d = torch.tensor([[0.6, 0.8], [0.8, 0.6]])  # s = 0.6 (positive), 0.8 (a negative closer than it)
+    pos = torch.tensor([[True, False]])
+    loss, st = multi_similarity(q, d, pos, ~pos, alpha=2.0, beta=50.0, base=0.5, mining_eps=0.1)
+    want = np.log1p(np.exp(-2.0 * 0.1)) / 2.0 + np.log1p(np.exp(50.0 * 0.3)) / 50.0
+    assert float(loss.detach()) == pytest.approx(want, rel=1e-5) and st["ms/mined_neg"] == 1.0
+    loss.backward()
+    # d loss / d q = -w_p d_p + w_n d_n: moving q toward the positive (away from the negative) lowers it
+    step = torch.tensor([0.6, 0.8]) - torch.tensor([1.0, 0.0])
+    assert float(q.grad @ step) < 0
+    assert float(q.grad @ (torch.tensor([0.8, 0.6]) - torch.tensor([1.0, 0.0]))) > 0
+    # an easy negative (s_n <= min s_p - eps) is not mined, and the positive beats every negative by
+    # more than eps: nothing left to learn, the loss is 0
+    far = torch.tensor([[0.6, 0.8], [-1.0, 0.0]])
+    loss2, st2 = multi_similarity(q.detach(), far, pos, ~pos)
+    assert st2["ms/mined_neg"] == 0.0 and float(loss2) == 0.0
+
+
+def test_multi_similarity_no_collapse_on_separable_set() -> None:
+    """A linear embedding started near collapse (every descriptor ~ one point) separates 6 classes
+    with MS alone; the batch-hard triplet reaches its collapse value (the margin) from the same start."""
+    from model.network.losses import batch_hard_triplet, effective_rank, multi_similarity
+
+    g = torch.Generator().manual_seed(0)
+    centres = torch.randn(6, 16, generator=g) * 3
+    labels = torch.arange(6).repeat_interleave(4)
+    x = centres[labels] + 0.3 * torch.randn(24, 16, generator=g)
+    same = labels[:, None] == labels[None, :]
+    pos, neg = same & ~torch.eye(24, dtype=torch.bool), ~same
+
+    def fit(loss_fn) -> torch.Tensor:
+        torch.manual_seed(0)
+        w = torch.nn.Parameter(0.01 * torch.randn(16, 8))
+        b = torch.nn.Parameter(torch.ones(8))  # the shared bias puts every descriptor at one point
+        opt = torch.optim.Adam([w, b], lr=0.05)
+        for _ in range(150):
+            f = torch.nn.functional.normalize(x @ w + b, dim=1)
+            loss, _ = loss_fn(f, f, pos, neg)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return torch.nn.functional.normalize(x @ w + b, dim=1).detach()
+
+    f = fit(multi_similarity)
+    sim = (f @ f.T).masked_fill(torch.eye(24, dtype=torch.bool), -2.0)
+    assert bool((labels[sim.argmax(1)] == labels).all())
+    assert effective_rank(f) > 3.0
+    start = torch.nn.functional.normalize(x @ (0.01 * torch.randn(16, 8, generator=g)) + torch.ones(8), dim=1)
+    assert float((start @ start.T)[neg].mean()) > 0.95  # the start: every pair nearly identical
+    assert float((f @ f.T)[neg].mean()) < 0.3  # after: other classes spread apart
+    trip, _ = batch_hard_triplet(start, start, pos, neg, margin=0.3)
+    assert float(trip) == pytest.approx(0.3, abs=0.02)  # what the triplet sees at the start: no signal
+
+
+def test_effective_rank() -> None:
+    from model.network.losses import effective_rank
+
+    g = torch.Generator().manual_seed(1)
+    line = torch.randn(200, 1, generator=g) * torch.randn(1, 16, generator=g)
+    assert effective_rank(line) == pytest.approx(1.0, abs=1e-3)
+    iso = torch.randn(4000, 16, generator=g)
+    assert 15.0 < effective_rank(iso) <= 16.0
+    assert effective_rank(torch.ones(10, 4)) == 0.0
+
+
+def test_info_nce_extra_negatives() -> None:
+    from model.train import info_nce
+
+    f = torch.nn.functional.normalize(torch.randn(4, 8, generator=torch.Generator().manual_seed(2)), dim=1)
+    pos = torch.zeros(4, 6, dtype=torch.bool)
+    pos[:, :4] = torch.eye(4, dtype=torch.bool)
+    eye = pos[:, :4]
+    base = info_nce(f, f, eye, ~eye, 0.1)
+    hard = info_nce(f, torch.cat([f, f[:2]]), pos, ~pos, 0.1)  # two negatives equal to queries 0, 1
+    easy = info_nce(f, torch.cat([f, -f[:2]]), pos, ~pos, 0.1)
+    assert float(hard) > float(easy) >= float(base) - 1e-6
+
+
+def test_hard_negatives_are_distant_and_similar() -> None:
+    from model.train import CloudSet, distant_mask, pick_hard_negatives
+
+    xy = np.array([[0.0, 0.0], [50.0, 0.0], [250.0, 0.0], [400.0, 0.0], [0.0, 0.0], [600.0, 0.0]])
+    aerial = CloudSet(np.zeros((6, 1, 3), np.float32), xy, np.array([0, 0, 0, 0, 1, 0]))
+    allowed = distant_mask(aerial, np.array([[0.0, 0.0]]), np.array([0]), 200.0)
+    assert allowed.tolist() == [False, False, True, True, True, True]
+    bank = np.eye(6, 4, dtype=np.float32)[[0, 1, 2, 3, 0, 1]]
+    bank[3] = bank[0]  # row 3 looks like the anchor 0; so does row 4 (other city)
+    seen = np.ones(6, bool)
+    rng = np.random.default_rng(0)
+    got = pick_hard_negatives(bank, seen, np.array([0]), allowed, 2, rng, pool=1)
+    assert sorted(got.tolist()) == [3, 4]
+    cold = pick_hard_negatives(bank, np.zeros(6, bool), np.array([0]), allowed, 3, rng)
+    assert len(set(cold.tolist())) == 3 and set(cold.tolist()) <= {2, 3, 4, 5}
+
+
+def test_ms_hard_negatives_resume_is_exact(tiny_root: Path, tmp_path: Path) -> None:
+    from model.train import CHECKPOINT, train
+
+    kw = _kw() | {"nce_weight": 0.0, "global_loss": "ms", "hard_negatives": 3, "ssl": False}
+    full = train(tiny_root, tmp_path / "full", epochs=2, **kw)
+    assert full["hparams"]["global_loss"].startswith("multi-similarity") and full["hparams"]["hard_negatives"] == 3
+    train(tiny_root, tmp_path / "split", epochs=2, stop_after_epochs=1, **kw)
+    train(tiny_root, tmp_path / "split", epochs=2, resume=True, **kw)
+    a = torch.load(tmp_path / "full" / CHECKPOINT, weights_only=True)
+    b = torch.load(tmp_path / "split" / CHECKPOINT, weights_only=True)
+    assert bool(a["bank_seen"].any()) and torch.equal(a["bank"], b["bank"])
+    for k in a["state"]:
+        assert torch.equal(a["state"][k], b["state"][k]), k
+    assert "val/erank_db" in full["history"][-1] and "val/ar20" in full["history"][-1]
+    with pytest.raises(ValueError, match="different run"):
+        train(tiny_root, tmp_path / "split", epochs=2, resume=True, **(kw | {"global_loss": "triplet"}))
+
+
+def test_init_from_weights(tiny_root: Path, tmp_path: Path) -> None:
+    from model.embed import Embedder
+    from model.train import train
+
+    first = train(tiny_root, tmp_path / "a", epochs=1, ssl=False, **_kw())
+    # zero steps of training after the init: the weights must be the init's, not the seed's
+    kw = _kw() | {"lr": 0.0, "seed": 99}
+    s = train(tiny_root, tmp_path / "b", epochs=1, ssl=False, init=first["weights"], **kw)
+    assert s["hparams"]["init"].startswith(first["weights"])
+    a = dict(Embedder.load(first["weights"], device="cpu").model.named_parameters())
+    b = dict(Embedder.load(s["weights"], device="cpu").model.named_parameters())  # (norm statistics move)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert train(tiny_root, tmp_path / "c", epochs=1, ssl=False, **kw)["model_hash"] != s["model_hash"]
+
+
+def test_training_objective_ms() -> None:
+    from model.network.config import get_config
+    from model.network.model import RetrievalModel
+    from model.network.objective import TrainingObjective
+
+    cfg = get_config("tiny")
+    torch.manual_seed(0)
+    obj = TrainingObjective(RetrievalModel(cfg), cfg, global_loss="ms")
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(4, 4096, 3, generator=g) * 2 - 1
+    loss, st = obj(pts[:2], pts[2:], torch.eye(2, dtype=torch.bool))
+    assert np.isfinite(float(loss.detach())) and "ms/pos_sim" in st
+    with pytest.raises(ValueError, match="global loss"):
+        TrainingObjective(RetrievalModel(cfg), cfg, global_loss="arcface")

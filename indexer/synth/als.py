@@ -2,10 +2,11 @@
 
 Model (documented simplifications):
 
-- **Flight lines** run north–south at ``altitude_m`` (1000 m) above the city datum, alternating
-  direction, at ``speed_mps`` (60 m/s). The swath is ±``max_scan_deg`` (20°) across track, so its
-  width is ``2·H·tan 20° ≈ 728 m``; lines are spaced at ``(1 − overlap)`` of the swath (30 % overlap)
-  and centred on the city, so every point of the city is covered at least once.
+- **Flight lines** run north–south (or at ``flight_angle_deg`` clockwise from north: the lines then
+  cover the rotated bounding square of the city) at ``altitude_m`` (1000 m) above the city datum,
+  alternating direction, at ``speed_mps`` (60 m/s). The swath is ±``max_scan_deg`` (20°) across track, so its
+  width is ``2·H·tan 20° ≈ 728 m``; lines are spaced at ``(1 − overlap)`` of the swath (``overlap``
+  30 %) and centred on the city, so every point of the city is covered at least once.
 - **Pulses**: per line, ground targets are drawn uniformly in the swath ∩ city on the datum plane and
   sorted by along-track position (= emission order); each pulse is cast from the aircraft position
   abeam of its target, in the cross-track plane. The number of pulses per line is chosen so that the
@@ -54,6 +55,7 @@ class AlsParams:
     """ALS simulation settings (metres, degrees, seconds, pts/m²)."""
 
     density: float = 14.0
+    flight_angle_deg: float = 0.0
     altitude_m: float = 1000.0
     max_scan_deg: float = 20.0
     overlap: float = 0.3
@@ -86,11 +88,25 @@ def flight_lines(size_m: float, p: AlsParams) -> np.ndarray:
     return size_m / 2 + (np.arange(n) - (n - 1) / 2) * spacing
 
 
+def _flight_frame(size_m: float, angle_deg: float) -> tuple[float, np.ndarray | None]:
+    """Edge ``W`` (m) of the square the lines cover and the ``(3, 2)`` map (origin, across, along) to the
+    city frame; ``None`` for north–south lines (the line frame is the city frame)."""
+    if angle_deg % 360.0 == 0.0:
+        return size_m, None
+    a = math.radians(angle_deg)
+    across, along = np.array([math.cos(a), -math.sin(a)]), np.array([math.sin(a), math.cos(a)])
+    w = size_m * (abs(math.cos(a)) + abs(math.sin(a)))
+    o = np.full(2, size_m / 2) - w / 2 * (across + along)
+    return w, np.stack([o, across, along])
+
+
 def simulate_als(caster: RayCaster, size_m: float, p: AlsParams, rng: np.random.Generator,
                  t0: float | None = None, progress=None) -> AlsPoints:
     """Fly all lines over the ``size_m`` city and return the points (clipped to the city square)."""
     t0 = adjusted_gps_time(DEFAULT_ALS_EPOCH) if t0 is None else t0
     half = p.altitude_m * math.tan(math.radians(p.max_scan_deg))
+    size_city = size_m
+    size_m, frame = _flight_frame(size_city, p.flight_angle_deg)  # line-frame square edge, m
     lines = flight_lines(size_m, p)
     x_lo = np.maximum(lines - half, 0.0)
     x_hi = np.minimum(lines + half, size_m)
@@ -114,6 +130,9 @@ def simulate_als(caster: RayCaster, size_m: float, p: AlsParams, rng: np.random.
             org = np.stack([np.full(m, xl), ty, np.full(m, p.altitude_m)], axis=1)
             d = np.stack([tx - xl, np.zeros(m), np.full(m, -p.altitude_m)], axis=1)
             d /= np.linalg.norm(d, axis=1, keepdims=True)
+            if frame is not None:  # line frame (across, along) → city frame
+                org = np.column_stack([frame[0] + org[:, :1] * frame[1] + org[:, 1:2] * frame[2], org[:, 2]])
+                d = np.column_stack([d[:, :1] * frame[1] + d[:, 1:2] * frame[2], d[:, 2]])
             h = caster.cast(org, d, rng)
             along = ty if north else size_m - ty
             gps = t_line + along / p.speed_mps
@@ -125,7 +144,7 @@ def simulate_als(caster: RayCaster, size_m: float, p: AlsParams, rng: np.random.
     cat = [np.concatenate([o[i] for o in out]) for i in range(6)] if out else [np.zeros((0, 3), np.float32)] + [
         np.zeros(0, t) for t in (np.uint8, np.uint16, np.float64, np.uint8, np.uint8)]
     xyz = cat[0]
-    inside = (xyz[:, 0] >= 0) & (xyz[:, 0] < size_m) & (xyz[:, 1] >= 0) & (xyz[:, 1] < size_m)
+    inside = (xyz[:, 0] >= 0) & (xyz[:, 0] < size_city) & (xyz[:, 1] >= 0) & (xyz[:, 1] < size_city)
     return AlsPoints(*[c[inside] for c in cat], n_pulses=n_pulses)
 
 
@@ -134,7 +153,8 @@ def _returns(caster: RayCaster, org: np.ndarray, d: np.ndarray, h, gps: np.ndarr
     """Turn ray hits into first/last return points with noise and intensity."""
     hit = h.first_prim >= 0
     has_last = h.last_prim >= 0
-    split = hit & has_last & (h.last_t - h.first_t > p.split_min_m)
+    with np.errstate(invalid="ignore"):  # misses are inf − inf
+        split = hit & has_last & (h.last_t - h.first_t > p.split_min_m)
     single = hit & ~split
     # single: the stop if there is one, else the first hit
     s_t = np.where(has_last, h.last_t, h.first_t)[single]

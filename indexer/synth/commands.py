@@ -1,32 +1,73 @@
-"""``agloc synth OUT --seed 0 --size 1000 [--density 14] [--crs EPSG:xxxx] [--trajectory-km 3] [--render]``.
+"""``agloc synth OUT --seed 0 --size 1000 [--difficulty hard] [--scanner vlp16] [--style mixed] …``.
 
 Generates a synthetic city (see :mod:`indexer.synth`) with a progress bar and prints a summary.
-``configure`` imports nothing heavy; ``run`` does the work.
+Every :class:`~indexer.synth.config.Difficulty` field is a flag (``--georef-offset-m 0.5``,
+``--buildings-removed 3`` …) that overrides the ``--difficulty`` preset. ``configure`` imports only
+the light config module; ``run`` does the work.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the ``synth`` arguments to ``parser``."""
+    from indexer.synth.config import DIFFICULTY_PRESETS, SCANNER_PROFILES, STYLES, Difficulty
+
     parser.add_argument("out", help="output folder (CITY); created if missing")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--size", type=float, default=1000.0, help="city edge in metres (default 1000)")
     parser.add_argument("--density", type=float, default=14.0, help="ALS pulse density, pts/m² (default 14)")
+    parser.add_argument("--flight-angle", type=float, default=0.0,
+                        help="ALS flight-line heading, degrees clockwise from north (default 0: north–south)")
+    parser.add_argument("--overlap", type=float, default=0.3, help="ALS side overlap of swaths, [0, 0.95) (0.3)")
     parser.add_argument("--crs", default=None,
-                        help="write the LAZ tiles in this CRS instead of EPSG:32611 (e.g. EPSG:2263, feet)")
+                        help="write the LAZ tiles in this CRS instead of EPSG:32611 (e.g. EPSG:2263, US feet; or "
+                        "UTM 11N in US feet: '+proj=tmerc +lon_0=-117 +k=0.9996 +x_0=1640416.6667 +units=us-ft')")
     parser.add_argument("--trajectory-km", type=float, default=3.0, help="total ground walk length, km (default 3)")
     parser.add_argument("--trajectories", type=int, default=None, help="number of walks (default: ~0.6 km each)")
     parser.add_argument("--max-scan-points", type=int, default=50_000, help="cap per ground submap (default 50000)")
-    parser.add_argument("--window", type=float, default=30.0, help="ground submap: frames within ±WINDOW m of path")
+    parser.add_argument("--window", type=float, default=30.0,
+                        help="ground submap: frames within ±WINDOW m of path (0: a single frame; default 30)")
+    parser.add_argument("--scanner", choices=sorted(SCANNER_PROFILES), default="vlp16",
+                        help="ground scanner profile (default vlp16; see indexer/synth/config.py)")
+    parser.add_argument("--sensor-height", type=float, default=None, help="override the profile's mounting height, m")
+    parser.add_argument("--max-range", type=float, default=None, help="override the profile's maximum range, m")
+    parser.add_argument("--style", choices=STYLES, default="mixed", help="town style (default mixed)")
     parser.add_argument("--origin", type=float, nargs=2, metavar=("EASTING", "NORTHING"),
                         default=(700000.0, 5660000.0), help="UTM 11N SW corner (default 700000 5660000)")
     parser.add_argument("--base-elevation", type=float, default=1045.0,
                         help="height of the terrain datum in the output, metres (default 1045, Calgary)")
+    parser.add_argument("--difficulty", choices=sorted(DIFFICULTY_PRESETS), default="none",
+                        help="difficulty preset (default none; 'hard' switches every option on)")
+    g = parser.add_argument_group("difficulty options (override the preset)")
+    for f in dataclasses.fields(Difficulty):
+        g.add_argument("--" + f.name.replace("_", "-"), dest="dif_" + f.name, type=type(f.default), default=None,
+                       metavar="X", help=f"(none: {f.default}, hard: {getattr(DIFFICULTY_PRESETS['hard'], f.name)})")
     parser.add_argument("--render", action="store_true", help="also write city_top.png and a submap PNG")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def config_from_args(args: argparse.Namespace):
+    """The :class:`~indexer.synth.config.CityConfig` described by parsed ``args``."""
+    from indexer.synth.als import AlsParams
+    from indexer.synth.config import CityConfig, difficulty_preset, scanner_profile
+
+    over = {k[4:]: v for k, v in vars(args).items() if k.startswith("dif_") and v is not None}
+    ground = {"max_points": args.max_scan_points, "window_m": args.window}
+    if args.sensor_height is not None:
+        ground["sensor_height_m"] = args.sensor_height
+    if args.max_range is not None:
+        ground["max_range_m"] = args.max_range
+    return CityConfig(size_m=args.size, crs=args.crs, trajectory_km=args.trajectory_km,
+                      n_trajectories=args.trajectories, origin=tuple(args.origin),
+                      base_elevation_m=args.base_elevation, style=args.style, scanner=args.scanner,
+                      difficulty_preset=args.difficulty,
+                      als=AlsParams(density=args.density, flight_angle_deg=args.flight_angle, overlap=args.overlap),
+                      ground=scanner_profile(args.scanner, **ground),
+                      difficulty=difficulty_preset(args.difficulty, **over)).validate()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,17 +76,16 @@ def run(args: argparse.Namespace) -> int:
 
     from indexer.synth import generate_city
 
-    if args.size <= 0 or args.density <= 0 or args.trajectory_km <= 0:
-        raise SystemExit("agloc synth: --size, --density and --trajectory-km must be positive")
+    try:
+        cfg = config_from_args(args)
+    except ValueError as exc:
+        raise SystemExit(f"agloc synth: {exc}") from None
     t = time.perf_counter()
-    info = generate_city(args.out, seed=args.seed, size_m=args.size, als_density=args.density, crs=args.crs,
-                         trajectory_km=args.trajectory_km, n_trajectories=args.trajectories,
-                         origin=tuple(args.origin), max_points_per_scan=args.max_scan_points,
-                         window_m=args.window, base_elevation_m=args.base_elevation,
-                         render=args.render, progress=not args.quiet)
+    info = generate_city(args.out, seed=args.seed, config=cfg, render=args.render, progress=not args.quiet)
     dt = time.perf_counter() - t
     print(f"city {info.out_dir}: {info.size_m:.0f} m x {info.size_m:.0f} m, seed {info.seed}, "
-          f"EPSG:{info.epsg if info.epsg else '(WKT)'}")
+          f"EPSG:{info.epsg if info.epsg else '(WKT)'}, style {cfg.style}, scanner {cfg.scanner}, "
+          f"difficulty {cfg.difficulty_preset}")
     print(f"  ALS: {info.n_als_points:,} points in {len(info.tiles)} tiles "
           f"({info.n_als_points / info.size_m**2:.1f} pts/m2)")
     print(f"  ground: {info.n_scans} scans on {len(info.trajectories)} trajectories, "

@@ -20,17 +20,28 @@ Plan, in order:
   ``hw + 3.5`` (hedges/fences just inside it).
 - **Walks** (trajectories ``traj0..``): along sidewalks of one district's grid, turning at intersections
   at random, resampled later by arc length.
-- **Temporal change** between the ALS epoch and the ground epoch: ~20 % of cars only in ALS,
-  ~20 % new cars only in ground, one building (nearest the middle of ``traj0``) only in ground,
-  ~15 % of trees near walks only in ALS. Every object carries ``epoch`` in ``{"both", "als", "ground"}``.
+- **Temporal change** between the ALS epoch and the ground epoch (defaults; the amounts are
+  :class:`indexer.synth.config.Difficulty` options): ~20 % of cars near walks only in ALS, ~20 %
+  moved (new position only in ground), one building (nearest the middle of ``traj0``) only in ground,
+  ~15 % of trees near walks only in ALS; optionally more new buildings, demolished buildings
+  (``building_removed``, ALS only) and cars parked in empty slots (``car_added``, ground only).
+  Every object carries ``epoch`` in ``{"both", "als", "ground"}``.
+- **Difficulty extras** (off by default): terrain relief, the share of parks and open squares
+  (no buildings, no street trees) and overhang slabs (canopies over the sidewalk, balconies), see
+  :mod:`indexer.synth.config`. Extras draw from their own seeded streams, so that with them off
+  the plan is the historical one.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from indexer.synth.config import Difficulty
 
 SIDEWALK_M = 3.5
 """Distance from the curb (carriageway edge) to the block edge, metres."""
@@ -48,6 +59,7 @@ class Terrain:
     ky: np.ndarray
     amp: np.ndarray
     phase: np.ndarray
+    river: tuple[float, float, float, float, float, float] | None = None  # cx cy nx ny half_width depth (m)
 
     @classmethod
     def random(cls, rng: np.random.Generator, relief_m: float = 6.0) -> Terrain:
@@ -63,7 +75,19 @@ class Terrain:
         """Terrain height (metres) at city-frame ``x, y`` (any broadcastable shapes)."""
         x = np.asarray(x, dtype=np.float64)[..., None]
         y = np.asarray(y, dtype=np.float64)[..., None]
-        return np.sum(self.amp * np.sin(self.kx * x + self.ky * y + self.phase), axis=-1)
+        z = np.sum(self.amp * np.sin(self.kx * x + self.ky * y + self.phase), axis=-1)
+        if self.river is None:
+            return z
+        cx, cy, nx, ny, hw, depth = self.river
+        dist = np.abs(nx * (x[..., 0] - cx) + ny * (y[..., 0] - cy))
+        return z - depth * np.clip(1.0 - (dist / hw) ** 2, 0.0, 1.0)
+
+    def river_distance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Horizontal distance (m) from points to the river's centre line (``inf`` without a river)."""
+        if self.river is None:
+            return np.full(np.shape(x), np.inf)
+        cx, cy, nx, ny, _, _ = self.river
+        return np.abs(nx * (np.asarray(x) - cx) + ny * (np.asarray(y) - cy))
 
 
 @dataclass
@@ -82,6 +106,9 @@ class District:
     ou: float = 0.0  # grid offset along u
     ov: float = 0.0
     blocks: set[tuple[int, int]] = field(default_factory=set)  # (k, m) of built blocks
+    lot_w: float | None = None  # suburban style: fixed lot width, metres
+    house: tuple[float, float, float, float] | None = None  # suburban: footprint fractions, height, ridge
+    tilt_deg: float = 0.0  # irregular style: buildings rotated by up to ±tilt_deg against the street
 
     @property
     def center(self) -> np.ndarray:
@@ -117,9 +144,68 @@ class CityPlan:
     poles: dict[str, np.ndarray]  # x y h r
     walks: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (K, 2) polyline vertices
     changes: list[dict] = field(default_factory=list)
+    slabs: dict[str, np.ndarray] = field(default_factory=dict)  # overhangs: cx cy z lx ly lz ang bid
+    free_slots: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # empty parking (x, y, ang)
 
 
 EPOCH_CODES = {"both": 0, "als": 1, "ground": 2}
+_STREET_TREE_P = {"downtown": 0.4, "industrial": 0.15}
+"""Probability of a street tree every 8–15 m by district kind (others 0.75)."""
+
+
+def _apply_style(districts: list[District], style: str, rng: np.random.Generator) -> None:
+    """Adjust the districts for a town ``style`` (see :data:`indexer.synth.config.STYLES`); ``mixed`` is a no-op.
+
+    ``grid``: one unrotated street grid across the city; ``irregular``: uneven block pitches and
+    buildings turned by up to ±20° against the street; ``suburban``: residential everywhere, each
+    district one house model on equal lots; ``industrial``: large low sheds on big blocks, few trees.
+    ``parks``, ``river`` and ``hills`` change the park share, the terrain and its clearing elsewhere.
+    """
+    if style == "grid":
+        d0 = districts[0]
+        for d in districts:
+            d.angle, d.sx, d.sy, d.hw = 0.0, d0.sx, d0.sy, d0.hw
+            d.ou, d.ov = d0.ou + (d0.x0 + d0.x1 - d.x0 - d.x1) / 2, d0.ov + (d0.y0 + d0.y1 - d.y0 - d.y1) / 2
+    elif style == "irregular":
+        for d in districts:
+            d.sx, d.sy, d.tilt_deg = d.sx * rng.uniform(0.6, 1.5), d.sy * rng.uniform(0.6, 1.5), 20.0
+    elif style == "suburban":
+        for d in districts:
+            d.kind, d.sx, d.sy = "residential", rng.uniform(90, 130), rng.uniform(45, 55)
+            d.lot_w = rng.uniform(15, 20)
+            d.house = (rng.uniform(0.6, 0.8), rng.uniform(0.6, 0.8), rng.uniform(5, 7), rng.uniform(0.3, 0.4))
+    elif style == "industrial":
+        for d in districts:
+            d.kind, d.sx, d.sy = "industrial", rng.uniform(110, 170), rng.uniform(90, 140)
+
+
+def _random_river(rng: np.random.Generator, size_m: float) -> tuple[float, float, float, float, float, float]:
+    """A straight river across the city: centre, unit normal, half-width 20–35 m, depth 2–3.5 m."""
+    th = rng.uniform(0, np.pi)
+    c = rng.uniform(0.35, 0.65, 2) * size_m
+    return (float(c[0]), float(c[1]), float(-math.sin(th)), float(math.cos(th)), float(rng.uniform(20, 35)),
+            float(rng.uniform(2.0, 3.5)))
+
+
+def _clear_river(plan: CityPlan) -> None:
+    """Remove objects and blocks within the river band (and 5 m banks), so walks stay on land."""
+    d_of = plan.terrain.river_distance
+    band = plan.terrain.river[4] + 5.0
+    p = plan.parts
+    wet = np.unique(p["bid"][d_of(p["cx"], p["cy"]) < band + 0.5 * np.maximum(p["lx"], p["ly"])])
+    keep = ~np.isin(p["bid"], wet)
+    plan.parts = {k: v[keep] for k, v in p.items()}
+    for name, xk, yk in (("trees", "x", "y"), ("boxes", "cx", "cy"), ("poles", "x", "y")):
+        t = getattr(plan, name)
+        keep = d_of(t[xk], t[yk]) >= band
+        setattr(plan, name, {k: v[keep] for k, v in t.items()})
+    if len(plan.free_slots):
+        plan.free_slots = plan.free_slots[d_of(plan.free_slots[:, 0], plan.free_slots[:, 1]) >= band]
+    for d in plan.districts:
+        for k, m in list(d.blocks):
+            x, y = d.to_world((d.grid_u(k) + d.grid_u(k + 1)) / 2, (d.grid_v(m) + d.grid_v(m + 1)) / 2)
+            if d_of(x, y) < band + 0.5 * math.hypot(d.sx, d.sy):
+                d.blocks.discard((k, m))
 
 
 class _Tables:
@@ -152,10 +238,20 @@ def _rect_parts(rng: np.random.Generator, kind: str, w: float, d: float) -> list
             (-w / 2 + t / 2, 0.0, t, d), (w / 2 - t / 2, 0.0, t, d)]
 
 
-def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories: int | None = None) -> CityPlan:
-    """Build the deterministic city plan for ``seed`` on a ``size_m × size_m`` square (metres)."""
+def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories: int | None = None,
+              difficulty: Difficulty | None = None, style: str = "mixed") -> CityPlan:
+    """Build the deterministic city plan for ``seed`` on a ``size_m × size_m`` square (metres).
+
+    ``difficulty`` (:class:`indexer.synth.config.Difficulty`, default: all off) sets the terrain
+    relief, park/square shares, overhangs and the amount of temporal change.
+    """
+    from indexer.synth.config import Difficulty
+
+    dif = difficulty or Difficulty()
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 1]))
-    terrain = Terrain.random(rng)
+    srng = np.random.default_rng([int(seed), 15])  # style extras
+    terrain = Terrain.random(rng, relief_m=max(dif.terrain_relief_m, 40.0) if style == "hills" else dif.terrain_relief_m)
+    park_share = max(dif.park_share, 0.35) if style == "parks" else dif.park_share
     nd = max(1, int(round(size_m / 350.0)))
     edge = size_m / nd
     districts: list[District] = []
@@ -172,11 +268,16 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
             districts.append(District(x0=i * edge, y0=j * edge, x1=(i + 1) * edge, y1=(j + 1) * edge,
                                       angle=angle, sx=sx, sy=sy, hw=rng.uniform(4.0, 6.0), kind=kind,
                                       ou=rng.uniform(0, sx), ov=rng.uniform(0, sy)))
+    _apply_style(districts, style, srng)
+    if style == "river":
+        terrain.river = _random_river(srng, size_m)
 
     parts = _Tables("cx", "cy", "lx", "ly", "ang", "h", "roof", "ridge", "bid", "epoch")
     trees = _Tables("x", "y", "trunk_h", "trunk_r", "crown_rx", "crown_rz", "epoch")
     boxes = _Tables("cx", "cy", "cz", "lx", "ly", "lz", "ang", "kind", "epoch")
     poles = _Tables("x", "y", "h", "r")
+    squares: set[tuple[int, int, int]] = set()
+    free_slots: list[tuple[float, float, float]] = []
     bid = 0
 
     def add_tree(x: float, y: float, big: float = 1.0) -> None:
@@ -185,7 +286,18 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
 
     def add_building(d: District, cu: float, cv: float, w: float, dep: float, ang_off: float) -> None:
         nonlocal bid
-        if d.kind == "downtown":
+        ang_off += math.radians(srng.uniform(-d.tilt_deg, d.tilt_deg)) if d.tilt_deg else 0.0
+        if d.house is not None:  # suburban: the same house on every lot
+            wf, df, h, rf = d.house
+            parts.add(*(float(v) for v in d.to_world(cu, cv)), w * wf, dep * df, d.angle + ang_off, h, 1,
+                      min(w * wf, dep * df) * rf, bid, 0)
+            bid += 1
+            return
+        if d.kind == "industrial":
+            fp = str(srng.choice(["rect", "L"], p=[0.8, 0.2]))
+            h = srng.uniform(6, 12)
+            roof = int(srng.random() < 0.3)
+        elif d.kind == "downtown":
             fp = str(rng.choice(["rect", "L", "U", "court"], p=[0.3, 0.25, 0.2, 0.25]))
             h = float(np.clip(rng.lognormal(math.log(30), 0.5), 15, 80))
             roof = 0
@@ -201,7 +313,7 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
         for pu, pv, lu, lv in _rect_parts(rng, fp, w, dep):
             uu, vv = cu + c * pu - s * pv, cv + s * pu + c * pv
             x, y = d.to_world(uu, vv)
-            ridge = min(lu, lv) * rng.uniform(0.25, 0.45) if roof else 0.0
+            ridge = min(lu, lv) * (rng.uniform(0.25, 0.45) if d.kind != "industrial" else 0.1) if roof else 0.0
             parts.add(float(x), float(y), lu, lv, d.angle + ang_off, h, roof, ridge, bid, 0)
         bid += 1
 
@@ -228,7 +340,9 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
                 bw, bd = u1 - u0, v1 - v0
                 mv = (v0 + v1) / 2
                 r = rng.random()
-                if r < 0.08:  # park
+                if r >= park_share and r < park_share + dif.square_share:  # open square
+                    squares.add((int(k), int(m), id(d)))
+                elif r < park_share:  # park
                     for _ in range(int(bw * bd / 120)):
                         x, y = d.to_world(rng.uniform(u0 + 2, u1 - 2), rng.uniform(v0 + 2, v1 - 2))
                         add_tree(float(x), float(y), rng.uniform(0.8, 1.4))
@@ -237,7 +351,7 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
                         dep = bd / 2
                         u = u0
                         while u < u1 - 12:
-                            lw = min(rng.uniform(14, 24), u1 - u)
+                            lw = min(d.lot_w or rng.uniform(14, 24), u1 - u)
                             lot_cv = mv + side * dep / 2
                             add_building(d, u + lw / 2, lot_cv + side * dep * 0.1, lw * 0.75, dep * 0.5, 0.0)
                             tx, ty = d.to_world(u + lw * rng.uniform(0.2, 0.8), mv + side * rng.uniform(1, 3))
@@ -252,7 +366,7 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
                                 boxes.add(float(hx), float(hy), 0, lw - 2.5, 0.08, rng.uniform(1.0, 1.6), d.angle, 1, 0)
                             u += lw
                 else:
-                    nb = 1 if (d.kind == "downtown" and rng.random() < 0.5) else int(rng.integers(2, 4))
+                    nb = 1 if (d.kind in ("downtown", "industrial") and rng.random() < 0.5) else int(rng.integers(2, 4))
                     lw = bw / nb
                     for b in range(nb):
                         add_building(d, u0 + lw * (b + 0.5), mv, lw * rng.uniform(0.75, 0.92),
@@ -266,7 +380,7 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
                     while t < a1 - 3:
                         f = fixed + sgn * off
                         x, y = d.to_world(t, f) if along_u else d.to_world(f, t)
-                        if rng.random() < (0.75 if d.kind != "downtown" else 0.4):
+                        if (rng.random() < _STREET_TREE_P.get(d.kind, 0.75)) and (k, m, id(d)) not in squares:
                             add_tree(float(x), float(y), 0.9)
                         t += rng.uniform(8, 15)
                     t = a0 + rng.uniform(5, 15)
@@ -277,11 +391,13 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
                         t += rng.uniform(25, 40)
                     t = a0 + 5
                     while t < a1 - 8:
+                        f = fixed + sgn * car_off
+                        x, y = d.to_world(t + 2.3, f) if along_u else d.to_world(f, t + 2.3)
+                        ang = d.angle + (0.0 if along_u else math.pi / 2)
                         if rng.random() < 0.45:
-                            f = fixed + sgn * car_off
-                            x, y = d.to_world(t + 2.3, f) if along_u else d.to_world(f, t + 2.3)
-                            ang = d.angle + (0.0 if along_u else math.pi / 2)
                             boxes.add(float(x), float(y), 0, 4.5, 1.8, rng.uniform(1.4, 1.7), ang, 2, 0)
+                        else:
+                            free_slots.append((float(x), float(y), ang))
                         t += 6.5
         # trees on the district margins (arterials/parks)
         for _ in range(int((d.x1 - d.x0) * 4 / 12)):
@@ -292,10 +408,14 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
             add_tree(float(x), float(y), 1.1)
 
     plan = CityPlan(size_m=size_m, terrain=terrain, districts=districts, parts=parts.arrays(),
-                    trees=trees.arrays(), boxes=boxes.arrays(), poles=poles.arrays())
+                    trees=trees.arrays(), boxes=boxes.arrays(), poles=poles.arrays(),
+                    free_slots=np.array(free_slots, dtype=np.float64).reshape(-1, 3))
+    plan.slabs = _overhangs(np.random.default_rng([int(seed), 13]), plan.parts, dif.overhang_share)
+    if terrain.river is not None:
+        _clear_river(plan)
     n_traj = n_trajectories or int(np.clip(round(trajectory_km / 0.6), 1, 6))
     plan.walks = _make_walks(rng, plan, trajectory_km * 1000.0 / n_traj, n_traj)
-    _temporal_changes(rng, plan)
+    _temporal_changes(rng, plan, dif, np.random.default_rng([int(seed), 14]))
     return plan
 
 
@@ -424,53 +544,144 @@ def _dist_to_walks(plan: CityPlan, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return cKDTree(samples).query(np.stack([x, y], axis=1))[0]
 
 
-def _temporal_changes(rng: np.random.Generator, plan: CityPlan) -> None:
-    """Mark objects as ALS-only or ground-only and record the changes in ``plan.changes``."""
-    als, gnd = EPOCH_CODES["als"], EPOCH_CODES["ground"]
-    b = plan.boxes
-    cars = np.flatnonzero(b["kind"] == 2)
-    if cars.size:
-        dcar = _dist_to_walks(plan, b["cx"][cars], b["cy"][cars])
-        near = cars[dcar < 60]
-        pool = near if near.size >= 5 else cars
-        pick = rng.permutation(pool)
-        n_rm = max(1, int(0.2 * pool.size))
-        removed, moved = pick[:n_rm], pick[n_rm:2 * n_rm]
-        b["epoch"][removed] = als
-        for i in removed:
-            plan.changes.append({"type": "car_removed", "x": float(b["cx"][i]), "y": float(b["cy"][i])})
-        # moved cars: the ALS-epoch car stays, the ground-epoch one is shifted along the street
-        new_rows = []
-        for i in moved:
-            shift = rng.choice([-1.0, 1.0]) * rng.uniform(6.5, 13.0)
-            ang = b["ang"][i]
-            row = {k: v[i] for k, v in b.items()}
-            row["cx"] += shift * math.cos(ang)
-            row["cy"] += shift * math.sin(ang)
-            row["epoch"] = gnd
-            b["epoch"][i] = als
-            new_rows.append(row)
-            plan.changes.append({"type": "car_moved", "x": float(b["cx"][i]), "y": float(b["cy"][i]),
-                                 "to_x": float(row["cx"]), "to_y": float(row["cy"])})
-        for k in b:
-            b[k] = np.concatenate([b[k], np.array([r[k] for r in new_rows], dtype=np.float64)])
+def _overhangs(rng: np.random.Generator, parts: dict[str, np.ndarray], share: float) -> dict[str, np.ndarray]:
+    """Overhang slabs for ``share`` of the buildings: a canopy over the sidewalk and upper-floor balconies.
+
+    Returns a table ``cx cy z lx ly lz ang bid`` (city frame, metres; ``z`` is the slab's underside
+    above the building's base height, so the scene puts it on the same base as the walls).
+    """
+    slabs = _Tables("cx", "cy", "z", "lx", "ly", "lz", "ang", "bid")
+    if share <= 0 or parts["bid"].size == 0:
+        return slabs.arrays()
+    bids = np.unique(parts["bid"])
+    chosen = set(bids[rng.random(bids.size) < share].tolist())
+    for i in range(parts["bid"].size):
+        if parts["bid"][i] not in chosen:
+            continue
+        cx, cy, lx, ly, ang, h = (float(parts[k][i]) for k in ("cx", "cy", "lx", "ly", "ang", "h"))
+        ext = rng.uniform(1.5, 3.0)
+        slabs.add(cx, cy, min(rng.uniform(3.0, 4.5), h - 0.5), lx + 2 * ext, ly + 2 * ext, 0.35, ang, parts["bid"][i])
+        if h <= 8.0:
+            continue
+        c, s = math.cos(ang), math.sin(ang)
+        long_x = lx >= ly
+        length, half_d = (lx, ly / 2) if long_x else (ly, lx / 2)
+        for z in np.arange(6.0, h - 2.0, 3.0):
+            for side in (-1.0, 1.0):
+                off = side * (half_d + 0.6)  # 1.2 m deep, outside the façade
+                ou, ov = (0.0, off) if long_x else (off, 0.0)
+                bl, bw = (0.5 * length, 1.2) if long_x else (1.2, 0.5 * length)
+                slabs.add(cx + c * ou - s * ov, cy + s * ou + c * ov, float(z), bl, bw, 0.25, ang, parts["bid"][i])
+    return slabs.arrays()
+
+
+def _pick_buildings(rng: np.random.Generator, plan: CityPlan, n: int, used: set[int]) -> list[int]:
+    """Ids of ``n`` distinct buildings (not in ``used``) nearest to random points along the walks."""
     p = plan.parts
-    if p["bid"].size and plan.walks:
+    if n <= 0 or not plan.walks or p["bid"].size == 0:
+        return []
+    samples = np.vstack([resample(w, 5.0)[0] for w in plan.walks.values()])
+    out: list[int] = []
+    for _ in range(4 * n):
+        if len(out) == n:
+            break
+        q = samples[int(rng.integers(len(samples)))]
+        free = ~np.isin(p["bid"], list(used | set(out)))
+        if not np.any(free):
+            break
+        dist = np.where(free, np.hypot(p["cx"] - q[0], p["cy"] - q[1]), np.inf)
+        j = int(np.argmin(dist))
+        if dist[j] < 60.0:
+            out.append(int(p["bid"][j]))
+    return out
+
+
+def _temporal_changes(rng: np.random.Generator, plan: CityPlan, dif: Difficulty,
+                      rng2: np.random.Generator) -> None:
+    """Mark objects as ALS-only or ground-only and record the changes in ``plan.changes``.
+
+    ``rng`` draws the historical changes (cars removed/moved, trees removed, one new building);
+    ``rng2`` the extra ones of ``dif`` (more buildings new/removed, cars added), so that the defaults
+    reproduce the historical city exactly.
+    """
+    als, gnd = EPOCH_CODES["als"], EPOCH_CODES["ground"]
+    _car_changes(rng, plan, dif.car_change)
+    p = plan.parts
+    used: set[int] = set()
+    if p["bid"].size and plan.walks and dif.buildings_new > 0:
         mid_poly = next(iter(plan.walks.values()))
         mid = resample(mid_poly, 1.0)[0]
         mid = mid[len(mid) // 2]
         dist = np.hypot(p["cx"] - mid[0], p["cy"] - mid[1])
-        new_bid = p["bid"][int(np.argmin(dist))]
-        sel = p["bid"] == new_bid
-        p["epoch"][sel] = gnd
-        plan.changes.append({"type": "building_new", "building_id": int(new_bid),
-                             "x": float(p["cx"][sel].mean()), "y": float(p["cy"][sel].mean()),
-                             "note": "present in the ground epoch, absent from ALS"})
+        used.add(int(p["bid"][int(np.argmin(dist))]))
+    new = sorted(used) + _pick_buildings(rng2, plan, dif.buildings_new - 1, used)
+    removed = _pick_buildings(rng2, plan, dif.buildings_removed, set(new))
+    for kind, code, bids, note in (("building_new", gnd, new, "present in the ground epoch, absent from ALS"),
+                                   ("building_removed", als, removed,
+                                    "present in ALS, demolished before the ground epoch")):
+        for b in bids:
+            sel = p["bid"] == b
+            p["epoch"][sel] = code
+            plan.changes.append({"type": kind, "building_id": int(b), "x": float(p["cx"][sel].mean()),
+                                 "y": float(p["cy"][sel].mean()), "note": note})
     t = plan.trees
     if t["x"].size:
         dt = _dist_to_walks(plan, t["x"], t["y"])
         near = np.flatnonzero(dt < 60)
-        n_rm = int(0.15 * near.size)
+        n_rm = int(dif.tree_removed * near.size)
         for i in rng.permutation(near)[:n_rm]:
             t["epoch"][i] = als
             plan.changes.append({"type": "tree_removed", "x": float(t["x"][i]), "y": float(t["y"][i])})
+    _cars_added(rng2, plan, dif.cars_added)
+
+
+def _car_changes(rng: np.random.Generator, plan: CityPlan, frac: float) -> None:
+    """Remove ``frac`` of the cars near walks (ALS only) and move as many along the street."""
+    als, gnd = EPOCH_CODES["als"], EPOCH_CODES["ground"]
+    b = plan.boxes
+    cars = np.flatnonzero(b["kind"] == 2)
+    if not cars.size:
+        return
+    dcar = _dist_to_walks(plan, b["cx"][cars], b["cy"][cars])
+    near = cars[dcar < 60]
+    pool = near if near.size >= 5 else cars
+    pick = rng.permutation(pool)
+    n_rm = max(1, int(frac * pool.size)) if frac > 0 else 0
+    removed, moved = pick[:n_rm], pick[n_rm:2 * n_rm]
+    b["epoch"][removed] = als
+    for i in removed:
+        plan.changes.append({"type": "car_removed", "x": float(b["cx"][i]), "y": float(b["cy"][i])})
+    # moved cars: the ALS-epoch car stays, the ground-epoch one is shifted along the street
+    new_rows = []
+    for i in moved:
+        shift = rng.choice([-1.0, 1.0]) * rng.uniform(6.5, 13.0)
+        ang = b["ang"][i]
+        row = {k: v[i] for k, v in b.items()}
+        row["cx"] += shift * math.cos(ang)
+        row["cy"] += shift * math.sin(ang)
+        row["epoch"] = gnd
+        b["epoch"][i] = als
+        new_rows.append(row)
+        plan.changes.append({"type": "car_moved", "x": float(b["cx"][i]), "y": float(b["cy"][i]),
+                             "to_x": float(row["cx"]), "to_y": float(row["cy"])})
+    for k in b:
+        b[k] = np.concatenate([b[k], np.array([r[k] for r in new_rows], dtype=np.float64)])
+
+
+def _cars_added(rng: np.random.Generator, plan: CityPlan, frac: float) -> None:
+    """Park ground-epoch-only cars in ``frac`` of the empty parking slots within 60 m of a walk."""
+    fs = plan.free_slots
+    if frac <= 0 or len(fs) == 0:
+        return
+    near = np.flatnonzero(_dist_to_walks(plan, fs[:, 0], fs[:, 1]) < 60)
+    pick = rng.permutation(near)[:int(round(frac * near.size))]
+    if pick.size == 0:
+        return
+    b = plan.boxes
+    row = {"cx": fs[pick, 0], "cy": fs[pick, 1], "cz": np.zeros(pick.size), "lx": np.full(pick.size, 4.5),
+           "ly": np.full(pick.size, 1.8), "lz": rng.uniform(1.4, 1.7, pick.size), "ang": fs[pick, 2],
+           "kind": np.full(pick.size, 2.0), "epoch": np.full(pick.size, float(EPOCH_CODES["ground"]))}
+    for k in b:
+        b[k] = np.concatenate([b[k], row[k]])
+    for i in pick:
+        plan.changes.append({"type": "car_added", "x": float(fs[i, 0]), "y": float(fs[i, 1])})

@@ -2,7 +2,8 @@
 
 - ``city_top.png``: the ALS points rasterised at 0.5 m (highest point per pixel): buildings coloured
   by height above the terrain, vegetation green, other (cars/poles/fences) blue, ground shaded grey by
-  elevation; walks overlaid in red, scan starts as dots.
+  elevation; walks overlaid in red, scan starts as dots; new buildings (ground epoch only) cyan ×,
+  demolished ones (ALS only) magenta +.
 - ``submap_<scan_id>.png``: one ground submap over its 100 m ALS submap: (left) top view, ALS grey
   and ground scan red; (middle) the ground scan seen from the sensor (pinhole, forward hemisphere,
   coloured by range); (right) the ALS points of the same place seen from the same pose.
@@ -72,6 +73,8 @@ def render_city(out_dir: Path, *, plan: CityPlan, als: AlsPoints, origin: tuple[
     for c in plan.changes:
         if c["type"] == "building_new":
             ax.plot(c["x"], c["y"], "x", color="cyan", ms=10, mew=2)
+        elif c["type"] == "building_removed":
+            ax.plot(c["x"], c["y"], "+", color="magenta", ms=12, mew=2)
     ax.set_title(f"synthetic city: ALS DSM ({res:.2f} m) + walks; origin {origin[0]:.0f} E {origin[1]:.0f} N")
     ax.set_xlabel("x (m east of SW corner)")
     ax.set_ylabel("y (m north)")

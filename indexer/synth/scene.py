@@ -65,8 +65,13 @@ class Scene:
     crown: np.ndarray  # (T,) bool, partly transparent
 
 
-def build_scene(plan: CityPlan, epoch: str, *, terrain_step_m: float = 4.0, margin_m: float = 60.0) -> Scene:
-    """Mesh the plan for ``epoch`` (``"als"`` or ``"ground"``): objects of that epoch and of both."""
+def build_scene(plan: CityPlan, epoch: str, *, terrain_step_m: float = 4.0, margin_m: float = 60.0,
+                crown_scale: float = 1.0) -> Scene:
+    """Mesh the plan for ``epoch`` (``"als"`` or ``"ground"``): objects of that epoch and of both.
+
+    ``crown_scale`` scales every tree crown's radii (seasonal change: < 1 for a leaf-off epoch).
+    Overhang slabs (``plan.slabs``) belong to their building and share its base height and epoch.
+    """
     keep_code = EPOCH_CODES[epoch]
     tpl = _templates()
     tris: list[np.ndarray] = []
@@ -91,6 +96,17 @@ def build_scene(plan: CityPlan, epoch: str, *, terrain_step_m: float = 4.0, marg
                            np.stack([a, c, d], axis=-2).reshape(-1, 3, 3)])
     add(terr, CLASS_GROUND, 0.3)
 
+    def add_slabs(base_of: dict[float, float]) -> None:
+        sl = plan.slabs
+        if not sl or sl["bid"].size == 0:
+            return
+        m = np.isin(sl["bid"], list(base_of))
+        if not np.any(m):
+            return
+        z0 = np.array([base_of[b] for b in sl["bid"][m].tolist()]) + sl["z"][m]
+        add(_instance(tpl["box"], np.stack([sl["lx"][m], sl["ly"][m], sl["lz"][m]], 1), sl["ang"][m],
+                      np.stack([sl["cx"][m], sl["cy"][m], z0], 1)), CLASS_BUILDING, 0.3)
+
     p = plan.parts
     sel = (p["epoch"] == 0) | (p["epoch"] == keep_code)
     if np.any(sel):
@@ -114,6 +130,7 @@ def build_scene(plan: CityPlan, epoch: str, *, terrain_step_m: float = 4.0, marg
             roofs = _instance(tpl["gable"], np.stack([sx, sy, p["ridge"][sel][g_]], 1), gang,
                               np.stack([cx[g_], cy[g_], base[g_] + h[g_]], 1))
             add(roofs, CLASS_BUILDING, 0.2)
+        add_slabs(dict(zip(bids.tolist(), base.tolist(), strict=True)))
 
     t = plan.trees
     sel = (t["epoch"] == 0) | (t["epoch"] == keep_code)
@@ -121,6 +138,8 @@ def build_scene(plan: CityPlan, epoch: str, *, terrain_step_m: float = 4.0, marg
         x, y = t["x"][sel], t["y"][sel]
         z = H(x, y)
         th, tr, rx, rz = t["trunk_h"][sel], t["trunk_r"][sel], t["crown_rx"][sel], t["crown_rz"][sel]
+        if crown_scale != 1.0:
+            rx, rz = rx * crown_scale, rz * crown_scale
         trunks = _instance(tpl["cyl"], np.stack([tr, tr, th + rz], 1), np.zeros_like(x), np.stack([x, y, z - 0.3], 1))
         add(trunks, CLASS_VEG, 0.45)
         ang = np.arange(len(x)) * 0.7

@@ -15,16 +15,24 @@ import torch
 from torch import nn
 
 from model.network.config import NetworkConfig
-from model.network.losses import batch_hard_triplet, total_loss
+from model.network.losses import batch_hard_triplet, multi_similarity, total_loss
 from model.network.model import RetrievalModel
 from model.network.ssl import PatchSSLHeads, PatchSSLLoss, Teacher, teacher_momentum
 
 
 class TrainingObjective(nn.Module):
-    """Student (model + SSL heads), EMA teacher and both losses. ``parameters()`` = trainable ones."""
+    """Student (model + SSL heads), EMA teacher and both losses. ``parameters()`` = trainable ones.
 
-    def __init__(self, model: RetrievalModel, config: NetworkConfig, symmetric_ssl: bool = True) -> None:
+    ``global_loss``: ``"triplet"`` (the paper's batch-hard triplet, ``config.triplet_margin``) or ``"ms"``
+    (:func:`model.network.losses.multi_similarity` with its defaults), which does not collapse.
+    """
+
+    def __init__(self, model: RetrievalModel, config: NetworkConfig, symmetric_ssl: bool = True,
+                 global_loss: str = "triplet") -> None:
         super().__init__()
+        if global_loss not in ("triplet", "ms"):
+            raise ValueError(f"global loss must be 'triplet' or 'ms', got {global_loss!r}")
+        self.global_loss = global_loss
         self.config = config
         self.model = model
         self.heads = PatchSSLHeads(config, {d: model.backbone.channels(d) for d in config.feature_depths})
@@ -48,9 +56,12 @@ class TrainingObjective(nn.Module):
         with torch.no_grad():
             t_out = self.teacher.parts[0].forward_batch(out.batch)
         l_ssl, stats = self.ssl(out.batch, out.patches, t_out.patches, self.heads, self.teacher.parts[1])
-        l_glob, s2 = batch_hard_triplet(
-            out.descriptor[:bq], out.descriptor[bq:], positives, negatives, margin=self.config.triplet_margin
-        )
+        if self.global_loss == "ms":
+            l_glob, s2 = multi_similarity(out.descriptor[:bq], out.descriptor[bq:], positives, negatives)
+        else:
+            l_glob, s2 = batch_hard_triplet(
+                out.descriptor[:bq], out.descriptor[bq:], positives, negatives, margin=self.config.triplet_margin
+            )
         stats.update(s2)
         loss = total_loss(l_glob, l_ssl, self.config.ssl_weight)
         stats["loss/global"] = float(l_glob.detach())

@@ -58,7 +58,12 @@ from .knn import knn_self, l2_normalize, sims_dedup, topk_exact_rows, unique_row
 
 GRAPH_FORMAT = "agloc-er-graph"
 GRAPH_VERSION = 1
+DEFAULT_K = 30
+"""Default ER neighbourhood size ``k`` (the paper's best AR@1 on the urban data set is at k = 35, mAP at 50;
+30 is the value its tables report for CS-Urban-Scenes)."""
+
 DEFAULT_K_MAX = 64
+"""Neighbours per row kept in the database kNN graph (upper bound for ``k``)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -289,7 +294,7 @@ class DatabaseGraph:
         return g
 
 
-def build_database_graph(descriptors: np.ndarray, k_max: int = DEFAULT_K_MAX, k_default: int = 30,
+def build_database_graph(descriptors: np.ndarray, k_max: int = DEFAULT_K_MAX, k_default: int = DEFAULT_K,
                          block: int = 2048) -> DatabaseGraph:
     """Build the :class:`DatabaseGraph` of ``descriptors (M, C)`` (any scale; normalised here).
 
