@@ -8,6 +8,8 @@ because the CPUs may be shared.
 
     .venv/bin/python bench/bench_model.py                  # small (targets: p50 <= 30 ms, >= 60 submaps/s)
     .venv/bin/python bench/bench_model.py --configs small paper
+    .venv/bin/python bench/bench_model.py --threads 1 --train-variants   # agloc-train step variants, bf16
+    .venv/bin/python bench/bench_model.py --threads 1 --erank small --data data/ds-plan1 --sets 0 1 2
 """
 
 from __future__ import annotations

@@ -55,7 +55,7 @@ def serve(store: Path, port: int, workers: int) -> None:
     from service.app import create_app, load_resources
     from service.settings import ServiceSettings
 
-    settings = ServiceSettings(store=store, workers=workers, queue=64, max_batch_files=200, max_upload_mb=400)
+    settings = ServiceSettings(store=store, workers=workers, queue=64, max_batch_files=200, max_upload_mb=1024)
     app = create_app(settings, resources=load_resources(settings))
     uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning")
 

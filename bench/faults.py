@@ -39,6 +39,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -130,34 +131,36 @@ def index_phase(out: Path) -> str:
 
 
 def _kill_session(proc: subprocess.Popen) -> None:
-    """SIGKILL ``proc`` (the kill under test), then whatever is left of its session (its sandbox children)."""
+    """SIGKILL ``proc`` (the kill under test), then, by pid, its child processes (e.g. its sandbox decoders)."""
+    kids = soak.fz._descendants(proc.pid)
     try:
         proc.send_signal(signal.SIGKILL)
     except ProcessLookupError:
         pass
     proc.wait(30)
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)
-    except (ProcessLookupError, PermissionError):
-        pass
+    for pid in alive_pids(kids):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
 
 
 def reference_run(argv_for: ArgvFor, out: Path, timeout_s: float = 900) -> tuple[float, float]:
     """An uninterrupted build; returns (seconds until ``job.json`` appeared, seconds until the process ended)."""
     job = out.with_name(out.name + ".partial") / "job.json"
     t0 = time.monotonic()
-    proc = subprocess.Popen(argv_for(out, False), cwd=REPO, env=_env(), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
-    t_job = None
-    while proc.poll() is None and time.monotonic() - t0 < timeout_s:
-        if t_job is None and job.is_file():
-            t_job = time.monotonic() - t0
-        time.sleep(0.02)
-    if proc.poll() is None:
-        proc.kill()
-    err = proc.stderr.read() if proc.stderr else ""
-    if proc.wait() != 0:
-        raise RuntimeError(f"reference build failed ({proc.returncode}): {err[-2000:]}")
+    with tempfile.TemporaryFile(mode="w+") as err:
+        proc = subprocess.Popen(argv_for(out, False), cwd=REPO, env=_env(), stdout=subprocess.DEVNULL, stderr=err)
+        t_job = None
+        while proc.poll() is None and time.monotonic() - t0 < timeout_s:
+            if t_job is None and job.is_file():
+                t_job = time.monotonic() - t0
+            time.sleep(0.02)
+        if proc.poll() is None:
+            proc.kill()
+        if proc.wait() != 0:
+            err.seek(0)
+            raise RuntimeError(f"reference build failed ({proc.returncode}): {err.read()[-2000:]}")
     total = time.monotonic() - t0
     return (t_job if t_job is not None else 0.0), total
 
@@ -166,7 +169,7 @@ def reference_run(argv_for: ArgvFor, out: Path, timeout_s: float = 900) -> tuple
 class KillTrial:
     """One kill: the drawn point ``u`` (< 0: that share of the pre-job time before the job file appears, e.g.
     while probing the inputs; ≥ 0: that share of the reference's work time after it), the seconds since start at
-    the kill, where it landed, tries (a run that ended before the kill is retried at half the point), the resume's
+    the kill, where it landed, tries (a run that ended before the kill is retried on its own timing), the resume's
     exit status and note, the differences to the reference (empty = byte-identical), ``agloc verify``, and whether
     a ``STORE.partial`` directory was left behind."""
 
@@ -185,37 +188,43 @@ class KillTrial:
         return not self.diffs and self.verified
 
 
-def _start_and_kill(argv: list[str], job: Path, u: float, t_job: float, work_s: float) -> tuple[float, bool]:
-    """Start ``argv``, SIGKILL it at point ``u`` (see :class:`KillTrial`); (seconds at the kill, ended before)."""
+def _start_and_kill(argv: list[str], job: Path, u: float, t_job: float, work_s: float
+                    ) -> tuple[float, bool, float | None]:
+    """Start ``argv``, SIGKILL it at point ``u`` (see :class:`KillTrial`); (seconds at the kill or at its end,
+    whether it ended before the kill, seconds until its job file appeared)."""
     t0 = time.monotonic()
     proc = subprocess.Popen(argv, cwd=REPO, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
+    seen = None
     if u < 0:
         until = t0 + t_job * (1 + u)
     else:
         while proc.poll() is None and not job.is_file() and time.monotonic() - t0 < 900:
             time.sleep(0.01)
+        seen = time.monotonic() - t0
         until = time.monotonic() + u * work_s
     while proc.poll() is None and time.monotonic() < until:
         time.sleep(0.005)
     ended = proc.poll() is not None
     _kill_session(proc)
-    return time.monotonic() - t0, ended
+    return time.monotonic() - t0, ended, seen
 
 
-def kill_and_resume(argv_for: ArgvFor, out: Path, u: float, timing: tuple[float, float], ref_digest: dict[str, str],
+def kill_and_resume(argv_for: ArgvFor, out: Path, u: float, timing: list[float], ref_digest: dict[str, str],
                     check_verify: bool = True, timeout_s: float = 900, max_tries: int = 4) -> KillTrial:
-    """Start the build, SIGKILL it at point ``u``, ``--resume`` it, compare with the reference."""
+    """Start the build, SIGKILL it at point ``u``, ``--resume`` it, compare with the reference. ``timing``
+    ([seconds to the job file, to the end]) is updated in place when a run ends before its kill (the machine got
+    quicker than the reference), and the point is tried again on the new timing."""
     partial = out.with_name(out.name + ".partial")
-    t_job, t_end = timing
     tries, ended = 0, True
     while ended and tries < max_tries:
         tries += 1
-        if tries > 1:
-            u = u / 2 if u > 0 else u * 2  # the run was quicker than the reference: kill earlier
         for p in (out, partial):
             shutil.rmtree(p, ignore_errors=True)
-        delay, ended = _start_and_kill(argv_for(out, False), partial / "job.json", u, t_job, t_end - t_job)
+        delay, ended, seen = _start_and_kill(argv_for(out, False), partial / "job.json", u, timing[0],
+                                             timing[1] - timing[0])
+        if ended and seen is not None and seen < delay:
+            timing[:] = [seen, delay]
     phase = "after the process ended" if ended else index_phase(out)
     r = subprocess.run(argv_for(out, True), cwd=REPO, env=_env(), capture_output=True, text=True, timeout=timeout_s)
     note = (r.stderr.strip().splitlines() or [""])[-1][:200] if r.returncode else ""
@@ -244,8 +253,9 @@ def index_kill_suite(argv_for: ArgvFor, work: Path, n: int, seed: int, *, ref: P
         f"{len(store_digest(ref))} files")
     ref_digest = store_digest(ref)
     trials = []
+    live = list(timing)
     for k, u in enumerate(kill_points(n, seed)):
-        t = kill_and_resume(argv_for, work / "out", u, timing, ref_digest, check_verify)
+        t = kill_and_resume(argv_for, work / "out", u, live, ref_digest, check_verify)
         trials.append(t)
         log(f"  kill {k + 1:2d} at u={t.u:+.2f} ({t.delay_s:5.1f} s, try {t.tries}) [{t.phase}] -> resume rc "
             f"{t.resume_rc}{' (' + t.resume_note + ')' if t.resume_note else ''}; "
@@ -265,13 +275,15 @@ _STARTING = "starting"
 def start_agloc_serve(store: Path, env_extra: dict[str, str] | None = None, wait_s: float = 180.0
                       ) -> tuple[subprocess.Popen, str, int, str]:
     """``agloc serve STORE`` on a free loopback port; waits until ``/readyz`` answers 200, or 503 with a reason
-    other than "starting". Returns (process, url, readyz status (0: never answered), readyz detail)."""
+    other than "starting", or the process exits (it refuses a store it cannot load, saying why). Returns
+    (process, url, readyz status (0: never answered), readyz detail, or its stderr when it exited)."""
     import httpx
 
     port = soak.fz._free_port()
+    err = tempfile.TemporaryFile(mode="w+")
     proc = subprocess.Popen(agloc_argv("serve", str(store), "--host", "127.0.0.1", "--port", str(port),
                                        "--log-level", "critical"),
-                            cwd=REPO, env={**_env(), **(env_extra or {})}, start_new_session=True)
+                            cwd=REPO, env={**_env(), **(env_extra or {})}, start_new_session=True, stderr=err)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + wait_s
     status, detail = 0, ""
@@ -284,6 +296,10 @@ def start_agloc_serve(store: Path, env_extra: dict[str, str] | None = None, wait
         except (httpx.HTTPError, ValueError):
             pass
         time.sleep(0.2)
+    if proc.poll() is not None:  # it refused to start: what it said
+        err.seek(0)
+        detail = err.read().strip()
+    err.close()
     return proc, url, status, str(detail)
 
 
@@ -342,7 +358,7 @@ def server_kill_trial(store: Path, pay: soak.Payloads, *, clients: int = 8, kill
         raise RuntimeError(f"server not ready: {st} {detail}")
     result: list[soak.SoakReport] = []
     load = threading.Thread(target=lambda: result.append(
-        soak.run_soak(url, pay, clients=clients, seconds=kill_after_s + 1.0, seed=seed)), daemon=True)
+        soak.run_soak(url, pay, clients=clients, seconds=kill_after_s, seed=seed)), daemon=True)
     load.start()
     time.sleep(kill_after_s)
     kids = soak.fz._descendants(proc.pid)
@@ -394,25 +410,49 @@ CORRUPTIONS: dict[str, tuple[str, Callable[[Path], None]]] = {
 }
 
 
+def readyz_in_process(store: Path, wait_s: float = 120.0) -> tuple[int, str]:
+    """(status, reason) of ``/readyz`` of an app built by ``create_app(ServiceSettings(store=...))`` (the store and
+    model load in its lifespan, as under ``uvicorn --factory``), served on loopback in this process."""
+    import httpx
+    from service_fixtures import LiveServer
+
+    from service.app import create_app
+    from service.settings import ServiceSettings
+
+    with LiveServer(create_app(ServiceSettings(store=store, parse_sandbox=False))) as srv:
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            r = httpx.get(f"{srv.url}/readyz", timeout=10)
+            detail = str(r.json().get("detail", ""))
+            if r.status_code == 200 or not detail.startswith(_STARTING):
+                return r.status_code, detail
+            time.sleep(0.1)
+    return 0, "still starting"
+
+
 @dataclasses.dataclass
 class CorruptTrial:
-    """One corruption: the file, ``agloc verify``'s exit status and FAIL lines, /readyz's status and reason."""
+    """One corruption: the file; ``agloc verify``'s exit status and FAIL lines; ``agloc serve``'s exit status
+    (None: it started) and message; ``/readyz``'s status and reason from an app that loads the store itself."""
 
     kind: str
     rel: str
     verify_rc: int
     verify_fails: list[str]
+    serve_rc: int | None
+    serve_message: str
     readyz_status: int
     readyz_detail: str
 
     @property
     def ok(self) -> bool:
         return (self.verify_rc != 0 and any(self.rel in f for f in self.verify_fails)
+                and self.serve_rc not in (None, 0) and self.rel in self.serve_message
                 and self.readyz_status == 503 and self.rel in self.readyz_detail)
 
 
 def corrupt_trial(store: Path, work: Path, kind: str) -> CorruptTrial:
-    """Copy ``store``, apply ``CORRUPTIONS[kind]``, run ``agloc verify`` and ``agloc serve`` on the copy."""
+    """Copy ``store``, apply ``CORRUPTIONS[kind]``, run ``agloc verify``, ``agloc serve`` and an app on the copy."""
     rel, corrupt = CORRUPTIONS[kind]
     bad = work / "corrupt"
     shutil.rmtree(bad, ignore_errors=True)
@@ -420,10 +460,12 @@ def corrupt_trial(store: Path, work: Path, kind: str) -> CorruptTrial:
     corrupt(bad / rel)
     ok, text = verify_ok(bad)
     fails = [ln for ln in text.splitlines() if ln.startswith("FAIL")]
-    proc, _url, st, detail = start_agloc_serve(bad)
+    proc, _url, _st, said = start_agloc_serve(bad)
+    rc = proc.poll()
     soak.stop_server(proc)
+    st, detail = readyz_in_process(bad)
     shutil.rmtree(bad, ignore_errors=True)
-    return CorruptTrial(kind, rel, 0 if ok else 1, fails, st, detail)
+    return CorruptTrial(kind, rel, 0 if ok else 1, fails, rc, said if rc is not None else "", st, detail)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -500,9 +542,12 @@ def _section_index(work: Path, a: Path, n: int, seed: int, ref: Path, timing: tu
     (work / "idx").mkdir(exist_ok=True)
     t_ref, trials = index_kill_suite(cli_index_argv([a]), work / "idx", n, seed, ref=ref, timing=timing)
     ok = sum(t.ok for t in trials)
-    phases = sorted({t.phase.split(" (")[0] if "shards" not in t.phase else "after some shards" for t in trials})
+    shards = sorted(int(t.phase.split()[0]) for t in trials if t.phase.endswith(" shards"))
+    phases = Counter(t.phase.split(" (")[0] for t in trials if not t.phase.endswith(" shards"))
+    if shards:
+        phases[f"after {shards[0]}–{shards[-1]} shards"] = len(shards)
     print(f"index kill -9: {ok}/{len(trials)} resumed to a byte-identical, verified store "
-          f"(reference build {t_ref:.1f} s); kills landed: {', '.join(phases)}")
+          f"(reference build {t_ref:.1f} s); kills landed: {', '.join(f'{k} ×{v}' for k, v in phases.items())}")
     return ok == len(trials)
 
 
@@ -526,8 +571,9 @@ def _section_corrupt(store: Path, work: Path) -> bool:
         t = corrupt_trial(store, work, kind)
         good += t.ok
         print(f"  {kind}: verify rc {t.verify_rc}: {' | '.join(t.verify_fails[:3])}\n"
+              f"      agloc serve exit {t.serve_rc}: {t.serve_message[-240:]}\n"
               f"      /readyz {t.readyz_status}: {t.readyz_detail[:240]}")
-    print(f"corrupt store: {good}/{len(CORRUPTIONS)} named by agloc verify and by /readyz")
+    print(f"corrupt store: {good}/{len(CORRUPTIONS)} named by agloc verify, by agloc serve and by /readyz")
     return good == len(CORRUPTIONS)
 
 

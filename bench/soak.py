@@ -19,7 +19,9 @@ Prints: requests/s; per endpoint the count, statuses, p50/p99 latency; 5xx (a 50
 counted apart as shed load, any other 5xx is a failure); dropped connections (no HTTP answer); the server's
 RSS and open file descriptors (``/proc/PID/fd``) over time (sampled every 5 s), and the RSS growth over the last
 half of the run (a least-squares line through the last half's samples; a leak shows as a steady rise; the run
-fails at ≥ 5 %). The exit status is 1 on any 5xx, drop or leak.
+fails at ≥ 5 %). The exit status is 1 on any 5xx, drop or leak. The server inherits the environment, so
+``MALLOC_ARENA_MAX=2 .venv/bin/python bench/soak.py`` measures it with two glibc malloc arenas (telling heap
+fragmentation over many threads' arenas from a leak).
 ``run_soak`` is the reusable part (``tests/test_faults.py`` runs a slice).
 """
 

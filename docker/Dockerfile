@@ -22,7 +22,7 @@ FROM ${BASE} AS runtime
 COPY --from=builder /opt/venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 \
     AGLOC_HOST=0.0.0.0 AGLOC_PORT=8000 AGLOC_STORE=/data/store \
-    OMP_NUM_THREADS=2 MKL_NUM_THREADS=2
+    OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 MALLOC_ARENA_MAX=2
 RUN (getent passwd agloc >/dev/null || useradd --system --uid 10001 --home-dir /home/agloc --create-home agloc) \
     && mkdir -p /data && chown agloc /data
 USER agloc

@@ -185,7 +185,7 @@ def _aerial_jobs(city_dir: Path, name: str, out_dir: Path, p: dict, result: City
     from indexer.tiling import TilingReport, iter_submaps, tile_id
 
     info = read_city_json(city_dir)
-    epsg = int(info.get("epsg", 32611))
+    epsg = int(info.get("utm_epsg") or info.get("epsg") or 32611)  # the UTM zone the tiles are cut in
     files = sorted((city_dir / "als").glob("*.la[sz]"))
     report = TilingReport()
     zone = utm_zone_label(epsg)

@@ -65,6 +65,10 @@ def run_index(args: argparse.Namespace) -> int:
     except (IndexJobError, StoreError) as exc:
         print(f"agloc index: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a full disk, a file-size limit, a read-only folder (rasterio's IO errors too)
+        print(f"agloc index: error: {exc} (the previous store, if any, is untouched; once the cause is fixed, "
+              f"--resume continues from the last complete shard)", file=sys.stderr)
+        return 2
     print(summary.text())
     return 0
 

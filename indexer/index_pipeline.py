@@ -572,6 +572,16 @@ def _large_blocks_mmapped(threshold_bytes: int = 1 << 20) -> Iterator[None]:
 
 
 def _peak_rss_mib() -> float:
+    """This process's peak RSS (MiB): ``VmHWM`` from ``/proc/self/status`` where it exists (``ru_maxrss`` keeps the
+    parent's high-water mark across ``exec``, so a job started by a large process would report that), else
+    ``ru_maxrss``."""
+    try:
+        with open("/proc/self/status", encoding="ascii", errors="replace") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
     kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return kb / 1024.0 if sys.platform != "darwin" else kb / 1024.0 / 1024.0
 

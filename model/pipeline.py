@@ -21,10 +21,12 @@ Stages, each a function over numpy and the database protocol:
    (S = all queries ∪ database, :func:`model.rerank.er_batch`) over each query's shortlist.
 5. verify — :class:`RegistrationStage` (the default :data:`Verifier` when the database holds
    rasters; ``QueryConfig.verify``): the full-resolution scan is registered
-   (:mod:`model.registration`) against the nDSM around each of the first ``verify_top`` matches, the
-   matches are re-ranked by their fit and the best fit becomes the metric :class:`model.estimate.Pose`,
-   ``verified`` against the calibrated thresholds. With a prior of at most ``max_prior_radius_m`` the
-   pose is registered over the prior circle itself, whatever the retrieval found.
+   (:mod:`model.registration`) against the nDSM around each of the first ``verify_top`` matches —
+   and over the whole map when it is small (``verify_max_blocks``) — the matches are re-ranked by
+   their fit, the best fit becomes the metric :class:`model.estimate.Pose`, ``verified`` against the
+   calibrated thresholds, and the tile nearest the pose becomes rank 1 (added from the database when
+   the retrieval's shortlist missed it). With a prior of at most ``max_prior_radius_m`` the pose is
+   registered over the prior circle itself, whatever the retrieval found.
 6. :func:`estimate` — :func:`model.estimate.fuse_position` on the re-ranked shortlist's distances
    (so the retrieval's estimate is the same with or without verification), with the calibrated
    radius and the out-of-area cap, and a note in words.
@@ -550,7 +552,7 @@ class RegistrationStage:
         fitted: dict[int, Peak | None] = {int(i): f for i, f in zip(top, fits, strict=True)}
         final = np.concatenate([ranked, order[len(top):]])
         pose = make_pose(best, self.calibration, mode)
-        if pose is not None and pose.verified:
+        if pose is not None:
             final = _promote_pose_tile(db, query, cand, pose, final, fitted)
         cand.verification = Verification(fits=fitted, order=final, pose=pose)
         return cand
@@ -558,7 +560,7 @@ class RegistrationStage:
 
 def _promote_pose_tile(db: QueryDatabase, query: Query, cand: Candidates, pose: Pose, order: np.ndarray,
                        fits: dict[int, Peak | None]) -> np.ndarray:
-    """Put the tile whose centre lies nearest the verified pose first (appending it to the shortlist, with
+    """Put the tile whose centre lies nearest the pose first (appending it to the shortlist, with
     its cosine distance, when retrieval missed it); returns the new order."""
     row = int(np.argmin(np.hypot(db.centers[:, 0] - pose.easting, db.centers[:, 1] - pose.northing)))
     hit = np.flatnonzero(cand.rows == row)

@@ -18,14 +18,14 @@ the **edges** of everything that stands above the ground. Registration aligns th
    one per yaw. On binary images ZNCC is the phi coefficient of "scan cell is structure" and "map
    cell is edge" over the template's square, so it lies in [-1, 1], 0 meaning no better than a
    random placement, whatever the city's density or the scanner.
-4. **Fine search**: the best ``refine_top`` coarse peaks (at least ``exclusion_m`` apart) are
-   searched again on the ``fine_res_m`` grid, ``±fine_yaw_span_deg`` in ``fine_yaw_step_deg`` steps
-   and ``±fine_shift_m``, then the peak is refined to sub-cell precision by a parabola through its
-   neighbours in x and y.
+4. **Fine search**: the best coarse peak is searched again on the ``fine_res_m`` grid,
+   ``±fine_yaw_span_deg`` in ``fine_yaw_step_deg`` steps and ``±fine_shift_m``, then refined to
+   sub-cell precision by a parabola through its neighbours in x, y and yaw. The place itself is chosen
+   at the coarse level, which is the more robust of the two (see :meth:`Registrar.best`).
 
-Scores (:class:`Registration`): ``score`` is the fine ZNCC at the answer; ``peak_ratio`` is that
-over the fine ZNCC of the best other refined place at least ``exclusion_m`` away (any yaw) within
-the same search — 1 means an equally good second place (ambiguous), larger is more distinctive.
+Scores (:class:`Registration`): ``score`` is the coarse ZNCC of the chosen place; ``peak_ratio`` is
+that over the coarse ZNCC of the best other place at least ``exclusion_m`` away (any yaw) within the
+same search — 1 means an equally good second place (ambiguous), larger is more distinctive.
 Whether a pose is trusted (``verified``) is a threshold on both, calibrated on held-out data by the
 eval; this module only measures.
 
@@ -96,7 +96,6 @@ class RegistrationConfig:
     fine_yaw_step_deg: float = 1.0
     fine_yaw_span_deg: float = 4.0
     fine_shift_m: float = 4.0
-    refine_top: int = 5
     exclusion_m: float = 10.0
 
 
@@ -107,9 +106,10 @@ DEFAULT_REGISTRATION = RegistrationConfig()
 class Registration:
     """One registration result: the sensor's pose in UTM and how well it fits.
 
-    easting/northing: metres UTM; yaw_rad: counter-clockwise from east; score: fine ZNCC in [-1, 1];
-    peak_ratio: fine ZNCC / fine ZNCC of the best other place (≥ 1 for the best; see :meth:`Registrar.best`);
-    coarse_score: the coarse ZNCC of this peak; n_structure: structure cells of the scan used.
+    easting/northing: metres UTM; yaw_rad: counter-clockwise from east; score: the coarse ZNCC of the
+    chosen place in [-1, 1]; peak_ratio: that over the coarse ZNCC of the best other place ≥ ``exclusion_m``
+    away (see :meth:`Registrar.best`); fine_score: the fine ZNCC at the refined pose; n_structure:
+    structure cells of the scan used.
     """
 
     easting: float
@@ -117,7 +117,7 @@ class Registration:
     yaw_rad: float
     score: float
     peak_ratio: float
-    coarse_score: float
+    fine_score: float
     n_structure: int
 
     @property
@@ -264,14 +264,14 @@ class EdgeMap:
     """The map side of the registration: edge bands read through ``read_window``, with the coarse
     blocks' FFTs and box statistics cached (they do not depend on the scan). Thread-safe; one per
     raster source, shared by all queries. ``max_blocks``: cached coarse blocks (LRU), each about
-    ``BLOCK_FFT² × 6`` bytes.
+    ``BLOCK_FFT² × 8`` bytes (130 KB; 256 blocks, 33 MB, cover 17 km² at the default 3 m).
     """
 
     BLOCK_FFT: int = 128
     """FFT edge (cells) of a coarse block: its sensor positions plus the template's margins."""
 
     def __init__(self, read_window: ReadWindow, cfg: RegistrationConfig = DEFAULT_REGISTRATION,
-                 max_blocks: int = 1024) -> None:
+                 max_blocks: int = 256) -> None:
         import threading
         from collections import OrderedDict
 
@@ -436,20 +436,18 @@ class Registrar:
         return e, n, float(np.angle(np.exp(1j * yaw))), float(zmax[p, q])
 
     def best(self, peaks: list[Peak]) -> Registration | None:
-        """Refine the first ``refine_top`` of ``peaks`` (best first, distinct places) and return the best
-        fine fit. ``peak_ratio``: its fine ZNCC over the best fine ZNCC of the refined fits at least
-        ``exclusion_m`` away; with no such fit, the coarse ratio of ``peaks[0]`` to the next peak (1.0
-        when there is none: nothing shows the place is distinct)."""
+        """The place of ``peaks[0]`` (the best coarse peak; ``peaks`` best first, distinct places), refined
+        by the fine search. ``score``: its coarse ZNCC; ``peak_ratio``: that over the next distinct peak's
+        (1.0 when there is none: nothing shows the place is distinct). The place is chosen at the coarse
+        level: re-scoring the top coarse places with the finer, narrower fit picked the wrong one more
+        often on the hard synthetic cities (0.5–0.58 vs 0.8 right, ``agloc eval-pose`` scans)."""
         if not peaks:
             return None
-        fits = [(pk, *self.refine(pk)) for pk in peaks[: self.cfg.refine_top]]
-        pk, e, n, yaw, z = max(fits, key=lambda f: f[4])
-        others = [f[4] for f in fits if math.hypot(f[1] - e, f[2] - n) >= self.cfg.exclusion_m]
-        if others:
-            ratio = z / max(others) if max(others) > 1e-6 else math.inf
-        else:
-            ratio = peaks[0].zncc / peaks[1].zncc if len(peaks) > 1 and peaks[1].zncc > 1e-6 else 1.0
-        return Registration(e, n, yaw, z, float(ratio), pk.zncc, len(self.structure))
+        top = peaks[0]
+        second = peaks[1].zncc if len(peaks) > 1 else 0.0
+        ratio = top.zncc / second if second > 1e-6 else (math.inf if len(peaks) > 1 else 1.0)
+        e, n, yaw, fine = self.refine(top)
+        return Registration(e, n, yaw, top.zncc, float(ratio), fine, len(self.structure))
 
 
 def correlate(band: MapWindow, templates: np.ndarray, yaws: np.ndarray) -> CorrelationMap:
@@ -484,7 +482,7 @@ def register(structure: ScanStructure, region: Bounds, read_window: ReadWindow,
     reg = Registrar(structure, EdgeMap(read_window, cfg))
     if not reg.usable:
         return None
-    return reg.best(reg.coarse_peaks(region, max(cfg.refine_top, 2)))
+    return reg.best(reg.coarse_peaks(region, 2))
 
 
 def array_reader(values: np.ndarray, x_min: float, y_max: float, res: float) -> ReadWindow:
@@ -549,5 +547,5 @@ def register_prior(reg: Registrar, center: tuple[float, float], radius_m: float)
     cx, cy = center
     r2 = radius_m * radius_m
     peaks = reg.coarse_peaks((cx - radius_m, cy - radius_m, cx + radius_m, cy + radius_m),
-                             max(reg.cfg.refine_top, 2), mask=lambda x, y: (x - cx) ** 2 + (y - cy) ** 2 <= r2)
+                             2, mask=lambda x, y: (x - cx) ** 2 + (y - cy) ** 2 <= r2)
     return reg.best(peaks)

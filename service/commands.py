@@ -66,6 +66,7 @@ def configure_localize(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--k", type=int, help="ER neighbourhood (default: the store's)")
     parser.add_argument("--prior", nargs=3, type=float, metavar=("LAT", "LON", "RADIUS_M"), help="search only near here")
     parser.add_argument("--batch", action="store_true", help="send all scans in one /localize/batch (re-ranked jointly)")
+    parser.add_argument("--no-verify", action="store_true", help="retrieval only: no registration, no pose")
     parser.add_argument("--api-key", default=os.environ.get("AGLOC_API_KEY"), help="API key (AGLOC_API_KEY)")
     parser.add_argument("--json", action="store_true", help="print the JSON answers")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds per request")
@@ -83,6 +84,13 @@ def format_result(name: str, res: dict[str, Any]) -> str:
         lines.append(f"  {est['note']}")
     else:
         lines.append("  estimate: none (no indexed tile inside the prior)")
+    pose = res.get("pose")
+    if pose:
+        lines.append(
+            f"  pose: E {pose['easting']:.2f} N {pose['northing']:.2f} heading {pose['heading_deg']:.1f}°  "
+            f"±{pose['radius_m']:.1f} m ±{pose['heading_sigma_deg']:.1f}° (90 %)  score {pose['score']:.3f} "
+            f"ratio {pose['peak_ratio']:.2f}  {'verified' if pose['verified'] else 'NOT verified'} ({pose['mode']})"
+        )
     lines.append(f"  {'rank':>4} {'tile_id':<36} {'distance':>9} {'init':>5} {'lat':>11} {'lon':>12}")
     for m in res.get("matches", []):
         lines.append(
@@ -97,7 +105,7 @@ def run_localize(args: argparse.Namespace) -> int:
     """POST each scan (or all, with --batch) and print tables or JSON; exit 1 on any HTTP error."""
     import httpx
 
-    params: dict[str, Any] = {"top_k": args.top_k, "rerank": args.rerank}
+    params: dict[str, Any] = {"top_k": args.top_k, "rerank": args.rerank, "verify": not args.no_verify}
     if args.k is not None:
         params["k"] = args.k
     if args.prior:

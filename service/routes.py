@@ -55,12 +55,16 @@ COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
     401: _err("missing or invalid API key (only when AGLOC_API_KEYS is set)"),
     413: _err("request body larger than AGLOC_MAX_UPLOAD_MB"),
     422: _err("invalid parameters"),
+    429: _err("over the per-key rate limit (Retry-After; only when AGLOC_RATE_LIMIT_PER_MIN is set)"),
     503: _err("not ready (store/model not loaded) or busy (Retry-After)"),
 }
 UPLOAD_ERRORS: dict[int | str, dict[str, Any]] = {
     **COMMON_ERRORS,
+    413: _err("request body larger than AGLOC_MAX_UPLOAD_MB, or a scan that needs more memory to decode than"
+              " AGLOC_PARSE_MEMORY_MB"),
     415: _err("not multipart/form-data, or a file that is not PLY/PCD/LAS/LAZ"),
-    422: _err("invalid parameters, or a corrupt, empty, non-finite or too sparse scan"),
+    422: _err("invalid parameters, or a corrupt, empty, non-finite or too sparse scan, or one whose decoding"
+              " overran AGLOC_PARSE_TIMEOUT_S or crashed the decoder"),
 }
 
 
@@ -175,9 +179,11 @@ async def localize(
     res: Any = Depends(get_resources),
     pool: WorkPool = Depends(get_pool),
 ) -> dict[str, Any]:
-    """Embed an uploaded scan, search the store (optionally inside a prior circle), re-rank and estimate
-    its position. ``distance``: d_final for ER, the re-ranker's own distance for a baseline, the cosine
-    distance for ``none``."""
+    """Embed an uploaded scan, search the store (optionally inside a prior circle), re-rank, register the
+    full-resolution scan against the store's ALS rasters around the best matches (``verify``) and answer
+    with the metric ``pose`` (easting, northing, heading, calibrated radius, verified) and the matches
+    re-ranked by their fit. ``distance``: d_final for ER, the re-ranker's own distance for a baseline,
+    the cosine distance for ``none``."""
     out = await pool.run(_localize_one, res.localizer, file.file, file.filename or "upload", params)
     request.app.state.metrics.observe_stages("/localize", out["timing_ms"])
     return out

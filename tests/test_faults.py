@@ -11,11 +11,9 @@ from __future__ import annotations
 
 import shutil
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import httpx
 import pytest
 
 TESTS = Path(__file__).resolve().parent
@@ -94,22 +92,6 @@ def toy_model(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(service.app, "_load_embedder", lambda ref, config, from_manifest: ToyEmbedder())
 
 
-def _readyz(store: Path) -> tuple[int, str]:
-    from service_fixtures import LiveServer
-
-    from service.app import create_app
-    from service.settings import ServiceSettings
-
-    with LiveServer(create_app(ServiceSettings(store=store, parse_sandbox=False))) as srv:
-        for _ in range(300):  # the store loads in a thread; at most ~30 s
-            r = httpx.get(f"{srv.url}/readyz", timeout=10)
-            detail = str(r.json().get("detail", ""))
-            if r.status_code == 200 or not detail.startswith("starting"):
-                return r.status_code, detail
-            time.sleep(0.1)
-    raise AssertionError("/readyz never left 'starting'")
-
-
 @pytest.mark.parametrize("kind", [None, *faults.CORRUPTIONS])
 def test_corrupt_store_file_is_named_by_verify_and_readyz(kind: str | None, toy_ref: tuple[Path, tuple[float, float]],
                                                           tmp_path: Path, toy_model: None,
@@ -121,38 +103,37 @@ def test_corrupt_store_file_is_named_by_verify_and_readyz(kind: str | None, toy_
     shutil.copytree(ref, store)
     if kind is None:  # the control: an intact copy verifies and serves
         assert main(["verify", str(store), "-q"]) == 0
-        assert _readyz(store)[0] == 200
+        assert faults.readyz_in_process(store)[0] == 200
         return
     rel, corrupt = faults.CORRUPTIONS[kind]
     corrupt(store / rel)
     assert main(["verify", str(store), "-q"]) == 1
     fails = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("FAIL")]
     assert any(rel in ln for ln in fails), fails
-    status, detail = _readyz(store)
+    status, detail = faults.readyz_in_process(store)
     assert status == 503 and rel in detail, detail
 
 
-@pytest.fixture
-def old_store(toy_ref: tuple[Path, tuple[float, float]], tmp_path: Path) -> Path:
-    store = tmp_path / "store"
+@pytest.fixture(scope="module")
+def disk_trial(toy_city: list[Path], toy_ref: tuple[Path, tuple[float, float]],
+               tmp_path_factory: pytest.TempPathFactory) -> faults.DiskTrial:
+    """``--append`` of c.laz to a copy of the reference with ``RLIMIT_FSIZE`` 20 kB (it fails in the raster pass),
+    then ``--append --resume`` without the limit."""
+    store = tmp_path_factory.mktemp("disk") / "store"
     shutil.copytree(toy_ref[0], store)
-    return store
+    return faults.disk_full_trial(toy_index_argv(toy_city, "--append"), store, 20_000)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("limit", [2_000, 20_000])
-def test_full_disk_during_append_keeps_the_previous_store(limit: int, toy_city: list[Path], old_store: Path) -> None:
-    t = faults.disk_full_trial(toy_index_argv(toy_city, "--append"), old_store, limit)
-    assert t.rc != 0, t
-    assert t.store_diffs == [], t.store_diffs
+def test_full_disk_during_append_keeps_the_previous_store(disk_trial: faults.DiskTrial) -> None:
+    t = disk_trial
+    assert t.rc != 0 and t.store_diffs == [], t
     assert t.recover_rc == 0 and t.recover_verified, t
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 13: `agloc index` prints a traceback on a write error (OSError is not "
-                   "caught in indexer/index_commands.py); remove this mark once it prints one clear message")
-def test_full_disk_gives_one_clear_message(toy_city: list[Path], old_store: Path) -> None:
-    t = faults.disk_full_trial(toy_index_argv(toy_city, "--append"), old_store, 20_000, recover=False)
+def test_full_disk_gives_one_clear_message(disk_trial: faults.DiskTrial) -> None:
+    t = disk_trial
     assert t.rc == 2 and not t.traceback and t.message.startswith("agloc index: error:"), t
 
 

@@ -34,7 +34,7 @@ def _scene(seed: int = 0, size: float = 200.0, x0: float = E0, y0: float = N0) -
     """A sloping ground plane (class 2) of ``size`` m with a flat-roofed box (class 6), a 1 m² gap in the ground
     and a high noise point (class 7): (N, 3) float64 metres UTM, (N,) uint8."""
     rng = np.random.default_rng(seed)
-    n = int(size * size * 8)
+    n = int(size * size * 24)  # 6 points per 0.5 m cell
     xy = rng.uniform((x0, y0), (x0 + size, y0 + size), (n, 2))
     rel = xy - (E0, N0)
     roof = (rel[:, 0] >= BOX[0]) & (rel[:, 0] < BOX[2]) & (rel[:, 1] >= BOX[1]) & (rel[:, 1] < BOX[3])
@@ -77,14 +77,30 @@ def test_rasterize_box_on_plane(layer: rs.RasterLayer) -> None:
     assert 100.55 < dtm_roof < 101.05
     assert _cell(layer, "ndsm", 80.25, 80.25) == pytest.approx(ROOF_Z - dtm_roof, abs=3 * ZERR)
     assert _cell(layer, "ndsm", 99.75, 80.25) > 13.9 and _cell(layer, "ndsm", 100.25, 80.25) < 0.02  # the wall
-    # The 1 m² gap: DSM and DTM filled from neighbours.
-    assert _cell(layer, "dsm", 150.25, 150.25) == pytest.approx(_plane(E0 + 150.25), abs=0.02 + ZERR)
+    # The 1 m² gap: DTM filled from the nearest ground; DSM left empty (dsm_fill_m 0), so nDSM too.
+    assert _cell(layer, "dtm", 150.25, 150.25) == pytest.approx(_plane(E0 + 150.25), abs=0.02 + ZERR)
+    assert np.isnan(_cell(layer, "dsm", 150.25, 150.25)) and np.isnan(_cell(layer, "ndsm", 150.75, 150.75))
     # Outside the data: DTM filled up to 40 m, then NaN; DSM / nDSM NaN.
     assert np.isfinite(_cell(layer, "dtm", 220.0, 100.0)) and np.isnan(_cell(layer, "dsm", 220.0, 100.0))
     assert np.isnan(_cell(layer, "ndsm", 220.0, 100.0)) and np.isnan(_cell(layer, "dtm", 250.0, 250.0))
     nd = layer.window(layer.bounds, 0.5, "ndsm").values
     fin = nd[np.isfinite(nd)]
     assert fin.size > 0.5 * nd.size and fin.min() >= 0.0 and fin.max() == pytest.approx(ROOF_Z - 100.6, abs=0.45)
+
+
+def test_dsm_fill(tmp_path: Path) -> None:
+    """With ``dsm_fill_m`` 1 m the 1 m² gap takes the min of its neighbours (ground, not the roof)."""
+    xyz, cls = _scene(seed=2)
+    rs.build_rasters([rs.memory_source(xyz, cls)], tmp_path / "r", utm_epsg=32611,
+                     params=rs.RasterParams(dsm_fill_m=1.0))
+    lay = rs.RasterLayer.open(tmp_path / "r")
+    try:
+        for dx in (150.25, 150.75):
+            assert _cell(lay, "dsm", dx, 150.25) == pytest.approx(_plane(E0 + dx), abs=0.02 + ZERR)
+            assert 0.0 <= _cell(lay, "ndsm", dx, 150.75) < 0.03 + ZERR
+        assert np.isnan(_cell(lay, "dsm", 210.0, 100.0))  # 10 m from data: not filled
+    finally:
+        lay.close()
 
 
 def test_unclassified_uses_ground_filter(tmp_path: Path) -> None:

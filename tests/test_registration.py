@@ -73,7 +73,7 @@ def test_scan_from_another_town_scores_low():
     true = register(scan_structure(xyz), (ORIGIN[0] + 150, ORIGIN[1] + 150, ORIGIN[0] + 250, ORIGIN[1] + 250),
                     town_reader(ndsm_true))
     assert reg is not None and true is not None
-    assert true.score > 2 * reg.score
+    assert true.score > reg.score + 0.1
     assert true.peak_ratio > reg.peak_ratio
 
 

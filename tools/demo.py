@@ -87,10 +87,13 @@ def main(argv: list[str] | None = None) -> int:
         step = max(len(poses) // args.scans, 1)
         chosen = poses[::step][: args.scans]
         print(f"\nlocalizing {len(chosen)} held-out ground scans through POST {url}/localize\n")
-        header = f"{'scan':<16} {'true E':>11} {'true N':>12} {'est E':>11} {'est N':>12} {'error m':>8} {'rank':>5} {'conf':>5}"
+        header = (f"{'scan':<16} {'true E':>11} {'true N':>12} {'pose E':>11} {'pose N':>12} {'error m':>8} "
+                  f"{'head err':>8} {'verified':>8} {'rank':>5} {'retr. m':>8}")
         print(header)
         print("-" * len(header))
         errors: list[float] = []
+        head_errors: list[float] = []
+        verified: list[bool] = []
         ranks: list[int | None] = []
         with httpx.Client(timeout=120.0) as client:
             for pose in chosen:
@@ -104,20 +107,36 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 res = r.json()
                 te, tn = float(pose["easting"]), float(pose["northing"])
-                est = res["estimate"]
-                err = math.hypot(est["easting"] - te, est["northing"] - tn)
+                est, answer = res["estimate"], res.get("pose")
+                retrieval_err = math.hypot(est["easting"] - te, est["northing"] - tn)
                 rank = next((m["rank"] for m in res["matches"]
                              if math.hypot(m["easting"] - te, m["northing"] - tn) < POSITIVE_RADIUS_M), None)
-                errors.append(err)
                 ranks.append(rank)
-                print(f"{pose['scan_id']:<16} {te:11.1f} {tn:12.1f} {est['easting']:11.1f} {est['northing']:12.1f} "
-                      f"{err:8.1f} {rank if rank is not None else '>' + str(args.top_k):>5} {est['confidence']:5.2f}")
+                if answer is None:
+                    errors.append(math.inf)
+                    head_errors.append(180.0)
+                    verified.append(False)
+                    print(f"{pose['scan_id']:<16} {te:11.1f} {tn:12.1f} {'no pose':>24}")
+                    continue
+                err = math.hypot(answer["easting"] - te, answer["northing"] - tn)
+                true_heading = (90.0 - math.degrees(float(pose["yaw_rad"]))) % 360.0
+                head = abs((answer["heading_deg"] - true_heading + 180.0) % 360.0 - 180.0)
+                errors.append(err)
+                head_errors.append(head)
+                verified.append(bool(answer["verified"]))
+                print(f"{pose['scan_id']:<16} {te:11.1f} {tn:12.1f} {answer['easting']:11.1f} {answer['northing']:12.1f} "
+                      f"{err:8.2f} {head:8.2f} {'yes' if answer['verified'] else 'no':>8} "
+                      f"{rank if rank is not None else '>' + str(args.top_k):>5} {retrieval_err:8.1f}")
         n = len(ranks)
         ar1 = sum(1 for r in ranks if r == 1) / n if n else 0.0
         ar5 = sum(1 for r in ranks if r is not None and r <= 5) / n if n else 0.0
         med = statistics.median(errors) if errors else float("nan")
-        print(f"\nsummary: {n} scans, AR@1 {100 * ar1:.1f} %, AR@5 {100 * ar5:.1f} %, "
-              f"median position error {med:.1f} m (true match = tile centre within {POSITIVE_RADIUS_M:.0f} m)")
+        within = sum(1 for e, h in zip(errors, head_errors, strict=True) if e <= 2.0 and h <= 3.0) / n if n else 0.0
+        wrong = sum(1 for e, v in zip(errors, verified, strict=True) if v and e > 10.0)
+        print(f"\nsummary: {n} scans; pose: median error {med:.2f} m, {100 * within:.0f} % within 2 m and 3°, "
+              f"{sum(verified)} verified ({wrong} of them wrong by > 10 m); matches after verification: AR@1 "
+              f"{100 * ar1:.1f} %, AR@5 {100 * ar5:.1f} % (true match = tile centre within {POSITIVE_RADIUS_M:.0f} m); "
+              f"retr. m = error of the retrieval-only estimate")
         print(f"serve this store until stopped with: make serve   (or: agloc serve {store})")
     finally:
         server.send_signal(signal.SIGINT)
