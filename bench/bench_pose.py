@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from bench_service import _free_port, _percentiles  # noqa: E402
+from bench_service import _free_port, _percentiles, stop_server  # noqa: E402
 
 AGLOC = [sys.executable, "-m", "service.cli"]
 STAGES = ("parse", "preprocess", "embed", "search", "rerank", "estimate", "verify", "total")
@@ -156,11 +156,7 @@ def main() -> int:
                 r.raise_for_status()
                 print(f"/localize/batch {args.batch} scans: {wall:.1f} s, {wall / args.batch * 1000:.0f} ms/scan")
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
     return 0
 
 

@@ -60,6 +60,15 @@ def serve(store: Path, port: int, workers: int) -> None:
     uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning")
 
 
+def stop_server(proc: subprocess.Popen) -> None:
+    """Terminate a server process started by a bench; kill it after 10 s."""
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
 def _percentiles(ms: list[float]) -> str:
     a = np.asarray(ms)
     return f"p50 {np.percentile(a, 50):7.1f} ms   p90 {np.percentile(a, 90):7.1f} ms   p99 {np.percentile(a, 99):7.1f} ms   (n={len(a)})"
@@ -189,11 +198,7 @@ def main() -> int:
             print(f"  batch server timing_ms: {r.json()['timing_ms']}")
             out["batch"] = {"n": args.batch, "batch_s": batch, "singles_s": singles, "server": r.json()["timing_ms"]}
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
         tmp.cleanup()
     if args.json_out:
         args.json_out.parent.mkdir(parents=True, exist_ok=True)
