@@ -34,6 +34,8 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from bench_service import _free_port, _percentiles, stop_server  # noqa: E402
 
+from model.registration import compass_heading_deg  # noqa: E402
+
 AGLOC = [sys.executable, "-m", "service.cli"]
 STAGES = ("parse", "preprocess", "embed", "search", "rerank", "estimate", "verify", "total")
 
@@ -76,7 +78,7 @@ def _pose_error(res: dict[str, Any], row: dict[str, str]) -> tuple[float, float]
     p = res.get("pose")
     if p is None:
         return math.inf, 180.0
-    true_heading = (90.0 - math.degrees(float(row["yaw_rad"]))) % 360.0
+    true_heading = compass_heading_deg(float(row["yaw_rad"]))
     return (math.hypot(p["easting"] - float(row["easting"]), p["northing"] - float(row["northing"])),
             abs((p["heading_deg"] - true_heading + 180.0) % 360.0 - 180.0))
 

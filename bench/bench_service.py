@@ -61,12 +61,13 @@ def serve(store: Path, port: int, workers: int) -> None:
 
 
 def stop_server(proc: subprocess.Popen) -> None:
-    """Terminate a server process started by a bench; kill it after 10 s."""
+    """Terminate a server process started by a bench: SIGTERM, then SIGKILL after 10 s."""
     proc.terminate()
     try:
         proc.wait(10)
     except subprocess.TimeoutExpired:
         proc.kill()
+        proc.wait(10)
 
 
 def _percentiles(ms: list[float]) -> str:

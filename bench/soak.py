@@ -46,6 +46,7 @@ if str(BENCH) not in sys.path:
     sys.path.insert(0, str(BENCH))
 
 import fuzz_uploads as fz  # noqa: E402  (puts the repo root and tests/ on sys.path)
+from bench_service import stop_server  # noqa: E402
 
 OVERSIZE_BYTES = 3_000_000
 MAX_UPLOAD_MB = 2.0
@@ -127,16 +128,6 @@ def start_server(store: Path, env_extra: dict[str, str] | None = None, wait_s: f
         time.sleep(0.2)
     stop_server(proc)
     raise RuntimeError(f"soak server did not become ready (exit status {proc.poll()})")
-
-
-def stop_server(proc: subprocess.Popen) -> None:
-    """SIGTERM, then SIGKILL after 10 s."""
-    proc.terminate()
-    try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(10)
 
 
 def status_mb(pid: int, key: str) -> float:

@@ -60,12 +60,13 @@ def run_case(localizer: Any, case: ScanCase, **params: Any) -> dict[str, Any]:
     """Localize one scan; returns its row of figures (errors in metres / degrees, inf without a pose)."""
     from indexer.io import read_point_cloud
     from model.metrics import heading_error_deg
+    from model.registration import compass_heading_deg
 
     cloud = read_point_cloud(case.path)
     t0 = time.perf_counter()
     res = localizer.localize(cloud, name=case.scan_id, **params)
     ms = (time.perf_counter() - t0) * 1000.0
-    true_heading = (90.0 - math.degrees(case.yaw_rad)) % 360.0
+    true_heading = compass_heading_deg(case.yaw_rad)
     first_retrieved = min(res.matches, key=lambda m: m.initial_rank) if res.matches else None
     row: dict[str, Any] = {
         "scan_id": case.scan_id, "category": case.category, "ms": ms,

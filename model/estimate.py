@@ -132,7 +132,9 @@ class Pose:
     @property
     def heading_deg(self) -> float:
         """Compass heading of the sensor's +x axis, degrees clockwise from north, in [0, 360)."""
-        return float((90.0 - np.degrees(self.yaw_rad)) % 360.0)
+        from model.registration import compass_heading_deg
+
+        return compass_heading_deg(self.yaw_rad)
 
 
 def calibrate_pose(score: np.ndarray, ratio: np.ndarray, err_m: np.ndarray, heading_err_deg: np.ndarray,

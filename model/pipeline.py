@@ -57,6 +57,7 @@ from model.registration import (
     Registration,
     RegistrationConfig,
     ScanStructure,
+    candidate_fits,
     register_candidates,
     register_prior,
     scan_structure,
@@ -541,12 +542,14 @@ class RegistrationStage:
         order = cand.order()
         top = order[: int(config.verify_top)]
         reg = Registrar(self.structure(query), self.edges)
-        fits, best = register_candidates(reg, db.centers[cand.rows[top]], config.verify_window_m / 2,
-                                         extent=self.extent, max_blocks=config.verify_max_blocks)
-        mode = "candidates"
+        centers, half = db.centers[cand.rows[top]], config.verify_window_m / 2
         if prior is not None and prior.radius_m <= config.max_prior_radius_m:
-            best = register_prior(reg, db.to_xy(prior.lon, prior.lat), prior.radius_m)
-            mode = "prior"
+            fits = candidate_fits(reg, centers, half)
+            best, mode = register_prior(reg, db.to_xy(prior.lon, prior.lat), prior.radius_m), "prior"
+        else:
+            fits, best = register_candidates(reg, centers, half, extent=self.extent,
+                                             max_blocks=config.verify_max_blocks)
+            mode = "candidates"
         score = np.array([f.zncc if f is not None else -np.inf for f in fits])
         ranked = top[np.argsort(-score, kind="stable")]
         fitted: dict[int, Peak | None] = {int(i): f for i, f in zip(top, fits, strict=True)}

@@ -76,6 +76,11 @@ class MapWindow:
         return (self.x_min, self.y_max - h * self.res, self.x_min + w * self.res, self.y_max)
 
 
+def compass_heading_deg(yaw_rad: float) -> float:
+    """Compass heading (degrees clockwise from north, [0, 360)) of a yaw counter-clockwise from east (radians)."""
+    return float((90.0 - math.degrees(yaw_rad)) % 360.0)
+
+
 ReadWindow = Callable[[Bounds, float], MapWindow]
 """``read_window(bounds, res)``: the nDSM (metres above ground) covering ``bounds`` at cell ``res``."""
 
@@ -123,7 +128,7 @@ class Registration:
     @property
     def heading_deg(self) -> float:
         """Compass heading of the sensor's +x axis, degrees clockwise from north, in [0, 360)."""
-        return float((90.0 - math.degrees(self.yaw_rad)) % 360.0)
+        return compass_heading_deg(self.yaw_rad)
 
 
 @dataclass(frozen=True)
@@ -518,26 +523,34 @@ def _merge_peaks(lists: list[list[Peak]], exclusion_m: float) -> list[Peak]:
     return out
 
 
+def candidate_fits(reg: Registrar, centers: np.ndarray, half_size: float) -> list[Peak | None]:
+    """Each candidate place's best coarse peak with the sensor within ``half_size`` metres (a square) of
+    its centre (``centers`` (K, 2) UTM metres); None for all when the scan has too little structure."""
+    if not reg.usable:
+        return [None] * len(centers)
+    return [next(iter(reg.coarse_peaks(sq, 1)), None) for sq in _squares(centers, half_size)]
+
+
+def _squares(centers: np.ndarray, half_size: float) -> list[Bounds]:
+    return [(x - half_size, y - half_size, x + half_size, y + half_size) for x, y in np.asarray(centers, np.float64)]
+
+
 def register_candidates(reg: Registrar, centers: np.ndarray, half_size: float, *, extent: Bounds | None = None,
                         max_blocks: int = 64) -> tuple[list[Peak | None], Registration | None]:
-    """Register a scan (its :class:`Registrar`) against candidate places: the sensor within ``half_size``
-    metres (a square) of each of ``centers`` (K, 2) UTM metres.
-
-    Returns each candidate's best coarse peak within its square (None for all when the scan has too
-    little structure) and the refined best pose, searched over every coarse block of ``extent`` (the
-    map's bounds) when it spans at most ``max_blocks`` blocks, else over the blocks the squares touch
-    (their correlation is computed anyway), at most ``max_blocks`` in candidate order. Its
-    ``peak_ratio`` compares the best place with the best other place (≥ ``exclusion_m`` away) found.
+    """Register a scan (its :class:`Registrar`) against candidate places: :func:`candidate_fits`, and the
+    refined best pose, searched over every coarse block of ``extent`` (the map's bounds) when it spans
+    at most ``max_blocks`` blocks, else over the blocks the candidates' squares touch (their
+    correlation is computed anyway), at most ``max_blocks`` in candidate order. Its ``peak_ratio``
+    compares the best place with the best other place (≥ ``exclusion_m`` away) found.
     """
+    fits = candidate_fits(reg, centers, half_size)
     if not reg.usable or len(centers) == 0:
-        return [None] * len(centers), None
-    squares = [(x - half_size, y - half_size, x + half_size, y + half_size) for x, y in np.asarray(centers, np.float64)]
-    best = [next(iter(reg.coarse_peaks(sq, 1)), None) for sq in squares]
+        return fits, None
     blocks = reg.blocks_of(extent) if extent is not None else []
     if not blocks or len(blocks) > max_blocks:
-        blocks = list(dict.fromkeys(b for sq in squares for b in reg.blocks_of(sq)))[:max_blocks]
+        blocks = list(dict.fromkeys(b for sq in _squares(centers, half_size) for b in reg.blocks_of(sq)))[:max_blocks]
     peaks = _merge_peaks([reg.coarse_peaks(b, 3) for b in blocks], reg.cfg.exclusion_m)
-    return best, reg.best(peaks)
+    return fits, reg.best(peaks)
 
 
 def register_prior(reg: Registrar, center: tuple[float, float], radius_m: float) -> Registration | None:

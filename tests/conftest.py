@@ -1,4 +1,4 @@
-"""Shared pytest fixtures (keep minimal: helpers put their own fixtures in their own test files)."""
+"""Shared pytest fixtures: the ones more than one test file uses (the rest live in their own test files)."""
 
 from __future__ import annotations
 
@@ -49,3 +49,20 @@ def single_torch_thread():  # noqa: ANN201
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def shared_resources():
+    """The service's resources over the shared synthetic test store (``service_fixtures``), embedded with the
+    hand-crafted descriptor: for tests that start their own apps (auth, untrusted uploads)."""
+    from service_fixtures import shared_world_and_store
+
+    from indexer.localizer import Localizer
+    from indexer.store import Store
+    from model.handcrafted import HandcraftedEmbedder
+    from service.app import Resources
+
+    store = Store.open(shared_world_and_store()[1])
+    emb = HandcraftedEmbedder()
+    yield Resources(store, emb, Localizer(store, emb))
+    store.close()

@@ -6,11 +6,8 @@ from collections.abc import Iterator
 
 import httpx
 import pytest
-from service_fixtures import LiveServer, shared_world_and_store
+from service_fixtures import LiveServer
 
-from indexer.localizer import Localizer
-from indexer.store import Store
-from model.handcrafted import HandcraftedEmbedder
 from service.app import Resources, create_app
 from service.auth import RateLimiter, key_allowed, matching_key, presented_keys
 from service.settings import ServiceSettings
@@ -63,17 +60,9 @@ def test_rate_limiter_bounds_identities() -> None:
 
 
 @pytest.fixture(scope="module")
-def resources() -> Iterator[Resources]:
-    store = Store.open(shared_world_and_store()[1])
-    emb = HandcraftedEmbedder()
-    yield Resources(store, emb, Localizer(store, emb))
-    store.close()
-
-
-@pytest.fixture(scope="module")
-def limited(resources: Resources) -> Iterator[LiveServer]:
+def limited(shared_resources: Resources) -> Iterator[LiveServer]:
     settings = ServiceSettings(api_keys="k1,k2", rate_limit_per_min=1, rate_limit_burst=2, parse_sandbox=False)
-    with LiveServer(create_app(settings, resources=resources)) as srv:
+    with LiveServer(create_app(settings, resources=shared_resources)) as srv:
         yield srv
 
 
@@ -89,8 +78,8 @@ def test_rate_limit_per_key_429_with_retry_after(limited: LiveServer) -> None:
         assert all(c.get("/healthz").status_code == 200 for _ in range(5))  # health is exempt
 
 
-def test_rate_limit_off_by_default_and_cors_off(resources: Resources) -> None:
-    with LiveServer(create_app(ServiceSettings(parse_sandbox=False), resources=resources)) as srv:
+def test_rate_limit_off_by_default_and_cors_off(shared_resources: Resources) -> None:
+    with LiveServer(create_app(ServiceSettings(parse_sandbox=False), resources=shared_resources)) as srv:
         with httpx.Client(base_url=srv.url, timeout=10) as c:
             codes = {c.get("/coverage", headers={"Origin": "https://evil.example"}).status_code for _ in range(15)}
             assert codes == {200}
@@ -100,9 +89,9 @@ def test_rate_limit_off_by_default_and_cors_off(resources: Resources) -> None:
             assert "access-control-allow-origin" not in pre.headers
 
 
-def test_cors_when_configured(resources: Resources) -> None:
+def test_cors_when_configured(shared_resources: Resources) -> None:
     settings = ServiceSettings(cors_origins="https://app.example", api_keys="k1", parse_sandbox=False)
-    with LiveServer(create_app(settings, resources=resources)) as srv:
+    with LiveServer(create_app(settings, resources=shared_resources)) as srv:
         with httpx.Client(base_url=srv.url, timeout=10) as c:
             pre = c.options(
                 "/localize",

@@ -17,11 +17,8 @@ import untrusted_children as kids
 from service_fixtures import LiveServer, ground_scan, ply_bytes, shared_world_and_store, tile_centers
 
 from indexer.io import read_point_cloud
-from indexer.localizer import Localizer
 from indexer.sandbox import SandboxLimit, SandboxPool, run_sandboxed
-from indexer.store import Store
 from model.errors import InvalidPointCloud, UnsupportedFormat
-from model.handcrafted import HandcraftedEmbedder
 from service.app import Resources, create_app
 from service.settings import ServiceSettings
 
@@ -175,16 +172,8 @@ def test_real_files_still_read(als_data: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def resources() -> Iterator[Resources]:
-    store = Store.open(shared_world_and_store()[1])
-    emb = HandcraftedEmbedder()
-    yield Resources(store, emb, Localizer(store, emb))
-    store.close()
-
-
-@pytest.fixture(scope="module")
-def server(resources: Resources) -> Iterator[LiveServer]:
-    with LiveServer(create_app(ServiceSettings(), resources=resources)) as srv:
+def server(shared_resources: Resources) -> Iterator[LiveServer]:
+    with LiveServer(create_app(ServiceSettings(), resources=shared_resources)) as srv:
         yield srv
 
 
@@ -211,12 +200,12 @@ def test_live_corpus_and_valid_scan_after(server: LiveServer) -> None:
     assert httpx.get(f"{server.url}/healthz", timeout=10).status_code == 200
 
 
-def test_live_sandbox_limits_map_to_413_and_422(resources: Resources, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_live_sandbox_limits_map_to_413_and_422(shared_resources: Resources, monkeypatch: pytest.MonkeyPatch) -> None:
     """A decoder that runs out of memory → 413, one that overruns → 422, each naming the setting."""
     import service.uploads as uploads
 
     settings = ServiceSettings(parse_memory_mb=512, parse_timeout_s=2.0)
-    with LiveServer(create_app(settings, resources=resources)) as srv:
+    with LiveServer(create_app(settings, resources=shared_resources)) as srv:
         for fn, status, setting in (("allocate", 413, "AGLOC_PARSE_MEMORY_MB"),
                                     ("sleep", 422, "AGLOC_PARSE_TIMEOUT_S"),
                                     ("abort", 422, "crashed")):

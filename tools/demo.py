@@ -23,6 +23,7 @@ from pathlib import Path
 import httpx
 
 from model.contract import POSITIVE_RADIUS_M
+from model.registration import compass_heading_deg
 
 AGLOC = [sys.executable, "-m", "service.cli"]
 
@@ -119,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"{pose['scan_id']:<16} {te:11.1f} {tn:12.1f} {'no pose':>24}")
                     continue
                 err = math.hypot(answer["easting"] - te, answer["northing"] - tn)
-                true_heading = (90.0 - math.degrees(float(pose["yaw_rad"]))) % 360.0
+                true_heading = compass_heading_deg(float(pose["yaw_rad"]))
                 head = abs((answer["heading_deg"] - true_heading + 180.0) % 360.0 - 180.0)
                 errors.append(err)
                 head_errors.append(head)
