@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_index.py                       # 1, 4, 9 km², the small model
     .venv/bin/python bench/bench_index.py --sizes 1 --synth boxes
+    .venv/bin/python bench/bench_index.py --sizes 0.25 --engines local,ray --strip-width 250 --compare-sizes ""
 
 Each city is generated once under ``--workdir`` (kept for reruns), then indexed in a fresh subprocess (so
 the peak RSS, ``ru_maxrss``, is that of one indexing run). Printed per city: tiles, seconds per stage
@@ -13,6 +14,11 @@ Rasters (``--raster-res``, default 0.5 m; 0 = none): the cities listed in ``--co
 indexed a second time without rasters, and the cost of the raster layer is printed (time and store size, with
 vs without). ``--rasters-only`` runs only the raster pass (``indexer.raster.build_rasters`` over the city's
 files, in a fresh subprocess each) and prints its time, size and peak RSS per city.
+
+Engines (``--engines local,ray``): each city is indexed by each engine — ``ray`` on a local Ray cluster of
+``--workers`` + 1 CPUs started by the run — and the throughput of stages 2–4 (tiling, preprocessing, embedding,
+shards: ``IndexSummary.stream_s``) per core is printed for each, with the Ray / local ratio. The local engine uses
+the same number of cores: this process embeds while ``--workers`` processes tile and preprocess.
 
 Data (``--synth``): ``city`` = ``indexer.synth.generate_city`` (ray-cast ALS, slow to generate for 9 km²);
 ``boxes`` = LAZ tiles of 500 m with a rolling ground (class 2), random box buildings (class 6) and trees
@@ -27,8 +33,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -144,13 +152,62 @@ def prepare(workdir: Path, km2: float, synth: str, density: float, seed: int) ->
     return d / "als", kind, time.perf_counter() - t
 
 
+def _tree_pss_kib(root_pid: int) -> int:
+    """Proportional set size (KiB) of a process and all its descendants, from ``/proc/PID/smaps_rollup`` (shared
+    pages split between the processes that map them, so a forked or spawned worker is not counted twice); 0 where
+    ``/proc`` cannot be read."""
+    children: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat", "rb") as fh:
+                ppid = int(fh.read().rsplit(b")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        children.setdefault(ppid, []).append(int(d))
+    total, todo = 0, [root_pid]
+    while todo:
+        pid = todo.pop()
+        todo.extend(children.get(pid, []))
+        try:
+            with open(f"/proc/{pid}/smaps_rollup", encoding="ascii", errors="replace") as fh:
+                total += sum(int(ln.split()[1]) for ln in fh if ln.startswith("Pss:"))
+        except (OSError, ValueError, IndexError):
+            pass
+    return total
+
+
+def run_sampled(cmd: list[str], every_s: float = 0.1) -> tuple[subprocess.CompletedProcess, float]:
+    """Run ``cmd`` (output captured) while sampling its process tree's PSS every ``every_s`` s; returns the
+    completed process and the peak tree PSS (MiB) — the memory of the indexing run, its worker processes included.
+    OpenMP threads wait passively, as under the ``agloc`` CLI (spinning torch threads would take the CPU from the
+    tiling workers)."""
+    env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}  # as `agloc` sets it
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(REPO), env=env)
+    peak = [0]
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.wait(every_s):
+            peak[0] = max(peak[0], _tree_pss_kib(proc.pid))
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    out, err = proc.communicate()
+    done.set()
+    th.join()
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err), peak[0] / 1024.0
+
+
 def _dir_bytes(root: Path) -> int:
     return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
 
 
 def run_one(als: str, out: str, model: str, batch_size: int, workers: int, min_points: int,
-            raster_res: float) -> dict:
-    """Index ``als`` into ``out`` in this process; returns the summary as a dict (for the parent)."""
+            raster_res: float, engine: str = "local", strip_width: float = 1000.0) -> dict:
+    """Index ``als`` into ``out`` in this process (``engine`` ``ray``: on a local Ray cluster of ``workers + 1``
+    CPUs); returns the summary as a dict (for the parent)."""
     import shutil
 
     from indexer.index_pipeline import IndexConfig, run_index
@@ -160,12 +217,14 @@ def run_one(als: str, out: str, model: str, batch_size: int, workers: int, min_p
             shutil.rmtree(p)
     emb, which = make_embedder(model)
     cfg = IndexConfig(inputs=[als], out=Path(out), city="bench", batch_size=batch_size, workers=workers,
-                      min_points=min_points, model=model, progress=False, raster_res=raster_res)
+                      min_points=min_points, model=model, progress=False, raster_res=raster_res, engine=engine,
+                      strip_width=strip_width)
     s = run_index(cfg, embedder=emb)  # type: ignore[arg-type]
     return {"embedder": which, "tiles": s.tiles, "skipped": s.skipped, "seconds": s.seconds, "total_s": s.total_s,
             "peak_rss_mib": s.peak_rss_mib, "peak_rss_stream_mib": s.peak_rss_stream_mib,
             "peak_rss_raster_mib": s.peak_rss_raster_mib, "store_bytes": _dir_bytes(Path(out)),
-            "raster_bytes": s.raster_bytes, "raster_res": raster_res, "summary": s.text()}
+            "raster_bytes": s.raster_bytes, "raster_res": raster_res, "summary": s.text(), "engine": engine,
+            "embedded": s.embedded, "stream_s": s.stream_s - s.seconds.get("ray start", 0.0), "cores": workers + 1}
 
 
 def run_rasters(als: str, out: str, raster_res: float) -> dict:
@@ -219,53 +278,89 @@ def main(argv: list[str] | None = None) -> int:
                     help="city areas (km²) also indexed without rasters, to price the raster layer (default 1)")
     ap.add_argument("--workdir", default=str(REPO / "bench" / "out" / "index"))
     ap.add_argument("--rasters-only", action="store_true", help="only the raster pass, per city (time, size, RSS)")
+    ap.add_argument("--engines", default="local",
+                    help="indexing engines to run per city, comma-separated: local, ray (a local Ray cluster of"
+                         " --workers + 1 CPUs); with both, the throughput per core of each and their ratio")
+    ap.add_argument("--strip-width", type=float, default=1000.0, help="strip width, m (default 1000)")
     ap.add_argument("--_run-one", nargs=2, metavar=("ALS", "OUT"), help=argparse.SUPPRESS)
     ap.add_argument("--_run-rasters", nargs=2, metavar=("ALS", "OUT"), help=argparse.SUPPRESS)
+    ap.add_argument("--_engine", default="local", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a._run_rasters:
         print("BENCH_JSON " + json.dumps(run_rasters(a._run_rasters[0], a._run_rasters[1], a.raster_res)))
         return 0
     if a._run_one:
-        res = run_one(a._run_one[0], a._run_one[1], a.model, a.batch_size, a.workers, a.min_points, a.raster_res)
+        res = run_one(a._run_one[0], a._run_one[1], a.model, a.batch_size, a.workers, a.min_points, a.raster_res,
+                      a._engine, a.strip_width)
         print("BENCH_JSON " + json.dumps(res))
         return 0
     work = Path(a.workdir)
     work.mkdir(parents=True, exist_ok=True)
     if a.rasters_only:
         return rasters_only(work, [float(s) for s in a.sizes.split(",") if s.strip()], a)
-    rows = []
-    compare = {float(s) for s in a.compare_sizes.split(",") if s.strip()} if a.raster_res > 0 else set()
+    rows: list[tuple[float, dict]] = []
     for km2 in [float(s) for s in a.sizes.split(",") if s.strip()]:
-        als, kind, gen_s = prepare(work, km2, a.synth, a.density, a.seed)
-        print(f"[{km2:g} km²] data: {kind} ({gen_s:.0f} s to generate/reuse) in {als}", flush=True)
+        if not _run_city(a, work, km2, rows):
+            return 1
+    _print_table(rows)
+    _print_raster_cost(rows)
+    _print_engines(rows)
+    return 0
+
+
+def _run_city(a: argparse.Namespace, work: Path, km2: float, rows: list[tuple[float, dict]]) -> bool:
+    """Index the city of ``km2`` km² with each engine (and without rasters when asked), each run in a fresh
+    subprocess; appends the results to ``rows``; False when a run fails."""
+    compare = {float(s) for s in a.compare_sizes.split(",") if s.strip()} if a.raster_res > 0 else set()
+    als, kind, gen_s = prepare(work, km2, a.synth, a.density, a.seed)
+    print(f"[{km2:g} km²] data: {kind} ({gen_s:.0f} s to generate/reuse) in {als}", flush=True)
+    for engine in [e.strip() for e in a.engines.split(",") if e.strip()]:
         for rr in ([a.raster_res, 0.0] if km2 in compare else [a.raster_res]):
-            out = work / f"store-{kind}-{km2:g}km2-r{rr:g}"
+            out = work / f"store-{kind}-{km2:g}km2-r{rr:g}" if engine == "local" else \
+                work / f"store-{kind}-{km2:g}km2-r{rr:g}-{engine}"
             cmd = [sys.executable, __file__, "--_run-one", str(als), str(out), "--model", a.model,
                    "--batch-size", str(a.batch_size), "--workers", str(a.workers), "--min-points", str(a.min_points),
-                   "--raster-res", str(rr)]
-            proc = subprocess.run(cmd, capture_output=True, text=True, cwd=str(REPO))
+                   "--raster-res", str(rr), "--_engine", engine, "--strip-width", str(a.strip_width)]
+            proc, tree_mib = run_sampled(cmd)
             line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("BENCH_JSON ")), None)
             if proc.returncode != 0 or line is None:
                 print(proc.stdout[-2000:], proc.stderr[-4000:], file=sys.stderr)
-                return 1
+                return False
             res = json.loads(line[len("BENCH_JSON "):])
-            print(f"embedder: {res['embedder']}\n{res['summary']}\n", flush=True)
+            res["tree_pss_mib"] = tree_mib
+            print(f"engine: {engine}; embedder: {res['embedder']}\n{res['summary']}\npeak PSS of the run with its"
+                  f" workers: {tree_mib:.0f} MiB\n", flush=True)
             rows.append((km2, res))
-    _print_table(rows)
-    _print_raster_cost(rows)
-    return 0
+    return True
+
+
+def _print_engines(rows: list[tuple[float, dict]]) -> None:
+    """Throughput of stages 2–4 (tiling, preprocessing, embedding, shards; the start of the Ray cluster left out)
+    per core, per engine and city, and the Ray / local ratio where both ran (cores: ``--workers`` + 1 for either
+    engine)."""
+    by: dict[float, dict[str, dict]] = {}
+    for km2, r in rows:  # the first run of each engine (with rasters when both were run)
+        by.setdefault(km2, {}).setdefault(r["engine"], r)
+    for km2, per in sorted(by.items()):
+        rate = {e: r["embedded"] / max(r["stream_s"], 1e-9) / r["cores"] for e, r in per.items()}
+        line = ", ".join(f"{e} {per[e]['embedded']} tiles in {per[e]['stream_s']:.1f} s on {per[e]['cores']} cores ="
+                         f" {v:.2f} tiles/s/core" for e, v in rate.items())
+        if "local" in rate and "ray" in rate:
+            line += f"; ray / local = {rate['ray'] / max(rate['local'], 1e-12):.2f}"
+        print(f"stages 2–4 at {km2:g} km²: {line}")
 
 
 def _print_table(rows: list[tuple[float, dict]]) -> None:
     stages = ["probe", "read+tile", "ground+preprocess", "embed", "raster", "graph", "write"]
     print("| km² | raster m | tiles | " + " | ".join(f"{s} s" for s in stages) + " | total s | tiles/s"
-          " | peak RSS MiB | streaming peak RSS MiB | after rasters RSS MiB | store MiB | rasters MiB |")
-    print("|---" * (len(stages) + 10) + "|")
+          " | peak RSS MiB | streaming peak RSS MiB | after rasters RSS MiB | peak tree PSS MiB | store MiB"
+          " | rasters MiB |")
+    print("|---" * (len(stages) + 11) + "|")
     for km2, r in rows:
         sec = r["seconds"]
         print(f"| {km2:g} | {r['raster_res']:g} | {r['tiles']} | " + " | ".join(f"{sec.get(s, 0.0):.1f}" for s in stages)
               + f" | {r['total_s']:.1f} | {r['tiles'] / max(r['total_s'], 1e-9):.1f} | {r['peak_rss_mib']:.0f}"
-              + f" | {r['peak_rss_stream_mib']:.0f} | {r['peak_rss_raster_mib']:.0f}"
+              + f" | {r['peak_rss_stream_mib']:.0f} | {r['peak_rss_raster_mib']:.0f} | {r['tree_pss_mib']:.0f}"
               + f" | {r['store_bytes'] / 2**20:.1f} | {r['raster_bytes'] / 2**20:.1f} |")
 
 

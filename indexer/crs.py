@@ -33,6 +33,7 @@ __all__ = [
     "horizontal_crs",
     "horizontal_unit_factor",
     "lonlat_to_utm",
+    "parse_utm_zone",
     "resolve_crs",
     "to_utm",
     "utm_epsg_for_crs_bounds",
@@ -165,6 +166,23 @@ def utm_epsg_for_lonlat(lon: float, lat: float) -> int:
         return abs(((lon - (-183.0 + 6.0 * zone)) + 180.0) % 360.0 - 180.0)
 
     return min(codes, key=lambda c: (cm_distance(c), c))
+
+
+def parse_utm_zone(zone: str | int | None) -> int | None:
+    """``"11N"``, ``"31s"``, ``"EPSG:32611"`` or ``32611`` → the WGS 84 / UTM EPSG code; None passes through.
+    Raises ``ValueError`` for anything else."""
+    if zone is None:
+        return None
+    s = str(zone).strip().upper()
+    if s.startswith("EPSG:"):
+        s = s[5:]
+    if s.isdigit() and len(s) == 5:
+        return int(s)
+    hemi = s[-1:]
+    num = s[:-1] if hemi in ("N", "S") else s
+    if not num.isdigit() or not 1 <= int(num) <= 60:
+        raise ValueError(f"UTM zone {zone!r}: expected e.g. 11N, 31N, 55S or EPSG:32611")
+    return (32700 if hemi == "S" else 32600) + int(num)
 
 
 def utm_zone_label(epsg: int) -> str:

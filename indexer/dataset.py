@@ -43,7 +43,6 @@ import json
 import math
 import pickle
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -118,23 +117,13 @@ def _preprocess_job(job: dict) -> dict:
 
 
 def _run_jobs(jobs: Iterator[dict], workers: int, on_result: Callable[[dict, dict], None]) -> None:
-    """Run jobs inline (workers <= 1) or on a process pool with a bounded queue (flat memory)."""
-    if workers <= 1:
-        for job in jobs:
-            on_result(job, _preprocess_job(job))
-        return
-    max_inflight = 4 * workers
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        inflight: dict[Future, dict] = {}
-        for job in jobs:
-            meta = {k: v for k, v in job.items() if k not in ("xyz", "classification")}
-            inflight[pool.submit(_preprocess_job, job)] = meta
-            if len(inflight) >= max_inflight:
-                done, _ = wait(inflight, return_when=FIRST_COMPLETED)
-                for f in done:
-                    on_result(inflight.pop(f), f.result())
-        for f in list(inflight):
-            on_result(inflight.pop(f), f.result())
+    """Run jobs inline (workers <= 1) or on a process pool with a bounded queue (flat memory), in order: the
+    indexer's preprocessing stream (``indexer.index_stream.ordered_map``)."""
+    from indexer.index_stream import ordered_map
+
+    metas = (({k: v for k, v in job.items() if k not in ("xyz", "classification")}, job) for job in jobs)
+    for meta, res in ordered_map(_preprocess_job, metas, workers):
+        on_result(meta, res)
 
 
 # ------------------------------------------------------------------------------------------- cities

@@ -40,6 +40,12 @@ def configure_index(parser: argparse.ArgumentParser) -> None:
                         help="cell of the DTM/DSM/nDSM raster layer, m (default 0.5; 0 = no rasters)")
     parser.add_argument("--skip-bad-files", action="store_true",
                         help="skip unreadable/corrupt ALS files (listed in the manifest) instead of stopping")
+    parser.add_argument("--engine", default="local", choices=("local", "ray"),
+                        help="where tiling, preprocessing and embedding run: local worker processes (default) or a"
+                             " Ray cluster (needs the 'ray' extra: pip install 'agloc[ray]')")
+    parser.add_argument("--address", default=None, metavar="ADDR",
+                        help="Ray cluster address for --engine ray, e.g. ray://head:10001 or auto (default: start a"
+                             " local cluster)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run (STORE.partial/)")
     parser.add_argument("--append", action="store_true", help="add new files to an existing store")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -49,17 +55,25 @@ def run_index(args: argparse.Namespace) -> int:
     """Run ``agloc index``; prints the summary."""
     from pathlib import Path
 
+    from pydantic import ValidationError
+
     from indexer.index_pipeline import IndexConfig, IndexJobError
     from indexer.index_pipeline import run_index as _run
     from indexer.store import StoreError
 
-    cfg = IndexConfig(
-        inputs=list(args.tiles), out=Path(args.out), city=args.city, crs=args.crs, utm_zone=args.utm_zone,
-        tile_size=args.tile_size, stride=args.stride, min_points=args.min_points, model=args.model,
-        batch_size=max(1, args.batch_size), workers=max(1, args.workers), resume=args.resume, append=args.append,
-        ground=args.ground, index=args.index, policy=args.edge_policy, strip_width=args.strip_width,
-        raster_res=args.raster_res, skip_bad_files=args.skip_bad_files, progress=not args.no_progress and sys.stderr.isatty(),
-    )
+    try:
+        cfg = IndexConfig(
+            inputs=list(args.tiles), out=Path(args.out), city=args.city, crs=args.crs, utm_zone=args.utm_zone,
+            tile_size=args.tile_size, stride=args.stride, min_points=args.min_points, model=args.model,
+            batch_size=max(1, args.batch_size), workers=max(1, args.workers), resume=args.resume,
+            append=args.append, ground=args.ground, index=args.index, policy=args.edge_policy,
+            strip_width=args.strip_width, raster_res=args.raster_res, skip_bad_files=args.skip_bad_files,
+            progress=not args.no_progress and sys.stderr.isatty(), engine=args.engine, address=args.address,
+        )
+    except ValidationError as exc:
+        bad = "; ".join(f"--{'-'.join(str(x) for x in e['loc']).replace('_', '-')}: {e['msg']}" for e in exc.errors())
+        print(f"agloc index: error: {bad}", file=sys.stderr)
+        return 2
     try:
         summary = _run(cfg)
     except (IndexJobError, StoreError) as exc:

@@ -84,7 +84,9 @@ __all__ = [
     "FORMATS",
     "LasInfo",
     "PointCloud",
+    "gps_to_utc",
     "iter_las_chunks",
+    "las_gps_date",
     "las_info",
     "read_point_cloud",
     "sniff_format",
@@ -1186,6 +1188,33 @@ def las_info(path: str | os.PathLike) -> LasInfo:
         version=str(h.version),
         point_format=int(h.point_format.id),
     )
+
+
+GPS_EPOCH = _dt.datetime(1980, 1, 6, tzinfo=_dt.timezone.utc)
+GPS_LEAP_DATES = tuple(_dt.datetime(y, m, 1, tzinfo=_dt.timezone.utc) for y, m in (
+    (1981, 7), (1982, 7), (1983, 7), (1985, 7), (1988, 1), (1990, 1), (1991, 1), (1992, 7), (1993, 7), (1994, 7),
+    (1996, 1), (1997, 7), (1999, 1), (2006, 1), (2009, 1), (2012, 7), (2015, 7), (2017, 1)))
+"""UTC instants at which a leap second had just been inserted since the GPS epoch (IERS Bulletin C; GPS − UTC =
+18 s since 2017-01-01, none announced since). A later leap second needs a new entry here."""
+
+
+def gps_to_utc(adjusted_standard_s: float) -> _dt.datetime:
+    """UTC instant of an adjusted standard GPS time (GPS seconds − 1e9): GPS epoch 1980-01-06 + (t + 1e9) s, less
+    the leap seconds inserted since then (:data:`GPS_LEAP_DATES`, 18 s from 2017-01-01 on)."""
+    gps = GPS_EPOCH + _dt.timedelta(seconds=float(adjusted_standard_s) + 1e9)
+    # At the UTC instant d_k (the k-th leap, k = 1, 2, ...) GPS − UTC becomes k s, so GPS clocks read d_k + k s.
+    leap = sum(1 for k, d in enumerate(GPS_LEAP_DATES, start=1) if gps >= d + _dt.timedelta(seconds=k))
+    return gps - _dt.timedelta(seconds=leap)
+
+
+def las_gps_date(path: str | os.PathLike) -> str | None:
+    """Acquisition date (ISO, UTC) of a LAS/LAZ file from the median GPS time of its first chunk of 200,000
+    points, read as adjusted standard GPS time (:func:`gps_to_utc`); None when it has no GPS time."""
+    for pc in iter_las_chunks(path, chunk_size=200_000, drop_classes=()):
+        if pc.gps_time is None or len(pc.gps_time) == 0:
+            return None
+        return gps_to_utc(float(np.median(pc.gps_time))).date().isoformat()
+    return None
 
 
 # ----------------------------------------------------------------------------------------------------

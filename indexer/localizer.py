@@ -154,7 +154,7 @@ class LocalizationResult:
                 "lat": self.pose_lonlat[1], "lon": self.pose_lonlat[0], "heading_deg": round(p.heading_deg, 3) % 360.0,
                 "radius_m": round(p.radius_m, 3), "heading_sigma_deg": round(p.heading_sigma_deg, 3),
                 "score": round(p.score, 4), "peak_ratio": round(min(p.peak_ratio, 1e6), 4), "verified": p.verified,
-                "mode": p.mode}
+                "mode": p.mode, "structure_cells": p.structure_cells}
 
 
 class Localizer:

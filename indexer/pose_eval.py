@@ -72,12 +72,14 @@ def run_case(localizer: Any, case: ScanCase, **params: Any) -> dict[str, Any]:
         "scan_id": case.scan_id, "category": case.category, "ms": ms,
         "ar1_before": _near(first_retrieved, case), "ar1_after": _near(res.matches[0] if res.matches else None, case),
         "pos_err_m": math.inf, "heading_err_deg": 180.0, "verified": False, "score": -1.0, "peak_ratio": 0.0,
+        "cells": 0,
     }
     pose = res.pose
     if pose is not None:
         row.update(pos_err_m=math.hypot(pose.easting - case.easting, pose.northing - case.northing),
                    heading_err_deg=float(heading_error_deg(pose.heading_deg, true_heading)),
-                   verified=bool(pose.verified), score=pose.score, peak_ratio=pose.peak_ratio)
+                   verified=bool(pose.verified), score=pose.score, peak_ratio=pose.peak_ratio,
+                   cells=pose.structure_cells)
     return row
 
 

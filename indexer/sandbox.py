@@ -141,9 +141,15 @@ def _set_memory_cap(memory_mb: int) -> None:
 
 
 def _redirect_stderr(path: str) -> None:
+    """Send fd 2 to ``path`` and unlink it: the parent reads through its own descriptor, and nothing
+    is left on disk however either process ends."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     os.dup2(fd, 2)
     os.close(fd)
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
 
 
 def _reset_stderr() -> None:
@@ -250,9 +256,8 @@ class _Process(mp.get_context("forkserver").Process):  # type: ignore[misc]
 class _Worker:
     """One child process and the parent's end of its pipe."""
 
-    def __init__(self, memory_mb: int, stderr_dir: str) -> None:
-        fd, self.stderr_path = tempfile.mkstemp(prefix="agloc-sandbox-", suffix=".stderr", dir=stderr_dir)
-        os.close(fd)
+    def __init__(self, memory_mb: int) -> None:
+        self.stderr_fd, self.stderr_path = tempfile.mkstemp(prefix="agloc-sandbox-", suffix=".stderr")
         self.sock, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         self.proc = _Process(target=_worker_main, args=(child, memory_mb, self.stderr_path), daemon=True)
         self.proc.start()
@@ -265,18 +270,20 @@ class _Worker:
     def stderr_text(self) -> str:
         """What the child wrote to stderr during its last job (the first 64 KiB)."""
         try:
-            with open(self.stderr_path, "rb") as fh:
-                return fh.read(_STDERR_READ).decode("utf-8", "replace")
+            return os.pread(self.stderr_fd, _STDERR_READ, 0).decode("utf-8", "replace")
         except OSError:
             return ""
 
     def kill(self) -> None:
-        """Kill the child (if alive), reap it and remove its stderr file."""
+        """Kill the child (if alive), reap it and release its stderr file."""
         if self.proc.is_alive():
             self.proc.kill()
         self.proc.join(timeout=5)
         self.sock.close()
-        Path(self.stderr_path).unlink(missing_ok=True)
+        if self.stderr_fd >= 0:
+            os.close(self.stderr_fd)
+            self.stderr_fd = -1
+        Path(self.stderr_path).unlink(missing_ok=True)  # a child that died before it opened the file
 
     def stop(self) -> None:
         """Ask the child to exit; kill it if it does not within a second."""
@@ -365,7 +372,7 @@ def run_sandboxed(fn: Callable[..., T], *args: Any, memory_mb: int, timeout_s: f
     """
     _check_limits(memory_mb, timeout_s)
     _context()
-    worker = _Worker(memory_mb, tempfile.gettempdir())
+    worker = _Worker(memory_mb)
     try:
         return _call(worker, fn, args, memory_mb, timeout_s)
     finally:
@@ -393,7 +400,6 @@ class SandboxPool:
         self.max_jobs = int(max_jobs)
         self.replaced = 0
         _context()  # sets the forkserver's preload before it starts
-        self._dir = tempfile.mkdtemp(prefix="agloc-sandbox-")
         self._idle: queue.Queue[_Worker] = queue.Queue()
         self._lock = threading.Lock()
         self._closed = False
@@ -405,7 +411,7 @@ class SandboxPool:
         with self._lock:
             if self._closed:
                 raise RuntimeError("sandbox pool is closed")
-            worker = _Worker(self.memory_mb, self._dir)
+            worker = _Worker(self.memory_mb)
             self._all.add(worker)
             return worker
 
@@ -467,22 +473,17 @@ class SandboxPool:
             return [w.proc.pid for w in self._all if w.proc.pid is not None and w.alive()]
 
     def close(self) -> None:
-        """Stop every worker and remove the stderr files; further :meth:`run` calls raise RuntimeError."""
+        """Stop every worker; further :meth:`run` calls raise RuntimeError."""
         with self._lock:
             self._closed = True
             workers = list(self._all)
             self._all.clear()
         for w in workers:
             w.stop()
-        try:
-            for p in Path(self._dir).iterdir():
-                p.unlink(missing_ok=True)
-            Path(self._dir).rmdir()
-        except OSError:
-            pass
 
     def __enter__(self) -> SandboxPool:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+

@@ -71,14 +71,22 @@ def submap_centers(
         raise ValueError("stride and tile_size must be positive")
     if xmax < xmin or ymax < ymin:
         return np.zeros((0, 2))
-    h = tile_size / 2.0
-    margin = {"center": 0.0, "contained": -h, "intersects": h}[policy]
+    margin = edge_margin(policy, tile_size)
     ii = _grid_range(xmin - margin, xmax + margin, stride)
     jj = _grid_range(ymin - margin, ymax + margin, stride)
     if len(ii) == 0 or len(jj) == 0:
         return np.zeros((0, 2))
     jg, ig = np.meshgrid(jj, ii, indexing="ij")
     return np.column_stack([ig.ravel() * stride, jg.ravel() * stride]).astype(np.float64)
+
+
+def edge_margin(policy: str, tile_size: float = TILE_SIZE_M) -> float:
+    """How far (metres) outside an extent the grid centres of an edge policy reach: 0 for ``"center"``, minus half
+    a tile for ``"contained"``, plus half a tile for ``"intersects"`` (a negative margin lies inside)."""
+    if policy not in EDGE_POLICIES:
+        raise ValueError(f"unknown edge policy {policy!r}; expected one of {', '.join(EDGE_POLICIES)}")
+    h = tile_size / 2.0
+    return {"center": 0.0, "contained": -h, "intersects": h}[policy]
 
 
 def _grid_range(lo: float, hi: float, stride: float, eps: float = 1e-9) -> np.ndarray:

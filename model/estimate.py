@@ -80,20 +80,30 @@ class Estimate:
     note: str = ""
 
 
+MIN_VERIFY_CELLS = 1000
+"""Structure cells a scan needs for its pose to be verified (see :class:`PoseCalibration`)."""
+
+
 @dataclass(frozen=True)
 class PoseCalibration:
     """Thresholds and error quantiles of the registration's pose, measured by ``agloc eval-pose`` on a held-out
     synthetic city (model card ``calibration.pose``; :func:`calibrate_pose`).
 
     min_score / min_ratio: a pose is ``verified`` when its ZNCC ``score`` and ``peak_ratio`` (see
-    :mod:`model.registration`) both reach them. radius_m_90 / heading_deg_90: 90 % of the verified
-    held-out poses lie within them of the truth (metres, degrees). source: where these came from.
+    :mod:`model.registration`) both reach them and the scan has at least ``min_cells`` structure cells.
+    radius_m_90 / heading_deg_90: 90 % of the verified held-out poses lie within them of the truth
+    (metres, degrees). source: where these came from.
+
+    ``min_cells`` is a bound, not a fit: a scan showing less structure than about 250 m of wall
+    (:data:`MIN_VERIFY_CELLS` cells of 0.5 m) matches some place by chance about as well as its own, and a
+    calibration city of spinning scanners has too few such scans to fit it on.
     """
 
     min_score: float = 0.15
     min_ratio: float = 1.3
     radius_m_90: float = 2.0
     heading_deg_90: float = 3.0
+    min_cells: int = 1000
     source: str = "default"
 
     @classmethod
@@ -103,12 +113,13 @@ class PoseCalibration:
             return cls()
         return cls(min_score=float(data["min_score"]), min_ratio=float(data["min_ratio"]),
                    radius_m_90=float(data["radius_m_90"]), heading_deg_90=float(data["heading_deg_90"]),
-                   source=source)
+                   min_cells=int(data.get("min_cells", MIN_VERIFY_CELLS)), source=source)
 
     def to_mapping(self) -> dict[str, float]:
         """The ``calibration.pose`` mapping of a model card."""
         return {"min_score": round(self.min_score, 4), "min_ratio": round(self.min_ratio, 4),
-                "radius_m_90": round(self.radius_m_90, 3), "heading_deg_90": round(self.heading_deg_90, 3)}
+                "radius_m_90": round(self.radius_m_90, 3), "heading_deg_90": round(self.heading_deg_90, 3),
+                "min_cells": int(self.min_cells)}
 
 
 @dataclass(frozen=True)
@@ -117,7 +128,8 @@ class Pose:
     UTM), ``yaw_rad`` counter-clockwise from east, ``score`` / ``peak_ratio`` as in
     :class:`model.registration.Registration`, ``verified`` against a :class:`PoseCalibration`,
     ``radius_m`` / ``heading_sigma_deg`` its calibrated 90 % bounds (for an unverified pose: the
-    retrieval's radius and 180), ``mode`` ``"candidates"`` or ``"prior"``."""
+    retrieval's radius and 180), ``mode`` ``"candidates"`` or ``"prior"``, ``structure_cells`` the scan's
+    structure cells registered."""
 
     easting: float
     northing: float
@@ -128,6 +140,7 @@ class Pose:
     radius_m: float
     heading_sigma_deg: float
     mode: str
+    structure_cells: int
 
     @property
     def heading_deg(self) -> float:
@@ -138,33 +151,42 @@ class Pose:
 
 
 def calibrate_pose(score: np.ndarray, ratio: np.ndarray, err_m: np.ndarray, heading_err_deg: np.ndarray,
-                   outside_score: np.ndarray, outside_ratio: np.ndarray, *, wrong_m: float = 10.0,
-                   max_wrong: float = 0.005, max_outside: float = 0.01, coverage: float = 0.9) -> PoseCalibration:
+                   outside_score: np.ndarray, outside_ratio: np.ndarray, *, cells: np.ndarray | None = None,
+                   outside_cells: np.ndarray | None = None, min_cells: int = MIN_VERIFY_CELLS,
+                   wrong_m: float = 10.0, max_wrong: float = 0.005, max_outside: float = 0.0, coverage: float = 0.9,
+                   ratios: tuple[float, ...] = (1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.8, 2.0)) -> PoseCalibration:
     """Fit :class:`PoseCalibration` on held-out answers.
 
     score, ratio, err_m, heading_err_deg: ``(Q,)`` of in-area poses (err inf / score -inf when none);
-    outside_score, outside_ratio: ``(R,)`` of scans from outside the indexed area. Among the
-    (min_score, min_ratio) pairs on a grid of the observed values, the one verifying the most in-area
-    poses while verified-but-wrong (error > ``wrong_m``) stays ≤ ``max_wrong`` of the in-area scans and
-    verified outside scans ≤ ``max_outside`` of the outside scans; then the ``coverage`` quantiles of
-    the verified poses' errors. Raises ValueError when no pair meets the bounds.
+    outside_score, outside_ratio: ``(R,)`` of scans from outside the indexed area; cells / outside_cells:
+    their structure cells (when given, scans below ``min_cells`` are never verified). Among the
+    (min_score, min_ratio) pairs — scores on a grid of the observed values, ratios from ``ratios`` — the
+    one verifying the most in-area poses while verified-but-wrong (error > ``wrong_m``) stays ≤
+    ``max_wrong`` of the in-area scans and verified outside scans ≤ ``max_outside`` of the outside
+    scans (of those that verify as many, the strictest); then the ``coverage`` quantiles of the verified
+    poses' errors. The ratio grid starts above 1:
+    a place hardly better than another one is never trusted, however well it fits (repeated buildings).
+    Raises ValueError when no pair meets the bounds.
     """
     s, r, e = (np.asarray(a, np.float64) for a in (score, ratio, err_m))
     os_, or_ = np.asarray(outside_score, np.float64), np.asarray(outside_ratio, np.float64)
+    s = np.where(np.asarray(cells) >= min_cells, s, -np.inf) if cells is not None else s
+    os_ = np.where(np.asarray(outside_cells) >= min_cells, os_, -np.inf) if outside_cells is not None else os_
     best: tuple[int, float, float] | None = None
-    for ts in np.unique(np.round(np.concatenate([s[np.isfinite(s)], os_]), 3)):
-        for tr in (1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.8, 2.0):
+    for ts in np.unique(np.round(np.concatenate([s[np.isfinite(s)], os_[np.isfinite(os_)]]), 3)):
+        for tr in ratios:
             v = (s >= ts) & (r >= tr)
             wrong = float(np.mean(v & (e > wrong_m))) if len(v) else 0.0
             out = float(np.mean((os_ >= ts) & (or_ >= tr))) if len(os_) else 0.0
-            if wrong <= max_wrong and out <= max_outside and (best is None or v.sum() > best[0]):
+            if wrong <= max_wrong and out <= max_outside and (best is None or v.sum() >= best[0]):
                 best = (int(v.sum()), float(ts), float(tr))
     if best is None or best[0] == 0:
         raise ValueError("no verification threshold keeps wrong and outside answers within bounds")
     v = (s >= best[1]) & (r >= best[2])
     h = np.asarray(heading_err_deg, np.float64)[v]
     return PoseCalibration(min_score=best[1], min_ratio=best[2], radius_m_90=float(np.quantile(e[v], coverage)),
-                           heading_deg_90=float(np.quantile(h, coverage)), source="calibrate_pose")
+                           heading_deg_90=float(np.quantile(h, coverage)), min_cells=int(min_cells),
+                           source="calibrate_pose")
 
 
 @dataclass(frozen=True)

@@ -506,11 +506,12 @@ def make_pose(reg: Registration | None, calibration: Calibration, mode: str) -> 
     if reg is None:
         return None
     pc = calibration.pose
-    ok = bool(reg.score >= pc.min_score and reg.peak_ratio >= pc.min_ratio)
+    ok = bool(reg.score >= pc.min_score and reg.peak_ratio >= pc.min_ratio and reg.n_structure >= pc.min_cells)
     return Pose(easting=reg.easting, northing=reg.northing, yaw_rad=reg.yaw_rad, score=reg.score,
                 peak_ratio=reg.peak_ratio, verified=ok,
                 radius_m=float(pc.radius_m_90 if ok else calibration.radius_m_90),
-                heading_sigma_deg=float(pc.heading_deg_90 if ok else 180.0), mode=mode)
+                heading_sigma_deg=float(pc.heading_deg_90 if ok else 180.0), mode=mode,
+                structure_cells=int(reg.n_structure))
 
 
 class RegistrationStage:

@@ -8,16 +8,24 @@ the **edges** of everything that stands above the ground. Registration aligns th
    above it and within ``scan_radius_m`` of the sensor are structure; their occupied cells on the
    ``fine_res_m`` grid are kept as (K, 2) sensor-frame xy (metres). Occupancy, not point counts, so
    the score does not depend on the scanner's density or accumulation.
-2. **Map structure** (:func:`edge_band`): cells of the nDSM (height above ground) window above
+2. **Map structure** (:func:`map_band`): cells of the nDSM (height above ground) window above
    ``map_structure_m`` that touch a cell below it — the outline of buildings, crowns and walls —
-   dilated by ``band_m``; max-pooled to the coarse grid so no edge is lost.
+   widened by ``band_m`` outwards and ``inward_band_m`` inwards (façades stand under eaves and
+   overhangs, inside the outline seen from the air); max-pooled to the coarse grid so no edge is lost.
+   Cells without ALS points count as ground (the shadows beside walls), but a no-data cell with at
+   least ``roof_hole_neighbours`` of its 8 neighbours tall is roof (sparse ALS leaves such holes, and
+   each would otherwise be an edge). Farther than ``unknown_m`` from any point — outside the survey —
+   the map is *unknown*, neither edge nor background.
 3. **Coarse search** (:func:`correlate`): for every yaw on a ``coarse_yaw_step_deg`` grid over the
    full circle the structure cells are rotated (exactly, as points) and rasterised into a square
    template of side ``2 * scan_radius_m`` centred on the sensor; the template's zero-normalised
    cross-correlation (ZNCC) with the band at every translation comes from one FFT of the window and
    one per yaw. On binary images ZNCC is the phi coefficient of "scan cell is structure" and "map
    cell is edge" over the template's square, so it lies in [-1, 1], 0 meaning no better than a
-   random placement, whatever the city's density or the scanner.
+   random placement, whatever the city's density or the scanner. Where the template's square reaches
+   unknown cells the ZNCC is taken over the known cells only (both means and variances), and a
+   placement with less than ``min_coverage`` of its square known is not considered: a scan placed
+   half outside the map would otherwise be matched on its empty half.
 4. **Fine search**: the best coarse peak is searched again on the ``fine_res_m`` grid,
    ``±fine_yaw_span_deg`` in ``fine_yaw_step_deg`` steps and ``±fine_shift_m``, then refined to
    sub-cell precision by a parabola through its neighbours in x, y and yaw. The place itself is chosen
@@ -92,6 +100,10 @@ class RegistrationConfig:
     structure_min_m: float = 1.5
     structure_max_m: float = 40.0
     map_structure_m: float = 2.5
+    unknown_m: float = 8.0
+    roof_hole_neighbours: int = 5
+    inward_band_m: float = 3.0
+    min_coverage: float = 0.5
     scan_radius_m: float = 60.0
     min_structure_cells: int = 40
     band_m: float = 0.5
@@ -158,15 +170,46 @@ def scan_structure(xyz: np.ndarray, cfg: RegistrationConfig = DEFAULT_REGISTRATI
     return ScanStructure((cells + 0.5) * cfg.fine_res_m)
 
 
-def edge_band(ndsm: np.ndarray, res: float, cfg: RegistrationConfig = DEFAULT_REGISTRATION) -> np.ndarray:
-    """(H, W) float32 in {0, 1}: cells on the outline of what stands ``map_structure_m`` above the ground
-    (``ndsm`` (H, W) metres, NaN = no data, counts as ground), dilated by ``band_m``."""
-    tall = np.nan_to_num(ndsm, nan=0.0) > cfg.map_structure_m
+def map_band(ndsm: np.ndarray, res: float, cfg: RegistrationConfig = DEFAULT_REGISTRATION
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The map side of ``ndsm`` (H, W) metres, NaN = no data, cell ``res`` m: (band, known), both (H, W)
+    float32 in {0, 1}, see the module doc. band: the outline of the cells above ``map_structure_m``,
+    ``band_m`` outwards and ``inward_band_m`` inwards; known: cells within ``unknown_m`` of data."""
+    a = np.asarray(ndsm, dtype=np.float32)
+    nan = np.isnan(a)
+    tall = _close_roof_holes(np.nan_to_num(a, nan=0.0) > cfg.map_structure_m, nan, cfg.roof_hole_neighbours)
     edge = tall & ~ndimage.binary_erosion(tall, border_value=1)
     k = int(round(cfg.band_m / res))
     if k > 0:
         edge = ndimage.binary_dilation(edge, iterations=k)
-    return edge.astype(np.float32)
+    k_in = int(round(cfg.inward_band_m / res))
+    if k_in > 0:
+        edge |= tall & ~ndimage.binary_erosion(tall, iterations=k_in, border_value=1)
+    if not nan.any():
+        known = np.ones(a.shape, bool)
+    elif nan.all():
+        known = np.zeros(a.shape, bool)
+    else:
+        known = ndimage.distance_transform_edt(nan) * res <= cfg.unknown_m
+    return edge.astype(np.float32), known.astype(np.float32)
+
+
+def _close_roof_holes(tall: np.ndarray, nan: np.ndarray, neighbours: int, passes: int = 2) -> np.ndarray:
+    """``tall`` (H, W) bool with each no-data cell (``nan``) that has at least ``neighbours`` of its 8
+    neighbours tall made tall, twice (holes of up to two cells)."""
+    ring = np.ones((3, 3), np.int32)
+    ring[1, 1] = 0
+    for _ in range(passes):
+        add = nan & ~tall & (ndimage.convolve(tall.astype(np.int32), ring, mode="constant") >= neighbours)
+        if not add.any():
+            break
+        tall = tall | add
+    return tall
+
+
+def edge_band(ndsm: np.ndarray, res: float, cfg: RegistrationConfig = DEFAULT_REGISTRATION) -> np.ndarray:
+    """The band of :func:`map_band`."""
+    return map_band(ndsm, res, cfg)[0]
 
 
 def _block_max(a: np.ndarray, f: int) -> np.ndarray:
@@ -219,12 +262,62 @@ class CorrelationMap:
 
 
 # ------------------------------------------------------------------------------------------ search
-def _band_window(read_window: ReadWindow, bounds: Bounds, res: float, cfg: RegistrationConfig) -> MapWindow:
-    """The edge band covering ``bounds`` on the ``res`` grid (computed at ``fine_res_m``, max-pooled)."""
+@dataclass(frozen=True)
+class BandWindow:
+    """The map side over a window: ``band`` (:class:`MapWindow` of {0, 1} edge cells) and ``known``
+    ((H, W) float32 {0, 1}, see :func:`map_band`; None when every cell is known)."""
+
+    band: MapWindow
+    known: np.ndarray | None
+
+
+def _band_window(read_window: ReadWindow, bounds: Bounds, res: float, cfg: RegistrationConfig) -> BandWindow:
+    """The map side covering ``bounds`` on the ``res`` grid (computed at ``fine_res_m``, max-pooled: a
+    coarse cell is edge, or known, when any of its fine cells is)."""
     fine = read_window(bounds, cfg.fine_res_m)
-    band = edge_band(fine.values, fine.res, cfg)
+    band, known = map_band(fine.values, fine.res, cfg)
     f = max(1, int(round(res / fine.res)))
-    return MapWindow(_block_max(band, f), fine.x_min, fine.y_max, fine.res * f)
+    known = _block_max(known, f)
+    return BandWindow(MapWindow(_block_max(band, f), fine.x_min, fine.y_max, fine.res * f),
+                      None if known.all() else known)
+
+
+def _box_sum(a: np.ndarray, n: int) -> np.ndarray:
+    """Sums of ``a`` (H, W) over every n x n box, (H - n + 1, W - n + 1) float64; [p, q] is the box whose
+    top-left cell is (p, q)."""
+    ii = np.pad(a.astype(np.float64), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+    return ii[n:, n:] - ii[:-n, n:] - ii[n:, :-n] + ii[:-n, :-n]
+
+
+def _zncc(hits: np.ndarray, t_known: np.ndarray, n_known: np.ndarray, b_known: np.ndarray, box_cells: int,
+          min_coverage: float) -> np.ndarray:
+    """ZNCC of binary template and band over the known cells of each placement (see the module doc),
+    times the square root of the known share of the box: a correlation over fewer cells varies more by
+    chance, and this keeps its spread under chance that of a fully known box.
+
+    hits (Y, P, Q): template cells on edge cells; t_known (Y, P, Q) or (Y, 1, 1): template cells on known
+    cells; n_known (P, Q): known cells under the box of ``box_cells`` cells; b_known (P, Q): edge cells under
+    it. A placement with less than ``min_coverage`` of its box known, or without contrast in either image,
+    scores 0. (Y, P, Q) float32.
+    """
+    inv = (1.0 / np.maximum(n_known, 1.0)).astype(np.float32)
+    mb = np.rint(b_known).astype(np.float32) * inv
+    vb = np.maximum(mb - mb * mb, 0.0)
+    mt = np.rint(t_known).astype(np.float32) * inv[None]  # counts: rounding removes the FFT's noise
+    z = np.rint(hits).astype(np.float32) * inv[None]
+    z -= mt * mb[None]
+    mt -= mt * mt
+    np.maximum(mt, 0.0, out=mt)
+    mt *= vb[None]
+    den = np.sqrt(mt, out=mt)
+    share = (n_known / float(box_cells)).astype(np.float32)
+    ok = (den > 1e-9) & (share >= min_coverage)[None]
+    np.divide(z, den, out=z, where=ok)
+    z[~ok] = 0.0
+    np.clip(z, -1.0, 1.0, out=z)
+    if share.min() < 1.0:
+        z *= np.sqrt(np.minimum(share, 1.0))[None]
+    return z
 
 
 def _peaks(zmax: np.ndarray, allowed: np.ndarray, count: int, radius_cells: float) -> list[tuple[int, int]]:
@@ -265,11 +358,32 @@ class Peak:
     zncc: float
 
 
+@dataclass(frozen=True)
+class CoarseBlock:
+    """One coarse block of the map side: rfft2 of its band and known images (L, L // 2 + 1) complex64
+    (``known_ft`` None when all its cells are known), and per sensor cell (B, B) float32 the known and
+    edge cell counts under the template's box."""
+
+    band_ft: np.ndarray
+    known_ft: np.ndarray | None
+    n_known: np.ndarray
+    b_known: np.ndarray
+
+
+def _padded(a: np.ndarray, size: int) -> np.ndarray:
+    """``a`` cut or zero-padded to (size, size) float32."""
+    out = np.zeros((size, size), np.float32)
+    part = a[:size, :size]
+    out[: part.shape[0], : part.shape[1]] = part
+    return out
+
+
 class EdgeMap:
     """The map side of the registration: edge bands read through ``read_window``, with the coarse
-    blocks' FFTs and box statistics cached (they do not depend on the scan). Thread-safe; one per
-    raster source, shared by all queries. ``max_blocks``: cached coarse blocks (LRU), each about
-    ``BLOCK_FFT² × 8`` bytes (130 KB; 256 blocks, 33 MB, cover 17 km² at the default 3 m).
+    blocks' FFTs and box counts cached (they do not depend on the scan). Thread-safe; one per raster
+    source, shared by all queries. ``max_blocks``: cached coarse blocks (LRU), each about
+    ``BLOCK_FFT² × 8`` bytes (130 KB; twice that for a block at the survey's edge; 256 blocks, 33 MB,
+    cover 17 km² at the default 3 m).
     """
 
     BLOCK_FFT: int = 128
@@ -286,15 +400,14 @@ class EdgeMap:
         self._cache: OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._lock = threading.Lock()
 
-    def fine_band(self, bounds: Bounds) -> MapWindow:
-        """The edge band covering ``bounds`` at ``fine_res_m``."""
+    def fine_band(self, bounds: Bounds) -> BandWindow:
+        """The map side covering ``bounds`` at ``fine_res_m``."""
         return _band_window(self.read_window, bounds, self.cfg.fine_res_m, self.cfg)
 
-    def coarse_block(self, bi: int, bj: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Block (bi, bj) of the coarse grid: (rfft2 of its band (L, L // 2 + 1) complex64, band mean
-        under the template box (B, B), its standard deviation (B, B)); row 0 north. Block (bi, bj) holds
-        the sensor cells u in [bj B, (bj + 1) B), v in [bi B, (bi + 1) B) of the global grid whose cell
-        (u, v) is centred at ((u + 0.5) res, (v + 0.5) res) UTM."""
+    def coarse_block(self, bi: int, bj: int) -> CoarseBlock:
+        """Block (bi, bj) of the coarse grid (row 0 north). Block (bi, bj) holds the sensor cells u in
+        [bj B, (bj + 1) B), v in [bi B, (bi + 1) B) of the global grid whose cell (u, v) is centred at
+        ((u + 0.5) res, (v + 0.5) res) UTM."""
         key = (bi, bj)
         with self._lock:
             if key in self._cache:
@@ -302,14 +415,16 @@ class EdgeMap:
                 return self._cache[key]
         res, b, h, n, size = self.cfg.coarse_res_m, self.block, self.half, 2 * self.half + 1, self.BLOCK_FFT
         x_min, y_max = (bj * b - h) * res, ((bi + 1) * b + h) * res
-        band = _band_window(self.read_window, (x_min, y_max - size * res, x_min + size * res, y_max), res, self.cfg)
-        v = np.zeros((size, size), np.float32)
-        vb = band.values[:size, :size]
-        v[: vb.shape[0], : vb.shape[1]] = vb
-        ii = np.pad(v.astype(np.float64), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
-        mu = (ii[n:, n:] - ii[:-n, n:] - ii[n:, :-n] + ii[:-n, :-n])[:b, :b] / (n * n)
-        out = (sfft.rfft2(v, workers=-1).astype(np.complex64), mu.astype(np.float32),
-               np.sqrt(np.maximum(mu - mu**2, 0.0)).astype(np.float32))
+        win = _band_window(self.read_window, (x_min, y_max - size * res, x_min + size * res, y_max), res, self.cfg)
+        v = _padded(win.band.values, size)
+        k = None if win.known is None else _padded(win.known, size)
+        if k is not None and k[: b + n - 1, : b + n - 1].all():
+            k = None
+        out = CoarseBlock(
+            band_ft=sfft.rfft2(v, workers=-1).astype(np.complex64),
+            known_ft=None if k is None else sfft.rfft2(k, workers=-1).astype(np.complex64),
+            n_known=(np.full((b, b), float(n * n)) if k is None else _box_sum(k, n)[:b, :b]).astype(np.float32),
+            b_known=_box_sum(v, n)[:b, :b].astype(np.float32))
         with self._lock:
             self._cache[key] = out
             while len(self._cache) > self.max_blocks:
@@ -330,7 +445,7 @@ class Registrar:
         self.half, self.block = edges.half, edges.block
         self.yaws = np.radians(np.arange(0.0, 360.0, self.cfg.coarse_yaw_step_deg))
         self._ft: np.ndarray | None = None
-        self._t_scale: tuple[np.ndarray, np.ndarray] | None = None
+        self._t_count: np.ndarray | None = None
         self._blocks: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
     @property
@@ -339,34 +454,31 @@ class Registrar:
         return len(self.structure) >= self.cfg.min_structure_cells
 
     # -- coarse ---------------------------------------------------------------------------------
-    def _templates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Conjugate FFTs (Y, L, L // 2 + 1) of the rotated templates, and per yaw the scale ``a`` and
-        offset ``c`` with ZNCC = (a * hits - c * mu_b) / sd_b."""
+    def _templates(self) -> tuple[np.ndarray, np.ndarray]:
+        """Conjugate FFTs (Y, L, L // 2 + 1) of the rotated templates and their cell counts (Y, 1, 1)."""
         if self._ft is None:
             t = _template_stack(self.structure.xy, self.yaws, self.cfg.coarse_res_m, self.half)
             size = self.edges.BLOCK_FFT
             self._ft = np.conj(sfft.rfft2(t, s=(size, size), axes=(1, 2), workers=-1)).astype(np.complex64)
-            nn = float(t.shape[1] * t.shape[2])
-            mu = t.reshape(len(t), -1).mean(axis=1).astype(np.float64)
-            sd = np.maximum(np.sqrt(np.maximum(mu - mu**2, 0.0)), 1e-9)
-            self._t_scale = ((1.0 / (nn * sd)).astype(np.float32), (mu / sd).astype(np.float32))
-        assert self._t_scale is not None
-        return self._ft, *self._t_scale
+            self._t_count = t.sum(axis=(1, 2), keepdims=True).astype(np.float32)
+        assert self._t_count is not None
+        return self._ft, self._t_count
 
     def _block(self, bi: int, bj: int) -> tuple[np.ndarray, np.ndarray]:
         """(yaw-max ZNCC (B, B) float32, argmax yaw index (B, B) int16) of block (bi, bj); row 0 north."""
         key = (bi, bj)
         if key not in self._blocks:
-            fb, mu_b, sd_b = self.edges.coarse_block(bi, bj)
-            ft, a, c = self._templates()
-            b, size = self.block, self.edges.BLOCK_FFT
-            z = sfft.irfft2(fb[None] * ft, s=(size, size), axes=(1, 2), workers=-1)[:, :b, :b]
-            z *= a[:, None, None]
-            z -= c[:, None, None] * mu_b[None]
+            blk = self.edges.coarse_block(bi, bj)
+            b, size, n = self.block, self.edges.BLOCK_FFT, 2 * self.half + 1
+            if blk.n_known.max() < self.cfg.min_coverage * n * n:  # off the survey: nothing to place here
+                self._blocks[key] = (np.zeros((b, b), np.float32), np.zeros((b, b), np.int16))
+                return self._blocks[key]
+            ft, t_count = self._templates()
+            corr = lambda f: sfft.irfft2(f[None] * ft, s=(size, size), axes=(1, 2), workers=-1)[:, :b, :b]  # noqa: E731
+            t_known = t_count if blk.known_ft is None else corr(blk.known_ft)
+            z = _zncc(corr(blk.band_ft), t_known, blk.n_known, blk.b_known, n * n, self.cfg.min_coverage)
             arg = z.argmax(axis=0)
             zmax = np.take_along_axis(z, arg[None], axis=0)[0]
-            ok = sd_b > 1e-6
-            zmax = np.where(ok, zmax / np.where(ok, sd_b, 1.0), 0.0).astype(np.float32)
             self._blocks[key] = (zmax, arg.astype(np.int16))
         return self._blocks[key]
 
@@ -424,7 +536,7 @@ class Registrar:
         band = self.edges.fine_band((e0 - m, n0 - m, e0 + m, n0 + m))
         span = np.arange(-cfg.fine_yaw_span_deg, cfg.fine_yaw_span_deg + 1e-9, cfg.fine_yaw_step_deg)
         yaws = peak.yaw + np.radians(span)
-        cmap = correlate(band, _template_stack(self.structure.xy, yaws, cfg.fine_res_m, half), yaws)
+        cmap = correlate(band, _template_stack(self.structure.xy, yaws, cfg.fine_res_m, half), yaws, cfg.min_coverage)
         zmax, yarg = cmap.zncc.max(axis=0), cmap.zncc.argmax(axis=0)
         p0, q0 = cmap.offset(e0, n0)
         r = cfg.fine_shift_m / cfg.fine_res_m
@@ -455,29 +567,27 @@ class Registrar:
         return Registration(e, n, yaw, top.zncc, float(ratio), fine, len(self.structure))
 
 
-def correlate(band: MapWindow, templates: np.ndarray, yaws: np.ndarray) -> CorrelationMap:
-    """ZNCC of each binary template (Y, n, n) at every offset where it lies inside the binary ``band``
-    window (H, W), by FFT (see the module doc)."""
-    b = band.values.astype(np.float32)
+def correlate(window: BandWindow, templates: np.ndarray, yaws: np.ndarray, min_coverage: float = 0.5
+              ) -> CorrelationMap:
+    """ZNCC of each binary template (Y, n, n) at every offset where it lies inside the window (H, W), over
+    its known cells, by FFT (see the module doc and :func:`_zncc`)."""
+    b = window.band.values.astype(np.float32)
     h, w = b.shape
     n = templates.shape[1]
     ph, pw = h - n + 1, w - n + 1
     if ph <= 0 or pw <= 0:
         raise ValueError(f"window {h}x{w} smaller than the template {n}x{n}")
     shape = (sfft.next_fast_len(h, True), sfft.next_fast_len(w, True))
-    fb = sfft.rfft2(b, s=shape, workers=-1)
-    ft = sfft.rfft2(templates.astype(np.float32), s=shape, axes=(1, 2), workers=-1)
-    hits = sfft.irfft2(fb[None] * np.conj(ft), s=shape, axes=(1, 2), workers=-1)[:, :ph, :pw]
-    cnt = n * n
-    ii = np.pad(b.astype(np.float64), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
-    mu_b = (ii[n:, n:] - ii[:-n, n:] - ii[n:, :-n] + ii[:-n, :-n]) / cnt
-    sd_b = np.sqrt(np.maximum(mu_b - mu_b**2, 0.0))
-    mu_t = templates.reshape(len(templates), -1).mean(axis=1).astype(np.float64)
-    sd_t = np.sqrt(np.maximum(mu_t - mu_t**2, 0.0))
-    num = hits / cnt - mu_t[:, None, None] * mu_b[None]
-    den = sd_t[:, None, None] * sd_b[None]
-    zncc = np.where(den > 1e-9, num / np.maximum(den, 1e-12), 0.0)
-    return CorrelationMap(zncc.astype(np.float32), yaws, (n - 1) // 2, band)
+    ft = np.conj(sfft.rfft2(templates.astype(np.float32), s=shape, axes=(1, 2), workers=-1))
+    corr = lambda a: sfft.irfft2(sfft.rfft2(a, s=shape, workers=-1)[None] * ft, s=shape, axes=(1, 2),  # noqa: E731
+                                 workers=-1)[:, :ph, :pw]
+    if window.known is None:
+        t_known = templates.sum(axis=(1, 2), keepdims=True).astype(np.float64)
+        n_known = np.full((ph, pw), float(n * n))
+    else:
+        t_known, n_known = corr(window.known), _box_sum(window.known, n)
+    zncc = _zncc(corr(b), t_known, n_known, _box_sum(b, n), n * n, min_coverage)
+    return CorrelationMap(zncc, yaws, (n - 1) // 2, window.band)
 
 
 def register(structure: ScanStructure, region: Bounds, read_window: ReadWindow,

@@ -1,7 +1,8 @@
 """The FastAPI application: :func:`create_app` builds one from :class:`service.settings.ServiceSettings`.
 
-At start-up the lifespan loads the store and then the model its manifest names (or ``settings.model``),
-and refuses weights, or a store file, whose sha256 differs from the manifest's. Until both are loaded,
+At start-up the lifespan loads the store — or a catalog of shard stores (:mod:`indexer.catalog`, served as
+one store) — and then the model its manifest names (or ``settings.model``), and refuses weights, or a store
+file, whose sha256 differs from the manifest's. Until both are loaded,
 or when loading failed, every endpoint but ``/healthz`` answers 503 with the reason (``/readyz``
 included) — the service never half-serves. Tests and the CLI can pass ready :class:`Resources`
 (dependency injection).
@@ -27,6 +28,7 @@ from fastapi import FastAPI
 from indexer.localizer import Localizer
 from service.auth import ApiKeyMiddleware, RateLimiter
 from service.errors import install_error_handlers
+from service.maps import router as map_router
 from service.metrics import Metrics, MetricsMiddleware
 from service.pool import WorkPool
 from service.routes import router
@@ -55,7 +57,8 @@ class ResourceError(Exception):
 
 @dataclass
 class Resources:
-    """What the service serves: the opened store, the embedder and the localizer over both."""
+    """What the service serves: the opened store (an :class:`indexer.store.Store` or an
+    :class:`indexer.catalog.Catalog`), the embedder and the localizer over both."""
 
     store: Any
     embedder: Any
@@ -83,13 +86,15 @@ def _load_embedder(model_ref: str, config: dict[str, Any], from_manifest: bool) 
 
 
 def load_resources(settings: ServiceSettings) -> Resources:
-    """Open ``settings.store`` and load its model; raise :class:`ResourceError` with a reason."""
-    from indexer.store import Store, StoreError, read_manifest
+    """Open ``settings.store`` (a store or a catalog) and load its model; raise :class:`ResourceError` with a
+    reason."""
+    from indexer.catalog import open_store_or_catalog, reference_manifest
+    from indexer.store import StoreError
 
     if settings.store is None:
         raise ResourceError("no store configured (agloc serve STORE or AGLOC_STORE)")
     try:
-        manifest = read_manifest(settings.store)
+        manifest = reference_manifest(settings.store)
         model_info = manifest.get("model") or {}
         # the model the manifest names: what `agloc index --model` was given (a shipped name or a
         # weights path), else the model's own name
@@ -101,11 +106,12 @@ def load_resources(settings: ServiceSettings) -> Resources:
     except Exception as exc:  # any failure to load weights is a reason for /readyz, not a crash
         raise ResourceError(f"cannot load model {model_ref!r}: {exc}") from exc
     try:
-        store = Store.open(settings.store, expected_model_hash=str(embedder.model_hash))
+        store = open_store_or_catalog(settings.store, expected_model_hash=str(embedder.model_hash))
     except StoreError as exc:
         raise ResourceError(str(exc)) from exc
     try:
-        _check_checksums(store.path, manifest)
+        for shard in getattr(store, "stores", [store]):
+            _check_checksums(shard.path, shard.manifest)
     except ResourceError:
         store.close()
         raise
@@ -181,6 +187,7 @@ def create_app(
     app.state.not_ready = "starting: store and model not loaded yet"
     install_error_handlers(app)
     app.include_router(router)
+    app.include_router(map_router)
     app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_upload_bytes, linger_s=settings.linger_s)
     limiter = (
         RateLimiter(settings.rate_limit_per_min, settings.rate_limit_burst) if settings.rate_limit_per_min > 0 else None

@@ -1,14 +1,15 @@
 """Optional API keys (``AGLOC_API_KEYS``): header ``X-API-Key: KEY`` or ``Authorization: Bearer KEY``.
 
 Enforced by a pure ASGI middleware *before* the request body is read (an unauthenticated client
-cannot make the server parse an upload); ``/healthz`` and ``/readyz`` are exempt. Keys are compared
+cannot make the server parse an upload); ``/healthz``, ``/readyz`` and the map page (``/`` and its files
+under ``/static/``, which hold no data: the page asks for the key) are exempt. Keys are compared
 with :func:`hmac.compare_digest` against every configured key (no early exit, no length shortcut).
 The FastAPI security schemes in :mod:`service.routes` only document the two ways in OpenAPI.
 
 Optional rate limit (``AGLOC_RATE_LIMIT_PER_MIN``, off by default): a token bucket per API key (per
 client address when no keys are configured) refills at that many requests per minute and holds
 ``AGLOC_RATE_LIMIT_BURST`` tokens; a request finding it empty gets 429 with ``Retry-After`` (whole
-seconds until a token is back), before its body is read. Health endpoints are exempt.
+seconds until a token is back), before its body is read. Health endpoints and the map page are exempt.
 """
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ from collections.abc import Callable, Iterable, Sequence
 
 from service.uploads import ASGIApp, Receive, Scope, Send, send_json_lingering
 
-EXEMPT_PATHS: frozenset[str] = frozenset({"/healthz", "/readyz"})
+EXEMPT_PATHS: frozenset[str] = frozenset({"/healthz", "/readyz", "/"})
+EXEMPT_PREFIX = "/static/"
+"""Paths under it (the map page's script, stylesheet and images) need no key either."""
 
 
 def presented_keys(headers: Iterable[tuple[bytes, bytes]]) -> list[str]:
@@ -131,7 +134,8 @@ class ApiKeyMiddleware:
         )
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope.get("path") in EXEMPT_PATHS:
+        path = scope.get("path") or ""
+        if scope["type"] != "http" or path in EXEMPT_PATHS or path.startswith(EXEMPT_PREFIX):
             await self.app(scope, receive, send)
             return
         identity = None

@@ -16,8 +16,10 @@ DEFAULT_URL = "http://127.0.0.1:8000"
 
 # -- agloc serve ----------------------------------------------------------------------------------------
 def configure_serve(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``agloc serve STORE``; unset ones fall back to ``AGLOC_*`` env vars, then defaults."""
-    parser.add_argument("store", nargs="?", type=Path, help="store directory written by `agloc index` (or AGLOC_STORE)")
+    """Arguments of ``agloc serve STORE|CATALOG``; unset ones fall back to ``AGLOC_*`` env vars, then defaults."""
+    parser.add_argument("store", nargs="?", type=Path, metavar="STORE|CATALOG",
+                        help="store directory written by `agloc index`, or a catalog of shard stores written by"
+                             " `agloc catalog build`/`split` (or AGLOC_STORE)")
     parser.add_argument("--host", help="bind address (default 127.0.0.1, AGLOC_HOST)")
     parser.add_argument("--port", type=int, help="port (default 8000, AGLOC_PORT)")
     parser.add_argument("--workers", type=int, help="CPU worker threads (default 2, AGLOC_WORKERS)")
@@ -28,7 +30,8 @@ def configure_serve(parser: argparse.ArgumentParser) -> None:
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    """Load the store and its model first (exit 1 with the reason if that fails), then serve with uvicorn."""
+    """Load the store (or catalog) and its model first (exit 1 with the reason if that fails), then serve with
+    uvicorn."""
     import uvicorn
     from pydantic import ValidationError
 

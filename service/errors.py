@@ -9,6 +9,7 @@
 | :class:`indexer.sandbox.SandboxLimit` ``"timeout"`` / ``"crash"`` (AGLOC_PARSE_TIMEOUT_S, decoder died) | 422 |
 | :class:`service.pool.Saturated` | 503 + ``Retry-After`` |
 | :class:`NotReady` (store or model not loaded) | 503 |
+| :class:`MapTileError` (map tile outside the 2^z grid, store without rasters) | 404 |
 | HTTPException (404, 413, 401, ...) | its own |
 | anything else | 500 ``internal error`` (logged with its traceback) |
 """
@@ -38,6 +39,10 @@ class UnsupportedMediaType(Exception):
     """The request body is not multipart/form-data."""
 
 
+class MapTileError(Exception):
+    """A map tile that does not exist: x or y outside zoom z's 2^z grid, or a store without rasters."""
+
+
 def error_response(status: int, detail: str, headers: dict[str, str] | None = None) -> JSONResponse:
     """``{"detail": detail}`` with ``status``."""
     return JSONResponse({"detail": detail}, status_code=status, headers=headers)
@@ -56,6 +61,7 @@ _MESSAGE_STATUS: dict[type[Exception], int] = {
     UnsupportedMediaType: 415,
     InvalidPointCloud: 422,  # UnsupportedFormat is a subclass; the most specific handler wins
     LocalizeParameterError: 422,
+    MapTileError: 404,
 }
 """Exceptions answered with their own message as the detail."""
 

@@ -90,7 +90,8 @@ def run_eval_pose(args: argparse.Namespace) -> int:
 
         col = lambda rs, k: np.array([r[k] for r in rs], np.float64)  # noqa: E731
         cal = calibrate_pose(col(rows, "score"), col(rows, "peak_ratio"), col(rows, "pos_err_m"),
-                             col(rows, "heading_err_deg"), col(outside, "score"), col(outside, "peak_ratio"))
+                             col(rows, "heading_err_deg"), col(outside, "score"), col(outside, "peak_ratio"),
+                             cells=col(rows, "cells"), outside_cells=col(outside, "cells"))
         card = json.loads(args.write_calibration.read_text())
         card.setdefault("calibration", {})["pose"] = {**cal.to_mapping(), "city": str(args.city.name),
                                                      "outside_city": str(args.outside_city.name), "scans": len(rows)}

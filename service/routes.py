@@ -20,6 +20,7 @@ from service.errors import NotReady, UnsupportedMediaType
 from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from service.pool import WorkPool
 from service.schemas import (
+    MAX_SCAN_POINTS,
     BatchResponse,
     CoverageResponse,
     ErrorResponse,
@@ -120,6 +121,10 @@ def localize_params(
     return {"top_k": top_k, "rerank": rerank.value, "k": k, "prior": prior, "verify": verify, "verify_top": verify_top}
 
 
+SCAN_POINTS_QUERY = Query(0, ge=0, le=MAX_SCAN_POINTS, description="with a pose: also answer up to this many of the"
+                          " scan's structure points placed at the pose (pose_points, [lon, lat]); 0 = none")
+
+
 # -- work run in the pool ----------------------------------------------------------------------------
 def _read_upload(fileobj: BinaryIO, name: str) -> tuple[Any, float]:
     """Parse an uploaded file (bytes → PointCloud) in the parse sandbox; returns (cloud, parse ms)."""
@@ -142,12 +147,23 @@ def _with_parse(result: LocalizationResult, parse_ms: float) -> dict[str, Any]:
     return out
 
 
-def _localize_one(localizer: Any, fileobj: BinaryIO, name: str, params: dict[str, Any]) -> dict[str, Any]:
+def _add_pose_points(out: dict[str, Any], cloud: Any, scan_points: int) -> dict[str, Any]:
+    """``out["pose_points"]``: the scan drawn at its pose (:func:`service.maps.pose_points`), when asked and posed."""
+    if scan_points > 0 and out.get("pose") is not None:
+        from service.maps import pose_points
+
+        out["pose_points"] = pose_points(cloud.xyz, out["pose"], scan_points)
+    return out
+
+
+def _localize_one(localizer: Any, fileobj: BinaryIO, name: str, params: dict[str, Any],
+                  scan_points: int = 0) -> dict[str, Any]:
     cloud, parse_ms = _read_upload(fileobj, name)
-    return _with_parse(localizer.localize(cloud, name=name, **params), parse_ms)
+    return _add_pose_points(_with_parse(localizer.localize(cloud, name=name, **params), parse_ms), cloud, scan_points)
 
 
-def _localize_many(localizer: Any, uploads: list[tuple[BinaryIO, str]], params: dict[str, Any]) -> dict[str, Any]:
+def _localize_many(localizer: Any, uploads: list[tuple[BinaryIO, str]], params: dict[str, Any],
+                   scan_points: int = 0) -> dict[str, Any]:
     t0 = time.perf_counter()
     names = [f"files[{i}] ({n})" for i, (_, n) in enumerate(uploads)]
     clouds, parse = [], []
@@ -156,7 +172,7 @@ def _localize_many(localizer: Any, uploads: list[tuple[BinaryIO, str]], params: 
         clouds.append(cloud)
         parse.append(ms)
     results = localizer.localize_batch(clouds, names=names, **params)
-    out = [_with_parse(r, ms) for r, ms in zip(results, parse, strict=True)]
+    out = [_add_pose_points(_with_parse(r, ms), c, scan_points) for r, ms, c in zip(results, parse, clouds, strict=True)]
     total = (time.perf_counter() - t0) * 1000.0
     return {"results": out, "timing_ms": {"parse": round(sum(parse), 3), "total": round(total, 3), "per_scan": round(total / max(1, len(out)), 3)}}
 
@@ -176,6 +192,7 @@ async def localize(
         ..., description="ground scan: PLY (ASCII/binary), PCD or LAS/LAZ in the sensor's local frame (m, z up, origin at the sensor)"
     ),
     params: dict[str, Any] = Depends(localize_params),
+    scan_points: int = SCAN_POINTS_QUERY,
     res: Any = Depends(get_resources),
     pool: WorkPool = Depends(get_pool),
 ) -> dict[str, Any]:
@@ -184,7 +201,7 @@ async def localize(
     with the metric ``pose`` (easting, northing, heading, calibrated radius, verified) and the matches
     re-ranked by their fit. ``distance``: d_final for ER, the re-ranker's own distance for a baseline,
     the cosine distance for ``none``."""
-    out = await pool.run(_localize_one, res.localizer, file.file, file.filename or "upload", params)
+    out = await pool.run(_localize_one, res.localizer, file.file, file.filename or "upload", params, scan_points)
     request.app.state.metrics.observe_stages("/localize", out["timing_ms"])
     return out
 
@@ -201,6 +218,7 @@ async def localize_batch(
     request: Request,
     files: list[UploadFile] = File(..., description="ground scans (same formats and frame as /localize)"),
     params: dict[str, Any] = Depends(localize_params),
+    scan_points: int = SCAN_POINTS_QUERY,
     res: Any = Depends(get_resources),
     pool: WorkPool = Depends(get_pool),
 ) -> dict[str, Any]:
@@ -210,7 +228,7 @@ async def localize_batch(
     if len(files) > limit:
         raise LocalizeParameterError(f"{len(files)} files; at most {limit} per batch (AGLOC_MAX_BATCH_FILES)")
     uploads = [(f.file, f.filename or "upload") for f in files]
-    out = await pool.run(_localize_many, res.localizer, uploads, params)
+    out = await pool.run(_localize_many, res.localizer, uploads, params, scan_points)
     for r in out["results"]:
         request.app.state.metrics.observe_stages("/localize/batch", r["timing_ms"])
     return out
@@ -317,7 +335,8 @@ async def healthz() -> dict[str, str]:
     tags=["ops"],
 )
 async def readyz(request: Request) -> dict[str, Any]:
-    """200 when the store and model are loaded; 503 with the reason otherwise (no auth)."""
+    """200 when the store (or every shard of a catalog) and the model are loaded; 503 with the reason otherwise
+    (no auth)."""
     res = get_resources(request)
     return {
         "status": "ready",
@@ -327,6 +346,7 @@ async def readyz(request: Request) -> dict[str, Any]:
         "model": res.store.model_name,
         "model_hash": res.store.model_hash,
         "rerankers": res.localizer.available_rerankers(),
+        "shards": res.store.shard_status() if hasattr(res.store, "shard_status") else None,
     }
 
 

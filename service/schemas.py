@@ -7,6 +7,9 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+MAX_SCAN_POINTS = 2000
+"""Most points ``/localize?scan_points=`` returns in ``pose_points``."""
+
 
 class RerankMethod(str, Enum):
     """Re-ranking method: ``er`` (Expanded Reciprocal, default), ``none`` (cosine order), shortlist baselines."""
@@ -58,7 +61,8 @@ class PoseOut(BaseModel):
     better than a random placement); peak_ratio: the best place's coarse ZNCC over that of the best
     other place at least 10 m away (1 = ambiguous). verified: both above thresholds calibrated on a
     held-out synthetic city (model card ``calibration.pose``) so that wrong and out-of-area answers are
-    rarely verified. radius_m / heading_sigma_deg: 90 % of verified held-out answers lie within them;
+    rarely verified, and the scan showed enough structure (``structure_cells``, at least the card's
+    ``min_cells``). radius_m / heading_sigma_deg: 90 % of verified held-out answers lie within them;
     for an unverified pose they are the retrieval's radius and 180.
     """
 
@@ -76,6 +80,8 @@ class PoseOut(BaseModel):
     verified: bool
     mode: str = Field(..., description="'candidates' (registered over the re-ranked matches) or 'prior' (over"
                       " the prior circle)")
+    structure_cells: int = Field(..., ge=0, description="the scan's structure cells (0.5 m, 1.5–40 m above its"
+                                 " ground) that were registered")
 
 
 class EstimateOut(BaseModel):
@@ -122,6 +128,10 @@ class LocalizeResponse(BaseModel):
     )
     rerank: str
     k: int | None = Field(None, description="ER neighbourhood used")
+    pose_points: list[list[float]] | None = Field(
+        None, description="only with scan_points > 0 and a pose: up to scan_points of the scan's structure points"
+        " (the cells the registration aligns: 1.5-40 m above the scan's ground, within 60 m) placed at the pose,"
+        " as [lon, lat] WGS84 degrees, for drawing the scan over a map")
 
 
 class BatchResponse(BaseModel):
@@ -188,6 +198,17 @@ class HealthResponse(BaseModel):
     status: str = "ok"
 
 
+class ShardStatus(BaseModel):
+    """One shard store of a served catalog."""
+
+    id: str
+    store: str
+    city: str
+    tiles: int
+    epsg: int
+    bbox: list[float] = Field(..., description="west, south, east, north of its tiles, WGS84 degrees")
+
+
 class ReadyResponse(BaseModel):
     """Store and model are loaded."""
 
@@ -198,3 +219,4 @@ class ReadyResponse(BaseModel):
     model: str
     model_hash: str
     rerankers: list[str]
+    shards: list[ShardStatus] | None = Field(None, description="the shard stores when serving a catalog (null: one store)")

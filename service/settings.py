@@ -2,7 +2,7 @@
 
 | setting | env | default |
 |---|---|---|
-| store | ``AGLOC_STORE`` | none (``/readyz`` fails until given) |
+| store | ``AGLOC_STORE`` | none (``/readyz`` fails until given); a store or a catalog directory (``collection.json``) |
 | host / port | ``AGLOC_HOST`` / ``AGLOC_PORT`` | ``127.0.0.1`` / ``8000`` |
 | max_upload_mb | ``AGLOC_MAX_UPLOAD_MB`` | 200 (MB = 10^6 bytes, on the bytes received) |
 | max_batch_files | ``AGLOC_MAX_BATCH_FILES`` | 100 |
@@ -35,7 +35,8 @@ class ServiceSettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="AGLOC_", extra="ignore")
 
-    store: Path | None = Field(None, description="store directory written by `agloc index`")
+    store: Path | None = Field(None, description="store directory written by `agloc index`, or a catalog of shard"
+                               " stores (`agloc catalog build`/`split`)")
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     max_upload_mb: float = Field(200.0, gt=0, description="upload size limit in MB (10^6 bytes)")

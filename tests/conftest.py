@@ -5,7 +5,9 @@ from __future__ import annotations
 import importlib.util
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -51,18 +53,33 @@ def single_torch_thread():  # noqa: ANN201
     torch.set_num_threads(n)
 
 
+def _store_resources(store_dir: Path) -> Iterator[Any]:
+    """Resources (``service.app.Resources``) over the store at ``store_dir`` with the hand-crafted descriptor,
+    closed after use."""
+    from indexer.localizer import Localizer
+    from indexer.store import Store
+    from model.handcrafted import HandcraftedEmbedder
+    from service.app import Resources
+
+    store = Store.open(store_dir)
+    emb = HandcraftedEmbedder()
+    yield Resources(store, emb, Localizer(store, emb))
+    store.close()
+
+
 @pytest.fixture(scope="module")
 def shared_resources():
     """The service's resources over the shared synthetic test store (``service_fixtures``), embedded with the
     hand-crafted descriptor: for tests that start their own apps (auth, untrusted uploads)."""
     from service_fixtures import shared_world_and_store
 
-    from indexer.localizer import Localizer
-    from indexer.store import Store
-    from model.handcrafted import HandcraftedEmbedder
-    from service.app import Resources
+    yield from _store_resources(shared_world_and_store()[1])
 
-    store = Store.open(shared_world_and_store()[1])
-    emb = HandcraftedEmbedder()
-    yield Resources(store, emb, Localizer(store, emb))
-    store.close()
+
+@pytest.fixture(scope="module")
+def raster_resources():
+    """The same over the shared synthetic store *with* its raster layer (map tiles, metric pose;
+    ``service_fixtures.shared_raster_world_and_store``): for the map tests."""
+    from service_fixtures import shared_raster_world_and_store
+
+    yield from _store_resources(shared_raster_world_and_store()[1])

@@ -5,7 +5,7 @@ a free loopback port. Also used by ``bench/bench_service.py``.
 The world (:func:`make_world`) is a flat ground with random box buildings, sampled as points with
 ASPRS classes (2 ground, 6 building). ALS tiles are 100 m squares on the 19 m grid; a ground scan at
 (e, n) is the world's points around it, shifted to the sensor frame (origin at the sensor, 2 m above
-ground, z up, x east — no yaw).
+ground, z up, x east unless a yaw is given).
 """
 
 from __future__ import annotations
@@ -72,12 +72,18 @@ def crop(world: World, e: float, n: float, half: float = TILE_SIZE_M / 2) -> tup
     return world.xyz[m], world.classification[m]
 
 
-def ground_scan(world: World, e: float, n: float, *, max_points: int | None = None, seed: int = 1) -> np.ndarray:
-    """A scan at (e, n) in the sensor frame: (N, 3) float64 metres, origin at the sensor (2 m above ground)."""
+def ground_scan(world: World, e: float, n: float, *, max_points: int | None = None, seed: int = 1,
+                yaw_rad: float = 0.0) -> np.ndarray:
+    """A scan at (e, n) in the sensor frame: (N, 3) float64 metres, origin at the sensor (2 m above ground),
+    its +x axis at ``yaw_rad`` counter-clockwise from east (0: x east)."""
     xyz, _ = crop(world, e, n)
     if max_points is not None and len(xyz) > max_points:
         xyz = xyz[np.random.default_rng(seed).choice(len(xyz), max_points, replace=False)]
-    return xyz - np.array([e, n, SENSOR_HEIGHT_M])
+    local = xyz - np.array([e, n, SENSOR_HEIGHT_M])
+    if yaw_rad:
+        c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+        local = np.column_stack([c * local[:, 0] + s * local[:, 1], -s * local[:, 0] + c * local[:, 1], local[:, 2]])
+    return local
 
 
 def tile_centers(world: World) -> np.ndarray:
@@ -90,9 +96,13 @@ def tile_centers(world: World) -> np.ndarray:
     return np.array([(e, n) for n in ns for e in es], dtype=np.float64)
 
 
-def build_test_store(out: Path, world: World, embedder: Any | None = None, *, calibration: dict | None = None) -> Path:
-    """Index every tile of ``world`` with the real preprocessing and the real store writer."""
+def build_test_store(out: Path, world: World, embedder: Any | None = None, *, calibration: dict | None = None,
+                     rasters: bool = False) -> Path:
+    """Index every tile of ``world`` with the real preprocessing and the real store writer. ``rasters``: also
+    the DTM/DSM/nDSM layer from the world's points (written beside ``out`` first), so the service registers
+    scans to a metric pose and serves map tiles."""
     from indexer.crs import utm_zone_label
+    from indexer.raster import build_rasters, memory_source
     from indexer.store import ModelInfo, TileRecord, build_store
     from indexer.tiling import faiss_id, grid_index, tile_id
     from model.handcrafted import HandcraftedEmbedder
@@ -113,9 +123,13 @@ def build_test_store(out: Path, world: World, embedder: Any | None = None, *, ca
         points.append(sub.points)
     desc = embedder.embed(np.stack(points))
     extra = {"calibration": calibration} if calibration else None
+    raster_dir = None
+    if rasters:
+        raster_dir = out.parent / f"{out.name}-rasters"
+        build_rasters([memory_source(world.xyz, world.classification)], raster_dir, utm_epsg=EPSG)
     return build_store(out, descriptors=desc, tiles=records, model=ModelInfo.from_embedder(embedder), city=CITY,
                        utm_epsg=EPSG, tile_size=TILE_SIZE_M, stride=STRIDE_M, min_points=1000, k_max=16, default_k=8,
-                       extra=extra, created_utc="2026-01-01T00:00:00Z")
+                       extra=extra, created_utc="2026-01-01T00:00:00Z", rasters=raster_dir)
 
 
 def ply_bytes(xyz: np.ndarray, *, binary: bool = True) -> bytes:
@@ -165,3 +179,13 @@ def shared_world_and_store() -> tuple[World, Path]:
     atexit.register(shutil.rmtree, root, ignore_errors=True)
     world = make_world(200.0, n_buildings=35, seed=3)
     return world, build_test_store(root / "store", world, calibration={"radius_m_90": 42.0})
+
+
+@functools.lru_cache(maxsize=1)
+def shared_raster_world_and_store() -> tuple[World, Path]:
+    """The tests' tiny world and its store with the raster layer (map tiles, metric pose), built once per
+    process (removed at exit)."""
+    root = Path(tempfile.mkdtemp(prefix="agloc-map-"))
+    atexit.register(shutil.rmtree, root, ignore_errors=True)
+    world = make_world(200.0, n_buildings=35, seed=3)
+    return world, build_test_store(root / "store", world, calibration={"radius_m_90": 42.0}, rasters=True)

@@ -185,10 +185,8 @@ def test_to_utm_units_and_identity() -> None:
         C.to_utm(xyz, ft, 4326)
 
 
-def test_transformers_cached() -> None:
-    crs = pyproj.CRS.from_epsg(2154)
-    pts = np.array([[700_000.0, 6_600_000.0, 0.0]])
-    C.to_utm(pts, crs, 32631)
-    before = C._transformer.cache_info().hits
-    C.to_utm(pts, crs, 32631)
-    assert C._transformer.cache_info().hits == before + 1
+def test_transformers_reused_per_crs_pair() -> None:
+    """One pyproj Transformer per (source, target) pair, not one per call (they cost milliseconds)."""
+    a, b = pyproj.CRS.from_epsg(2154), pyproj.CRS.from_epsg(32631)
+    assert C._get_transformer(a, b) is C._get_transformer(pyproj.CRS.from_epsg(2154), b)
+    assert C._get_transformer(a, b) is not C._get_transformer(b, a)

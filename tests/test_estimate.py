@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from model.estimate import (
     DEFAULT_LOW_CONFIDENCE,
     Calibration,
+    PoseCalibration,
     area_capped,
+    calibrate_pose,
     calibrate_radius,
     coverage_of,
     coverage_quantile,
@@ -143,3 +147,27 @@ def test_calibration_sources() -> None:
     S.manifest = {}
     assert Calibration.resolve(S(), E()).radius_m_90 == 77.0 and Calibration.resolve(S(), E()).source == "model card"
     assert Calibration.resolve(S()).radius_m_90 == 100.0 and Calibration.resolve(S()).source == "default"
+
+
+def test_calibrate_pose_excludes_wrong_outside_and_ambiguous_answers() -> None:
+    # in-area poses: 6 right (err 1 m), one wrong with a high score, one right but ambiguous (ratio 1.05)
+    score = np.array([0.40, 0.35, 0.32, 0.30, 0.28, 0.26, 0.45, 0.50])
+    ratio = np.array([1.6, 1.5, 1.4, 1.3, 1.25, 1.2, 1.15, 1.05])
+    err = np.array([1.0, 0.5, 1.5, 2.0, 0.8, 1.2, 300.0, 0.3])
+    head = np.array([1.0, 2.0, 0.5, 1.5, 1.0, 3.0, 90.0, 0.1])
+    out_score, out_ratio = np.array([0.27, 0.20]), np.array([1.22, 1.0])  # an outside scan that fits well
+    c = calibrate_pose(score, ratio, err, head, out_score, out_ratio)
+    # verifies the five right, unambiguous poses scoring above the outside scan; not the wrong one, the
+    # outside one (max_outside 0) or the ambiguous one, whatever their scores; the strictest such pair
+    assert (c.min_score, c.min_ratio) == (0.28, 1.2)
+    verified = (score >= c.min_score) & (ratio >= c.min_ratio)
+    assert verified.tolist() == [True, True, True, True, True, False, False, False]
+    assert c.radius_m_90 == pytest.approx(np.quantile(err[verified], 0.9))
+    with pytest.raises(ValueError, match="no verification threshold"):
+        calibrate_pose(score[6:7], ratio[6:7], err[6:7], head[6:7], out_score, out_ratio)
+    # scans with too little structure are never verified, and do not constrain the thresholds
+    cells = np.array([2000, 2000, 2000, 2000, 2000, 2000, 300, 2000])
+    c2 = calibrate_pose(score, ratio, err, head, out_score, out_ratio, cells=cells,
+                        outside_cells=np.array([400, 2000]), min_cells=1000)
+    assert (c2.min_score, c2.min_ratio, c2.min_cells) == (0.26, 1.2, 1000)  # the wrong and the outside scan lack structure
+    assert PoseCalibration.from_mapping(c2.to_mapping(), "card") == replace(c2, source="card")

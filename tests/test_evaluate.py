@@ -39,11 +39,18 @@ def test_evaluate_handcrafted(tiny_root: Path, tmp_path: Path) -> None:
     assert r["eval_set"] == 1 and r["n_queries"] == 20 and r["n_database"] == 49
     assert set(r["methods"]) == {"initial", "er_single", "er_joint", "kr", "alpha_qe", "superglobal", "ecn"}
     for m in r["methods"].values():
-        for key in ("AR@1", "AR@5", "AR@1%", "mAP", "AR@1_25m", "AR@1_50m"):
-            assert 0.0 <= m[key] <= 1.0
-        assert len(m["curve"]) == 25 and m["AR@5"] >= m["AR@1"]
-    est = r["estimate"]
-    assert est["coverage_at_radius"] >= 0.9 and est["radius_m_90"] >= 0
+        # the recalls are the per-query first-hit ranks counted (queries without a positive left out)
+        first = np.array(m["first_hit"])
+        first = first[first >= 0]
+        assert len(first) > 0 and len(m["curve"]) == 25
+        for n in (1, 5, 25):
+            assert m[f"AR@{n}"] == pytest.approx(np.mean((first >= 1) & (first <= n)))
+        assert m["curve"] == sorted(m["curve"]) and m["curve"][0] == m["AR@1"]
+    est, errors = r["estimate"], np.array(r["per_query"]["error_m"])
+    # the 90 % radius is the smallest per-query error covering 90 % of them; its coverage is counted on them
+    assert est["radius_m_90"] == pytest.approx(min(e for e in errors if np.mean(errors <= e) >= 0.9), abs=0.01)
+    assert est["coverage_at_radius"] == pytest.approx(np.mean(errors <= est["radius_m_90"] + 1e-9))
+    assert est["median_error_m"] == pytest.approx(np.median(errors), abs=0.01)
     for f in r["figures"].values():
         assert Path(f).is_file() and Path(f).stat().st_size > 1000
     assert (tmp_path / "hc.json").is_file()

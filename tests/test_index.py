@@ -9,13 +9,15 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from indexer.index_commands import configure_index, configure_verify, run_verify
-from indexer.index_pipeline import CRASH_ENV, IndexConfig, IndexJobError, gps_to_utc, run_index
+from indexer.index_pipeline import IndexConfig, IndexJobError, run_index
+from indexer.io import gps_to_utc
 from indexer.store import MANIFEST, Store, verify_store
 
 E0, N0 = 703000.0, 5662000.0  # multiples of the 19 m stride
@@ -43,6 +45,15 @@ class ToyEmbedder:
             v = h @ self.proj
             out[b] = v / np.linalg.norm(v)
         return out
+
+
+def crash_after(n: int) -> Callable[[int], None]:
+    """An ``on_shard`` hook for ``run_index`` that ends the process with status 137 right after its ``n``-th shard
+    (as a ``kill -9`` would, with no clean-up)."""
+    def hook(count: int) -> None:
+        if count >= n:
+            os._exit(137)
+    return hook
 
 
 def _write_file(path: Path, x0: float, y0: float, w: float, h: float, seed: int) -> None:
@@ -122,11 +133,10 @@ def test_resume_after_kill(tmp_path: Path, city: Path) -> None:
     out = tmp_path / "out"
     script = (
         "import sys; from pathlib import Path; sys.path.insert(0, sys.argv[1]);"
-        "from test_index import ToyEmbedder, _cfg; from indexer.index_pipeline import run_index;"
-        "run_index(_cfg(sys.argv[3:], Path(sys.argv[2])), embedder=ToyEmbedder())"
+        "from test_index import ToyEmbedder, _cfg, crash_after; from indexer.index_pipeline import run_index;"
+        "run_index(_cfg(sys.argv[3:], Path(sys.argv[2])), embedder=ToyEmbedder(), on_shard=crash_after(3))"
     )
-    env = dict(os.environ, **{CRASH_ENV: "3"})
-    proc = subprocess.run([sys.executable, "-c", script, str(TESTS), str(out), *inputs], env=env,
+    proc = subprocess.run([sys.executable, "-c", script, str(TESTS), str(out), *inputs],
                           cwd=str(TESTS.parent), capture_output=True, text=True, timeout=120)
     assert proc.returncode == 137, proc.stderr
     partial = tmp_path / "out.partial"
@@ -172,11 +182,11 @@ def test_append_resume_after_kill(tmp_path: Path, city: Path) -> None:
     run_index(_cfg([str(city / "a.laz"), str(city / "b.laz")], out), embedder=ToyEmbedder())
     script = (
         "import sys; from pathlib import Path; sys.path.insert(0, sys.argv[1]);"
-        "from test_index import ToyEmbedder, _cfg; from indexer.index_pipeline import run_index;"
-        "run_index(_cfg([sys.argv[3]], Path(sys.argv[2]), append=True), embedder=ToyEmbedder())"
+        "from test_index import ToyEmbedder, _cfg, crash_after; from indexer.index_pipeline import run_index;"
+        "run_index(_cfg([sys.argv[3]], Path(sys.argv[2]), append=True), embedder=ToyEmbedder(),"
+        " on_shard=crash_after(1))"
     )
-    env = dict(os.environ, **{CRASH_ENV: "1"})
-    proc = subprocess.run([sys.executable, "-c", script, str(TESTS), str(out), str(city)], env=env,
+    proc = subprocess.run([sys.executable, "-c", script, str(TESTS), str(out), str(city)],
                           cwd=str(TESTS.parent), capture_output=True, text=True, timeout=120)
     assert proc.returncode == 137, proc.stderr
     assert (tmp_path / "store.partial" / "job.json").is_file() and not (tmp_path / "store.prev").exists()
@@ -286,7 +296,13 @@ def test_cli_verify(tmp_path: Path, city: Path, capsys: pytest.CaptureFixture[st
     assert a.city == "calgary" and a.min_points == 50 and a.resume and a.tile_size == 100 and a.stride == 19
     assert a.raster_res == 0.5 and not a.skip_bad_files
     a = pi.parse_args(["x.laz", "--out", "s", "--raster-res", "1", "--skip-bad-files"])
-    assert a.raster_res == 1.0 and a.skip_bad_files
+    assert a.raster_res == 1.0 and a.skip_bad_files and a.engine == "local" and a.address is None
+    a = pi.parse_args(["x.laz", "--out", "s", "--engine", "ray", "--address", "auto"])
+    assert a.engine == "ray" and a.address == "auto"
+    from indexer.index_commands import run_index as cli_index
+
+    assert cli_index(pi.parse_args(["x.laz", "--out", str(tmp_path / "n"), "--batch-size", "0", "--stride", "0"])) == 2
+    assert "--stride: Input should be greater than 0" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------------------- real files
@@ -340,3 +356,134 @@ def test_real_files(tmp_path: Path, als_data: Path, name: str, min_points: int, 
             assert np.isfinite(dtm).mean() > 0.95 and 110.0 < np.nanmedian(dtm) < 140.0
             assert np.nanpercentile(ndsm, 99) > 10.0
     assert verify_store(out).ok
+
+
+# ------------------------------------------------------------------------------------------- stages alone
+
+
+def _plan(inputs: list[str], out: Path, **kw: object) -> object:
+    from indexer.index_pipeline import model_er_k
+    from indexer.index_plan import check_target, plan_job
+    from indexer.store import ModelInfo
+
+    cfg = _cfg(inputs, out, **kw)
+    emb = ToyEmbedder()
+    return plan_job(cfg, check_target(cfg), ModelInfo.from_embedder(emb), model_er_k(emb))
+
+
+def test_plan_stage_writes_nothing_and_picks_the_cells(tmp_path: Path, city: Path) -> None:
+    """The plan of a fresh build covers every cell; the plan of an append restricts to the cells c.laz touches
+    or that are new, the 176 − 64 the append test embeds; neither writes anything."""
+    plan = _plan([str(city / "a.laz"), str(city / "b.laz")], tmp_path / "s")
+    assert plan.restrict is None and plan.zone == "11N" and plan.utm_epsg == 32611  # type: ignore[attr-defined]
+    assert [s.path.name for s in plan.sources] == ["a.laz", "b.laz"]  # type: ignore[attr-defined]
+    assert plan.fingerprint()["inputs"][0][2] == plan.sources[0].sha256  # type: ignore[attr-defined]
+    assert list(tmp_path.iterdir()) == []
+    run_index(_cfg([str(city / "a.laz"), str(city / "b.laz")], tmp_path / "s"), embedder=ToyEmbedder())
+    before = sorted(p.name for p in tmp_path.iterdir())
+    plan = _plan([str(city)], tmp_path / "s", append=True)
+    assert len(plan.restrict) == 16 * 11 - 64 and [s.path.name for s in plan.new_sources] == ["c.laz"]  # type: ignore
+    plan.old.close()  # type: ignore[attr-defined]
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_strip_stage_in_process_equals_any_strip_width(tmp_path: Path, city: Path) -> None:
+    """Stages 2–3 for each strip run in this process (no worker): the prepared tiles of narrow strips are those
+    of one wide strip, numbered the same way, and resuming past submap 20 prepares only the later ones."""
+    from indexer.index_stream import PreparedTile, StripReport, TileJob, plan_strips, prepare_strip
+
+    def prepared(width: float, done_through: int = 0) -> tuple[dict[str, PreparedTile], int]:
+        plan = _plan([str(city / "a.laz"), str(city / "b.laz")], tmp_path / "s", strip_width=width)
+        job, tiles, consumed = TileJob.from_plan(plan), {}, 0  # type: ignore[arg-type]
+        for strip in plan_strips(plan):  # type: ignore[arg-type]
+            for item in prepare_strip(job, strip, consumed, done_through):
+                if isinstance(item, StripReport):
+                    consumed += item.submaps
+                else:
+                    tiles[item.tile_id] = item
+        return tiles, consumed
+
+    wide, n = prepared(1000.0)
+    narrow, n_narrow = prepared(57.0)
+    assert len(wide) == 112 and n == n_narrow == 112
+    assert sorted(narrow) == sorted(wide)
+    t = wide["toy-11N-703038-5662057"]
+    assert t.points is not None and t.points.shape == (4096, 3) and t.source_files == ["a.laz"]
+    assert np.array_equal(t.points, narrow[t.tile_id].points)
+    later, n_later = prepared(1000.0, done_through=20)
+    assert n_later == 112 and sorted(x.idx for x in later.values()) == list(range(21, 113))
+
+
+def test_worker_stream_order_and_errors(tmp_path: Path) -> None:
+    """A pool keeps the order of its inputs; an error in a worker process reaches the caller as itself."""
+    from indexer.index_stream import Strip, TileJob, ordered_map, prepare_strip, stream_from_child
+    from model.errors import InvalidPointCloud
+
+    got = list(ordered_map(abs, [(i, -i) for i in range(30)], workers=2, window=2))
+    assert got == [(i, i) for i in range(30)]
+    job = TileJob(utm_epsg=32611, crs=None, stride=19.0, tile_size=100.0, min_points=300, policy="center",
+                  chunk_size=1000, ground="auto", city="toy", zone="11N", workers=1, sources=(), restrict=None)
+    bad = tmp_path / "bad.laz"
+    bad.write_bytes(b"LASF" + bytes(400))
+    with pytest.raises(InvalidPointCloud, match="bad.laz"):
+        list(stream_from_child(prepare_strip, job, Strip((E0, N0, E0 + 100, N0 + 100), (str(bad),)), 0, 0))
+
+
+def test_shards_roundtrip_and_torn_writes(tmp_path: Path) -> None:
+    """Shards written, rescanned (a torn write and a shard without its json dropped) and read back."""
+    from indexer.index_pipeline import Shards
+    from indexer.store import TileRecord
+
+    rec = TileRecord(tile_id="t", faiss_id=5, easting=1.0, northing=2.0, footprint_utm=(0, 0, 3, 4), n_points=9,
+                     n_nonground=4)
+    calls: list[int] = []
+    s = Shards(tmp_path, on_shard=calls.append)
+    s.write(np.ones((1, 16), np.float32), [rec], ["sparse"], 7)
+    s.write(np.zeros((0, 16), np.float32), [], ["sparse"], 9)
+    (tmp_path / "000002.npz").write_bytes(b"half")
+    (tmp_path / "000002.json.tmp").write_bytes(b"torn")
+    back = Shards.scan(tmp_path)
+    assert calls == [1, 2] and (back.count, back.consumed, back.embedded) == (2, 9, 1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["000000.json", "000000.npz", "000001.json", "000001.npz"]
+    desc, recs, skipped = back.read()
+    assert desc.shape == (1, 16) and recs == [rec] and skipped == {"sparse": 2}
+
+
+# ------------------------------------------------------------------------------------------- Ray engine
+
+
+@pytest.fixture(scope="module")
+def ray_cluster() -> object:
+    """A local Ray cluster of 2 CPUs for the module (the workers import this test module for the stand-in)."""
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}})
+    yield ray
+    ray.shutdown()
+
+
+class Interrupted(Exception):
+    """Raised by the ``on_shard`` hook to stop a job in this process, leaving its partial directory."""
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # Ray Data's own deprecated settings
+def test_ray_engine_equals_local_and_resumes(tmp_path: Path, city: Path, ray_cluster: object) -> None:
+    """``engine="ray"`` on a 2-CPU local cluster, strips of 5 grid columns: the same store as the local engine,
+    byte for byte; stopped after 3 shards and resumed on Ray (strip starts from ``strips.json``), the same again."""
+    inputs = [str(city)]
+    run_index(_cfg(inputs, tmp_path / "local", strip_width=95), embedder=ToyEmbedder())
+    run_index(_cfg(inputs, tmp_path / "ray", strip_width=95, engine="ray"), embedder=ToyEmbedder())
+    _same_store(tmp_path / "local", tmp_path / "ray")
+
+    def stop(n: int) -> None:
+        if n >= 3:
+            raise Interrupted
+
+    out = tmp_path / "resumed"
+    with pytest.raises(Interrupted):
+        run_index(_cfg(inputs, out, strip_width=95, engine="ray"), embedder=ToyEmbedder(), on_shard=stop)
+    counts = json.loads((tmp_path / "resumed.partial" / "strips.json").read_text())["counts"]
+    assert counts and all(c > 0 for c in counts)
+    summary = run_index(_cfg(inputs, out, strip_width=95, engine="ray", resume=True), embedder=ToyEmbedder())
+    assert summary.resumed_submaps == 48
+    _same_store(tmp_path / "local", out)

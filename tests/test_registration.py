@@ -12,11 +12,15 @@ from model.estimate import Calibration, PoseCalibration
 from model.pipeline import GeoPrior, InMemoryDatabase, Pipeline, Query, QueryConfig, RegistrationStage
 from model.registration import (
     DEFAULT_REGISTRATION,
+    BandWindow,
     EdgeMap,
+    MapWindow,
     Registrar,
     Registration,
     array_reader,
+    correlate,
     edge_band,
+    map_band,
     register,
     register_candidates,
     register_prior,
@@ -31,9 +35,40 @@ def _yaw_err(a: float, b: float) -> float:
 def test_edge_band_marks_outlines_only():
     nd = np.zeros((20, 20), np.float32)
     nd[5:15, 5:15] = 10.0
-    band = edge_band(nd, 0.5, DEFAULT_REGISTRATION.__class__(band_m=0.0))
+    band = edge_band(nd, 0.5, DEFAULT_REGISTRATION.__class__(band_m=0.0, inward_band_m=0.0))
     assert band[5, 5:15].all() and band[5:15, 5].all() and band[14, 5:15].all()
     assert band[6:14, 6:14].sum() == 0 and band[:5].sum() == 0
+    inward = edge_band(nd, 0.5, DEFAULT_REGISTRATION.__class__(band_m=0.0, inward_band_m=1.0))
+    assert inward[5:7, 5:15].all() and inward[7, 7:13].sum() == 0 and inward[:5].sum() == 0  # 2 cells in
+
+
+def test_map_band_roof_holes_shadows_and_the_unknown():
+    nd = np.full((80, 80), np.nan, np.float32)
+    nd[:, :40] = 0.0
+    nd[10:20, 10:20] = 10.0
+    nd[14, 14] = nd[14, 15] = np.nan  # holes in a roof (sparse ALS): roof
+    nd[10:20, 20:24] = np.nan  # the shadow beside a wall: ground, so the wall stays an outline
+    cfg = DEFAULT_REGISTRATION.__class__(band_m=0.0, inward_band_m=0.0, unknown_m=8.0)
+    band, known = map_band(nd, 0.5, cfg)
+    assert band[10, 10:20].all() and band[10:20, 19].all() and band[11:19, 11:19].sum() == 0
+    assert band[:, 20:24].sum() == 0
+    assert known[:, :56].all() and not known[:, 57:].any()  # 8 m = 16 cells beyond the data
+
+
+def test_masked_correlation_is_zncc_over_known_cells_scaled_by_coverage():
+    rng = np.random.default_rng(3)
+    known = np.ones((60, 60), np.float32)
+    known[:, :25] = 0.0
+    band = (rng.random((60, 60)) < 0.2).astype(np.float32) * known
+    t = (rng.random((2, 21, 21)) < 0.1).astype(np.float32)
+    z = correlate(BandWindow(MapWindow(band, 0.0, 60.0, 1.0), known), t, np.zeros(2), min_coverage=0.5).zncc
+    for y, p, q in [(0, 5, 20), (1, 30, 30), (1, 0, 39)]:
+        m = known[p : p + 21, q : q + 21].ravel() > 0
+        want = np.corrcoef(band[p : p + 21, q : q + 21].ravel()[m], t[y].ravel()[m])[0, 1] * math.sqrt(m.mean())
+        assert z[y, p, q] == pytest.approx(want, abs=1e-5)
+    assert (z[:, :, :4] == 0).all()  # less than half the box known: not a candidate placement
+    full = correlate(BandWindow(MapWindow(band, 0.0, 60.0, 1.0), None), t, np.zeros(2)).zncc
+    assert np.allclose(z[:, :, 25:], full[:, :, 25:], atol=1e-5)  # fully known boxes: plain ZNCC
 
 
 def test_scan_structure_keeps_walls_drops_ground():
@@ -59,7 +94,7 @@ def test_register_recovers_pose(seed):
     assert isinstance(reg, Registration)
     assert math.hypot(reg.easting - sensor[0], reg.northing - sensor[1]) < 0.5
     assert _yaw_err(reg.yaw_rad, yaw) < 1.0
-    assert reg.score > 0.2 and reg.peak_ratio > 1.3
+    assert reg.score > 0.2 and reg.peak_ratio > 1.1  # the card's verification bound
     assert reg.heading_deg == pytest.approx((90 - math.degrees(reg.yaw_rad)) % 360)
 
 
@@ -150,11 +185,17 @@ def test_pipeline_registers_reranks_and_answers_a_pose():
     ndsm, boxes = town(20)
     sensor, yaw = (ORIGIN[0] + 233.0, ORIGIN[1] + 171.0), 0.9
     xyz = wall_scan(boxes, sensor, yaw, seed=21)
-    pipe = Pipeline(_town_db(ndsm), _ConstantEmbedder())
+    # a box town's scans show a few hundred structure cells: below the card's floor
+    pipe = Pipeline(_town_db(ndsm), _ConstantEmbedder(), calibration=Calibration(pose=PoseCalibration(min_cells=200)))
     assert isinstance(pipe.verify, RegistrationStage)
     res = pipe.run(Query(xyz=xyz), QueryConfig(rerank="none", top_k=5))
     pose = res.pose
     assert pose is not None and pose.verified and pose.mode == "candidates"
+    assert pose.structure_cells == len(scan_structure(xyz)) >= 200
+    strict = Pipeline(_town_db(ndsm), _ConstantEmbedder(),
+                      calibration=Calibration(pose=PoseCalibration(min_cells=pose.structure_cells + 1)))
+    same = strict.run(Query(xyz=xyz), QueryConfig(rerank="none", top_k=5)).pose
+    assert same is not None and not same.verified and same.easting == pose.easting  # too little structure
     assert math.hypot(pose.easting - sensor[0], pose.northing - sensor[1]) < 0.5 and _yaw_err(pose.yaw_rad, yaw) < 1
     assert pose.radius_m == pipe.calibration.pose.radius_m_90
     first = pipe.db.centers[res.rows[0]]
@@ -170,7 +211,8 @@ def test_pipeline_prior_mode_and_a_scan_from_elsewhere():
     ndsm, boxes = town(22)
     sensor = (ORIGIN[0] + 160.0, ORIGIN[1] + 240.0)
     # box towns are alike (rectangles everywhere): thresholds for them, not the synthetic city's card
-    cal = Calibration(pose=PoseCalibration(min_score=0.35, min_ratio=1.0, radius_m_90=1.0, heading_deg_90=1.0))
+    cal = Calibration(pose=PoseCalibration(min_score=0.35, min_ratio=1.0, radius_m_90=1.0, heading_deg_90=1.0,
+                                           min_cells=200))
     pipe = Pipeline(_town_db(ndsm), _ConstantEmbedder(), calibration=cal)
     prior = GeoPrior(lat=0.2, lon=0.2, radius_m=150.0)  # (ORIGIN + 200, ORIGIN + 200): 57 m from the sensor
     res = pipe.run(Query(xyz=wall_scan(boxes, sensor, -1.2, seed=23)), QueryConfig(rerank="none"), prior)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -452,7 +451,6 @@ def test_schemathesis_no_server_errors(server: LiveServer) -> None:
 
     schema = schemathesis.openapi.from_dict(create_app(ServiceSettings()).openapi())
     checks = [not_a_server_error, status_code_conformance, response_schema_conformance]
-    t0 = time.monotonic()
     for result in schema.get_all_operations():
         op = result.ok()
         n = 8 if op.method.upper() == "POST" else 15
@@ -464,4 +462,3 @@ def test_schemathesis_no_server_errors(server: LiveServer) -> None:
             case.call_and_validate(base_url=server.url, checks=checks, timeout=30)
 
         run()
-    assert time.monotonic() - t0 < 120

@@ -123,6 +123,18 @@ def test_run_sandboxed_one_shot() -> None:
         run_sandboxed(kids.pid, memory_mb=1, timeout_s=1)
 
 
+def test_pool_leaves_no_files_behind(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The stderr files are unlinked once the workers hold them: a killed server leaves nothing on disk."""
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    with SandboxPool(1, memory_mb=512, timeout_s=10) as p:
+        with pytest.raises(SandboxLimit, match="512 MB"):
+            p.run(kids.rust_oom)  # its stderr is still read after the unlink
+        assert p.run(kids.pid) in p.pids()  # the replacement answered, so it has opened its file
+        assert list(tmp_path.glob("agloc-sandbox-*")) == []
+
+
 def test_closed_pool_refuses() -> None:
     p = SandboxPool(1, memory_mb=256, timeout_s=5)
     p.close()

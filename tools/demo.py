@@ -26,6 +26,8 @@ from model.contract import POSITIVE_RADIUS_M
 from model.registration import compass_heading_deg
 
 AGLOC = [sys.executable, "-m", "service.cli"]
+SERVE_URL = "http://127.0.0.1:8000/"
+"""The map page of ``make serve`` (the Makefile serves the demo store on 127.0.0.1:8000)."""
 
 
 def _free_port() -> int:
@@ -139,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * ar1:.1f} %, AR@5 {100 * ar5:.1f} % (true match = tile centre within {POSITIVE_RADIUS_M:.0f} m); "
               f"retr. m = error of the retrieval-only estimate")
         print(f"serve this store until stopped with: make serve   (or: agloc serve {store})")
+        print(f"then open its map page at {SERVE_URL} and drop scans from {city / 'ground'} on it")
     finally:
         server.send_signal(signal.SIGINT)
         try:
