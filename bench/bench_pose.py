@@ -46,7 +46,7 @@ def _default_store() -> tuple[Path, Path]:
     city, store = root / "city", root / "store"
     if not (city / "ground" / "poses.csv").exists():
         subprocess.run([*AGLOC, "synth", str(city), "--seed", "31", "--size", "500", "--trajectory-km", "0.4",
-                        "--difficulty", "hard", "--max-scan-points", "300000", "--quiet"], check=True, cwd=REPO)
+                        "--difficulty", "hard", "--max-scan-points", "300000", "--no-progress"], check=True, cwd=REPO)
     if not (store / "manifest.json").exists():
         subprocess.run([*AGLOC, "index", str(city / "als"), "--out", str(store), "--city", "bench",
                         "--no-progress"], check=True, cwd=REPO)

@@ -531,7 +531,7 @@ def disk_full_trial(argv_for: ArgvFor, store: Path, limit_bytes: int, *, recover
 
 def synth_city(out: Path, size: int, seed: int, origin: tuple[int, int] | None = None) -> Path:
     """``agloc synth OUT --size SIZE``; returns its ALS LAZ file."""
-    args = ["synth", str(out), "--size", str(size), "--seed", str(seed), "--trajectory-km", "0.1", "--quiet"]
+    args = ["synth", str(out), "--size", str(size), "--seed", str(seed), "--trajectory-km", "0.1", "--no-progress"]
     if origin is not None:
         args += ["--origin", str(origin[0]), str(origin[1])]
     subprocess.run(agloc_argv(*args), cwd=REPO, env=_env(), check=True, capture_output=True, timeout=900)

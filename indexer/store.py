@@ -47,7 +47,7 @@ import math
 import os
 import sqlite3
 import threading
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -346,8 +346,11 @@ def _atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _add_rasters(out: Path, src_dir: str | os.PathLike[str]) -> dict[str, Any]:
-    """Link (else copy) the COGs of ``src_dir`` into ``out/rasters/``; returns the manifest's ``rasters`` section."""
+def _add_rasters(out: Path, src_dir: str | os.PathLike[str], utm_epsg: int) -> dict[str, Any]:
+    """Link (else copy) the COGs of ``src_dir`` into ``out/rasters/``; returns the manifest's ``rasters`` section.
+
+    Raises :class:`StoreError` when a band is missing or the rasters are not in ``utm_epsg`` (the store's CRS).
+    """
     from indexer.raster import BANDS, RasterError, describe_rasters
 
     dst = out / RASTER_DIR
@@ -363,9 +366,131 @@ def _add_rasters(out: Path, src_dir: str | os.PathLike[str]) -> dict[str, Any]:
 
             shutil.copy2(f, dst / f.name)
     try:
-        return describe_rasters(dst, RASTER_DIR)
+        info = describe_rasters(dst, RASTER_DIR)
     except RasterError as exc:
         raise StoreError(str(exc)) from exc
+    if int(info["epsg"]) != int(utm_epsg):
+        raise StoreError(f"rasters are in EPSG:{info['epsg']}, the store in EPSG:{utm_epsg}")
+    return info
+
+
+def _empty_out_dir(out_dir: str | os.PathLike[str]) -> Path:
+    """Create ``out_dir`` (parents too) and return it; raises :class:`StoreError` if it is not empty."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if any(out.iterdir()):
+        raise StoreError(f"{out}: output directory is not empty")
+    return out
+
+
+def _sorted_by_faiss_id(descriptors: np.ndarray, tiles: Sequence[TileRecord],
+                        model: ModelInfo) -> tuple[np.ndarray, np.ndarray, list[TileRecord]]:
+    """Check the descriptors against ``tiles`` and ``model`` and re-order both by FAISS id.
+
+    Returns ``(desc, ids, recs)``: (M, C) float32 C-contiguous descriptors, (M,) int64 strictly increasing FAISS
+    ids and the M records in the same order. Raises ``ValueError`` on a shape mismatch, non-finite values or a
+    duplicate id.
+    """
+    desc = np.asarray(descriptors, dtype=np.float32)
+    if desc.ndim != 2 or desc.shape[0] != len(tiles):
+        raise ValueError(f"descriptors {desc.shape} do not match {len(tiles)} tiles")
+    if model.dim and desc.shape[1] != model.dim:
+        raise ValueError(f"descriptor size {desc.shape[1]} != model dim {model.dim}")
+    if not np.all(np.isfinite(desc)):
+        raise ValueError("non-finite descriptors")
+    ids = np.array([t.faiss_id for t in tiles], dtype=np.int64)
+    order = np.argsort(ids, kind="stable")
+    ids = ids[order]
+    if ids.size and np.any(np.diff(ids) == 0):
+        raise ValueError("duplicate FAISS ids (the same grid cell twice)")
+    desc = np.ascontiguousarray(desc[order])
+    recs = [tiles[int(i)] for i in order]
+    return desc, ids, recs
+
+
+def _tiles_with_wgs84(recs: Sequence[TileRecord], utm_epsg: int) -> list[Tile]:
+    """The store's :class:`Tile` of each record (``row`` = position in ``recs``), with the WGS84 centre (degrees)
+    and footprint ring (4 corners + the first again) from one vectorised transform of the UTM metres."""
+    m = len(recs)
+    e = np.array([t.easting for t in recs], dtype=np.float64)
+    n = np.array([t.northing for t in recs], dtype=np.float64)
+    fp = np.array([t.footprint_utm for t in recs], dtype=np.float64).reshape(m, 4)
+    corners_e = np.stack([fp[:, 0], fp[:, 2], fp[:, 2], fp[:, 0]], axis=1)
+    corners_n = np.stack([fp[:, 1], fp[:, 1], fp[:, 3], fp[:, 3]], axis=1)
+    if m:
+        lon, lat = _lonlat(e, n, utm_epsg)
+        clon, clat = _lonlat(corners_e.ravel(), corners_n.ravel(), utm_epsg)
+        clon, clat = clon.reshape(m, 4), clat.reshape(m, 4)
+    else:
+        lon = lat = np.zeros(0)
+        clon = clat = np.zeros((0, 4))
+    full: list[Tile] = []
+    for r, t in enumerate(recs):
+        ring = [(float(clon[r, q]), float(clat[r, q])) for q in range(4)]
+        ring.append(ring[0])
+        full.append(Tile(t.tile_id, int(t.faiss_id), r, float(t.easting), float(t.northing),
+                         tuple(float(v) for v in t.footprint_utm), float(lon[r]), float(lat[r]), ring,  # type: ignore[arg-type]
+                         int(t.n_points), int(t.n_nonground), list(t.source_files), t.acquisition_date, t.date_source))
+    return full
+
+
+def _write_vectors(out: Path, desc: np.ndarray, ids: np.ndarray, index: str) -> tuple[int, dict[str, Any]]:
+    """Write descriptors.npy ((M, C) float32 ``desc``), faiss_ids.npy ((M,) int64 ``ids``) and descriptors.faiss,
+    an index of kind ``index`` ("flat" | "ivfpq" | "auto") over the L2-normalised rows, into ``out``.
+
+    Returns ``(ntotal, manifest["index"])``.
+    """
+    np.save(out / DESCRIPTORS, desc)
+    np.save(out / FAISS_IDS, ids)
+    m = desc.shape[0]
+    norms = np.linalg.norm(desc, axis=1, keepdims=True) if m else np.ones((0, 1), np.float32)
+    normed = np.ascontiguousarray(desc / np.maximum(norms, 1e-12), dtype=np.float32)
+    kind = index
+    if kind == "auto":
+        kind = "ivfpq" if m >= IVFPQ_AUTO_MIN_TILES else "flat"
+    if kind not in ("flat", "ivfpq"):
+        raise ValueError(f"unknown index kind {index!r} (flat, ivfpq, auto)")
+    import faiss
+
+    findex, index_info = _build_faiss(normed, ids, kind)
+    faiss.write_index(findex, str(out / FAISS_INDEX))
+    return int(findex.ntotal), index_info  # the index and normed copy are freed before the graph build
+
+
+def _manifest(out: Path, *, model: ModelInfo, dim: int, m: int, city: str, utm_epsg: int, tile_size: float,
+              stride: float, min_points: int, faiss_ntotal: int, index_info: dict[str, Any],
+              graph_info: dict[str, Any] | None, raster_info: dict[str, Any] | None, default_k: int,
+              sources: Sequence[dict[str, Any]], skipped_sources: Sequence[dict[str, Any]],
+              extra: dict[str, Any] | None, created_utc: str | None) -> dict[str, Any]:
+    """The manifest of the store written in ``out`` (``dim``: descriptor size C, ``m``: tiles), "files" included:
+    size and sha256 of every file already there."""
+    from indexer.crs import utm_zone_label
+
+    return {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "created_utc": created_utc or _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "model": {"name": model.name, "config": model.config, "sha256": model.sha256, "descriptor_dim": int(dim),
+                  "source": model.source},
+        "descriptor_dim": int(dim),
+        "city": city,
+        "utm_epsg": int(utm_epsg),
+        "utm_zone": utm_zone_label(int(utm_epsg)),
+        "tile_size_m": float(tile_size),
+        "stride_m": float(stride),
+        "min_points": int(min_points),
+        "counts": {"tiles": m, "descriptors": m, "faiss_ntotal": faiss_ntotal,
+                   "graph_rows": graph_info["rows"] if graph_info else 0, "sources": len(sources)},
+        "index": index_info,
+        "graph": graph_info,
+        "rasters": raster_info,
+        "rerank": {"default_k": int(graph_info["k_default"] if graph_info else default_k),
+                   "k_max": graph_info["k_max"] if graph_info else 0},
+        "sources": [dict(s) for s in sources],
+        "skipped_sources": [dict(s) for s in skipped_sources],
+        "extra": extra or {},
+        "files": _file_entries(out),
+    }
 
 
 def build_store(
@@ -404,64 +529,11 @@ def build_store(
 
     tm = timings if timings is not None else {}
     t0 = time.perf_counter()
-    from indexer.crs import utm_zone_label
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    if any(out.iterdir()):
-        raise StoreError(f"{out}: output directory is not empty")
-    desc = np.asarray(descriptors, dtype=np.float32)
-    if desc.ndim != 2 or desc.shape[0] != len(tiles):
-        raise ValueError(f"descriptors {desc.shape} do not match {len(tiles)} tiles")
-    if model.dim and desc.shape[1] != model.dim:
-        raise ValueError(f"descriptor size {desc.shape[1]} != model dim {model.dim}")
-    if not np.all(np.isfinite(desc)):
-        raise ValueError("non-finite descriptors")
-    ids = np.array([t.faiss_id for t in tiles], dtype=np.int64)
-    order = np.argsort(ids, kind="stable")
-    ids = ids[order]
-    if ids.size and np.any(np.diff(ids) == 0):
-        raise ValueError("duplicate FAISS ids (the same grid cell twice)")
-    desc = np.ascontiguousarray(desc[order])
-    recs = [tiles[int(i)] for i in order]
+    out = _empty_out_dir(out_dir)
+    desc, ids, recs = _sorted_by_faiss_id(descriptors, tiles, model)
     m, c = desc.shape
-
-    # WGS84 centre and footprint corners in one vectorised transform.
-    e = np.array([t.easting for t in recs], dtype=np.float64)
-    n = np.array([t.northing for t in recs], dtype=np.float64)
-    fp = np.array([t.footprint_utm for t in recs], dtype=np.float64).reshape(m, 4)
-    corners_e = np.stack([fp[:, 0], fp[:, 2], fp[:, 2], fp[:, 0]], axis=1)
-    corners_n = np.stack([fp[:, 1], fp[:, 1], fp[:, 3], fp[:, 3]], axis=1)
-    if m:
-        lon, lat = _lonlat(e, n, utm_epsg)
-        clon, clat = _lonlat(corners_e.ravel(), corners_n.ravel(), utm_epsg)
-        clon, clat = clon.reshape(m, 4), clat.reshape(m, 4)
-    else:
-        lon = lat = np.zeros(0)
-        clon = clat = np.zeros((0, 4))
-    full: list[Tile] = []
-    for r, t in enumerate(recs):
-        ring = [(float(clon[r, q]), float(clat[r, q])) for q in range(4)]
-        ring.append(ring[0])
-        full.append(Tile(t.tile_id, int(t.faiss_id), r, float(t.easting), float(t.northing),
-                         tuple(float(v) for v in t.footprint_utm), float(lon[r]), float(lat[r]), ring,  # type: ignore[arg-type]
-                         int(t.n_points), int(t.n_nonground), list(t.source_files), t.acquisition_date, t.date_source))
-
-    np.save(out / DESCRIPTORS, desc)
-    np.save(out / FAISS_IDS, ids)
-    norms = np.linalg.norm(desc, axis=1, keepdims=True) if m else np.ones((0, 1), np.float32)
-    normed = np.ascontiguousarray(desc / np.maximum(norms, 1e-12), dtype=np.float32)
-    kind = index
-    if kind == "auto":
-        kind = "ivfpq" if m >= IVFPQ_AUTO_MIN_TILES else "flat"
-    if kind not in ("flat", "ivfpq"):
-        raise ValueError(f"unknown index kind {index!r} (flat, ivfpq, auto)")
-    import faiss
-
-    findex, index_info = _build_faiss(normed, ids, kind)
-    faiss.write_index(findex, str(out / FAISS_INDEX))
-    faiss_ntotal = int(findex.ntotal)
-    del findex, normed  # written: free them before the graph build, the peak of this function
+    full = _tiles_with_wgs84(recs, utm_epsg)
+    faiss_ntotal, index_info = _write_vectors(out, desc, ids, index)
     t1 = time.perf_counter()
     tm["faiss"] = t1 - t0
     _write_sqlite(out / TILES_DB, full)
@@ -471,36 +543,11 @@ def build_store(
     graph_info = _build_and_save_graph(desc, out / GRAPH_DIR, k_max, default_k) if m > 1 else None
     t3 = time.perf_counter()
     tm["graph"] = t3 - t2
-
-    raster_info = _add_rasters(out, rasters) if rasters is not None else None
-    if raster_info is not None and int(raster_info["epsg"]) != int(utm_epsg):
-        raise StoreError(f"rasters are in EPSG:{raster_info['epsg']}, the store in EPSG:{utm_epsg}")
-    n_src = len(sources)
-    manifest: dict[str, Any] = {
-        "format": FORMAT_NAME,
-        "format_version": FORMAT_VERSION,
-        "created_utc": created_utc or _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "model": {"name": model.name, "config": model.config, "sha256": model.sha256, "descriptor_dim": int(c),
-                  "source": model.source},
-        "descriptor_dim": int(c),
-        "city": city,
-        "utm_epsg": int(utm_epsg),
-        "utm_zone": utm_zone_label(int(utm_epsg)),
-        "tile_size_m": float(tile_size),
-        "stride_m": float(stride),
-        "min_points": int(min_points),
-        "counts": {"tiles": m, "descriptors": m, "faiss_ntotal": faiss_ntotal,
-                   "graph_rows": graph_info["rows"] if graph_info else 0, "sources": n_src},
-        "index": index_info,
-        "graph": graph_info,
-        "rasters": raster_info,
-        "rerank": {"default_k": int(graph_info["k_default"] if graph_info else default_k),
-                   "k_max": graph_info["k_max"] if graph_info else 0},
-        "sources": [dict(s) for s in sources],
-        "skipped_sources": [dict(s) for s in skipped_sources],
-        "extra": extra or {},
-        "files": _file_entries(out),
-    }
+    raster_info = _add_rasters(out, rasters, utm_epsg) if rasters is not None else None
+    manifest = _manifest(out, model=model, dim=c, m=m, city=city, utm_epsg=utm_epsg, tile_size=tile_size,
+                         stride=stride, min_points=min_points, faiss_ntotal=faiss_ntotal, index_info=index_info,
+                         graph_info=graph_info, raster_info=raster_info, default_k=default_k, sources=sources,
+                         skipped_sources=skipped_sources, extra=extra, created_utc=created_utc)
     _atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     tm["checksums"] = time.perf_counter() - t3
     return out
@@ -895,6 +942,122 @@ class VerifyReport:
     problems: list[str]
 
 
+_Check = Callable[[bool, str], None]
+"""``check(ok, msg)``: record one verification line (a failure when ``ok`` is false)."""
+
+
+def _verify_files(root: Path, files: dict[str, Any], check: _Check) -> None:
+    """Size and sha256 of every file the manifest lists, then no unlisted files under ``root``."""
+    for rel, ent in sorted(files.items()):
+        p = root / rel
+        if not p.is_file():
+            check(False, f"{rel}: missing")
+            continue
+        size = p.stat().st_size
+        if size != int(ent["size"]):
+            check(False, f"{rel}: {size} bytes, manifest {ent['size']}")
+            continue
+        digest = sha256_file(p)
+        check(digest == ent["sha256"], f"{rel}: sha256 {'matches' if digest == ent['sha256'] else 'differs'}")
+    present = {p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file() and p.name != MANIFEST}
+    extra = sorted(present - set(files))
+    check(not extra, "no unlisted files" if not extra else f"files not in the manifest: {', '.join(extra)}")
+
+
+def _verify_descriptors(root: Path, manifest: dict[str, Any], got: dict[str, int | None],
+                        check: _Check) -> np.ndarray | None:
+    """Check descriptors.npy (dtype, descriptor size) and faiss_ids.npy (strictly increasing), recording their row
+    counts in ``got``. Returns the (M,) int64 FAISS ids (memory-mapped), None when unreadable."""
+    try:
+        desc = np.load(root / DESCRIPTORS, mmap_mode="r")
+        got["descriptors.npy rows"] = int(desc.shape[0])
+        check(desc.ndim == 2 and desc.shape[1] == int(manifest["descriptor_dim"]) and desc.dtype == np.float32,
+              f"descriptors.npy {desc.dtype} {desc.shape}, descriptor_dim {manifest['descriptor_dim']}")
+        fids = np.load(root / FAISS_IDS, mmap_mode="r")
+        got["faiss_ids.npy rows"] = int(fids.shape[0])
+        check(bool(np.all(np.diff(fids) > 0)), "faiss ids strictly increasing")
+    except (OSError, ValueError) as exc:
+        check(False, f"descriptors unreadable: {exc}")
+        fids = None
+    return fids
+
+
+def _verify_faiss_index(faiss: Any, root: Path, fids: np.ndarray | None, got: dict[str, int | None],
+                        check: _Check) -> None:
+    """Read descriptors.faiss with the ``faiss`` module, record its ntotal in ``got`` and compare its ids with
+    ``fids`` ((M,) int64, None: skipped)."""
+    try:
+        index = faiss.read_index(str(root / FAISS_INDEX), faiss.IO_FLAG_READ_ONLY)
+        got["descriptors.faiss ntotal"] = int(index.ntotal)
+        if fids is not None and hasattr(faiss, "vector_to_array") and hasattr(index, "id_map"):
+            idmap = faiss.vector_to_array(index.id_map)
+            check(bool(np.array_equal(np.sort(idmap), np.asarray(fids))), "FAISS ids == faiss_ids.npy")
+    except RuntimeError as exc:
+        check(False, f"{FAISS_INDEX} unreadable: {exc}")
+
+
+def _verify_sqlite(root: Path, fids: np.ndarray | None, got: dict[str, int | None], check: _Check) -> None:
+    """Open tiles.sqlite read-only: record the rows of ``tiles`` and both R*Trees in ``got``, compare its FAISS ids
+    with ``fids`` ((M,) int64, None: skipped) and run ``PRAGMA integrity_check``."""
+    try:
+        con = sqlite3.connect(f"{(root / TILES_DB).resolve().as_uri()}?mode=ro", uri=True)
+        try:
+            got["tiles.sqlite rows"] = int(con.execute("SELECT COUNT(*) FROM tiles").fetchone()[0])
+            got["tiles_utm_rtree rows"] = int(con.execute("SELECT COUNT(*) FROM tiles_utm_rtree").fetchone()[0])
+            got["tiles_wgs84_rtree rows"] = int(con.execute("SELECT COUNT(*) FROM tiles_wgs84_rtree").fetchone()[0])
+            if fids is not None:
+                db_ids = np.array([r[0] for r in con.execute("SELECT faiss_id FROM tiles ORDER BY row")], dtype=np.int64)
+                check(bool(np.array_equal(db_ids, np.asarray(fids))), "tiles.sqlite faiss ids == faiss_ids.npy")
+            integ = con.execute("PRAGMA integrity_check").fetchone()[0]
+            check(integ == "ok", f"tiles.sqlite integrity_check: {integ}")
+        finally:
+            con.close()
+    except sqlite3.Error as exc:
+        check(False, f"{TILES_DB} unreadable: {exc}")
+
+
+def _verify_graph(root: Path, manifest: dict[str, Any], counts: dict[str, Any], got: dict[str, int | None],
+                  check: _Check) -> None:
+    """When the manifest has a graph: record its ``counts`` entry and the loaded graph's rows in ``got``."""
+    if manifest.get("graph"):
+        got["manifest graph_rows"] = int(counts.get("graph_rows", -1))
+        try:
+            got["graph rows"] = _graph_rows(_load_graph(root / str(manifest["graph"].get("dir", GRAPH_DIR))))
+        except Exception as exc:  # noqa: BLE001 - any failure to load is a verification failure
+            check(False, f"graph unreadable: {exc}")
+
+
+def _verify_rasters(root: Path, manifest: dict[str, Any], files: dict[str, Any], check: _Check) -> None:
+    """When the manifest has rasters: their EPSG is the store's, every band is in ``files`` (the manifest's
+    "files"), and ``indexer.raster.check_rasters`` passes."""
+    sec = manifest.get("rasters")
+    if sec:
+        from indexer.raster import check_rasters
+
+        if int(sec.get("epsg", -1)) != int(manifest["utm_epsg"]):
+            check(False, f"rasters: EPSG:{sec.get('epsg')} in the manifest, the store is EPSG:{manifest['utm_epsg']}")
+        for b, ent in sorted((sec.get("bands") or {}).items()):
+            if str(ent.get("path")) not in files:
+                check(False, f"{ent.get('path')}: raster band {b} not listed in the manifest's files")
+        for ok, msg in check_rasters(root, sec):
+            check(ok, msg)
+
+
+def _verify_sources(manifest: dict[str, Any], counts: dict[str, Any], check_sources: bool, check: _Check) -> None:
+    """With ``check_sources``, size and sha256 of each source ALS file at its recorded path; always, the number of
+    sources listed against ``counts``."""
+    if check_sources:
+        for src in manifest.get("sources") or []:
+            sp = Path(src["path"])
+            if not sp.is_file():
+                check(False, f"source {sp}: missing")
+                continue
+            ok = sp.stat().st_size == int(src["size_bytes"]) and sha256_file(sp) == src["sha256"]
+            check(ok, f"source {sp}: sha256 {'matches' if ok else 'differs'}")
+    n_src = len(manifest.get("sources") or [])
+    check(n_src == int(counts.get("sources", -1)), f"sources: {n_src} listed, counts say {counts.get('sources')}")
+
+
 def verify_store(path: str | os.PathLike[str], *, check_sources: bool = False) -> VerifyReport:
     """Recompute every file's size and sha256 against the manifest and cross-check the counts: descriptor rows
     == FAISS ntotal == faiss_ids == SQLite rows == R*Tree rows == graph rows == manifest counts. With
@@ -916,86 +1079,18 @@ def verify_store(path: str | os.PathLike[str], *, check_sources: bool = False) -
         return VerifyReport(False, [f"FAIL  {exc}"], [str(exc)])
     check(True, f"manifest: format {FORMAT_NAME} v{FORMAT_VERSION}, model {manifest['model']['name']}")
     files = manifest.get("files") or {}
-    for rel, ent in sorted(files.items()):
-        p = root / rel
-        if not p.is_file():
-            check(False, f"{rel}: missing")
-            continue
-        size = p.stat().st_size
-        if size != int(ent["size"]):
-            check(False, f"{rel}: {size} bytes, manifest {ent['size']}")
-            continue
-        digest = sha256_file(p)
-        check(digest == ent["sha256"], f"{rel}: sha256 {'matches' if digest == ent['sha256'] else 'differs'}")
-    present = {p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file() and p.name != MANIFEST}
-    extra = sorted(present - set(files))
-    check(not extra, "no unlisted files" if not extra else f"files not in the manifest: {', '.join(extra)}")
+    _verify_files(root, files, check)
 
     counts = manifest.get("counts") or {}
-    m = int(counts.get("tiles", -1))
-    got: dict[str, int | None] = {"manifest tiles": m, "manifest descriptors": int(counts.get("descriptors", -1)),
+    got: dict[str, int | None] = {"manifest tiles": int(counts.get("tiles", -1)),
+                                  "manifest descriptors": int(counts.get("descriptors", -1)),
                                   "manifest faiss_ntotal": int(counts.get("faiss_ntotal", -1))}
-    try:
-        desc = np.load(root / DESCRIPTORS, mmap_mode="r")
-        got["descriptors.npy rows"] = int(desc.shape[0])
-        check(desc.ndim == 2 and desc.shape[1] == int(manifest["descriptor_dim"]) and desc.dtype == np.float32,
-              f"descriptors.npy {desc.dtype} {desc.shape}, descriptor_dim {manifest['descriptor_dim']}")
-        fids = np.load(root / FAISS_IDS, mmap_mode="r")
-        got["faiss_ids.npy rows"] = int(fids.shape[0])
-        check(bool(np.all(np.diff(fids) > 0)), "faiss ids strictly increasing")
-    except (OSError, ValueError) as exc:
-        check(False, f"descriptors unreadable: {exc}")
-        fids = None
-    try:
-        index = faiss.read_index(str(root / FAISS_INDEX), faiss.IO_FLAG_READ_ONLY)
-        got["descriptors.faiss ntotal"] = int(index.ntotal)
-        if fids is not None and hasattr(faiss, "vector_to_array") and hasattr(index, "id_map"):
-            idmap = faiss.vector_to_array(index.id_map)
-            check(bool(np.array_equal(np.sort(idmap), np.asarray(fids))), "FAISS ids == faiss_ids.npy")
-    except RuntimeError as exc:
-        check(False, f"{FAISS_INDEX} unreadable: {exc}")
-    try:
-        con = sqlite3.connect(f"{(root / TILES_DB).resolve().as_uri()}?mode=ro", uri=True)
-        try:
-            got["tiles.sqlite rows"] = int(con.execute("SELECT COUNT(*) FROM tiles").fetchone()[0])
-            got["tiles_utm_rtree rows"] = int(con.execute("SELECT COUNT(*) FROM tiles_utm_rtree").fetchone()[0])
-            got["tiles_wgs84_rtree rows"] = int(con.execute("SELECT COUNT(*) FROM tiles_wgs84_rtree").fetchone()[0])
-            if fids is not None:
-                db_ids = np.array([r[0] for r in con.execute("SELECT faiss_id FROM tiles ORDER BY row")], dtype=np.int64)
-                check(bool(np.array_equal(db_ids, np.asarray(fids))), "tiles.sqlite faiss ids == faiss_ids.npy")
-            integ = con.execute("PRAGMA integrity_check").fetchone()[0]
-            check(integ == "ok", f"tiles.sqlite integrity_check: {integ}")
-        finally:
-            con.close()
-    except sqlite3.Error as exc:
-        check(False, f"{TILES_DB} unreadable: {exc}")
-    if manifest.get("graph"):
-        got["manifest graph_rows"] = int(counts.get("graph_rows", -1))
-        try:
-            got["graph rows"] = _graph_rows(_load_graph(root / str(manifest["graph"].get("dir", GRAPH_DIR))))
-        except Exception as exc:  # noqa: BLE001 - any failure to load is a verification failure
-            check(False, f"graph unreadable: {exc}")
-    sec = manifest.get("rasters")
-    if sec:
-        from indexer.raster import check_rasters
-
-        if int(sec.get("epsg", -1)) != int(manifest["utm_epsg"]):
-            check(False, f"rasters: EPSG:{sec.get('epsg')} in the manifest, the store is EPSG:{manifest['utm_epsg']}")
-        for b, ent in sorted((sec.get("bands") or {}).items()):
-            if str(ent.get("path")) not in files:
-                check(False, f"{ent.get('path')}: raster band {b} not listed in the manifest's files")
-        for ok, msg in check_rasters(root, sec):
-            check(ok, msg)
-    if check_sources:
-        for src in manifest.get("sources") or []:
-            sp = Path(src["path"])
-            if not sp.is_file():
-                check(False, f"source {sp}: missing")
-                continue
-            ok = sp.stat().st_size == int(src["size_bytes"]) and sha256_file(sp) == src["sha256"]
-            check(ok, f"source {sp}: sha256 {'matches' if ok else 'differs'}")
-    n_src = len(manifest.get("sources") or [])
-    check(n_src == int(counts.get("sources", -1)), f"sources: {n_src} listed, counts say {counts.get('sources')}")
+    fids = _verify_descriptors(root, manifest, got, check)
+    _verify_faiss_index(faiss, root, fids, got, check)
+    _verify_sqlite(root, fids, got, check)
+    _verify_graph(root, manifest, counts, got, check)
+    _verify_rasters(root, manifest, files, check)
+    _verify_sources(manifest, counts, check_sources, check)
     known = {k: v for k, v in got.items() if v is not None}
     same = len(set(known.values())) == 1
     check(same, "counts agree: " + ", ".join(f"{k}={v}" for k, v in known.items()))

@@ -1,8 +1,8 @@
 """CLI of the model side: ``agloc train``, ``agloc eval``, ``agloc model info``.
 
 Each command is a ``configure_<name>(parser)`` (arguments only; imports nothing heavy) and
-``run_<name>(args) -> int`` pair, wired by ``service/cli.py``. ``python -m model.commands
-{train,eval,info} ...`` runs them without the main CLI.
+``run_<name>(args) -> int`` pair, wired by ``service/cli.py``; ``agloc`` is the only entry point
+(``python -m model.commands``, the older spelling, only says so).
 """
 
 from __future__ import annotations
@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 
 
 def _passive_omp() -> None:
@@ -135,15 +134,7 @@ def run_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m model.commands {train,eval,info} ...``."""
-    parser = argparse.ArgumentParser(prog="python -m model.commands")
-    sub = parser.add_subparsers(dest="cmd", required=True)
-    for name, conf in (("train", configure_train), ("eval", configure_eval), ("info", configure_info)):
-        conf(sub.add_parser(name))
-    args = parser.parse_args(argv)
-    return {"train": run_train, "eval": run_eval, "info": run_info}[args.cmd](args)
+if __name__ == "__main__":  # pragma: no cover - the older entry point, gone: say what replaces it
+    import sys
 
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit("python -m model.commands is gone; use: agloc train | agloc eval | agloc model info")

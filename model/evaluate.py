@@ -800,7 +800,6 @@ def run_full_eval(
     import torch
 
     from model.embed import Embedder, load_any
-    from model.handcrafted import HandcraftedEmbedder
 
     if threads:
         torch.set_num_threads(int(threads))
@@ -818,20 +817,57 @@ def run_full_eval(
                                "data_root": str(data_root), "test_set": names[test_idx], "seed": seed}
     t_all = time.time()
     if str(k) == "auto":
-        if not within:
-            raise ValueError("--k auto needs a within-city evaluation set (pass --k)")
-        k_val, k_table = select_k(emb, data_root, k_grid or [5, 10, 20, 30], eval_set=within[0],
-                                  rotate_queries=rotate, seed=seed, cache=cache)
-        summary["k_selection"] = {"set": names[within[0]], "criterion": "max AR@1 + mAP of single-query ER",
-                                  "k": k_val, "table": k_table}
-        print(f"k chosen on {names[within[0]]}: {k_val}")
-        for row in k_table:
-            print(f"  k={row['k']:>3}: " + "  ".join(f"{m} AR@1 {100 * row[m]['AR@1']:.1f} mAP {100 * row[m]['mAP']:.1f}"
-                                                    for m in ("initial", "er_single", "er_joint")))
+        summary["k_selection"] = _select_k_on_within(emb, data_root, names, within, k_grid, rotate, seed, cache)
+        k_val = summary["k_selection"]["k"]
     else:
         k_val = int(k)
     summary["k"] = k_val
     variants = [rotate] if not both else [True, False]
+    runs, tables = _heldout_runs(emb, data_root, names[test_idx], test_idx, k_val, variants, seed=seed, out=out,
+                                 baselines=baselines, handcrafted=handcrafted, cache=cache)
+    if also_within:
+        for i in within:
+            r = evaluate(emb, data_root, eval_set=i, k=k_val, rotate_queries=rotate, seed=seed, out_dir=out,
+                         baselines=baselines, cache=cache, tag=f"within{i}_{'unknown_heading' if rotate else 'aligned'}")
+            runs[f"within{i}"] = r
+            tables.append(_run_table(names[i], r, k_val, result_rows(r)))
+    head = runs[f"heldout_{'unknown_heading' if variants[0] else 'aligned'}"]
+    summary["out_of_area"], summary["calibration"] = _calibrate(
+        emb, data_root, test_idx, runs, head, k=k_val, seed=seed, cache=cache, out=out,
+        other_city=within[0] if also_within and within else None)
+    summary["runs"] = {name: _compact(r) for name, r in runs.items()}
+    summary["seconds"] = round(time.time() - t_all, 1)
+    (out / "results.json").write_text(json.dumps(summary, indent=1) + "\n")
+    text = _report_text(tables, head["estimate"], summary["calibration"], summary["out_of_area"])
+    (out / "table.txt").write_text(text + "\n")
+    print(text)
+    if write_card and isinstance(emb, Embedder):
+        _write_card_metrics(model, runs, summary)
+    return summary
+
+
+def _select_k_on_within(emb: Any, data_root: str | Path, names: list[str], within: list[int],
+                        k_grid: list[int] | None, rotate: bool, seed: int, cache: dict[Any, Any]) -> dict[str, Any]:
+    """``--k auto``: the ER ``k`` chosen on the first within-city set (never the held-out city); prints
+    the grid and returns the summary's ``k_selection`` (set, criterion, ``k``, table)."""
+    if not within:
+        raise ValueError("--k auto needs a within-city evaluation set (pass --k)")
+    k_val, k_table = select_k(emb, data_root, k_grid or [5, 10, 20, 30], eval_set=within[0],
+                              rotate_queries=rotate, seed=seed, cache=cache)
+    print(f"k chosen on {names[within[0]]}: {k_val}")
+    for row in k_table:
+        print(f"  k={row['k']:>3}: " + "  ".join(f"{m} AR@1 {100 * row[m]['AR@1']:.1f} mAP {100 * row[m]['mAP']:.1f}"
+                                                for m in ("initial", "er_single", "er_joint")))
+    return {"set": names[within[0]], "criterion": "max AR@1 + mAP of single-query ER", "k": k_val, "table": k_table}
+
+
+def _heldout_runs(emb: Any, data_root: str | Path, set_name: str, test_idx: int, k_val: int, variants: list[bool],
+                  *, seed: int, out: Path, baselines: bool, handcrafted: bool,
+                  cache: dict[Any, Any]) -> tuple[dict[str, Any], list[str]]:
+    """:func:`evaluate` on the held-out set per heading variant (``True`` = unknown heading), beside the
+    hand-crafted embedder when ``handcrafted``; returns ``(runs by tag, printed tables)``."""
+    from model.handcrafted import HandcraftedEmbedder
+
     runs: dict[str, Any] = {}
     tables = []
     for rot in variants:
@@ -846,25 +882,30 @@ def run_full_eval(
                           baselines=False, cache=cache, tag=f"heldout_{vname}_handcrafted")
             runs[f"heldout_{vname}_handcrafted"] = rh
             rows += result_rows(rh, prefix="hand-crafted: ")
-        tables.append(f"== {names[test_idx]}, {r['heading']}, k={k_val}, {r['n_queries']} queries x "
-                      f"{r['n_database']} db ==\n" + format_table(rows) + "\n" + chance_line(r))
-    if also_within:
-        for i in within:
-            r = evaluate(emb, data_root, eval_set=i, k=k_val, rotate_queries=rotate, seed=seed, out_dir=out,
-                         baselines=baselines, cache=cache, tag=f"within{i}_{'unknown_heading' if rotate else 'aligned'}")
-            runs[f"within{i}"] = r
-            tables.append(f"== {names[i]}, {r['heading']}, k={k_val}, {r['n_queries']} queries x "
-                          f"{r['n_database']} db ==\n" + format_table(result_rows(r)) + "\n" + chance_line(r))
-    head = runs[f"heldout_{'unknown_heading' if variants[0] else 'aligned'}"]
+        tables.append(_run_table(set_name, r, k_val, rows))
+    return runs, tables
+
+
+def _run_table(set_name: str, r: dict[str, Any], k_val: int, rows: list[tuple[str, dict[str, Any]]]) -> str:
+    """One evaluated set's printed block: a title line, the methods table, the chance line."""
+    return (f"== {set_name}, {r['heading']}, k={k_val}, {r['n_queries']} queries x "
+            f"{r['n_database']} db ==\n" + format_table(rows) + "\n" + chance_line(r))
+
+
+def _calibrate(emb: Any, data_root: str | Path, test_idx: int, runs: dict[str, Any], head: dict[str, Any], *,
+               k: int, seed: int, cache: dict[Any, Any], out: Path,
+               other_city: int | None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Area test calibrated on ``head`` (the first held-out run) and applied to the embedder's runs (their
+    ``<tag>.json`` rewritten), the out-of-area figures and the radius calibration (with a within-city
+    cross-check when a within run exists); returns ``(out_of_area, calibration)``."""
     est = head["estimate"]
     max_ratio = calibrate_area_test(_per_query_ratios(head), np.asarray(head["per_query"]["rank1_correct"], bool))
     for name, r in runs.items():
         if not name.endswith("handcrafted"):  # the threshold belongs to the evaluated embedder
             apply_area_test(r, max_ratio, out)
-    area = out_of_area_figures(emb, data_root, test_idx, head, max_ratio, k=k_val, seed=seed, cache=cache,
-                               other_city=within[0] if also_within and within else None)
-    summary["out_of_area"] = area
-    summary["calibration"] = {
+    area = out_of_area_figures(emb, data_root, test_idx, head, max_ratio, k=k, seed=seed, cache=cache,
+                               other_city=other_city)
+    calibration: dict[str, Any] = {
         "radius_m_90": round(float(est["radius_m_90"]), 2), "coverage": est["coverage_at_radius"],
         "n_queries": head["n_queries"], "eval_set": head["eval_set_name"], "heading": head["heading"],
         "estimator": est["method"], "separation_ref": DEFAULT_SEPARATION_REF, "low_confidence": DEFAULT_LOW_CONFIDENCE,
@@ -879,14 +920,16 @@ def run_full_eval(
     w_runs = [r for name, r in runs.items() if name.startswith("within")]
     if w_runs:  # cross-check: a radius calibrated on the within-city set, its coverage on the held-out city
         r_w = calibrate_radius(np.asarray(w_runs[0]["per_query"]["error_m"]), 0.9)
-        summary["calibration"]["cross_check"] = {
+        calibration["cross_check"] = {
             "radius_m_90_within_city": round(r_w, 2), "calibrated_on": w_runs[0]["eval_set_name"],
             "coverage_on_heldout": coverage_of(np.asarray(head["per_query"]["error_m"]), r_w)}
-    summary["runs"] = {name: _compact(r) for name, r in runs.items()}
-    summary["seconds"] = round(time.time() - t_all, 1)
-    (out / "results.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return area, calibration
+
+
+def _report_text(tables: list[str], est: dict[str, Any], c: dict[str, Any], area: dict[str, Any]) -> str:
+    """``table.txt``: the tables, the position-estimate line of ``est`` (the held-out run's estimate),
+    the calibration ``c`` (with its cross-check) and the area-test figures."""
     text = "\n\n".join(tables)
-    c = summary["calibration"]
     text += (f"\n\nposition estimate ({est['method']}): median error {est['median_error_m']:.1f} m "
              f"(rank-1 centre {est['median_rank1_error_m']:.1f} m); 90 % radius {c['radius_m_90']:.1f} m, coverage "
              f"{100 * c['coverage']:.1f} % of {c['n_queries']} queries; confidence AUROC (rank-1 correct) "
@@ -896,22 +939,23 @@ def run_full_eval(
         x = c["cross_check"]
         text += (f"\ncross-check: 90 % radius calibrated on {x['calibrated_on']}: {x['radius_m_90_within_city']:.1f} m, "
                  f"coverage on the held-out city {100 * x['coverage_on_heldout']:.1f} %")
-    text += "\n" + area_test_text(area)
-    (out / "table.txt").write_text(text + "\n")
-    print(text)
-    if write_card and isinstance(emb, Embedder):
-        from model.embed import resolve_weights
+    return text + "\n" + area_test_text(area)
 
-        card_path = resolve_weights(model).with_suffix(".json")
-        card = json.loads(card_path.read_text())
-        card["metrics"] = {name: {m: {x: round(v[x], 4) for x in ("AR@1", "AR@5", "AR@1%", "mAP", "AR@1_25m",
-                                                                   "AR@1_50m")}
-                                  for m, v in r["methods"].items()} | {"eval_set": r["eval_set_name"],
-                                                                        "heading": r["heading"], "k": r["k"]}
-                           for name, r in runs.items()}
-        card["calibration"] = summary["calibration"]
-        if "k_selection" in summary:
-            card["er_k"] = {"k": k_val, "chosen_on": summary["k_selection"]["set"]}
-        card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
-        print(f"wrote metrics and calibration into {card_path}")
-    return summary
+
+def _write_card_metrics(model: str, runs: dict[str, Any], summary: dict[str, Any]) -> None:
+    """Write the runs' metrics, the calibration and (``--k auto``) the chosen ER ``k`` into the model
+    card beside the weights ``model`` resolves to."""
+    from model.embed import resolve_weights
+
+    card_path = resolve_weights(model).with_suffix(".json")
+    card = json.loads(card_path.read_text())
+    card["metrics"] = {name: {m: {x: round(v[x], 4) for x in ("AR@1", "AR@5", "AR@1%", "mAP", "AR@1_25m",
+                                                               "AR@1_50m")}
+                              for m, v in r["methods"].items()} | {"eval_set": r["eval_set_name"],
+                                                                    "heading": r["heading"], "k": r["k"]}
+                       for name, r in runs.items()}
+    card["calibration"] = summary["calibration"]
+    if "k_selection" in summary:
+        card["er_k"] = {"k": summary["k"], "chosen_on": summary["k_selection"]["set"]}
+    card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    print(f"wrote metrics and calibration into {card_path}")

@@ -65,7 +65,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 import torch
@@ -75,6 +75,9 @@ from model.contract import POSITIVE_RADIUS_M
 from model.network.config import NetworkConfig, get_config
 from model.network.losses import batch_hard_triplet, effective_rank, multi_similarity
 from model.network.model import RetrievalModel
+
+if TYPE_CHECKING:
+    from model.network.objective import TrainingObjective
 
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_FORMAT = "agloc-train-checkpoint-v1"
@@ -502,6 +505,103 @@ def train(
     dtypes under it, and its forward gain was 8 % CPU time (``bench/bench_model.py --train-variants``).
     """
     t_start = time.time()
+    spec = _run_spec(data_root, out_dir, config=config, epochs=epochs, seed=seed, ssl=ssl, lr=lr,
+                     weight_decay=weight_decay, batch_queries=batch_queries, grad_clip=grad_clip, device=device,
+                     num_threads=num_threads, progress=progress, augmentation=augmentation, nce_weight=nce_weight,
+                     nce_temperature=nce_temperature, global_loss=global_loss, hard_negatives=hard_negatives)
+    data = _load_train_data(data_root, batch_queries, max_steps_per_epoch, epochs, val_queries, val_database, seed)
+    hparams = _hparams(spec, data, init)
+    trainee = _build_trainee(spec, init)
+    state = _start_state(spec, hparams, trainee, len(data.aerial.xy), resume)
+    run_wall = _train_epochs(spec, data, hparams, trainee, state, stop_after_epochs)
+    return _finish(spec, data, hparams, trainee, state, t_start, run_wall)
+
+
+# ------------------------------------------------------------------------------ train: the parts
+
+# the per-step log fields whose epoch means go to ``epochs.jsonl`` (``mean/<field>``)
+_EPOCH_MEAN_FIELDS = ("loss/total", "loss/global", "loss/triplet", "loss/nce", "ssl/loss", "ssl/teacher_entropy",
+                      "triplet/active", "triplet/pos_dist", "triplet/neg_dist", "ms/pos_sim", "ms/neg_sim")
+
+
+@dataclass(frozen=True)
+class _RunSpec:
+    """The resolved arguments of one :func:`train` call (network config with the run's schedule,
+    device, global loss, augmentation overrides); ``out`` the run directory (created)."""
+
+    data_root: str | Path
+    out: Path
+    cfg: NetworkConfig
+    dev: torch.device
+    epochs: int
+    seed: int
+    ssl: bool
+    lr: float
+    weight_decay: float
+    grad_clip: float
+    nce_weight: float
+    nce_temperature: float
+    gl: GlobalLoss
+    n_hard: int
+    aug_kw: dict[str, Any]
+    progress: bool
+
+
+@dataclass
+class _TrainData:
+    """The preloaded training data: ground queries and aerial submaps, per-ground aerial positives,
+    ``usable (U,)`` ground rows with a positive, batch size ``bq`` (queries per step), the schedule's step
+    counts, the radii (m, from ``build.json``) and the quick-validation subset."""
+
+    build: dict[str, Any]
+    ground: CloudSet
+    aerial: CloudSet
+    positives: list[np.ndarray]
+    usable: np.ndarray
+    pos_r: float
+    neg_r: float
+    bq: int
+    steps_per_epoch: int
+    total_steps: int
+    qv: QuickVal | None
+
+
+@dataclass
+class _Trainee:
+    """The trained modules: the student ``model``, the SSL ``objective`` (heads and teacher; None without
+    SSL), the optimised ``params`` and the optimiser."""
+
+    model: RetrievalModel
+    objective: TrainingObjective | None
+    params: list[torch.nn.Parameter]
+    opt: torch.optim.Optimizer
+
+    @property
+    def trained(self) -> torch.nn.Module:
+        """The module whose state the checkpoint holds (the objective with SSL, else the model)."""
+        return self.objective if self.objective is not None else self.model
+
+
+@dataclass
+class _TrainState:
+    """The run's progress, saved in the checkpoint: first epoch of this call, global step, per-epoch
+    history, best quick validation, wall seconds of earlier calls, the descriptor bank ``(K, D)`` float32
+    and its ``seen (K,)`` bool mask (one row per aerial submap)."""
+
+    start_epoch: int
+    global_step: int
+    history: list[dict[str, Any]]
+    best: dict[str, Any]
+    wall_prev: float
+    bank: np.ndarray
+    seen: np.ndarray
+
+
+def _run_spec(data_root: str | Path, out_dir: str | Path, *, config: str | NetworkConfig, epochs: int, seed: int,
+              ssl: bool, lr: float, weight_decay: float, batch_queries: int, grad_clip: float, device: str,
+              num_threads: int | None, progress: bool, augmentation: dict[str, Any] | None, nce_weight: float,
+              nce_temperature: float, global_loss: GlobalLoss | str, hard_negatives: int) -> _RunSpec:
+    """Resolve :func:`train`'s arguments; sets the torch thread count and creates ``out_dir``."""
     gl = GlobalLoss(kind=global_loss) if isinstance(global_loss, str) else global_loss
     n_hard = max(0, int(hard_negatives))
     aug_kw = dict(augmentation or {})
@@ -513,7 +613,13 @@ def train(
     base = get_config(config) if isinstance(config, str) else config
     cfg = dataclasses.replace(base, epochs=int(epochs), warmup_epochs=ssl_warmup_epochs(int(epochs)), lr=float(lr),
                               weight_decay=float(weight_decay), batch_queries=int(batch_queries))
+    return _RunSpec(data_root, out, cfg, dev, int(epochs), int(seed), bool(ssl), float(lr), float(weight_decay),
+                    grad_clip, float(nce_weight), float(nce_temperature), gl, n_hard, aug_kw, progress)
 
+
+def _load_train_data(data_root: str | Path, batch_queries: int, max_steps_per_epoch: int | None, epochs: int,
+                     val_queries: int, val_database: int, seed: int) -> _TrainData:
+    """Read the training submaps, their positives, the step counts and the quick-validation subset."""
     ds = Campus3D(data_root)
     build = read_build_info(data_root)
     neg_r = float(build.get("params", {}).get("negative_radius", 2 * POSITIVE_RADIUS_M))
@@ -532,182 +638,247 @@ def train(
     total_steps = steps_per_epoch * int(epochs)
     val_sets = within_city_sets(data_root, len(ds.eval_sets))
     qv = make_quick_val(ds, val_sets[0], val_queries, val_database, seed) if val_sets else None
+    return _TrainData(build, ground, aerial, positives, usable, pos_r, neg_r, bq, steps_per_epoch, total_steps, qv)
 
-    hparams = {
-        "epochs": int(epochs), "steps_per_epoch": steps_per_epoch, "total_steps": total_steps,
-        "batch_queries": bq, "clouds_per_step": 2 * bq, "lr": float(lr), "weight_decay": float(weight_decay),
+
+def _hparams(spec: _RunSpec, data: _TrainData, init: str | Path | None) -> dict[str, Any]:
+    """The run's hyper-parameters (summary, model cards; their scalars go into the checkpoint)."""
+    cfg, gl, qv = spec.cfg, spec.gl, data.qv
+    return {
+        "epochs": spec.epochs, "steps_per_epoch": data.steps_per_epoch, "total_steps": data.total_steps,
+        "batch_queries": data.bq, "clouds_per_step": 2 * data.bq, "lr": spec.lr, "weight_decay": spec.weight_decay,
         "optimizer": "AdamW(betas=(0.9, 0.999))", "schedule": "linear warm-up 3% of steps, cosine to 0 (per step)",
-        "grad_clip": grad_clip, "triplet_margin": cfg.triplet_margin, "mining": "batch-hard (in-batch aerial "
-        f"submaps as the database; positives < {pos_r:g} m same city, negatives >= {neg_r:g} m or other city)",
+        "grad_clip": spec.grad_clip, "triplet_margin": cfg.triplet_margin, "mining": "batch-hard (in-batch aerial "
+        f"submaps as the database; positives < {data.pos_r:g} m same city, negatives >= {data.neg_r:g} m or other city)",
         "global_loss": ("batch-hard triplet" if gl.kind == "triplet" else
                         f"multi-similarity (alpha {gl.ms_alpha:g}, beta {gl.ms_beta:g}, base {gl.ms_base:g}, "
                         f"eps {gl.ms_eps:g})")
-        + (f" + {nce_weight:g} x symmetric InfoNCE (tau {nce_temperature:g}, in-batch pairs)" if nce_weight > 0 else ""),
-        "loss_kind": gl.kind, "ms": dataclasses.asdict(gl), "hard_negatives": n_hard,
+        + (f" + {spec.nce_weight:g} x symmetric InfoNCE (tau {spec.nce_temperature:g}, in-batch pairs)"
+           if spec.nce_weight > 0 else ""),
+        "loss_kind": gl.kind, "ms": dataclasses.asdict(gl), "hard_negatives": spec.n_hard,
         "init": _init_label(init),
-        "nce_weight": float(nce_weight), "nce_temperature": float(nce_temperature),
-        "ssl": bool(ssl), "ssl_weight": cfg.ssl_weight if ssl else 0.0, "ssl_warmup_epochs": cfg.warmup_epochs,
+        "nce_weight": spec.nce_weight, "nce_temperature": spec.nce_temperature,
+        "ssl": spec.ssl, "ssl_weight": cfg.ssl_weight if spec.ssl else 0.0, "ssl_warmup_epochs": cfg.warmup_epochs,
         "ema_momentum": cfg.ema_momentum, "teacher_temp": cfg.teacher_temp, "student_temp": cfg.student_temp,
-        "augmentation": {**AUGMENTATION, **aug_kw}, "seed": int(seed), "device": str(dev),
-        "num_threads": torch.get_num_threads(), "positive_radius": pos_r, "negative_radius": neg_r,
+        "augmentation": {**AUGMENTATION, **spec.aug_kw}, "seed": spec.seed, "device": str(spec.dev),
+        "num_threads": torch.get_num_threads(), "positive_radius": data.pos_r, "negative_radius": data.neg_r,
         "quick_val": {"eval_set": qv.eval_set if qv else None, "queries": len(qv.queries) if qv else 0,
                       "database": len(qv.database) if qv else 0, "rotated": True},
     }
 
-    torch.manual_seed(int(seed))
-    model = RetrievalModel(cfg)
+
+def _build_trainee(spec: _RunSpec, init: str | Path | None) -> _Trainee:
+    """The model from ``torch.manual_seed(seed)`` (or ``init``'s weights), the SSL objective, AdamW."""
+    torch.manual_seed(spec.seed)
+    model = RetrievalModel(spec.cfg)
     if init is not None:
-        _load_init(model, cfg, init)
+        _load_init(model, spec.cfg, init)
     objective = None
-    if ssl:
+    if spec.ssl:
         from model.network.objective import TrainingObjective
 
-        objective = TrainingObjective(model, cfg)
-        objective.to(dev)
+        objective = TrainingObjective(model, spec.cfg)
+        objective.to(spec.dev)
         params = list(objective.parameters())
     else:
-        model.to(dev)
+        model.to(spec.dev)
         params = list(model.parameters())
-    opt = torch.optim.AdamW(params, lr=float(lr), betas=(0.9, 0.999), weight_decay=float(weight_decay))
-    trained = objective if objective is not None else model
+    opt = torch.optim.AdamW(params, lr=spec.lr, betas=(0.9, 0.999), weight_decay=spec.weight_decay)
+    return _Trainee(model, objective, params, opt)
 
-    start_epoch, global_step, history, best, wall_prev = 0, 0, [], {"val/ar1": -1.0, "epoch": -1}, 0.0
-    bank = np.zeros((len(aerial.xy), cfg.descriptor_dim), np.float32)  # last descriptor per aerial submap
-    seen = np.zeros(len(aerial.xy), bool)
-    ck_path = out / CHECKPOINT
+
+def _start_state(spec: _RunSpec, hparams: dict[str, Any], trainee: _Trainee, n_aerial: int,
+                 resume: bool) -> _TrainState:
+    """A fresh state (and, without ``resume``, no old logs), or the checkpoint's when resuming from one
+    (loaded into ``trainee``; a checkpoint of a different run raises ``ValueError``)."""
+    state = _TrainState(0, 0, [], {"val/ar1": -1.0, "epoch": -1}, 0.0,
+                        np.zeros((n_aerial, spec.cfg.descriptor_dim), np.float32), np.zeros(n_aerial, bool))
+    ck_path = spec.out / CHECKPOINT
     if resume and ck_path.is_file():
-        ck = torch.load(ck_path, map_location=dev, weights_only=True)
+        ck = torch.load(ck_path, map_location=spec.dev, weights_only=True)
         if ck.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{ck_path}: not an agloc training checkpoint")
         old = {"loss_kind": "triplet", "hard_negatives": 0, "init": "random"}  # before these options existed
         same = {k: ck["hparams"].get(k, old.get(k)) for k in ("epochs", "steps_per_epoch", "batch_queries", "seed",
                                                               "ssl", "lr", "nce_weight", *old)}
         mine = {k: hparams[k] for k in same}
-        if same != mine or ck["config_name"] != cfg.name:
+        if same != mine or ck["config_name"] != spec.cfg.name:
             raise ValueError(f"{ck_path}: checkpoint of a different run ({same}, {ck['config_name']}); "
-                             f"this run: {mine}, {cfg.name}")
-        trained.load_state_dict(ck["state"])
-        opt.load_state_dict(ck["optimizer"])
-        start_epoch, global_step = int(ck["epoch"]), int(ck["global_step"])
-        history = json.loads(ck["history"])
-        best = json.loads(ck["best"])
-        wall_prev = float(ck["wall_s"])
+                             f"this run: {mine}, {spec.cfg.name}")
+        trainee.trained.load_state_dict(ck["state"])
+        trainee.opt.load_state_dict(ck["optimizer"])
+        state.start_epoch, state.global_step = int(ck["epoch"]), int(ck["global_step"])
+        state.history = json.loads(ck["history"])
+        state.best = json.loads(ck["best"])
+        state.wall_prev = float(ck["wall_s"])
         if "bank" in ck:
-            bank, seen = ck["bank"].numpy().copy(), ck["bank_seen"].numpy().copy()
+            state.bank, state.seen = ck["bank"].numpy().copy(), ck["bank_seen"].numpy().copy()
     elif not resume:
         for name in ("log.jsonl", "epochs.jsonl"):
-            (out / name).unlink(missing_ok=True)
+            (spec.out / name).unlink(missing_ok=True)
+    return state
 
-    from tqdm import tqdm
 
-    log = (out / "log.jsonl").open("a")
-    elog = (out / "epochs.jsonl").open("a")
+def _train_epochs(spec: _RunSpec, data: _TrainData, hparams: dict[str, Any], trainee: _Trainee,
+                  state: _TrainState, stop_after_epochs: int | None) -> float:
+    """Run the epochs from ``state.start_epoch`` (at most ``stop_after_epochs`` of them), appending to
+    ``log.jsonl`` / ``epochs.jsonl``; returns the ``time.time()`` (s) at which the epoch loop started."""
+    log = (spec.out / "log.jsonl").open("a")
+    elog = (spec.out / "epochs.jsonl").open("a")
     run_wall = time.time()
-    end_epoch = int(epochs) if stop_after_epochs is None else min(int(epochs), start_epoch + int(stop_after_epochs))
+    end_epoch = spec.epochs if stop_after_epochs is None else min(spec.epochs,
+                                                                  state.start_epoch + int(stop_after_epochs))
     try:
-        for epoch in range(start_epoch, end_epoch):
+        for epoch in range(state.start_epoch, end_epoch):
             t_epoch = time.time()
-            rng = np.random.default_rng([int(seed), epoch])
-            torch.manual_seed(int(seed) * 100003 + epoch)
-            trained.train()
-            perm = rng.permutation(usable)
-            sums: dict[str, float] = {}
-            bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{epochs}", disable=not progress,
-                       dynamic_ncols=True, leave=True)
-            for s in bar:
-                t0 = time.time()
-                qi = perm[s * bq : (s + 1) * bq]
-                pi = np.array([rng.choice(positives[i]) for i in qi], np.int64)
-                if n_hard:
-                    allowed = distant_mask(aerial, ground.xy[qi], ground.city[qi], neg_r)
-                    pi = np.concatenate([pi, pick_hard_negatives(bank, seen, pi, allowed, n_hard, rng)])
-                qpts = np.stack([augment(ground.points[i], rng, **aug_kw) for i in qi])
-                dpts = np.stack([augment(aerial.points[i], rng, **aug_kw) for i in pi])
-                pmask, nmask = pair_masks(ground.xy[qi], ground.city[qi], aerial.xy[pi], aerial.city[pi], pos_r, neg_r)
-                lr_now = lr_at(global_step, total_steps, float(lr))
-                for g in opt.param_groups:
-                    g["lr"] = lr_now
-                q_t = torch.from_numpy(qpts).to(dev)
-                d_t = torch.from_numpy(dpts).to(dev)
-                p_t = torch.from_numpy(pmask).to(dev)
-                n_t = torch.from_numpy(nmask).to(dev)
-                loss, desc, stats = objective_step(objective, model, q_t, d_t, p_t, n_t, margin=cfg.triplet_margin,
-                                                   ssl_weight=cfg.ssl_weight, nce_weight=float(nce_weight),
-                                                   nce_temperature=float(nce_temperature), global_loss=gl)
-                bank[pi] = desc[len(qi):].cpu().numpy()
-                seen[pi] = True
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                gnorm = float(torch.nn.utils.clip_grad_norm_(params, grad_clip)) if grad_clip else float("nan")
-                opt.step()
-                mom = objective.update_teacher(epoch) if objective is not None else None
-                global_step += 1
-                ent = [v for k, v in stats.items() if k.startswith("ssl/teacher_entropy@")]
-                rec = {"epoch": epoch, "step": s, "global_step": global_step, "lr": lr_now, "grad_norm": gnorm,
-                       "teacher_momentum": mom, "seconds": round(time.time() - t0, 4),
-                       **{k: (round(v, 6) if isinstance(v, float) else v) for k, v in stats.items()}}
-                if ent:
-                    rec["ssl/teacher_entropy"] = float(np.mean(ent))
-                log.write(json.dumps(rec) + "\n")
-                for k in ("loss/total", "loss/global", "loss/triplet", "loss/nce", "ssl/loss", "ssl/teacher_entropy",
-                          "triplet/active", "triplet/pos_dist", "triplet/neg_dist", "ms/pos_sim", "ms/neg_sim"):
-                    if k in rec:
-                        sums[k] = sums.get(k, 0.0) + float(rec[k])
-                post = {"loss": f"{rec['loss/total']:.4f}", "trip": f"{rec['loss/triplet']:.4f}"}
-                if "loss/nce" in rec:
-                    post["nce"] = f"{rec['loss/nce']:.3f}"
-                if "ssl/loss" in rec:
-                    post["ssl"] = f"{rec['ssl/loss']:.3f}"
-                    post["H_t"] = f"{rec.get('ssl/teacher_entropy', 0.0):.2f}"
-                bar.set_postfix(post)
-            bar.close()
-            log.flush()
-            erec: dict[str, Any] = {"epoch": epoch + 1, "steps": steps_per_epoch, "global_step": global_step,
-                                    **{f"mean/{k}": v / max(1, steps_per_epoch) for k, v in sums.items()}}
-            if qv is not None:
-                erec.update(quick_validate(model, qv, dev))
-            erec["seconds"] = round(time.time() - t_epoch, 2)
-            history.append(erec)
-            elog.write(json.dumps(erec) + "\n")
-            elog.flush()
-            if progress:
-                print(json.dumps(erec), flush=True)
-            is_best = qv is not None and erec["val/ar1"] > best["val/ar1"]
-            if is_best:
-                best = {"val/ar1": erec["val/ar1"], "epoch": epoch + 1}
-            wall = wall_prev + time.time() - run_wall
-            card = _card(data_root, build, cfg, hparams, history, wall, epoch + 1, global_step, ssl, seed)
-            if is_best:
-                from model.embed import save_model
-
-                save_model(model, cfg, out / "best.safetensors", {**card, "name": f"{cfg.name}-best",
-                                                                   "selected": "best quick-validation AR@1"})
-            _atomic_torch_save({
-                "format": CHECKPOINT_FORMAT, "config_name": cfg.name, "config": cfg.to_json(),
-                "hparams": {k: v for k, v in hparams.items() if isinstance(v, int | float | str | bool)},
-                "state": trained.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
-                "global_step": global_step, "history": json.dumps(history), "best": json.dumps(best),
-                "wall_s": wall, "torch_rng": torch.get_rng_state(),
-                "bank": torch.from_numpy(bank), "bank_seen": torch.from_numpy(seen),
-            }, ck_path)
+            sums = _run_epoch(spec, data, trainee, state, epoch, log)
+            _end_epoch(spec, data, hparams, trainee, state, epoch, sums, t_epoch, run_wall, elog)
     finally:
         log.close()
         elog.close()
+    return run_wall
 
-    wall = wall_prev + time.time() - run_wall
-    done = len(history) >= int(epochs)
-    summary: dict[str, Any] = {"out_dir": str(out), "config": cfg.name, "epochs_done": len(history),
-                               "epochs": int(epochs), "global_step": global_step, "finished": done,
-                               "history": history, "best": best, "hparams": hparams, "wall_s": round(wall, 1),
-                               "setup_s": round(run_wall - t_start, 1)}
+
+def _run_epoch(spec: _RunSpec, data: _TrainData, trainee: _Trainee, state: _TrainState, epoch: int,
+               log: TextIO) -> dict[str, float]:
+    """The steps of epoch ``epoch`` (0-based; its RNGs seeded from ``(seed, epoch)``), one ``log`` line
+    each; returns the sums over the steps of the :data:`_EPOCH_MEAN_FIELDS` present."""
+    from tqdm import tqdm
+
+    rng = np.random.default_rng([spec.seed, epoch])
+    torch.manual_seed(spec.seed * 100003 + epoch)
+    trainee.trained.train()
+    perm = rng.permutation(data.usable)
+    sums: dict[str, float] = {}
+    bar = tqdm(range(data.steps_per_epoch), desc=f"epoch {epoch + 1}/{spec.epochs}", disable=not spec.progress,
+               dynamic_ncols=True, leave=True)
+    for s in bar:
+        rec = _train_step(spec, data, trainee, state, epoch, s, perm[s * data.bq : (s + 1) * data.bq], rng)
+        log.write(json.dumps(rec) + "\n")
+        for k in _EPOCH_MEAN_FIELDS:
+            if k in rec:
+                sums[k] = sums.get(k, 0.0) + float(rec[k])
+        bar.set_postfix(_step_postfix(rec))
+    bar.close()
+    log.flush()
+    return sums
+
+
+def _sample_batch(spec: _RunSpec, data: _TrainData, state: _TrainState, qi: np.ndarray,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One step's batch for the ground rows ``qi (B,)``: returns the aerial rows ``pi (B + H,)`` int64 (a
+    random positive per query, then ``H`` hard negatives), the augmented clouds ``(B, N, 3)`` and
+    ``(B + H, N, 3)`` float32 and the ``(B, B + H)`` bool positive and negative masks."""
+    pi = np.array([rng.choice(data.positives[i]) for i in qi], np.int64)
+    if spec.n_hard:
+        allowed = distant_mask(data.aerial, data.ground.xy[qi], data.ground.city[qi], data.neg_r)
+        pi = np.concatenate([pi, pick_hard_negatives(state.bank, state.seen, pi, allowed, spec.n_hard, rng)])
+    qpts = np.stack([augment(data.ground.points[i], rng, **spec.aug_kw) for i in qi])
+    dpts = np.stack([augment(data.aerial.points[i], rng, **spec.aug_kw) for i in pi])
+    pmask, nmask = pair_masks(data.ground.xy[qi], data.ground.city[qi], data.aerial.xy[pi], data.aerial.city[pi],
+                              data.pos_r, data.neg_r)
+    return pi, qpts, dpts, pmask, nmask
+
+
+def _train_step(spec: _RunSpec, data: _TrainData, trainee: _Trainee, state: _TrainState, epoch: int, s: int,
+                qi: np.ndarray, rng: np.random.Generator) -> dict[str, Any]:
+    """Step ``s`` of ``epoch`` on the ground rows ``qi (B,)``: sample, forward, backward, optimiser and
+    teacher updates, descriptor bank update; returns the step's ``log.jsonl`` record."""
+    t0 = time.time()
+    cfg, opt, objective = spec.cfg, trainee.opt, trainee.objective
+    pi, qpts, dpts, pmask, nmask = _sample_batch(spec, data, state, qi, rng)
+    lr_now = lr_at(state.global_step, data.total_steps, spec.lr)
+    for g in opt.param_groups:
+        g["lr"] = lr_now
+    q_t, d_t, p_t, n_t = (torch.from_numpy(a).to(spec.dev) for a in (qpts, dpts, pmask, nmask))
+    loss, desc, stats = objective_step(objective, trainee.model, q_t, d_t, p_t, n_t, margin=cfg.triplet_margin,
+                                       ssl_weight=cfg.ssl_weight, nce_weight=spec.nce_weight,
+                                       nce_temperature=spec.nce_temperature, global_loss=spec.gl)
+    state.bank[pi] = desc[len(qi):].cpu().numpy()
+    state.seen[pi] = True
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    gnorm = float(torch.nn.utils.clip_grad_norm_(trainee.params, spec.grad_clip)) if spec.grad_clip else float("nan")
+    opt.step()
+    mom = objective.update_teacher(epoch) if objective is not None else None
+    state.global_step += 1
+    ent = [v for k, v in stats.items() if k.startswith("ssl/teacher_entropy@")]
+    rec = {"epoch": epoch, "step": s, "global_step": state.global_step, "lr": lr_now, "grad_norm": gnorm,
+           "teacher_momentum": mom, "seconds": round(time.time() - t0, 4),
+           **{k: (round(v, 6) if isinstance(v, float) else v) for k, v in stats.items()}}
+    if ent:
+        rec["ssl/teacher_entropy"] = float(np.mean(ent))
+    return rec
+
+
+def _step_postfix(rec: dict[str, Any]) -> dict[str, str]:
+    """The progress bar's fields of a step record (total, triplet, NCE and SSL losses, teacher entropy)."""
+    post = {"loss": f"{rec['loss/total']:.4f}", "trip": f"{rec['loss/triplet']:.4f}"}
+    if "loss/nce" in rec:
+        post["nce"] = f"{rec['loss/nce']:.3f}"
+    if "ssl/loss" in rec:
+        post["ssl"] = f"{rec['ssl/loss']:.3f}"
+        post["H_t"] = f"{rec.get('ssl/teacher_entropy', 0.0):.2f}"
+    return post
+
+
+def _end_epoch(spec: _RunSpec, data: _TrainData, hparams: dict[str, Any], trainee: _Trainee, state: _TrainState,
+               epoch: int, sums: dict[str, float], t_epoch: float, run_wall: float, elog: TextIO) -> None:
+    """After epoch ``epoch`` (0-based): quick validation, the ``epochs.jsonl`` line (printed with
+    ``progress``), ``best.safetensors`` on a new best AR@1, the checkpoint. ``t_epoch`` / ``run_wall``:
+    ``time.time()`` (s) at the epoch's / the epoch loop's start."""
+    cfg = spec.cfg
+    erec: dict[str, Any] = {"epoch": epoch + 1, "steps": data.steps_per_epoch, "global_step": state.global_step,
+                            **{f"mean/{k}": v / max(1, data.steps_per_epoch) for k, v in sums.items()}}
+    if data.qv is not None:
+        erec.update(quick_validate(trainee.model, data.qv, spec.dev))
+    erec["seconds"] = round(time.time() - t_epoch, 2)
+    state.history.append(erec)
+    elog.write(json.dumps(erec) + "\n")
+    elog.flush()
+    if spec.progress:
+        print(json.dumps(erec), flush=True)
+    is_best = data.qv is not None and erec["val/ar1"] > state.best["val/ar1"]
+    if is_best:
+        state.best = {"val/ar1": erec["val/ar1"], "epoch": epoch + 1}
+    wall = state.wall_prev + time.time() - run_wall
+    card = _card(spec.data_root, data.build, cfg, hparams, state.history, wall, epoch + 1, state.global_step,
+                 spec.ssl, spec.seed)
+    if is_best:
+        from model.embed import save_model
+
+        save_model(trainee.model, cfg, spec.out / "best.safetensors", {**card, "name": f"{cfg.name}-best",
+                                                                        "selected": "best quick-validation AR@1"})
+    _atomic_torch_save({
+        "format": CHECKPOINT_FORMAT, "config_name": cfg.name, "config": cfg.to_json(),
+        "hparams": {k: v for k, v in hparams.items() if isinstance(v, int | float | str | bool)},
+        "state": trainee.trained.state_dict(), "optimizer": trainee.opt.state_dict(), "epoch": epoch + 1,
+        "global_step": state.global_step, "history": json.dumps(state.history), "best": json.dumps(state.best),
+        "wall_s": wall, "torch_rng": torch.get_rng_state(),
+        "bank": torch.from_numpy(state.bank), "bank_seen": torch.from_numpy(state.seen),
+    }, spec.out / CHECKPOINT)
+
+
+def _finish(spec: _RunSpec, data: _TrainData, hparams: dict[str, Any], trainee: _Trainee, state: _TrainState,
+            t_start: float, run_wall: float) -> dict[str, Any]:
+    """Write ``summary.json`` (and ``final.safetensors`` once every epoch is done); returns the summary.
+    ``t_start`` / ``run_wall``: ``time.time()`` (s) at the call's / the epoch loop's start."""
+    cfg = spec.cfg
+    wall = state.wall_prev + time.time() - run_wall
+    done = len(state.history) >= spec.epochs
+    summary: dict[str, Any] = {"out_dir": str(spec.out), "config": cfg.name, "epochs_done": len(state.history),
+                               "epochs": spec.epochs, "global_step": state.global_step, "finished": done,
+                               "history": state.history, "best": state.best, "hparams": hparams,
+                               "wall_s": round(wall, 1), "setup_s": round(run_wall - t_start, 1)}
     if done:
         from model.embed import save_model
 
-        card = _card(data_root, build, cfg, hparams, history, wall, len(history), global_step, ssl, seed)
-        summary["model_hash"] = save_model(model, cfg, out / "final.safetensors",
+        card = _card(spec.data_root, data.build, cfg, hparams, state.history, wall, len(state.history),
+                     state.global_step, spec.ssl, spec.seed)
+        summary["model_hash"] = save_model(trainee.model, cfg, spec.out / "final.safetensors",
                                            {**card, "name": cfg.name, "selected": "final epoch"})
-        summary["weights"] = str(out / "final.safetensors")
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+        summary["weights"] = str(spec.out / "final.safetensors")
+    (spec.out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return summary
 
 

@@ -6,12 +6,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
-DEFAULT_URL = "http://127.0.0.1:8000"
+DEFAULT_URL = "http://127.0.0.1:8000"  # of `agloc localize` when neither --url nor AGLOC_URL is given
+
+
+class _WorkersRenamed(argparse.Action):
+    """``agloc serve --workers``: renamed ``--threads`` (it set threads; ``--workers`` means processes elsewhere)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        parser.error("--workers is now --threads (the CPU worker threads of the service; AGLOC_WORKERS is unchanged)")
 
 
 # -- agloc serve ----------------------------------------------------------------------------------------
@@ -22,7 +29,8 @@ def configure_serve(parser: argparse.ArgumentParser) -> None:
                              " `agloc catalog build`/`split` (or AGLOC_STORE)")
     parser.add_argument("--host", help="bind address (default 127.0.0.1, AGLOC_HOST)")
     parser.add_argument("--port", type=int, help="port (default 8000, AGLOC_PORT)")
-    parser.add_argument("--workers", type=int, help="CPU worker threads (default 2, AGLOC_WORKERS)")
+    parser.add_argument("--threads", dest="workers", type=int, metavar="N", help="CPU worker threads (default 2, AGLOC_WORKERS)")
+    parser.add_argument("--workers", action=_WorkersRenamed, help=argparse.SUPPRESS)
     parser.add_argument("--queue", type=int, help="jobs waiting before 503 (default 8, AGLOC_QUEUE)")
     parser.add_argument("--max-upload-mb", type=float, help="upload limit in MB (default 200, AGLOC_MAX_UPLOAD_MB)")
     parser.add_argument("--model", help="model name or path (default: the one the store's manifest names)")
@@ -61,16 +69,17 @@ def run_serve(args: argparse.Namespace) -> int:
 
 # -- agloc localize (client) ------------------------------------------------------------------------------
 def configure_localize(parser: argparse.ArgumentParser) -> None:
-    """Arguments of the ``agloc localize SCAN... --url URL`` client."""
+    """Arguments of the ``agloc localize SCAN... --url URL`` client; ``AGLOC_URL`` / ``AGLOC_API_KEY`` are read when
+    it runs (:class:`service.settings.ClientSettings`), not when the parser is built."""
     parser.add_argument("scans", nargs="+", type=Path, metavar="SCAN", help="PLY/PCD/LAS/LAZ scans in the sensor frame")
-    parser.add_argument("--url", default=os.environ.get("AGLOC_URL", DEFAULT_URL), help=f"service URL (default {DEFAULT_URL}, AGLOC_URL)")
+    parser.add_argument("--url", help=f"service URL (default: AGLOC_URL, else {DEFAULT_URL})")
     parser.add_argument("--top-k", type=int, default=5)
     parser.add_argument("--rerank", default="er", help="er (default), none, alpha_qe, superglobal")
     parser.add_argument("--k", type=int, help="ER neighbourhood (default: the store's)")
     parser.add_argument("--prior", nargs=3, type=float, metavar=("LAT", "LON", "RADIUS_M"), help="search only near here")
     parser.add_argument("--batch", action="store_true", help="send all scans in one /localize/batch (re-ranked jointly)")
     parser.add_argument("--no-verify", action="store_true", help="retrieval only: no registration, no pose")
-    parser.add_argument("--api-key", default=os.environ.get("AGLOC_API_KEY"), help="API key (AGLOC_API_KEY)")
+    parser.add_argument("--api-key", help="API key (default: AGLOC_API_KEY)")
     parser.add_argument("--json", action="store_true", help="print the JSON answers")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds per request")
 
@@ -107,18 +116,27 @@ def format_result(name: str, res: dict[str, Any]) -> str:
 def run_localize(args: argparse.Namespace) -> int:
     """POST each scan (or all, with --batch) and print tables or JSON; exit 1 on any HTTP error."""
     import httpx
+    from pydantic import ValidationError
 
+    from service.settings import ClientSettings
+
+    try:
+        client_settings = ClientSettings(**{k: v for k, v in {"url": args.url, "api_key": args.api_key}.items()
+                                            if v is not None})
+    except ValidationError as exc:
+        print(f"agloc localize: error: invalid settings: {exc}", file=sys.stderr)
+        return 2
     params: dict[str, Any] = {"top_k": args.top_k, "rerank": args.rerank, "verify": not args.no_verify}
     if args.k is not None:
         params["k"] = args.k
     if args.prior:
         params.update(prior_lat=args.prior[0], prior_lon=args.prior[1], prior_radius_m=args.prior[2])
-    headers = {"X-API-Key": args.api_key} if args.api_key else {}
+    headers = {"X-API-Key": client_settings.api_key} if client_settings.api_key else {}
     for p in args.scans:
         if not p.is_file():
             print(f"agloc localize: error: {p}: no such file", file=sys.stderr)
             return 2
-    url = args.url.rstrip("/")
+    url = (client_settings.url or DEFAULT_URL).rstrip("/")
     answers: list[tuple[str, dict[str, Any]]] = []
     status = 0
     try:

@@ -67,10 +67,21 @@ STATIC_FILES: dict[str, Path] = {"agloc/map.js": STATIC_DIR / "map.js", **_leafl
 MEDIA_TYPES = {".js": "text/javascript", ".css": "text/css", ".png": "image/png"}
 
 
-def _transparent_png() -> bytes:
+def _png(rgb: np.ndarray, alpha: np.ndarray) -> bytes:
+    """PNG bytes of ``rgb`` (3, H, W) uint8 with ``alpha`` (H, W) uint8 (a PNG has no georeference: rasterio's
+    warning about that is silenced)."""
+    import warnings
+
+    from rasterio.errors import NotGeoreferencedWarning
     from rio_tiler.utils import render
 
-    return render(np.zeros((3, TILE_PX, TILE_PX), np.uint8), np.zeros((TILE_PX, TILE_PX), np.uint8), img_format="PNG")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotGeoreferencedWarning)
+        return render(rgb, alpha, img_format="PNG")
+
+
+def _transparent_png() -> bytes:
+    return _png(np.zeros((3, TILE_PX, TILE_PX), np.uint8), np.zeros((TILE_PX, TILE_PX), np.uint8))
 
 
 def tile_latitude(y: float, z: int) -> float:
@@ -146,7 +157,6 @@ class MapRenderer:
 
     def _render(self, z: int, x: int, y: int) -> bytes:
         from rio_tiler.io import Reader
-        from rio_tiler.utils import render
 
         with Reader(self.dsm_path) as dsm_src, Reader(self.dtm_path) as dtm_src:
             if not dsm_src.tile_exists(x, y, z):
@@ -162,7 +172,7 @@ class MapRenderer:
         light = 0.35 + 0.65 * hillshade(surface, ground_pixel_m(y, z)) / flat  # 1 on flat ground
         rgb = tint(height) * light
         alpha = np.where(np.isfinite(surface[1:-1, 1:-1]), 255, 0).astype(np.uint8)
-        return render(np.clip(rgb, 0, 255).astype(np.uint8), alpha, img_format="PNG")
+        return _png(np.clip(rgb, 0, 255).astype(np.uint8), alpha)
 
 
 def pose_points(xyz: np.ndarray, pose: dict[str, Any], n_max: int, *, seed: int = 0) -> list[list[float]]:

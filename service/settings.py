@@ -19,6 +19,13 @@
 | rate_limit_per_min | ``AGLOC_RATE_LIMIT_PER_MIN`` | 0 = off (requests per minute per API key, or per client address) |
 | rate_limit_burst | ``AGLOC_RATE_LIMIT_BURST`` | 10 (requests allowed at once above the steady rate) |
 | cors_origins | ``AGLOC_CORS_ORIGINS`` | empty = no CORS headers; comma-separated origins, ``*`` for any |
+
+The ``agloc localize`` client reads its own two, through :class:`ClientSettings` when it runs:
+
+| setting | env | default |
+|---|---|---|
+| url | ``AGLOC_URL`` | none = ``service.commands.DEFAULT_URL`` (``http://127.0.0.1:8000``) |
+| api_key | ``AGLOC_API_KEY`` | none (no ``X-API-Key`` header) |
 """
 
 from __future__ import annotations
@@ -70,3 +77,12 @@ class ServiceSettings(BaseSettings):
     def max_upload_bytes(self) -> int:
         """The upload limit in bytes."""
         return int(self.max_upload_mb * 1_000_000)
+
+
+class ClientSettings(BaseSettings):
+    """Settings of the ``agloc localize`` client; ``AGLOC_URL`` and ``AGLOC_API_KEY``, read when it runs."""
+
+    model_config = SettingsConfigDict(env_prefix="AGLOC_", extra="ignore")
+
+    url: str | None = Field(None, description="service URL; none = the client's default")
+    api_key: str | None = Field(None, description="sent as X-API-Key")

@@ -404,7 +404,8 @@ def test_load_resources_and_model_hash_mismatch(store_dir: Path, world: Any, tmp
         assert r.status_code == 503 and "sha256" in r.json()["detail"]
 
 
-def test_cli_client_and_openapi_check(server: LiveServer, world: Any, tmp_path: Path, capsys: Any) -> None:
+def test_cli_client_and_openapi_check(server: LiveServer, world: Any, tmp_path: Path, capsys: Any,
+                                      monkeypatch: pytest.MonkeyPatch) -> None:
     import argparse
 
     from service.commands import configure_localize, configure_openapi, run_localize, run_openapi
@@ -417,6 +418,12 @@ def test_cli_client_and_openapi_check(server: LiveServer, world: Any, tmp_path: 
     assert run_localize(p.parse_args([str(scan), "--url", server.url, "--rerank", "none"])) == 0
     out = capsys.readouterr().out
     assert truth in out and "estimate:" in out and "confidence" in out
+    monkeypatch.setenv("AGLOC_URL", server.url)  # after the parser was built: read when the command runs
+    assert run_localize(p.parse_args([str(scan), "--rerank", "none"])) == 0
+    assert truth in capsys.readouterr().out
+    monkeypatch.setenv("AGLOC_URL", "http://127.0.0.1:9")  # --url beats the environment
+    assert run_localize(p.parse_args([str(scan), "--url", server.url, "--rerank", "none"])) == 0
+    capsys.readouterr()
     assert run_localize(p.parse_args([str(scan), str(scan), "--url", server.url, "--batch", "--json"])) == 0
     assert len(json.loads(capsys.readouterr().out)) == 1  # same name twice → one key
     (tmp_path / "bad.ply").write_bytes(b"nope")
@@ -425,6 +432,20 @@ def test_cli_client_and_openapi_check(server: LiveServer, world: Any, tmp_path: 
     q = argparse.ArgumentParser()
     configure_openapi(q)
     assert run_openapi(q.parse_args(["--check", "--out", str(REPO / "openapi" / "openapi.json")])) == 0
+
+
+def test_cli_serve_threads_flag(capsys: Any) -> None:
+    import argparse
+
+    from service.commands import configure_serve
+
+    p = argparse.ArgumentParser()
+    configure_serve(p)
+    assert p.parse_args(["s", "--threads", "3"]).workers == 3  # → ServiceSettings.workers (threads)
+    assert "--threads" in p.format_help() and "--workers" not in p.format_help()
+    with pytest.raises(SystemExit):
+        p.parse_args(["s", "--workers", "3"])  # --workers means processes elsewhere: a clear error, not threads
+    assert "--workers is now --threads" in capsys.readouterr().err
 
 
 def test_settings_from_env(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -290,6 +290,23 @@ def test_cli_hard_preset_and_flags() -> None:
     assert j["difficulty"]["georef_offset_m"] == 0.9 and json.loads(json.dumps(j)) == j
 
 
+def test_cli_out_and_progress_flags() -> None:
+    import argparse
+
+    from indexer.synth.commands import configure, out_from_args
+
+    ap = argparse.ArgumentParser()
+    configure(ap)
+    assert out_from_args(ap.parse_args(["--out", "a/c"])) == "a/c"
+    assert out_from_args(ap.parse_args(["a/c"])) == "a/c"  # the older positional spelling
+    assert Path(out_from_args(ap.parse_args(["a/c", "--out", "a/c/"]))) == Path("a/c")  # the same folder twice
+    for argv, match in ((["a", "--out", "b"], "two output folders"), ([], "required")):
+        with pytest.raises(ValueError, match=match):
+            out_from_args(ap.parse_args(argv))
+    assert ap.parse_args(["x", "--no-progress"]).no_progress and ap.parse_args(["x", "--quiet"]).no_progress
+    assert not ap.parse_args(["x"]).no_progress
+
+
 # ---------------------------------------------------------------- variety (issue 14 item 1)
 
 

@@ -32,7 +32,7 @@ echo "== small store (host venv, shipped model)"
 mkdir -p "$WORK"
 if [ ! -f "$WORK/store/manifest.json" ]; then
   rm -rf "$WORK/city" "$WORK/store"
-  $VENV_AGLOC synth "$WORK/city" --seed 4242 --size 250 --trajectory-km 0.3 --quiet
+  $VENV_AGLOC synth "$WORK/city" --seed 4242 --size 250 --trajectory-km 0.3 --no-progress
   $VENV_AGLOC index "$WORK/city/als" --out "$WORK/store" --city ctest --no-progress
 fi
 chmod -R a+rX "$WORK"

@@ -13,7 +13,7 @@ city() {  # name, then agloc synth options
   local name=$1; shift
   if [ -f "$CITIES/$name/ground/poses.csv" ]; then echo "$name: exists"; return; fi
   local t0=$SECONDS
-  "$AG" synth "$CITIES/$name" --quiet "$@"
+  "$AG" synth "$CITIES/$name" --no-progress "$@"
   echo "$name: $((SECONDS - t0)) s"
 }
 # training: styles grid/irregular/parks/river/hills/mixed; scanners vlp16/hdl32/os64/van32

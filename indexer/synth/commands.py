@@ -1,4 +1,6 @@
-"""``agloc synth OUT --seed 0 --size 1000 [--difficulty hard] [--scanner vlp16] [--style mixed] …``.
+"""``agloc synth --out CITY --seed 0 --size 1000 [--difficulty hard] [--scanner vlp16] [--style mixed] …``.
+
+The output folder may also be given as a positional (``agloc synth CITY …``, the older spelling).
 
 Generates a synthetic city (see :mod:`indexer.synth`) with a progress bar and prints a summary.
 Every :class:`~indexer.synth.config.Difficulty` field is a flag (``--georef-offset-m 0.5``,
@@ -16,7 +18,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     """Add the ``synth`` arguments to ``parser``."""
     from indexer.synth.config import DIFFICULTY_PRESETS, SCANNER_PROFILES, STYLES, Difficulty
 
-    parser.add_argument("out", help="output folder (CITY); created if missing")
+    parser.add_argument("out", nargs="?", default=None, metavar="CITY",
+                        help="output folder, created if missing (same as --out; give one of the two)")
+    parser.add_argument("--out", dest="out_opt", default=None, metavar="CITY",
+                        help="output folder, created if missing")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--size", type=float, default=1000.0, help="city edge in metres (default 1000)")
     parser.add_argument("--density", type=float, default=14.0, help="ALS pulse density, pts/m² (default 14)")
@@ -47,7 +52,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
         g.add_argument("--" + f.name.replace("_", "-"), dest="dif_" + f.name, type=type(f.default), default=None,
                        metavar="X", help=f"(none: {f.default}, hard: {getattr(DIFFICULTY_PRESETS['hard'], f.name)})")
     parser.add_argument("--render", action="store_true", help="also write city_top.png and a submap PNG")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", "--quiet", dest="no_progress", action="store_true",
+                        help="no progress bar (--quiet: deprecated alias)")
+
+
+def out_from_args(args: argparse.Namespace) -> str:
+    """The output folder from the positional ``CITY`` or ``--out``; ValueError if neither, or both and they differ."""
+    from pathlib import Path
+
+    pos, opt = args.out, args.out_opt
+    if pos is None and opt is None:
+        raise ValueError("the output folder is required: --out CITY")
+    if pos is not None and opt is not None and Path(pos) != Path(opt):
+        raise ValueError(f"two output folders given: CITY {pos!r} and --out {opt!r}")
+    return opt if opt is not None else pos
 
 
 def config_from_args(args: argparse.Namespace):
@@ -77,11 +95,12 @@ def run(args: argparse.Namespace) -> int:
     from indexer.synth import generate_city
 
     try:
+        out = out_from_args(args)
         cfg = config_from_args(args)
     except ValueError as exc:
-        raise SystemExit(f"agloc synth: {exc}") from None
+        raise SystemExit(f"agloc synth: error: {exc}") from None
     t = time.perf_counter()
-    info = generate_city(args.out, seed=args.seed, config=cfg, render=args.render, progress=not args.quiet)
+    info = generate_city(out, seed=args.seed, config=cfg, render=args.render, progress=not args.no_progress)
     dt = time.perf_counter() - t
     print(f"city {info.out_dir}: {info.size_m:.0f} m x {info.size_m:.0f} m, seed {info.seed}, "
           f"EPSG:{info.epsg if info.epsg else '(WKT)'}, style {cfg.style}, scanner {cfg.scanner}, "
