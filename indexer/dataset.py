@@ -378,29 +378,9 @@ def build_dataset(
     }
     train_dirs = [Path(d) for d in city_dirs_train]
     test_dirs = [Path(d) for d in city_dirs_test]
-    names = [d.name for d in train_dirs + test_dirs]
-    if len(set(names)) != len(names):
-        raise InvalidPointCloud(f"city directory names must be unique, got {names}")
-    for d in train_dirs + test_dirs:
-        if not (d / "als").is_dir():
-            raise InvalidPointCloud(f"{d}: not a synthetic city (no als/ folder)")
-
-    train_results: list[CityResult] = []
-    splits: dict[str, dict[str, list[str]]] = {}
-    for d in train_dirs:
-        trajs = [r["trajectory"] for r in read_poses(d)]
-        explicit = None
-        if test_trajectories is not None:
-            explicit = [t.split(":", 1)[1] if ":" in t else t for t in test_trajectories
-                        if ":" not in t or t.split(":", 1)[0] == d.name]
-        tr, te = split_trajectories(trajs, explicit, test_fraction)
-        splits[d.name] = {"train": tr, "test": te}
-        train_results.append(_process_city(d, out, p, set(tr) | set(te)))
-    test_results = []
-    for d in test_dirs:
-        trajs = sorted({r["trajectory"] for r in read_poses(d)})
-        splits[d.name] = {"train": [], "test": trajs}
-        test_results.append(_process_city(d, out, p, set(trajs)))
+    _check_city_dirs(train_dirs + test_dirs)
+    train_results, test_results, splits = _process_cities(train_dirs, test_dirs, out, p, test_trajectories,
+                                                          test_fraction)
 
     # Training catalogue: all aerial submaps of the train cities, then their training ground submaps.
     train_aerial = [e for r in train_results for e in r.aerial]
@@ -408,33 +388,30 @@ def build_dataset(
     train_entries = train_aerial + train_ground
     _dump(training_catalog(train_entries, positive_radius, neg_r, write_negatives=write_negatives),
           out / TRAIN_PICKLE)
-    # Evaluation sets: within-city test trajectories, then held-out cities.
-    eval_sets: list[tuple[str, list[SubmapEntry], list[SubmapEntry]]] = []
-    for r in train_results:
-        qs = [e for e in r.ground if e.trajectory in splits[r.name]["test"]]
-        if qs:
-            eval_sets.append((f"{r.name} (within-city: {', '.join(splits[r.name]['test'])})", r.aerial, qs))
-    for r in test_results:
-        eval_sets.append((f"{r.name} (held-out city)", r.aerial, r.ground))
+    eval_sets = _evaluation_sets(train_results, test_results, splits)
     databases, queries = evaluation_catalogs([(db, qs) for _, db, qs in eval_sets], positive_radius)
     _dump(databases, out / EVAL_DATABASE_PICKLE)
     _dump(queries, out / EVAL_QUERY_PICKLE)
     _write_sequence_csvs(out, [e for r in train_results + test_results for e in r.aerial + r.ground])
 
-    def city_summary(r: CityResult, role: str) -> dict:
-        return {
-            "role": role, "seed": r.seed, "aerial": len(r.aerial), "ground": len(r.ground),
-            "skipped_aerial": len(r.skipped_aerial), "skipped_ground": len(r.skipped_ground),
-            "skipped": (r.skipped_aerial + r.skipped_ground)[:200], "split": splits[r.name],
-        }
+    params = {**p, "positive_radius": positive_radius, "negative_radius": neg_r,
+              "test_fraction": test_fraction, "write_negatives": write_negatives}
+    training = {"aerial": len(train_aerial), "ground": len(train_ground), "total": len(train_entries)}
+    return _write_summary(out, params, train_results, test_results, splits, training, eval_sets, queries)
 
+
+def _write_summary(
+    out: Path, params: dict, train_results: list[CityResult], test_results: list[CityResult],
+    splits: dict[str, dict[str, list[str]]], training: dict[str, int],
+    eval_sets: list[tuple[str, list[SubmapEntry], list[SubmapEntry]]], queries: list[dict[int, dict]],
+) -> dict:
+    """Write ``out/build.json`` (parameters, per-city counts, training counts, evaluation sets); returns it."""
     summary = {
         "format": "CS-Campus3D (PointNetVLAD pickles, float64 4096x3 .bin)",
-        "params": {**p, "positive_radius": positive_radius, "negative_radius": neg_r,
-                   "test_fraction": test_fraction, "write_negatives": write_negatives},
-        "cities": {**{r.name: city_summary(r, "train") for r in train_results},
-                   **{r.name: city_summary(r, "test") for r in test_results}},
-        "training": {"aerial": len(train_aerial), "ground": len(train_ground), "total": len(train_entries)},
+        "params": params,
+        "cities": {**{r.name: _city_summary(r, "train", splits) for r in train_results},
+                   **{r.name: _city_summary(r, "test", splits) for r in test_results}},
+        "training": training,
         "evaluation_sets": [
             {"index": k, "name": n, "database": len(db), "queries": len(qs),
              "queries_with_positive": sum(1 for q in queries[k].values() if q[k])}
@@ -444,6 +421,68 @@ def build_dataset(
     }
     (out / BUILD_JSON).write_text(json.dumps(summary, indent=2, default=_json_default))
     return summary
+
+
+def _check_city_dirs(dirs: list[Path]) -> None:
+    """Raise :class:`InvalidPointCloud` unless the city folder names are unique and each has ``als/``."""
+    names = [d.name for d in dirs]
+    if len(set(names)) != len(names):
+        raise InvalidPointCloud(f"city directory names must be unique, got {names}")
+    for d in dirs:
+        if not (d / "als").is_dir():
+            raise InvalidPointCloud(f"{d}: not a synthetic city (no als/ folder)")
+
+
+def _explicit_test_trajectories(city: str, test_trajectories: Sequence[str] | None) -> list[str] | None:
+    """The ``test_trajectories`` names that apply to ``city`` (``city:name`` or bare ``name``); None if unset."""
+    if test_trajectories is None:
+        return None
+    return [t.split(":", 1)[1] if ":" in t else t for t in test_trajectories
+            if ":" not in t or t.split(":", 1)[0] == city]
+
+
+def _process_cities(
+    train_dirs: list[Path], test_dirs: list[Path], out: Path, p: dict,
+    test_trajectories: Sequence[str] | None, test_fraction: float,
+) -> tuple[list[CityResult], list[CityResult], dict[str, dict[str, list[str]]]]:
+    """Preprocess the train cities (trajectories split train/test) then the held-out cities (all test);
+    returns (train results, test results, ``{city: {"train": [...], "test": [...]}}``)."""
+    train_results: list[CityResult] = []
+    splits: dict[str, dict[str, list[str]]] = {}
+    for d in train_dirs:
+        trajs = [r["trajectory"] for r in read_poses(d)]
+        tr, te = split_trajectories(trajs, _explicit_test_trajectories(d.name, test_trajectories), test_fraction)
+        splits[d.name] = {"train": tr, "test": te}
+        train_results.append(_process_city(d, out, p, set(tr) | set(te)))
+    test_results = []
+    for d in test_dirs:
+        trajs = sorted({r["trajectory"] for r in read_poses(d)})
+        splits[d.name] = {"train": [], "test": trajs}
+        test_results.append(_process_city(d, out, p, set(trajs)))
+    return train_results, test_results, splits
+
+
+def _evaluation_sets(
+    train_results: list[CityResult], test_results: list[CityResult], splits: dict[str, dict[str, list[str]]]
+) -> list[tuple[str, list[SubmapEntry], list[SubmapEntry]]]:
+    """``[(name, aerial database, ground queries), ...]``: within-city test trajectories, then held-out cities."""
+    eval_sets: list[tuple[str, list[SubmapEntry], list[SubmapEntry]]] = []
+    for r in train_results:
+        qs = [e for e in r.ground if e.trajectory in splits[r.name]["test"]]
+        if qs:
+            eval_sets.append((f"{r.name} (within-city: {', '.join(splits[r.name]['test'])})", r.aerial, qs))
+    for r in test_results:
+        eval_sets.append((f"{r.name} (held-out city)", r.aerial, r.ground))
+    return eval_sets
+
+
+def _city_summary(r: CityResult, role: str, splits: dict[str, dict[str, list[str]]]) -> dict:
+    """One city's entry in ``build.json``: role, seed, counts, the first 200 skips and its split."""
+    return {
+        "role": role, "seed": r.seed, "aerial": len(r.aerial), "ground": len(r.ground),
+        "skipped_aerial": len(r.skipped_aerial), "skipped_ground": len(r.skipped_ground),
+        "skipped": (r.skipped_aerial + r.skipped_ground)[:200], "split": splits[r.name],
+    }
 
 
 def _json_default(o: object) -> object:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +56,23 @@ DESIGN_CHOICES: dict[str, str] = {
 }
 
 
+def _canonical_header(path: Path) -> None:
+    """Rewrite a ``.safetensors`` file's JSON header with sorted keys, so that the same tensors and
+    metadata always give the same bytes (and model hash): the writer orders the metadata keys at random.
+    The header is the file's first ``8 + n`` bytes (``n`` little-endian u64, then JSON padded with spaces
+    to a multiple of 8); tensor offsets are relative to the data after it, so they do not change."""
+    import struct
+
+    raw = path.read_bytes()
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8 : 8 + n])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode("utf-8")
+    text += b" " * (-len(text) % 8)
+    tmp = path.with_suffix(".safetensors.tmp")
+    tmp.write_bytes(struct.pack("<Q", len(text)) + text + raw[8 + n :])
+    os.replace(tmp, path)
+
+
 def save_model(model: RetrievalModel, config: NetworkConfig, path: str | Path, card: dict[str, Any] | None = None) -> str:
     """Write ``path`` (``.safetensors``) and its JSON model card beside it; returns the model hash.
 
@@ -66,6 +84,7 @@ def save_model(model: RetrievalModel, config: NetworkConfig, path: str | Path, c
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
     save_file(state, str(path), metadata={"format": CARD_FORMAT, "config": config.to_json()})
+    _canonical_header(path)
     digest = sha256_file(path)
     full = dict(card or {})
     full.update(

@@ -411,6 +411,55 @@ def _database_graph(embedder: Any, data: EvalSetData, fd: np.ndarray, k: int, ca
     return cache[key]
 
 
+def _estimate_figures(est: dict[str, np.ndarray], est_init: dict[str, np.ndarray], ratios: np.ndarray,
+                      r1_ok: np.ndarray) -> dict[str, Any]:
+    """The result's ``estimate`` block from the ER and initial estimates (``(Q,)`` arrays, m), the ``(Q,)``
+    density ratios and the ``(Q,)`` bool rank-1-correct flags."""
+    n = len(r1_ok)
+    radius = calibrate_radius(est["error_m"], 0.9) if n else float("nan")
+    return {
+        "method": f"fuse_position on the single-query ER shortlist (top_n {DEFAULT_TOP_N}, support 100 m)",
+        "median_error_m": float(np.median(est["error_m"])) if n else None,
+        "median_rank1_error_m": float(np.median(est["rank1_error_m"])) if n else None,
+        "median_error_initial_m": float(np.median(est_init["error_m"])) if n else None,
+        "radius_m_90": radius,
+        "coverage_at_radius": coverage_of(est["error_m"], radius) if n else None,
+        "coverage_at_100m": coverage_of(est["error_m"], 100.0) if n else None,
+        "max_density_ratio": None,
+        **confidence_figures(est["confidence"], r1_ok),
+        "density_ratio_median_rank1_correct": float(np.nanmedian(ratios[r1_ok])) if r1_ok.any() else None,
+        "density_ratio_median_rank1_wrong": float(np.nanmedian(ratios[~r1_ok])) if (~r1_ok).any() else None,
+    }
+
+
+def _per_query_lists(est: dict[str, np.ndarray], ratios: np.ndarray, r1_ok: np.ndarray) -> dict[str, list[Any]]:
+    """The result's ``per_query`` lists (full precision: the out-of-area calibration and figures use them)."""
+    return {"error_m": est["error_m"].round(2).tolist(),
+            "fusion_confidence": est["confidence"].tolist(),
+            "confidence": est["confidence"].tolist(),
+            "density_ratio": [None if np.isnan(r) else float(r) for r in ratios],
+            "rank1_correct": r1_ok.tolist()}
+
+
+def _write_eval_outputs(result: dict[str, Any], data: EvalSetData, out_dir: str | Path, tag: str, plots: bool) -> None:
+    """Set ``result["tag"]`` (and ``["figures"]`` when ``plots``), write the plots and ``<tag>.json`` into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    result["tag"] = tag
+    if plots:
+        methods = result["methods"]
+        title = f"{result['embedder']} on {data.name}, {result['heading']}, k={result['k']}"
+        result["figures"] = {
+            "recall_curve": str(plot_recall_curves({LABELS[m]: v["curve"] for m, v in methods.items()},
+                                                   out / f"{tag}_recall_curve.png", title)),
+            "recall_map": str(plot_recall_map(data.q_xy, data.d_xy,
+                                              {LABELS[m]: methods[m]["first_hit"] for m in ("initial", "er_single",
+                                                                                           "er_joint")},
+                                              out / f"{tag}_recall_map.png", title)),
+        }
+    (out / f"{tag}.json").write_text(json.dumps(result, indent=1) + "\n")
+
+
 def evaluate(
     embedder: Any,
     data_root: str | Path,
@@ -435,7 +484,6 @@ def evaluate(
     ds = _dataset(data_root, cache)
     idx = resolve_eval_set(data_root, eval_set, len(ds.eval_sets))
     data = _eval_set(data_root, idx, cache)
-    name = data.name
     emb_key = getattr(embedder, "model_hash", id(embedder))
     t0 = time.time()
     fd = _database_descriptors(embedder, data, cache)
@@ -452,50 +500,20 @@ def evaluate(
     r1_ok = np.array([h == 1 for h in methods["er_single"]["first_hit"]], bool)
     # the pipeline's density_ratio, on the eval's own cosine matrix (the same rows; keeps its float bits)
     ratios = density_ratios(dists["initial"], graph) if len(fq) else np.zeros(0)
-    radius = calibrate_radius(est["error_m"], 0.9) if len(fq) else float("nan")
     result: dict[str, Any] = {
-        "embedder": getattr(embedder, "name", "?"), "model_hash": str(emb_key), "eval_set": idx, "eval_set_name": name,
+        "embedder": getattr(embedder, "name", "?"), "model_hash": str(emb_key), "eval_set": idx,
+        "eval_set_name": data.name,
         "heading": "unknown (random seeded yaw)" if rotate_queries else "aligned (east/north frame)",
         "rotate_queries": bool(rotate_queries), "seed": int(seed), "k": int(k), "shortlist": int(shortlist),
         "n_queries": len(fq), "n_database": len(fd), "baseline_params": BASELINES if baselines else {},
         "seconds": {"embed_database": round(t_db, 2), "embed_queries": round(t_q, 2), **secs},
         "methods": methods,
-        "estimate": {
-            "method": f"fuse_position on the single-query ER shortlist (top_n {DEFAULT_TOP_N}, support 100 m)",
-            "median_error_m": float(np.median(est["error_m"])) if len(fq) else None,
-            "median_rank1_error_m": float(np.median(est["rank1_error_m"])) if len(fq) else None,
-            "median_error_initial_m": float(np.median(est_init["error_m"])) if len(fq) else None,
-            "radius_m_90": radius,
-            "coverage_at_radius": coverage_of(est["error_m"], radius) if len(fq) else None,
-            "coverage_at_100m": coverage_of(est["error_m"], 100.0) if len(fq) else None,
-            "max_density_ratio": None,
-            **confidence_figures(est["confidence"], r1_ok),
-            "density_ratio_median_rank1_correct": float(np.nanmedian(ratios[r1_ok])) if r1_ok.any() else None,
-            "density_ratio_median_rank1_wrong": float(np.nanmedian(ratios[~r1_ok])) if (~r1_ok).any() else None,
-        },
-        # full precision: the out-of-area calibration and figures are computed from these lists
-        "per_query": {"error_m": est["error_m"].round(2).tolist(),
-                      "fusion_confidence": est["confidence"].tolist(),
-                      "confidence": est["confidence"].tolist(),
-                      "density_ratio": [None if np.isnan(r) else float(r) for r in ratios],
-                      "rank1_correct": r1_ok.tolist()},
+        "estimate": _estimate_figures(est, est_init, ratios, r1_ok),
+        "per_query": _per_query_lists(est, ratios, r1_ok),
     }
     if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
         tag = tag or f"set{idx}_{'rot' if rotate_queries else 'aligned'}_{getattr(embedder, 'name', 'model')}"
-        result["tag"] = tag
-        if plots:
-            title = f"{result['embedder']} on {name}, {result['heading']}, k={k}"
-            result["figures"] = {
-                "recall_curve": str(plot_recall_curves({LABELS[m]: v["curve"] for m, v in methods.items()},
-                                                       out / f"{tag}_recall_curve.png", title)),
-                "recall_map": str(plot_recall_map(data.q_xy, data.d_xy,
-                                                  {LABELS[m]: methods[m]["first_hit"] for m in ("initial", "er_single",
-                                                                                               "er_joint")},
-                                                  out / f"{tag}_recall_map.png", title)),
-            }
-        (out / f"{tag}.json").write_text(json.dumps(result, indent=1) + "\n")
+        _write_eval_outputs(result, data, out_dir, tag, plots)
     return result
 
 

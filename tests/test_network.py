@@ -193,6 +193,36 @@ def test_embedder_save_load_same_embeddings(tmp_path: Path) -> None:
     assert emb.dim == emb.descriptor_dim == 256
     assert load_any("scancontext").name == "scancontext"
     assert load_any(tmp_path / "m1.safetensors", device="cpu").model_hash == h1
+    assert save_model(model, cfg, tmp_path / "again.safetensors", {}) == h1
+
+
+def test_saved_weights_bytes_do_not_depend_on_header_key_order(tmp_path: Path) -> None:
+    """The safetensors writer orders the metadata keys at random (per process): save_model rewrites the
+    header canonically, so the same weights always hash the same."""
+    import json
+    import struct
+
+    from model.embed import _canonical_header
+
+    torch.manual_seed(0)
+    cfg = get_config("tiny")
+    path = tmp_path / "m.safetensors"
+    save_model(RetrievalModel(cfg), cfg, path, {})
+    raw = path.read_bytes()
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8 : 8 + n])
+    variants = []
+    for order in (sorted, lambda keys: sorted(keys, reverse=True)):
+        h = {k: header[k] for k in order(header)}
+        h["__metadata__"] = {k: header["__metadata__"][k] for k in order(header["__metadata__"])}
+        text = json.dumps(h).encode()
+        text += b" " * (-len(text) % 8)
+        p = tmp_path / f"{len(variants)}.safetensors"
+        p.write_bytes(struct.pack("<Q", len(text)) + text + raw[8 + n :])
+        _canonical_header(p)
+        variants.append(p.read_bytes())
+    assert variants[0] == variants[1] == raw
+    assert Embedder.load(path, device="cpu").config == cfg
 
 
 def test_embedder_rejects_bad_input_and_tampered_weights(tmp_path: Path) -> None:

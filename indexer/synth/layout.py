@@ -254,6 +254,25 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
     park_share = max(dif.park_share, 0.35) if style == "parks" else dif.park_share
     nd = max(1, int(round(size_m / 350.0)))
     edge = size_m / nd
+    districts = _make_districts(rng, nd, edge)
+    _apply_style(districts, style, srng)
+    if style == "river":
+        terrain.river = _random_river(srng, size_m)
+    objects = _PlanObjects(rng, srng, park_share=park_share, square_share=dif.square_share)
+    for d in districts:
+        objects.fill_district(d, edge)
+    plan = objects.plan(size_m, terrain, districts)
+    plan.slabs = _overhangs(np.random.default_rng([int(seed), 13]), plan.parts, dif.overhang_share)
+    if terrain.river is not None:
+        _clear_river(plan)
+    n_traj = n_trajectories or int(np.clip(round(trajectory_km / 0.6), 1, 6))
+    plan.walks = _make_walks(rng, plan, trajectory_km * 1000.0 / n_traj, n_traj)
+    _temporal_changes(rng, plan, dif, np.random.default_rng([int(seed), 14]))
+    return plan
+
+
+def _make_districts(rng: np.random.Generator, nd: int, edge: float) -> list[District]:
+    """The ``nd × nd`` grid of districts, each ``edge`` metres square, with random grids and kinds."""
     districts: list[District] = []
     for i in range(nd):
         for j in range(nd):
@@ -268,31 +287,43 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
             districts.append(District(x0=i * edge, y0=j * edge, x1=(i + 1) * edge, y1=(j + 1) * edge,
                                       angle=angle, sx=sx, sy=sy, hw=rng.uniform(4.0, 6.0), kind=kind,
                                       ou=rng.uniform(0, sx), ov=rng.uniform(0, sy)))
-    _apply_style(districts, style, srng)
-    if style == "river":
-        terrain.river = _random_river(srng, size_m)
+    return districts
 
-    parts = _Tables("cx", "cy", "lx", "ly", "ang", "h", "roof", "ridge", "bid", "epoch")
-    trees = _Tables("x", "y", "trunk_h", "trunk_r", "crown_rx", "crown_rz", "epoch")
-    boxes = _Tables("cx", "cy", "cz", "lx", "ly", "lz", "ang", "kind", "epoch")
-    poles = _Tables("x", "y", "h", "r")
-    squares: set[tuple[int, int, int]] = set()
-    free_slots: list[tuple[float, float, float]] = []
-    bid = 0
 
-    def add_tree(x: float, y: float, big: float = 1.0) -> None:
+class _PlanObjects:
+    """Accumulates the plan's object tables (buildings, trees, boxes, poles) district by district.
+
+    ``rng`` is the plan's main stream and ``srng`` the style-extras stream; the methods draw from them
+    in the plan's historical order, so the same seed gives the same city.
+    """
+
+    def __init__(self, rng: np.random.Generator, srng: np.random.Generator, *,
+                 park_share: float, square_share: float) -> None:
+        self.rng, self.srng = rng, srng
+        self.park_share, self.square_share = park_share, square_share
+        self.parts = _Tables("cx", "cy", "lx", "ly", "ang", "h", "roof", "ridge", "bid", "epoch")
+        self.trees = _Tables("x", "y", "trunk_h", "trunk_r", "crown_rx", "crown_rz", "epoch")
+        self.boxes = _Tables("cx", "cy", "cz", "lx", "ly", "lz", "ang", "kind", "epoch")
+        self.poles = _Tables("x", "y", "h", "r")
+        self.squares: set[tuple[int, int, int]] = set()
+        self.free_slots: list[tuple[float, float, float]] = []
+        self.bid = 0
+
+    def plan(self, size_m: float, terrain: Terrain, districts: list[District]) -> CityPlan:
+        """The :class:`CityPlan` holding the accumulated tables (no slabs, walks or changes yet)."""
+        return CityPlan(size_m=size_m, terrain=terrain, districts=districts, parts=self.parts.arrays(),
+                        trees=self.trees.arrays(), boxes=self.boxes.arrays(), poles=self.poles.arrays(),
+                        free_slots=np.array(self.free_slots, dtype=np.float64).reshape(-1, 3))
+
+    def add_tree(self, x: float, y: float, big: float = 1.0) -> None:
+        """One tree at ``(x, y)`` (metres), its size scaled by ``big``."""
+        rng = self.rng
         rx = rng.uniform(2.0, 4.5) * big
-        trees.add(x, y, rng.uniform(2.5, 4.0), rng.uniform(0.15, 0.3) * big, rx, rx * rng.uniform(0.8, 1.2), 0)
+        self.trees.add(x, y, rng.uniform(2.5, 4.0), rng.uniform(0.15, 0.3) * big, rx, rx * rng.uniform(0.8, 1.2), 0)
 
-    def add_building(d: District, cu: float, cv: float, w: float, dep: float, ang_off: float) -> None:
-        nonlocal bid
-        ang_off += math.radians(srng.uniform(-d.tilt_deg, d.tilt_deg)) if d.tilt_deg else 0.0
-        if d.house is not None:  # suburban: the same house on every lot
-            wf, df, h, rf = d.house
-            parts.add(*(float(v) for v in d.to_world(cu, cv)), w * wf, dep * df, d.angle + ang_off, h, 1,
-                      min(w * wf, dep * df) * rf, bid, 0)
-            bid += 1
-            return
+    def _building_style(self, d: District) -> tuple[str, float, int]:
+        """Footprint kind, height (m) and roof (0 flat / 1 gable) of a new building in ``d``."""
+        rng, srng = self.rng, self.srng
         if d.kind == "industrial":
             fp = str(srng.choice(["rect", "L"], p=[0.8, 0.2]))
             h = srng.uniform(6, 12)
@@ -309,114 +340,146 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
             fp = str(rng.choice(["rect", "L"], p=[0.7, 0.3]))
             h = rng.uniform(4, 8)
             roof = int(rng.random() < 0.85)
+        return fp, h, roof
+
+    def add_building(self, d: District, cu: float, cv: float, w: float, dep: float, ang_off: float) -> None:
+        """One building on a ``w × dep`` lot centred at grid coordinates ``(cu, cv)`` of ``d`` (metres)."""
+        ang_off += math.radians(self.srng.uniform(-d.tilt_deg, d.tilt_deg)) if d.tilt_deg else 0.0
+        if d.house is not None:  # suburban: the same house on every lot
+            wf, df, h, rf = d.house
+            self.parts.add(*(float(v) for v in d.to_world(cu, cv)), w * wf, dep * df, d.angle + ang_off, h, 1,
+                           min(w * wf, dep * df) * rf, self.bid, 0)
+            self.bid += 1
+            return
+        fp, h, roof = self._building_style(d)
         c, s = math.cos(ang_off), math.sin(ang_off)
-        for pu, pv, lu, lv in _rect_parts(rng, fp, w, dep):
+        for pu, pv, lu, lv in _rect_parts(self.rng, fp, w, dep):
             uu, vv = cu + c * pu - s * pv, cv + s * pu + c * pv
             x, y = d.to_world(uu, vv)
-            ridge = min(lu, lv) * (rng.uniform(0.25, 0.45) if d.kind != "industrial" else 0.1) if roof else 0.0
-            parts.add(float(x), float(y), lu, lv, d.angle + ang_off, h, roof, ridge, bid, 0)
-        bid += 1
+            ridge = min(lu, lv) * (self.rng.uniform(0.25, 0.45) if d.kind != "industrial" else 0.1) if roof else 0.0
+            self.parts.add(float(x), float(y), lu, lv, d.angle + ang_off, h, roof, ridge, self.bid, 0)
+        self.bid += 1
 
-    for d in districts:
+    def fill_district(self, d: District, edge: float) -> None:
+        """All blocks of ``d``'s grid (``edge`` m district), then trees along the district margins."""
         _ensure_blocks(d, edge)
         ks = np.arange(math.floor((-edge - d.ou) / d.sx) - 1, math.ceil((edge - d.ou) / d.sx) + 2)
         ls = np.arange(math.floor((-edge - d.ov) / d.sy) - 1, math.ceil((edge - d.ov) / d.sy) + 2)
-        inset = d.hw + SIDEWALK_M
         for k in ks[:-1]:
             for m in ls[:-1]:
-                u0, u1 = d.grid_u(k) + inset, d.grid_u(k + 1) - inset
-                v0, v1 = d.grid_v(m) + inset, d.grid_v(m + 1) - inset
-                cu_, cv_ = np.array([u0, u1, u1, u0]), np.array([v0, v0, v1, v1])
-                wx, wy = d.to_world(cu_, cv_)
-                if not np.all(d.inside(wx, wy, 8.0)):
-                    # partly outside the district: open land with scattered trees where inside
-                    if d.inside(np.mean(wx), np.mean(wy), 0.0):
-                        for _ in range(int((u1 - u0) * (v1 - v0) / 300)):
-                            x, y = d.to_world(rng.uniform(u0, u1), rng.uniform(v0, v1))
-                            if d.inside(x, y, 10.0):
-                                add_tree(float(x), float(y), rng.uniform(0.8, 1.3))
-                    continue
-                d.blocks.add((int(k), int(m)))
-                bw, bd = u1 - u0, v1 - v0
-                mv = (v0 + v1) / 2
-                r = rng.random()
-                if r >= park_share and r < park_share + dif.square_share:  # open square
-                    squares.add((int(k), int(m), id(d)))
-                elif r < park_share:  # park
-                    for _ in range(int(bw * bd / 120)):
-                        x, y = d.to_world(rng.uniform(u0 + 2, u1 - 2), rng.uniform(v0 + 2, v1 - 2))
-                        add_tree(float(x), float(y), rng.uniform(0.8, 1.4))
-                elif d.kind == "residential":
-                    for side in (-1, 1):
-                        dep = bd / 2
-                        u = u0
-                        while u < u1 - 12:
-                            lw = min(d.lot_w or rng.uniform(14, 24), u1 - u)
-                            lot_cv = mv + side * dep / 2
-                            add_building(d, u + lw / 2, lot_cv + side * dep * 0.1, lw * 0.75, dep * 0.5, 0.0)
-                            tx, ty = d.to_world(u + lw * rng.uniform(0.2, 0.8), mv + side * rng.uniform(1, 3))
-                            if rng.random() < 0.7:
-                                add_tree(float(tx), float(ty))
-                            # hedge or fence along the street-side lot edge
-                            ev = v0 + 0.4 if side < 0 else v1 - 0.4
-                            hx, hy = d.to_world(u + lw / 2, ev)
-                            if rng.random() < 0.5:
-                                boxes.add(float(hx), float(hy), 0, lw - 2.5, 0.8, rng.uniform(1.0, 1.8), d.angle, 0, 0)
-                            else:
-                                boxes.add(float(hx), float(hy), 0, lw - 2.5, 0.08, rng.uniform(1.0, 1.6), d.angle, 1, 0)
-                            u += lw
-                else:
-                    nb = 1 if (d.kind in ("downtown", "industrial") and rng.random() < 0.5) else int(rng.integers(2, 4))
-                    lw = bw / nb
-                    for b in range(nb):
-                        add_building(d, u0 + lw * (b + 0.5), mv, lw * rng.uniform(0.75, 0.92),
-                                     bd * rng.uniform(0.7, 0.92), 0.0)
-                # street furniture along the 4 block sides (each street gets both sides from its 2 blocks)
-                for (a0, a1, fixed, along_u, sgn) in ((u0, u1, v0, True, -1), (u0, u1, v1, True, 1),
-                                                      (v0, v1, u0, False, -1), (v0, v1, u1, False, 1)):
-                    off = SIDEWALK_M - FURNITURE_OFFSET_M
-                    car_off = SIDEWALK_M + 1.1
-                    t = a0 + rng.uniform(3, 8)
-                    while t < a1 - 3:
-                        f = fixed + sgn * off
-                        x, y = d.to_world(t, f) if along_u else d.to_world(f, t)
-                        if (rng.random() < _STREET_TREE_P.get(d.kind, 0.75)) and (k, m, id(d)) not in squares:
-                            add_tree(float(x), float(y), 0.9)
-                        t += rng.uniform(8, 15)
-                    t = a0 + rng.uniform(5, 15)
-                    while t < a1 - 5:
-                        f = fixed + sgn * off
-                        x, y = d.to_world(t, f) if along_u else d.to_world(f, t)
-                        poles.add(float(x), float(y), rng.uniform(5, 8), 0.12)
-                        t += rng.uniform(25, 40)
-                    t = a0 + 5
-                    while t < a1 - 8:
-                        f = fixed + sgn * car_off
-                        x, y = d.to_world(t + 2.3, f) if along_u else d.to_world(f, t + 2.3)
-                        ang = d.angle + (0.0 if along_u else math.pi / 2)
-                        if rng.random() < 0.45:
-                            boxes.add(float(x), float(y), 0, 4.5, 1.8, rng.uniform(1.4, 1.7), ang, 2, 0)
-                        else:
-                            free_slots.append((float(x), float(y), ang))
-                        t += 6.5
-        # trees on the district margins (arterials/parks)
+                self._fill_block(d, k, m)
+        self._margin_trees(d)
+
+    def _fill_block(self, d: District, k: np.integer, m: np.integer) -> None:
+        """Block ``(k, m)`` of ``d``: open land if cut by the district edge, else contents and furniture."""
+        inset = d.hw + SIDEWALK_M
+        u0, u1 = d.grid_u(k) + inset, d.grid_u(k + 1) - inset
+        v0, v1 = d.grid_v(m) + inset, d.grid_v(m + 1) - inset
+        cu_, cv_ = np.array([u0, u1, u1, u0]), np.array([v0, v0, v1, v1])
+        wx, wy = d.to_world(cu_, cv_)
+        if not np.all(d.inside(wx, wy, 8.0)):
+            # partly outside the district: open land with scattered trees where inside
+            if d.inside(np.mean(wx), np.mean(wy), 0.0):
+                for _ in range(int((u1 - u0) * (v1 - v0) / 300)):
+                    x, y = d.to_world(self.rng.uniform(u0, u1), self.rng.uniform(v0, v1))
+                    if d.inside(x, y, 10.0):
+                        self.add_tree(float(x), float(y), self.rng.uniform(0.8, 1.3))
+            return
+        d.blocks.add((int(k), int(m)))
+        self._block_contents(d, k, m, u0, u1, v0, v1)
+        # street furniture along the 4 block sides (each street gets both sides from its 2 blocks)
+        for (a0, a1, fixed, along_u, sgn) in ((u0, u1, v0, True, -1), (u0, u1, v1, True, 1),
+                                              (v0, v1, u0, False, -1), (v0, v1, u1, False, 1)):
+            self._street_side(d, (k, m, id(d)) not in self.squares, a0, a1, fixed, along_u, sgn)
+
+    def _block_contents(self, d: District, k: np.integer, m: np.integer,
+                        u0: float, u1: float, v0: float, v1: float) -> None:
+        """Square, park, houses or buildings inside the block ``[u0, u1] × [v0, v1]`` (grid metres)."""
+        rng = self.rng
+        bw, bd = u1 - u0, v1 - v0
+        mv = (v0 + v1) / 2
+        r = rng.random()
+        if r >= self.park_share and r < self.park_share + self.square_share:  # open square
+            self.squares.add((int(k), int(m), id(d)))
+        elif r < self.park_share:  # park
+            for _ in range(int(bw * bd / 120)):
+                x, y = d.to_world(rng.uniform(u0 + 2, u1 - 2), rng.uniform(v0 + 2, v1 - 2))
+                self.add_tree(float(x), float(y), rng.uniform(0.8, 1.4))
+        elif d.kind == "residential":
+            for side in (-1, 1):
+                self._house_row(d, side, u0, u1, v0, v1)
+        else:
+            nb = 1 if (d.kind in ("downtown", "industrial") and rng.random() < 0.5) else int(rng.integers(2, 4))
+            lw = bw / nb
+            for b in range(nb):
+                self.add_building(d, u0 + lw * (b + 0.5), mv, lw * rng.uniform(0.75, 0.92),
+                                  bd * rng.uniform(0.7, 0.92), 0.0)
+
+    def _house_row(self, d: District, side: int, u0: float, u1: float, v0: float, v1: float) -> None:
+        """Houses with garden trees and a hedge or fence on one half (``side`` ±1) of a residential block."""
+        rng = self.rng
+        dep = (v1 - v0) / 2
+        mv = (v0 + v1) / 2
+        u = u0
+        while u < u1 - 12:
+            lw = min(d.lot_w or rng.uniform(14, 24), u1 - u)
+            lot_cv = mv + side * dep / 2
+            self.add_building(d, u + lw / 2, lot_cv + side * dep * 0.1, lw * 0.75, dep * 0.5, 0.0)
+            tx, ty = d.to_world(u + lw * rng.uniform(0.2, 0.8), mv + side * rng.uniform(1, 3))
+            if rng.random() < 0.7:
+                self.add_tree(float(tx), float(ty))
+            # hedge or fence along the street-side lot edge
+            ev = v0 + 0.4 if side < 0 else v1 - 0.4
+            hx, hy = d.to_world(u + lw / 2, ev)
+            if rng.random() < 0.5:
+                self.boxes.add(float(hx), float(hy), 0, lw - 2.5, 0.8, rng.uniform(1.0, 1.8), d.angle, 0, 0)
+            else:
+                self.boxes.add(float(hx), float(hy), 0, lw - 2.5, 0.08, rng.uniform(1.0, 1.6), d.angle, 1, 0)
+            u += lw
+
+    def _street_side(self, d: District, trees_ok: bool, a0: float, a1: float, fixed: float,
+                     along_u: bool, sgn: int) -> None:
+        """Street trees (if ``trees_ok``), poles and parked cars / free slots along one block side.
+
+        The side runs from ``a0`` to ``a1`` along u (``along_u``) or v at grid coordinate ``fixed``;
+        ``sgn`` (±1) points from the block towards the street (grid metres).
+        """
+        rng = self.rng
+        off = SIDEWALK_M - FURNITURE_OFFSET_M
+        car_off = SIDEWALK_M + 1.1
+        t = a0 + rng.uniform(3, 8)
+        while t < a1 - 3:
+            f = fixed + sgn * off
+            x, y = d.to_world(t, f) if along_u else d.to_world(f, t)
+            if (rng.random() < _STREET_TREE_P.get(d.kind, 0.75)) and trees_ok:
+                self.add_tree(float(x), float(y), 0.9)
+            t += rng.uniform(8, 15)
+        t = a0 + rng.uniform(5, 15)
+        while t < a1 - 5:
+            f = fixed + sgn * off
+            x, y = d.to_world(t, f) if along_u else d.to_world(f, t)
+            self.poles.add(float(x), float(y), rng.uniform(5, 8), 0.12)
+            t += rng.uniform(25, 40)
+        t = a0 + 5
+        while t < a1 - 8:
+            f = fixed + sgn * car_off
+            x, y = d.to_world(t + 2.3, f) if along_u else d.to_world(f, t + 2.3)
+            ang = d.angle + (0.0 if along_u else math.pi / 2)
+            if rng.random() < 0.45:
+                self.boxes.add(float(x), float(y), 0, 4.5, 1.8, rng.uniform(1.4, 1.7), ang, 2, 0)
+            else:
+                self.free_slots.append((float(x), float(y), ang))
+            t += 6.5
+
+    def _margin_trees(self, d: District) -> None:
+        """Trees on the district margins (arterials/parks), 3 m inside the district edge."""
+        rng = self.rng
         for _ in range(int((d.x1 - d.x0) * 4 / 12)):
             side = int(rng.integers(0, 4))
             a = rng.uniform(0, 1)
             x = d.x0 + 3 + (d.x1 - d.x0 - 6) * a if side < 2 else (d.x0 + 3 if side == 2 else d.x1 - 3)
             y = (d.y0 + 3 if side == 0 else d.y1 - 3) if side < 2 else d.y0 + 3 + (d.y1 - d.y0 - 6) * a
-            add_tree(float(x), float(y), 1.1)
-
-    plan = CityPlan(size_m=size_m, terrain=terrain, districts=districts, parts=parts.arrays(),
-                    trees=trees.arrays(), boxes=boxes.arrays(), poles=poles.arrays(),
-                    free_slots=np.array(free_slots, dtype=np.float64).reshape(-1, 3))
-    plan.slabs = _overhangs(np.random.default_rng([int(seed), 13]), plan.parts, dif.overhang_share)
-    if terrain.river is not None:
-        _clear_river(plan)
-    n_traj = n_trajectories or int(np.clip(round(trajectory_km / 0.6), 1, 6))
-    plan.walks = _make_walks(rng, plan, trajectory_km * 1000.0 / n_traj, n_traj)
-    _temporal_changes(rng, plan, dif, np.random.default_rng([int(seed), 14]))
-    return plan
+            self.add_tree(float(x), float(y), 1.1)
 
 
 def _n_full_blocks(d: District, edge: float) -> int:

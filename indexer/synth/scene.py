@@ -65,6 +65,28 @@ class Scene:
     crown: np.ndarray  # (T,) bool, partly transparent
 
 
+class _SceneParts:
+    """Accumulates triangle batches ``(T, 3, 3)`` with class, reflectance and crown flag, in order."""
+
+    def __init__(self) -> None:
+        self.tris: list[np.ndarray] = []
+        self.cls: list[np.ndarray] = []
+        self.refl: list[np.ndarray] = []
+        self.crown: list[np.ndarray] = []
+
+    def add(self, t: np.ndarray, c: int, r: float | np.ndarray, is_crown: bool = False) -> None:
+        """Append triangles ``t`` (T, 3, 3) of ASPRS class ``c`` with reflectance ``r`` (scalar or (T,))."""
+        self.tris.append(t)
+        self.cls.append(np.full(len(t), c, np.uint8))
+        self.refl.append(np.broadcast_to(np.asarray(r, np.float32), (len(t),)).astype(np.float32))
+        self.crown.append(np.full(len(t), is_crown))
+
+    def scene(self) -> Scene:
+        """All batches concatenated into one :class:`Scene`."""
+        return Scene(triangles=np.concatenate(self.tris).astype(np.float32), cls=np.concatenate(self.cls),
+                     refl=np.concatenate(self.refl), crown=np.concatenate(self.crown))
+
+
 def build_scene(plan: CityPlan, epoch: str, *, terrain_step_m: float = 4.0, margin_m: float = 60.0,
                 crown_scale: float = 1.0) -> Scene:
     """Mesh the plan for ``epoch`` (``"als"`` or ``"ground"``): objects of that epoch and of both.
@@ -74,86 +96,103 @@ def build_scene(plan: CityPlan, epoch: str, *, terrain_step_m: float = 4.0, marg
     """
     keep_code = EPOCH_CODES[epoch]
     tpl = _templates()
-    tris: list[np.ndarray] = []
-    cls: list[np.ndarray] = []
-    refl: list[np.ndarray] = []
-    crown: list[np.ndarray] = []
-    H = plan.terrain.height
+    out = _SceneParts()
+    _add_terrain(out, plan, terrain_step_m, margin_m)
+    _add_buildings(out, plan, tpl, keep_code)
+    _add_trees(out, plan, tpl, keep_code, crown_scale)
+    _add_boxes(out, plan, tpl, keep_code)
+    po = plan.poles
+    if po["x"].size:
+        x, y = po["x"], po["y"]
+        out.add(_instance(tpl["cyl"], np.stack([po["r"], po["r"], po["h"] + 0.3], 1), np.zeros_like(x),
+                          np.stack([x, y, plan.terrain.height(x, y) - 0.3], 1)), CLASS_OTHER, 0.4)
+    return out.scene()
 
-    def add(t: np.ndarray, c: int, r: float | np.ndarray, is_crown: bool = False) -> None:
-        tris.append(t)
-        cls.append(np.full(len(t), c, np.uint8))
-        refl.append(np.broadcast_to(np.asarray(r, np.float32), (len(t),)).astype(np.float32))
-        crown.append(np.full(len(t), is_crown))
 
-    # terrain heightfield
-    g = np.arange(-margin_m, plan.size_m + margin_m + 1e-9, terrain_step_m)
+def _add_terrain(out: _SceneParts, plan: CityPlan, step_m: float, margin_m: float) -> None:
+    """Terrain heightfield on a ``step_m`` grid reaching ``margin_m`` beyond the city (metres)."""
+    g = np.arange(-margin_m, plan.size_m + margin_m + 1e-9, step_m)
     X, Y = np.meshgrid(g, g, indexing="ij")
-    Z = H(X, Y)
+    Z = plan.terrain.height(X, Y)
     P = np.stack([X, Y, Z], axis=-1)
     a, b, c, d = P[:-1, :-1], P[1:, :-1], P[1:, 1:], P[:-1, 1:]
     terr = np.concatenate([np.stack([a, b, c], axis=-2).reshape(-1, 3, 3),
                            np.stack([a, c, d], axis=-2).reshape(-1, 3, 3)])
-    add(terr, CLASS_GROUND, 0.3)
+    out.add(terr, CLASS_GROUND, 0.3)
 
-    def add_slabs(base_of: dict[float, float]) -> None:
-        sl = plan.slabs
-        if not sl or sl["bid"].size == 0:
-            return
-        m = np.isin(sl["bid"], list(base_of))
-        if not np.any(m):
-            return
-        z0 = np.array([base_of[b] for b in sl["bid"][m].tolist()]) + sl["z"][m]
-        add(_instance(tpl["box"], np.stack([sl["lx"][m], sl["ly"][m], sl["lz"][m]], 1), sl["ang"][m],
+
+def _add_slabs(out: _SceneParts, plan: CityPlan, tpl: dict[str, np.ndarray], base_of: dict[float, float]) -> None:
+    """Overhang slabs of the buildings in ``base_of`` (building id -> base height, metres)."""
+    sl = plan.slabs
+    if not sl or sl["bid"].size == 0:
+        return
+    m = np.isin(sl["bid"], list(base_of))
+    if not np.any(m):
+        return
+    z0 = np.array([base_of[b] for b in sl["bid"][m].tolist()]) + sl["z"][m]
+    out.add(_instance(tpl["box"], np.stack([sl["lx"][m], sl["ly"][m], sl["lz"][m]], 1), sl["ang"][m],
                       np.stack([sl["cx"][m], sl["cy"][m], z0], 1)), CLASS_BUILDING, 0.3)
 
+
+def _add_buildings(out: _SceneParts, plan: CityPlan, tpl: dict[str, np.ndarray], keep_code: int) -> None:
+    """Walls, gable roofs and overhang slabs of the building parts of epoch ``keep_code`` or both."""
     p = plan.parts
     sel = (p["epoch"] == 0) | (p["epoch"] == keep_code)
-    if np.any(sel):
-        cx, cy, lx, ly, ang = p["cx"][sel], p["cy"][sel], p["lx"][sel], p["ly"][sel], p["ang"][sel]
-        # a building's parts share one base height and eave height
-        bids = p["bid"][sel]
-        zc = H(cx, cy)
-        base = np.zeros_like(zc)
-        for u in np.unique(bids):
-            m = bids == u
-            base[m] = zc[m].min()
-        h = p["h"][sel]
-        walls = _instance(tpl["box"], np.stack([lx, ly, h + 1.5], 1), ang, np.stack([cx, cy, base - 1.5], 1))
-        add(walls, CLASS_BUILDING, 0.35)
-        g_ = p["roof"][sel] > 0
-        if np.any(g_):
-            along = lx[g_] >= ly[g_]
-            sx = np.where(along, lx[g_], ly[g_])
-            sy = np.where(along, ly[g_], lx[g_])
-            gang = ang[g_] + np.where(along, 0.0, math.pi / 2)
-            roofs = _instance(tpl["gable"], np.stack([sx, sy, p["ridge"][sel][g_]], 1), gang,
-                              np.stack([cx[g_], cy[g_], base[g_] + h[g_]], 1))
-            add(roofs, CLASS_BUILDING, 0.2)
-        add_slabs(dict(zip(bids.tolist(), base.tolist(), strict=True)))
+    if not np.any(sel):
+        return
+    cx, cy, lx, ly, ang = p["cx"][sel], p["cy"][sel], p["lx"][sel], p["ly"][sel], p["ang"][sel]
+    # a building's parts share one base height and eave height
+    bids = p["bid"][sel]
+    zc = plan.terrain.height(cx, cy)
+    base = np.zeros_like(zc)
+    for u in np.unique(bids):
+        m = bids == u
+        base[m] = zc[m].min()
+    h = p["h"][sel]
+    walls = _instance(tpl["box"], np.stack([lx, ly, h + 1.5], 1), ang, np.stack([cx, cy, base - 1.5], 1))
+    out.add(walls, CLASS_BUILDING, 0.35)
+    g_ = p["roof"][sel] > 0
+    if np.any(g_):
+        along = lx[g_] >= ly[g_]
+        sx = np.where(along, lx[g_], ly[g_])
+        sy = np.where(along, ly[g_], lx[g_])
+        gang = ang[g_] + np.where(along, 0.0, math.pi / 2)
+        roofs = _instance(tpl["gable"], np.stack([sx, sy, p["ridge"][sel][g_]], 1), gang,
+                          np.stack([cx[g_], cy[g_], base[g_] + h[g_]], 1))
+        out.add(roofs, CLASS_BUILDING, 0.2)
+    _add_slabs(out, plan, tpl, dict(zip(bids.tolist(), base.tolist(), strict=True)))
 
+
+def _add_trees(out: _SceneParts, plan: CityPlan, tpl: dict[str, np.ndarray], keep_code: int,
+               crown_scale: float) -> None:
+    """Trunks and crowns (radii × ``crown_scale``) of the trees of epoch ``keep_code`` or both."""
     t = plan.trees
     sel = (t["epoch"] == 0) | (t["epoch"] == keep_code)
-    if np.any(sel):
-        x, y = t["x"][sel], t["y"][sel]
-        z = H(x, y)
-        th, tr, rx, rz = t["trunk_h"][sel], t["trunk_r"][sel], t["crown_rx"][sel], t["crown_rz"][sel]
-        if crown_scale != 1.0:
-            rx, rz = rx * crown_scale, rz * crown_scale
-        trunks = _instance(tpl["cyl"], np.stack([tr, tr, th + rz], 1), np.zeros_like(x), np.stack([x, y, z - 0.3], 1))
-        add(trunks, CLASS_VEG, 0.45)
-        ang = np.arange(len(x)) * 0.7
-        crowns = _instance(tpl["ico"], np.stack([rx, rx * 0.9, rz], 1), ang, np.stack([x, y, z + th + rz], 1))
-        add(crowns, CLASS_VEG, 0.55, is_crown=True)
+    if not np.any(sel):
+        return
+    x, y = t["x"][sel], t["y"][sel]
+    z = plan.terrain.height(x, y)
+    th, tr, rx, rz = t["trunk_h"][sel], t["trunk_r"][sel], t["crown_rx"][sel], t["crown_rz"][sel]
+    if crown_scale != 1.0:
+        rx, rz = rx * crown_scale, rz * crown_scale
+    trunks = _instance(tpl["cyl"], np.stack([tr, tr, th + rz], 1), np.zeros_like(x), np.stack([x, y, z - 0.3], 1))
+    out.add(trunks, CLASS_VEG, 0.45)
+    ang = np.arange(len(x)) * 0.7
+    crowns = _instance(tpl["ico"], np.stack([rx, rx * 0.9, rz], 1), ang, np.stack([x, y, z + th + rz], 1))
+    out.add(crowns, CLASS_VEG, 0.55, is_crown=True)
 
+
+def _add_boxes(out: _SceneParts, plan: CityPlan, tpl: dict[str, np.ndarray], keep_code: int) -> None:
+    """Hedges, fences and cars (body + cabin) of epoch ``keep_code`` or both."""
+    H = plan.terrain.height
     bx = plan.boxes
     sel = (bx["epoch"] == 0) | (bx["epoch"] == keep_code)
     for kind, cl, r in ((0, CLASS_VEG, 0.5), (1, CLASS_OTHER, 0.4)):
         m = sel & (bx["kind"] == kind)
         if np.any(m):
             x, y = bx["cx"][m], bx["cy"][m]
-            add(_instance(tpl["box"], np.stack([bx["lx"][m], bx["ly"][m], bx["lz"][m] + 0.3], 1), bx["ang"][m],
-                          np.stack([x, y, H(x, y) - 0.3], 1)), cl, r)
+            out.add(_instance(tpl["box"], np.stack([bx["lx"][m], bx["ly"][m], bx["lz"][m] + 0.3], 1), bx["ang"][m],
+                              np.stack([x, y, H(x, y) - 0.3], 1)), cl, r)
     m = sel & (bx["kind"] == 2)
     if np.any(m):
         x, y, hz, ang = bx["cx"][m], bx["cy"][m], bx["lz"][m], bx["ang"][m]
@@ -162,17 +201,8 @@ def build_scene(plan: CityPlan, epoch: str, *, terrain_step_m: float = 4.0, marg
                          np.stack([x, y, z + 0.25], 1))
         cabin = _instance(tpl["box"], np.stack([0.55 * bx["lx"][m], 0.9 * bx["ly"][m], 0.45 * hz - 0.25], 1), ang,
                           np.stack([x, y, z + 0.25 + 0.55 * hz], 1))
-        add(body, CLASS_OTHER, 0.6)
-        add(cabin, CLASS_OTHER, 0.6)
-
-    po = plan.poles
-    if po["x"].size:
-        x, y = po["x"], po["y"]
-        add(_instance(tpl["cyl"], np.stack([po["r"], po["r"], po["h"] + 0.3], 1), np.zeros_like(x),
-                      np.stack([x, y, H(x, y) - 0.3], 1)), CLASS_OTHER, 0.4)
-
-    return Scene(triangles=np.concatenate(tris).astype(np.float32), cls=np.concatenate(cls),
-                 refl=np.concatenate(refl), crown=np.concatenate(crown))
+        out.add(body, CLASS_OTHER, 0.6)
+        out.add(cabin, CLASS_OTHER, 0.6)
 
 
 @dataclass
