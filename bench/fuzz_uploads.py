@@ -283,10 +283,13 @@ class RssSampler:
     def _run(self) -> None:
         while self.pid is not None and not self._stop.is_set():
             own = _rss_kb(self.pid)
-            tree = own + sum(_rss_kb(k) for k in _descendants(self.pid))
-            self.peak_mb = max(self.peak_mb, own / 1024)
-            self.peak_tree_mb = max(self.peak_tree_mb, tree / 1024)
+            self._sample(own / 1024, (own + sum(_rss_kb(k) for k in _descendants(self.pid))) / 1024)
             self._stop.wait(self.every_s)
+
+    def _sample(self, own_mb: float, tree_mb: float) -> None:
+        """One sample: VmRSS of the process and of it with its descendants, MB (subclasses record more)."""
+        self.peak_mb = max(self.peak_mb, own_mb)
+        self.peak_tree_mb = max(self.peak_tree_mb, tree_mb)
 
     def __enter__(self) -> RssSampler:
         self._thread.start()

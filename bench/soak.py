@@ -149,32 +149,20 @@ def open_fds(pid: int) -> int:
         return 0
 
 
-class ProcSampler:
+class ProcSampler(fz.RssSampler):
     """Samples (seconds since start, VmRSS MB, RSS MB with descendants, open fds, RssAnon MB) of ``pid`` every
     ``every_s`` (RssAnon: the heap; the rest of VmRSS is mostly the store's memory-mapped files)."""
 
     def __init__(self, pid: int, every_s: float = 5.0) -> None:
-        self.pid, self.every_s = pid, every_s
+        super().__init__(pid, every_s)
         self.samples: list[tuple[float, float, float, int, float]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._t0 = time.monotonic()
 
-    def _run(self) -> None:
-        t0 = time.monotonic()
-        while not self._stop.is_set():
-            own = fz._rss_kb(self.pid)
-            tree = own + sum(fz._rss_kb(k) for k in fz._descendants(self.pid))
-            self.samples.append((time.monotonic() - t0, own / 1024, tree / 1024, open_fds(self.pid),
-                                 status_mb(self.pid, "RssAnon")))
-            self._stop.wait(self.every_s)
-
-    def __enter__(self) -> ProcSampler:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join(timeout=10)
+    def _sample(self, own_mb: float, tree_mb: float) -> None:
+        super()._sample(own_mb, tree_mb)
+        assert self.pid is not None
+        self.samples.append((time.monotonic() - self._t0, own_mb, tree_mb, open_fds(self.pid),
+                             status_mb(self.pid, "RssAnon")))
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -207,11 +207,6 @@ def _close_roof_holes(tall: np.ndarray, nan: np.ndarray, neighbours: int, passes
     return tall
 
 
-def edge_band(ndsm: np.ndarray, res: float, cfg: RegistrationConfig = DEFAULT_REGISTRATION) -> np.ndarray:
-    """The band of :func:`map_band`."""
-    return map_band(ndsm, res, cfg)[0]
-
-
 def _block_max(a: np.ndarray, f: int) -> np.ndarray:
     """Max-pool (H, W) by an integer factor ``f`` (trailing partial blocks padded with 0)."""
     if f == 1:

@@ -19,7 +19,6 @@ from model.registration import (
     Registration,
     array_reader,
     correlate,
-    edge_band,
     map_band,
     register,
     register_candidates,
@@ -32,13 +31,13 @@ def _yaw_err(a: float, b: float) -> float:
     return abs((math.degrees(a - b) + 180.0) % 360.0 - 180.0)
 
 
-def test_edge_band_marks_outlines_only():
+def test_map_band_marks_outlines_only():
     nd = np.zeros((20, 20), np.float32)
     nd[5:15, 5:15] = 10.0
-    band = edge_band(nd, 0.5, DEFAULT_REGISTRATION.__class__(band_m=0.0, inward_band_m=0.0))
+    band, _ = map_band(nd, 0.5, DEFAULT_REGISTRATION.__class__(band_m=0.0, inward_band_m=0.0))
     assert band[5, 5:15].all() and band[5:15, 5].all() and band[14, 5:15].all()
     assert band[6:14, 6:14].sum() == 0 and band[:5].sum() == 0
-    inward = edge_band(nd, 0.5, DEFAULT_REGISTRATION.__class__(band_m=0.0, inward_band_m=1.0))
+    inward, _ = map_band(nd, 0.5, DEFAULT_REGISTRATION.__class__(band_m=0.0, inward_band_m=1.0))
     assert inward[5:7, 5:15].all() and inward[7, 7:13].sum() == 0 and inward[:5].sum() == 0  # 2 cells in
 
 
