@@ -20,7 +20,7 @@ Engines (``--engines local,ray``): each city is indexed by each engine — ``ray
 shards: ``IndexSummary.stream_s``) per core is printed for each, with the Ray / local ratio. The local engine uses
 the same number of cores: this process embeds while ``--workers`` processes tile and preprocess.
 
-Data (``--synth``): ``city`` = ``indexer.synth.generate_city`` (ray-cast ALS, slow to generate for 9 km²);
+Data (``--synth``): ``city`` = ``synth.city.generate_city`` (ray-cast ALS, slow to generate for 9 km²);
 ``boxes`` = LAZ tiles of 500 m with a rolling ground (class 2), random box buildings (class 6) and trees
 (class 5) written here (fast); ``auto`` = ``city`` for sizes up to 1 km², ``boxes`` above.
 Model (``--model``): ``model.embed.Embedder.load(name)``; when that fails (no weights yet), the
@@ -143,7 +143,7 @@ def prepare(workdir: Path, km2: float, synth: str, density: float, seed: int) ->
     done = d / ".done"
     if not done.exists():
         if kind == "city":
-            from indexer.synth import generate_city
+            from synth.city import generate_city
 
             generate_city(d, seed=seed, size_m=size_m, als_density=density, trajectory_km=0.5)
         else:

@@ -22,8 +22,8 @@ def _raw_rays_per_s(n: int = 1_000_000) -> float:
     """Rays/s of one ``EmbreeScene.run`` call on a 300 m city's ALS scene (nadir-ish rays)."""
     import numpy as np
 
-    from indexer.synth.layout import make_plan
-    from indexer.synth.scene import RayCaster, build_scene
+    from synth.city.layout import make_plan
+    from synth.city.scene import RayCaster, build_scene
 
     plan = make_plan(0, 300.0, trajectory_km=0.1)
     rc = RayCaster(build_scene(plan, "als"))
@@ -43,12 +43,12 @@ def main() -> int:
     ap.add_argument("--density", type=float, default=14.0, help="ALS pulses per m²")
     ap.add_argument("--trajectory-km", type=float, default=3.0, help="ground walk length per km²")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--scanner", default="vlp16", help="ground scanner profile (indexer/synth/config.py)")
+    ap.add_argument("--scanner", default="vlp16", help="ground scanner profile (synth/city/config.py)")
     ap.add_argument("--style", default="mixed", help="town style")
     ap.add_argument("--difficulty", default="none", help="difficulty preset (none, hard)")
     args = ap.parse_args()
 
-    from indexer.synth import CityConfig, difficulty_preset, generate_city, scanner_profile
+    from synth.city import CityConfig, difficulty_preset, generate_city, scanner_profile
 
     km2 = (args.size / 1000.0) ** 2
     with tempfile.TemporaryDirectory() as tmp:

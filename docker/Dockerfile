@@ -15,8 +15,9 @@ COPY pyproject.toml constraints-cpu.txt README.md ./
 COPY model ./model
 COPY indexer ./indexer
 COPY service ./service
+COPY synth ./synth
 RUN pip install -q --upgrade pip && pip install -q -c constraints-cpu.txt . \
-    && python -c "import model, indexer, service.app"
+    && python -c "import model, indexer, synth, service.app"
 
 FROM ${BASE} AS runtime
 COPY --from=builder /opt/venv /opt/venv

@@ -2,7 +2,7 @@
 through the service's own pipeline (:class:`indexer.localizer.Localizer`), scored against the true poses.
 
 Figures (:func:`summarize`), overall and per difficulty category (``ground/scan_info.csv`` of the
-city, see :mod:`indexer.synth.categories`; ``all`` when the city has none): AR@1 before verification
+city, see :mod:`synth.city.categories`; ``all`` when the city has none): AR@1 before verification
 (the retrieval's rank-1 tile centre within :data:`model.contract.POSITIVE_RADIUS_M` of the truth)
 and after it (the re-ranked rank 1), position error median / p90, heading error, success within
 1/2/5 m and 2 m with 2°/3°/5°, the verified share and the verified-but-wrong rate

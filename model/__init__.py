@@ -1,4 +1,4 @@
 """agloc.model — the method of the paper: preprocessing contract, network, training, re-ranking, metrics.
 
-Imports flow one way: ``service -> indexer -> model``; nothing here imports ``indexer`` or ``service``.
+Imports flow one way: ``service -> indexer -> model``; nothing here imports ``indexer``, ``synth`` or ``service``.
 """

@@ -1,11 +1,25 @@
-"""Reader for the CS-Campus3D on-disk layout (the real CS-Campus3D and ``agloc dataset`` output alike).
+"""The CS-Campus3D on-disk layout — its one definition — and its reader (the real CS-Campus3D and
+``agloc dataset`` output alike).
 
-Layout (PointNetVLAD-style, as used by CrossLoc3D; ``root`` is the ``benchmark_datasets/`` folder)::
+The writer is :mod:`synth.dataset` (``agloc dataset``: synthetic cities → this layout); it takes the
+file names below from this module. Layout (PointNetVLAD-style, as read by CrossLoc3D's
+``datasets/umd.py``; ``root`` plays the role of ``benchmark_datasets/``)::
 
-    root/training_queries_umd_4096.pickle  {i: {"query": rel_path, "northing", "easting", "positives", "negatives"}}
+    root/training_queries_umd_4096.pickle  {i: {"query": rel_path, "northing", "easting",
+                                               "positives": [i...], "negatives": [i...] (optional)}}
     root/umd_evaluation_database.pickle    [ {i: {"query", "northing", "easting"}}, ... ]     one dict per database
     root/umd_evaluation_query.pickle       [ {i: {"query", "northing", "easting", m: [idx in database m]}}, ... ]
-    root/<rel_path>                        float64 (4096, 3) raw ``.bin``, coordinates in [-1, 1]
+    root/<rel_path>                        float64 (4096, 3) raw ``.bin``, C order, coordinates in [-1, 1]
+
+Northing / easting are metres (UTM). ``agloc dataset`` puts each submap at
+``rel_path = umd/<seq>/umd_aerial_cloud_20m_100coverage_4096/<name>.bin`` (:data:`SUBMAP_DIR`, the
+CS-Campus3D name, for ground sequences too) and also writes, for people and tools rather than this
+reader::
+
+    root/umd/<seq>/umd_aerial_cloud_20m_100coverage_4096.csv   file,northing,easting
+    root/umd/<seq>/meta.csv                                    file,northing,easting,n_real,n_nonground,ground_z
+    root/build.json                                            seeds, split, counts, skipped, parameters and
+                                                               evaluation set names (read by train and eval)
 
 Query sets may be lists instead of dicts (the original CS-Campus3D pickle); both are read. A record
 whose path contains ``ground`` is a ground submap, any other an aerial one — this splits the training
@@ -13,7 +27,8 @@ catalogue into ``train_queries`` (ground) and ``train_database`` (aerial), for C
 (``umcp_lidar5_ground_umd_gps_*`` / ``umcp_lidar5_cloud_*``, ``umcp_aerial_*``) and agloc's
 ``<city>_ground_<traj>`` / ``<city>_aerial`` alike.
 
-Evaluation sets: query set ``k`` is paired with database ``k`` (:attr:`Campus3D.eval_sets`);
+Evaluation sets: query set ``k`` is paired with database ``k`` (:attr:`Campus3D.eval_sets`); each
+query's key ``m`` lists its positives in database ``m`` (empty where none);
 ``test_queries`` / ``test_database`` are set 0 (for CS-Campus3D: all ground queries against the
 aerial database 0).
 
@@ -36,6 +51,9 @@ from model.errors import InvalidPointCloud
 TRAIN_PICKLE = "training_queries_umd_4096.pickle"
 EVAL_DATABASE_PICKLE = "umd_evaluation_database.pickle"
 EVAL_QUERY_PICKLE = "umd_evaluation_query.pickle"
+SUBMAP_DIR = "umd_aerial_cloud_20m_100coverage_4096"
+"""Per-sequence folder of ``.bin`` files and stem of its CSV (the CS-Campus3D name)."""
+BUILD_JSON = "build.json"
 
 
 @dataclass

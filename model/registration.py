@@ -159,15 +159,28 @@ def scan_structure(xyz: np.ndarray, cfg: RegistrationConfig = DEFAULT_REGISTRATI
     from model.preprocess import fast_ground_surface
 
     xyz = np.asarray(xyz, dtype=np.float64)
-    r = np.hypot(xyz[:, 0], xyz[:, 1])
-    near = (r <= cfg.scan_radius_m) & (r >= 1.0)
+    r2 = xyz[:, 0] * xyz[:, 0]
+    r2 += xyz[:, 1] * xyz[:, 1]
+    near = r2 <= cfg.scan_radius_m**2
+    near &= r2 >= 1.0
     pts = xyz[near]
     if len(pts) == 0:
         return ScanStructure(np.zeros((0, 2)))
     hag = pts[:, 2] - fast_ground_surface(pts)
     s = pts[(hag >= cfg.structure_min_m) & (hag <= cfg.structure_max_m), :2]
-    cells = np.unique(np.floor(s / cfg.fine_res_m).astype(np.int64), axis=0)
-    return ScanStructure((cells + 0.5) * cfg.fine_res_m)
+    return ScanStructure((_occupied_cells(s, cfg.fine_res_m, cfg.scan_radius_m) + 0.5) * cfg.fine_res_m)
+
+
+def _occupied_cells(xy: np.ndarray, res: float, radius_m: float) -> np.ndarray:
+    """Distinct grid cells (K, 2) int64 of ``xy`` (N, 2) metres within ``radius_m`` of the origin, on the
+    ``res`` grid, in lexicographic order (what ``np.unique(..., axis=0)`` gives, without its sort)."""
+    off = int(math.ceil(radius_m / res)) + 1
+    side = 2 * off
+    ij = np.floor(xy / res).astype(np.int64) + off
+    occ = np.zeros(side * side, dtype=bool)
+    occ[ij[:, 0] * side + ij[:, 1]] = True
+    lin = np.flatnonzero(occ)
+    return np.stack([lin // side, lin % side], axis=1) - off
 
 
 def map_band(ndsm: np.ndarray, res: float, cfg: RegistrationConfig = DEFAULT_REGISTRATION
@@ -282,6 +295,14 @@ def _box_sum(a: np.ndarray, n: int) -> np.ndarray:
     top-left cell is (p, q)."""
     ii = np.pad(a.astype(np.float64), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
     return ii[n:, n:] - ii[:-n, n:] - ii[n:, :-n] + ii[:-n, :-n]
+
+
+def _inverse_corner(spectra: np.ndarray, shape: tuple[int, int], corner: tuple[int, int]) -> np.ndarray:
+    """The top-left ``corner`` (P, Q) of the inverse real 2-D FFTs of ``spectra`` (Y, H, W // 2 + 1) of
+    images of ``shape`` (H, W): (Y, P, Q). The row transform runs first and only the P rows kept go
+    through the real column transform (what ``irfft2(...)[:, :P, :Q]`` gives, with less work)."""
+    rows = sfft.ifft(spectra, axis=1, workers=-1)[:, : corner[0]]
+    return sfft.irfft(rows, n=shape[1], axis=2, workers=-1)[:, :, : corner[1]]
 
 
 def _zncc(hits: np.ndarray, t_known: np.ndarray, n_known: np.ndarray, b_known: np.ndarray, box_cells: int,
@@ -469,7 +490,7 @@ class Registrar:
                 self._blocks[key] = (np.zeros((b, b), np.float32), np.zeros((b, b), np.int16))
                 return self._blocks[key]
             ft, t_count = self._templates()
-            corr = lambda f: sfft.irfft2(f[None] * ft, s=(size, size), axes=(1, 2), workers=-1)[:, :b, :b]  # noqa: E731
+            corr = lambda f: _inverse_corner(f[None] * ft, (size, size), (b, b))  # noqa: E731
             t_known = t_count if blk.known_ft is None else corr(blk.known_ft)
             z = _zncc(corr(blk.band_ft), t_known, blk.n_known, blk.b_known, n * n, self.cfg.min_coverage)
             arg = z.argmax(axis=0)
@@ -574,8 +595,7 @@ def correlate(window: BandWindow, templates: np.ndarray, yaws: np.ndarray, min_c
         raise ValueError(f"window {h}x{w} smaller than the template {n}x{n}")
     shape = (sfft.next_fast_len(h, True), sfft.next_fast_len(w, True))
     ft = np.conj(sfft.rfft2(templates.astype(np.float32), s=shape, axes=(1, 2), workers=-1))
-    corr = lambda a: sfft.irfft2(sfft.rfft2(a, s=shape, workers=-1)[None] * ft, s=shape, axes=(1, 2),  # noqa: E731
-                                 workers=-1)[:, :ph, :pw]
+    corr = lambda a: _inverse_corner(sfft.rfft2(a, s=shape, workers=-1)[None] * ft, shape, (ph, pw))  # noqa: E731
     if window.known is None:
         t_known = templates.sum(axis=(1, 2), keepdims=True).astype(np.float64)
         n_known = np.full((ph, pw), float(n * n))

@@ -20,9 +20,9 @@ from model.errors import InvalidPointCloud  # noqa: E402
 
 # (words, module, configure function, run function, one-line help), in ``agloc --help`` order.
 COMMANDS: list[tuple[tuple[str, ...], str, str, str, str]] = [
-    (("synth",), "indexer.synth.commands", "configure", "run",
+    (("synth",), "synth.city.commands", "configure", "run",
      "generate a synthetic city (ALS LAZ tiles, ground scans, poses)"),
-    (("dataset",), "indexer.dataset_commands", "configure", "run",
+    (("dataset",), "synth.dataset_commands", "configure", "run",
      "build a CS-Campus3D-layout training/eval data set from synthetic cities"),
     (("train",), "model.commands", "configure_train", "run_train", "train the retrieval network"),
     (("eval",), "model.commands", "configure_eval", "run_eval",

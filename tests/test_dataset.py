@@ -1,4 +1,4 @@
-"""Data-set builder (indexer.dataset) and the CS-Campus3D-layout reader (model.campus3d) on tiny fake cities."""
+"""Data-set builder (synth.dataset) and the CS-Campus3D-layout reader (model.campus3d) on tiny fake cities."""
 
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     ])
     b = _make_city(root, "cityB", 2, [("traj0", E0 + 80, N0 + 80, 0.5)])
     out = root / "ds"
-    from indexer.dataset import build_dataset
+    from synth.dataset import build_dataset
 
     summary = build_dataset([a], [b], out, test_trajectories=["traj2"], stride=38.0, min_points=200, workers=1)
     return out, summary
@@ -165,7 +165,7 @@ def test_reader_reads_list_query_sets(tmp_path: Path) -> None:
 def test_cli_builds(tmp_path: Path, built: tuple[Path, dict]) -> None:
     import argparse
 
-    from indexer import dataset_commands
+    from synth import dataset_commands
 
     parser = argparse.ArgumentParser(prog="agloc dataset")
     dataset_commands.configure(parser)

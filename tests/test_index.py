@@ -232,7 +232,7 @@ def test_bad_file_stops_or_is_skipped(tmp_path: Path, city: Path, als_data: Path
 
 
 def test_gps_to_utc_leap_seconds() -> None:
-    from indexer.synth.als import adjusted_gps_time
+    from synth.city.als import adjusted_gps_time
 
     utc = dt.timezone.utc
     # GPS − UTC went from 17 to 18 s at 2017-01-01T00:00:00Z, when GPS clocks read 00:00:18.
@@ -249,7 +249,7 @@ def test_tile_dates_from_each_tiles_gps_time(tmp_path: Path) -> None:
     """One file flown on two days (west half on the 4th, east half on the 5th): each tile is dated by the median
     GPS time of its own points. A file with GPS week time is dated by its header's creation date."""
     from indexer.io import write_las
-    from indexer.synth.als import adjusted_gps_time
+    from synth.city.als import adjusted_gps_time
 
     rng = np.random.default_rng(5)
     n = 200 * 120

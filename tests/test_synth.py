@@ -17,7 +17,7 @@ pytest.importorskip("embreex")
 pytest.importorskip("trimesh")
 
 from indexer.io import las_info, read_point_cloud  # noqa: E402
-from indexer.synth import generate_city  # noqa: E402
+from synth.city import generate_city  # noqa: E402
 
 TINY = dict(size_m=160.0, als_density=2.0, trajectory_km=0.06, max_points_per_scan=3000, window_m=6.0)
 
@@ -142,7 +142,7 @@ def _all_als(city: Path) -> np.ndarray:
 
 
 def test_georef_offset_moves_als_against_true_poses(cities: dict[str, Path], tmp_path: Path) -> None:
-    from indexer.synth import Difficulty
+    from synth.city import Difficulty
 
     base = cities["a"]
     out = tmp_path / "geo"
@@ -180,7 +180,7 @@ def test_georef_offset_moves_als_against_true_poses(cities: dict[str, Path], tmp
 def test_mls_drift_distorts_accumulated_scans_only(cities: dict[str, Path], tmp_path: Path) -> None:
     from scipy.spatial import cKDTree
 
-    from indexer.synth import Difficulty
+    from synth.city import Difficulty
 
     base, out = cities["a"], tmp_path / "drift"
     generate_city(out, seed=3, difficulty=Difficulty(mls_drift_m=0.5, mls_drift_deg=1.0), **TINY)
@@ -202,9 +202,9 @@ def test_mls_drift_distorts_accumulated_scans_only(cities: dict[str, Path], tmp_
 
 
 def test_more_temporal_change_adds_and_removes_recorded_objects() -> None:
-    from indexer.synth import Difficulty
-    from indexer.synth.layout import EPOCH_CODES, make_plan
-    from indexer.synth.scene import build_scene
+    from synth.city import Difficulty
+    from synth.city.layout import EPOCH_CODES, make_plan
+    from synth.city.scene import build_scene
 
     base = make_plan(5, 400.0, trajectory_km=0.4)
     dif = Difficulty(buildings_new=3, buildings_removed=2, cars_added=0.5, tree_removed=0.3, crown_scale_ground=0.6)
@@ -231,9 +231,9 @@ def test_more_temporal_change_adds_and_removes_recorded_objects() -> None:
 
 
 def test_partial_views_slopes_overhangs_change_the_plan() -> None:
-    from indexer.synth import Difficulty
-    from indexer.synth.layout import make_plan
-    from indexer.synth.scene import build_scene
+    from synth.city import Difficulty
+    from synth.city.layout import make_plan
+    from synth.city.scene import build_scene
 
     base = make_plan(6, 700.0, trajectory_km=0.5)
     opn = make_plan(6, 700.0, trajectory_km=0.5, difficulty=Difficulty(park_share=0.4, square_share=0.4))
@@ -255,7 +255,7 @@ def test_partial_views_slopes_overhangs_change_the_plan() -> None:
 
 
 def test_scan_categories(cities: dict[str, Path]) -> None:
-    from indexer.synth.categories import CATEGORIES, SCAN_INFO_COLUMNS, categorize, walk_corners
+    from synth.city.categories import CATEGORIES, SCAN_INFO_COLUMNS, categorize, walk_corners
 
     info = list(csv.DictReader(open(cities["a"] / "ground" / "scan_info.csv")))
     assert list(info[0].keys()) == SCAN_INFO_COLUMNS
@@ -276,8 +276,8 @@ def test_scan_categories(cities: dict[str, Path]) -> None:
 def test_cli_hard_preset_and_flags() -> None:
     import argparse
 
-    from indexer.synth.commands import config_from_args, configure
-    from indexer.synth.config import DIFFICULTY_PRESETS, Difficulty
+    from synth.city.commands import config_from_args, configure
+    from synth.city.config import DIFFICULTY_PRESETS, Difficulty
 
     ap = argparse.ArgumentParser()
     configure(ap)
@@ -293,7 +293,7 @@ def test_cli_hard_preset_and_flags() -> None:
 def test_cli_out_and_progress_flags() -> None:
     import argparse
 
-    from indexer.synth.commands import configure, out_from_args
+    from synth.city.commands import configure, out_from_args
 
     ap = argparse.ArgumentParser()
     configure(ap)
@@ -312,8 +312,8 @@ def test_cli_out_and_progress_flags() -> None:
 
 @pytest.fixture(scope="module")
 def tiny_ground() -> tuple:
-    from indexer.synth.layout import make_plan, resample
-    from indexer.synth.scene import RayCaster, build_scene
+    from synth.city.layout import make_plan, resample
+    from synth.city.scene import RayCaster, build_scene
 
     plan = make_plan(3, 160.0, trajectory_km=0.06)
     xy, yaw, _ = resample(plan.walks["traj0"], 1.0)
@@ -323,8 +323,8 @@ def tiny_ground() -> tuple:
 
 @pytest.mark.parametrize("name", ["vlp16", "hdl32", "os128", "van32", "livox"])
 def test_scanner_profiles_beams_fov_points(tiny_ground: tuple, name: str) -> None:
-    from indexer.synth.config import scanner_profile
-    from indexer.synth.ground import simulate_frames
+    from synth.city.config import scanner_profile
+    from synth.city.ground import simulate_frames
 
     caster, pos, yaw = tiny_ground
     p = scanner_profile(name)
@@ -343,8 +343,8 @@ def test_scanner_profiles_beams_fov_points(tiny_ground: tuple, name: str) -> Non
 
 
 def test_scanner_profiles_differ_in_output_statistics(tiny_ground: tuple) -> None:
-    from indexer.synth.config import scanner_profile
-    from indexer.synth.ground import simulate_frames
+    from synth.city.config import scanner_profile
+    from synth.city.ground import simulate_frames
 
     caster, pos, yaw = tiny_ground
     n = {k: len(simulate_frames(caster, pos, yaw, scanner_profile(k), np.random.default_rng(0), 10**7)[0][0])
@@ -354,7 +354,7 @@ def test_scanner_profiles_differ_in_output_statistics(tiny_ground: tuple) -> Non
 
 
 def test_single_frame_solid_state_city_and_mount_height(tmp_path: Path) -> None:
-    from indexer.synth.config import CityConfig, scanner_profile
+    from synth.city.config import CityConfig, scanner_profile
 
     cfg = CityConfig(size_m=120.0, trajectory_km=0.02, scanner="livox",
                      ground=scanner_profile("livox", window_m=0.0, sensor_height_m=3.0, max_points=5000))
@@ -369,9 +369,9 @@ def test_single_frame_solid_state_city_and_mount_height(tmp_path: Path) -> None:
 
 
 def test_als_flight_angle_and_density() -> None:
-    from indexer.synth.als import AlsParams, simulate_als
-    from indexer.synth.layout import make_plan
-    from indexer.synth.scene import RayCaster, build_scene
+    from synth.city.als import AlsParams, simulate_als
+    from synth.city.layout import make_plan
+    from synth.city.scene import RayCaster, build_scene
 
     caster = RayCaster(build_scene(make_plan(3, 160.0, trajectory_km=0.06), "als"))
     for ang in (0.0, 30.0, 120.0):
@@ -408,7 +408,7 @@ def test_feet_crs_end_to_end_through_indexer_crs(tmp_path: Path, crs: str) -> No
 
 
 def test_town_styles_change_the_plan() -> None:
-    from indexer.synth.layout import make_plan
+    from synth.city.layout import make_plan
 
     def plan(style: str):
         return make_plan(8, 700.0, trajectory_km=0.3, style=style)
@@ -439,8 +439,8 @@ def test_town_styles_change_the_plan() -> None:
 
 
 def test_hard_preset_and_styles_are_deterministic() -> None:
-    from indexer.synth.config import DIFFICULTY_PRESETS
-    from indexer.synth.layout import make_plan
+    from synth.city.config import DIFFICULTY_PRESETS
+    from synth.city.layout import make_plan
 
     for style in ("mixed", "irregular", "river"):
         a, b = (make_plan(9, 400.0, trajectory_km=0.4, difficulty=DIFFICULTY_PRESETS["hard"], style=style)

@@ -36,7 +36,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Build the data set and print a short summary."""
-    from indexer.dataset import build_dataset
+    from synth.dataset import build_dataset
 
     summary = build_dataset(
         args.train, args.test, args.out,

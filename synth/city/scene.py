@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from indexer.synth.layout import EPOCH_CODES, CityPlan
+from synth.city.layout import EPOCH_CODES, CityPlan
 
 CLASS_GROUND, CLASS_VEG, CLASS_BUILDING, CLASS_OTHER = 2, 5, 6, 1
 

@@ -1,11 +1,7 @@
-"""Data-set builder: synthetic cities → a training / evaluation set in the CS-Campus3D on-disk layout.
+"""Data-set writer: synthetic cities → a training / evaluation set in the CS-Campus3D on-disk layout.
 
-Input: synthetic-city directories (``indexer.synth`` output)::
-
-    CITY/city.json                       seed, epsg, origin, params
-    CITY/als/*.laz                       classified ALS tiles (UTM)
-    CITY/ground/poses.csv                scan_id,trajectory,file,easting,northing,z,yaw_rad,n_points
-    CITY/ground/<trajectory>/<scan>.ply  ground scans in the sensor frame (origin at sensor, x forward)
+Input: synthetic-city directories (``agloc synth`` output, laid out as :mod:`synth.city` documents);
+read: ``city.json``, ``als/*.laz``, ``ground/poses.csv`` and the ground scans ``ground/<traj>/<scan>.ply``.
 
 Preprocessing is :func:`model.preprocess.preprocess_submap`, exactly as the indexer and the service
 use it: ALS database submaps on the UTM grid (:func:`indexer.tiling.iter_submaps`) with the
@@ -14,26 +10,15 @@ service's query method), centred on the sensor, cropped to the same 100 m square
 rotated by their pose yaw into the east/north frame (``rotate_to_enu``), like CS-Campus3D, whose
 ground and aerial submaps share orientation.
 
-Output (mirrors CS-Campus3D / PointNetVLAD, as read by CrossLoc3D's ``datasets/umd.py``;
-``out_dir`` plays the role of ``benchmark_datasets/``)::
-
-    out_dir/umd/<seq>/umd_aerial_cloud_20m_100coverage_4096/<name>.bin   float64 (4096, 3), C order
-    out_dir/umd/<seq>/umd_aerial_cloud_20m_100coverage_4096.csv          file,northing,easting
-    out_dir/umd/<seq>/meta.csv                                           file,northing,easting,n_real,n_nonground,ground_z
-    out_dir/training_queries_umd_4096.pickle   {i: {"query": rel_path, "northing", "easting",
-                                                    "positives": [i...], "negatives": [i...]}}
-    out_dir/umd_evaluation_database.pickle     [ {i: {"query", "northing", "easting"}} per eval set ]
-    out_dir/umd_evaluation_query.pickle        [ {i: {"query", "northing", "easting", m: [db idx]}} per eval set ]
-    out_dir/build.json                         seeds, split, counts, skipped, parameters
-
-Sequences are ``<city>_aerial`` and ``<city>_ground_<trajectory>``; a path containing ``ground`` is a
-ground submap (the same rule holds for the real CS-Campus3D names ``umcp_lidar5_ground_umd_gps_*``
-vs ``umcp_lidar5_cloud_*``). The training catalogue lists aerial submaps first, then ground submaps.
-Positives: same city and centre distance ``< positive_radius`` (100 m), self excluded; negatives:
-other cities, or same city at ``>= negative_radius``. Evaluation set ``k`` pairs database ``k`` (the
-aerial submaps of one city) with query set ``k`` (that city's test ground submaps); each query's key
-``m`` lists its positives in database ``m`` (empty for other cities). Sets: first the train cities
-with test trajectories (within-city split by trajectory), then whole held-out test cities.
+Output: the layout defined in :mod:`model.campus3d` (the reader the model trains and evaluates on; the
+file names come from there), with ``out_dir`` as its ``root``. What this writer chooses within it:
+sequences are ``<city>_aerial`` and ``<city>_ground_<trajectory>``; the training catalogue lists
+aerial submaps first, then ground submaps. Positives: same city and centre distance
+``< positive_radius`` (100 m), self excluded; negatives: other cities, or same city at
+``>= negative_radius``. Evaluation set ``k`` pairs database ``k`` (the aerial submaps of one city)
+with query set ``k`` (that city's test ground submaps; positives in other cities' databases are
+empty). Sets: first the train cities with test trajectories (within-city split by trajectory), then
+whole held-out test cities.
 """
 
 from __future__ import annotations
@@ -49,15 +34,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from model.campus3d import BUILD_JSON, EVAL_DATABASE_PICKLE, EVAL_QUERY_PICKLE, SUBMAP_DIR, TRAIN_PICKLE
 from model.contract import MIN_POINTS, N_POINTS, POSITIVE_RADIUS_M, STRIDE_M, TILE_SIZE_M
 from model.errors import InvalidPointCloud, TooSparse
-
-SUBMAP_DIR = "umd_aerial_cloud_20m_100coverage_4096"
-"""Per-sequence folder of ``.bin`` files and stem of its CSV (the CS-Campus3D name)."""
-TRAIN_PICKLE = "training_queries_umd_4096.pickle"
-EVAL_DATABASE_PICKLE = "umd_evaluation_database.pickle"
-EVAL_QUERY_PICKLE = "umd_evaluation_query.pickle"
-BUILD_JSON = "build.json"
 
 
 @dataclass

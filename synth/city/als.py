@@ -12,7 +12,7 @@ Model (documented simplifications):
   abeam of its target, in the cross-track plane. The number of pulses per line is chosen so that the
   *pulse* density over the city is ``density`` (pts/m², default 14; overlap areas get more, as in
   real data). Roofs and crowns are dense, façades sparse, because rays are within 20° of nadir.
-- **Returns**: a pulse that hits a tree crown may pass through it (see :mod:`indexer.synth.scene`);
+- **Returns**: a pulse that hits a tree crown may pass through it (see :mod:`synth.city.scene`);
   when the surface where it stops lies more than 1.5 m beyond the first hit, it gives a first return
   (1 of 2, on the leaves) and a last return (2 of 2, below); otherwise a single return (1 of 1).
 - **Noise**: N(0, 0.2 m) on each horizontal axis and N(0, 0.1 m) vertically.
@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from indexer.synth.scene import RayCaster
+from synth.city.scene import RayCaster
 
 UTM_EPSG = 32611
 GPS_EPOCH = _dt.datetime(1980, 1, 6, tzinfo=_dt.timezone.utc)

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from indexer.synth.als import AlsPoints
-from indexer.synth.layout import CityPlan
+from synth.city.als import AlsPoints
+from synth.city.layout import CityPlan
 
 
 def _city_image(plan: CityPlan, als: AlsPoints, res: float) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Ground (mobile) LiDAR simulation: a scanner profile walked (or driven) along sidewalks.
 
-Sensor (default: the ``vlp16`` profile of :data:`indexer.synth.config.SCANNER_PROFILES`):
+Sensor (default: the ``vlp16`` profile of :data:`synth.city.config.SCANNER_PROFILES`):
 ``pattern="rotating"``: ``n_beams`` beams at elevations evenly spaced over
 [``elev_min_deg``, ``elev_max_deg``] (default 16 over ±15°; a down-tilted profile has
 ``elev_min_deg < −elev_max_deg``), ``az_step_deg`` azimuth steps (0.2°: 1800 per turn, 28 800 rays
@@ -35,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from indexer.synth.layout import CityPlan, resample
-from indexer.synth.scene import RayCaster
+from synth.city.layout import CityPlan, resample
+from synth.city.scene import RayCaster
 
 POSES_COLUMNS = ["scan_id", "trajectory", "file", "easting", "northing", "z", "yaw_rad", "n_points"]
 
@@ -158,7 +158,7 @@ def simulate_trajectory(caster: RayCaster, plan: CityPlan, name: str, ti: int, o
     also carries the :mod:`.categories` statistics and the MLS-reported pose (``mls_*``, UTM).
     """
     from indexer.io import write_ply
-    from indexer.synth.categories import scan_stats, walk_corners
+    from synth.city.categories import scan_stats, walk_corners
 
     xy, yaw, s = resample(plan.walks[name], p.frame_spacing_m)
     z = plan.terrain.height(xy[:, 0], xy[:, 1]) + p.sensor_height_m

@@ -1,7 +1,7 @@
 """Typed configuration of a synthetic city (:class:`CityConfig`), recorded whole in ``city.json``.
 
-``CityConfig`` nests the ALS settings (:class:`~indexer.synth.als.AlsParams`), the ground scanner
-(:class:`~indexer.synth.ground.GroundParams`, chosen by a named profile, :data:`SCANNER_PROFILES`),
+``CityConfig`` nests the ALS settings (:class:`~synth.city.als.AlsParams`), the ground scanner
+(:class:`~synth.city.ground.GroundParams`, chosen by a named profile, :data:`SCANNER_PROFILES`),
 the difficulty options (:class:`Difficulty`, preset :data:`DIFFICULTY_PRESETS`) and the town style
 (:data:`STYLES`). Every default reproduces the city that ``agloc synth`` made before these options
 existed, bit for bit (same seed → same files).
@@ -36,8 +36,8 @@ import dataclasses
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-from indexer.synth.als import AlsParams
-from indexer.synth.ground import GroundParams
+from synth.city.als import AlsParams
+from synth.city.ground import GroundParams
 
 DEFAULT_ORIGIN: tuple[float, float] = (700000.0, 5660000.0)
 """UTM 11N SW corner of the city (near Calgary), metres."""

@@ -2,8 +2,8 @@
 
 The output folder may also be given as a positional (``agloc synth CITY …``, the older spelling).
 
-Generates a synthetic city (see :mod:`indexer.synth`) with a progress bar and prints a summary.
-Every :class:`~indexer.synth.config.Difficulty` field is a flag (``--georef-offset-m 0.5``,
+Generates a synthetic city (see :mod:`synth.city`) with a progress bar and prints a summary.
+Every :class:`~synth.city.config.Difficulty` field is a flag (``--georef-offset-m 0.5``,
 ``--buildings-removed 3`` …) that overrides the ``--difficulty`` preset. ``configure`` imports only
 the light config module; ``run`` does the work.
 """
@@ -16,7 +16,7 @@ import dataclasses
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the ``synth`` arguments to ``parser``."""
-    from indexer.synth.config import DIFFICULTY_PRESETS, SCANNER_PROFILES, STYLES, Difficulty
+    from synth.city.config import DIFFICULTY_PRESETS, SCANNER_PROFILES, STYLES, Difficulty
 
     parser.add_argument("out", nargs="?", default=None, metavar="CITY",
                         help="output folder, created if missing (same as --out; give one of the two)")
@@ -37,7 +37,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--window", type=float, default=30.0,
                         help="ground submap: frames within ±WINDOW m of path (0: a single frame; default 30)")
     parser.add_argument("--scanner", choices=sorted(SCANNER_PROFILES), default="vlp16",
-                        help="ground scanner profile (default vlp16; see indexer/synth/config.py)")
+                        help="ground scanner profile (default vlp16; see synth/city/config.py)")
     parser.add_argument("--sensor-height", type=float, default=None, help="override the profile's mounting height, m")
     parser.add_argument("--max-range", type=float, default=None, help="override the profile's maximum range, m")
     parser.add_argument("--style", choices=STYLES, default="mixed", help="town style (default mixed)")
@@ -69,9 +69,9 @@ def out_from_args(args: argparse.Namespace) -> str:
 
 
 def config_from_args(args: argparse.Namespace):
-    """The :class:`~indexer.synth.config.CityConfig` described by parsed ``args``."""
-    from indexer.synth.als import AlsParams
-    from indexer.synth.config import CityConfig, difficulty_preset, scanner_profile
+    """The :class:`~synth.city.config.CityConfig` described by parsed ``args``."""
+    from synth.city.als import AlsParams
+    from synth.city.config import CityConfig, difficulty_preset, scanner_profile
 
     over = {k[4:]: v for k, v in vars(args).items() if k.startswith("dif_") and v is not None}
     ground = {"max_points": args.max_scan_points, "window_m": args.window}
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     """Generate the city described by ``args``; prints a summary; returns 0."""
     import time
 
-    from indexer.synth import generate_city
+    from synth.city import generate_city
 
     try:
         out = out_from_args(args)

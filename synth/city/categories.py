@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from indexer.synth.layout import CityPlan
+from synth.city.layout import CityPlan
 
 OPEN_COVER = 0.15
 """``building_cover`` below which a scan is ``open``."""

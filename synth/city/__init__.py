@@ -15,13 +15,13 @@ Output layout (``CITY`` = ``out_dir``)::
     CITY/ground/scan_info.csv       per-scan difficulty category and its statistics, and the pose the
                                     scanner's own georeferencing reports (columns: :mod:`.categories`)
 
-Options live in one typed :class:`~indexer.synth.config.CityConfig` (nested
-:class:`~indexer.synth.als.AlsParams`, :class:`~indexer.synth.ground.GroundParams` from a named
-scanner profile, :class:`~indexer.synth.config.Difficulty`, a town ``style``); see
-:mod:`indexer.synth.config` for the profiles, styles and difficulty options. Defaults reproduce the
+Options live in one typed :class:`~synth.city.config.CityConfig` (nested
+:class:`~synth.city.als.AlsParams`, :class:`~synth.city.ground.GroundParams` from a named
+scanner profile, :class:`~synth.city.config.Difficulty`, a town ``style``); see
+:mod:`synth.city.config` for the profiles, styles and difficulty options. Defaults reproduce the
 historical city byte for byte. Two epochs are meshed: the ALS epoch and the ground epoch
 (moved/removed/added cars, new and demolished buildings, removed trees, seasonal crowns; see
-:mod:`indexer.synth.layout`). Modules: ``config`` (options), ``layout`` (plan), ``scene`` (meshes,
+:mod:`synth.city.layout`). Modules: ``config`` (options), ``layout`` (plan), ``scene`` (meshes,
 Embree caster), ``als``, ``ground``, ``categories`` (per-scan category), ``render`` (PNGs),
 ``commands`` (CLI). Determinism: every random draw comes from ``numpy.random.default_rng`` seeded
 by ``(seed, stage…)``; the options draw from streams of their own.
@@ -38,9 +38,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from indexer.synth.als import AlsPoints, simulate_als, write_tiles
-from indexer.synth.categories import CATEGORIES, write_scan_info
-from indexer.synth.config import (
+from synth.city.als import AlsPoints, simulate_als, write_tiles
+from synth.city.categories import CATEGORIES, write_scan_info
+from synth.city.config import (
     BASE_ELEVATION_M,
     DEFAULT_ORIGIN,
     DIFFICULTY_PRESETS,
@@ -52,9 +52,9 @@ from indexer.synth.config import (
     difficulty_preset,
     scanner_profile,
 )
-from indexer.synth.ground import Drift, simulate_trajectory, write_poses
-from indexer.synth.layout import CityPlan, make_plan, resample
-from indexer.synth.scene import RayCaster, build_scene
+from synth.city.ground import Drift, simulate_trajectory, write_poses
+from synth.city.layout import CityPlan, make_plan, resample
+from synth.city.scene import RayCaster, build_scene
 
 if TYPE_CHECKING:
     import pyproj
@@ -91,7 +91,7 @@ def generate_city(out_dir: str | Path, *, seed: int, size_m: float | None = None
     historical keywords (``als_density`` pts/m², ``crs`` e.g. ``"EPSG:2263"``, ``trajectory_km``,
     ``n_trajectories``, ``origin`` UTM SW corner, ``max_points_per_scan``, ``window_m``,
     ``frame_spacing_m``, ``scan_spacing_m``, ``base_elevation_m``) override single fields (see
-    :func:`indexer.synth.config.config_from_kwargs`). ``render`` writes PNGs.
+    :func:`synth.city.config.config_from_kwargs`). ``render`` writes PNGs.
     """
     import pyproj
 
@@ -132,7 +132,7 @@ def generate_city(out_dir: str | Path, *, seed: int, size_m: float | None = None
                     n_ground_points=int(sum(r["n_points"] for r in rows)), changes=changes,
                     timings_s=timings, rays=rays, config=cfg, georef=georef)
     if render:
-        from indexer.synth.render import render_city
+        from synth.city.render import render_city
 
         t = time.perf_counter()
         render_city(out, plan=plan, als=als, origin=origin, base_elevation_m=cfg.base_elevation_m)

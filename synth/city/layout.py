@@ -2,7 +2,7 @@
 
 Everything here is plain geometry in the *city frame*: metres, origin at the city's SW corner, x east,
 y north, z up (terrain height, a few metres of rolling relief). Nothing is meshed here
-(:mod:`indexer.synth.scene` does that); the plan is a deterministic function of ``(seed, params)``.
+(:mod:`synth.city.scene` does that); the plan is a deterministic function of ``(seed, params)``.
 
 Plan, in order:
 
@@ -21,14 +21,14 @@ Plan, in order:
 - **Walks** (trajectories ``traj0..``): along sidewalks of one district's grid, turning at intersections
   at random, resampled later by arc length.
 - **Temporal change** between the ALS epoch and the ground epoch (defaults; the amounts are
-  :class:`indexer.synth.config.Difficulty` options): ~20 % of cars near walks only in ALS, ~20 %
+  :class:`synth.city.config.Difficulty` options): ~20 % of cars near walks only in ALS, ~20 %
   moved (new position only in ground), one building (nearest the middle of ``traj0``) only in ground,
   ~15 % of trees near walks only in ALS; optionally more new buildings, demolished buildings
   (``building_removed``, ALS only) and cars parked in empty slots (``car_added``, ground only).
   Every object carries ``epoch`` in ``{"both", "als", "ground"}``.
 - **Difficulty extras** (off by default): terrain relief, the share of parks and open squares
   (no buildings, no street trees) and overhang slabs (canopies over the sidewalk, balconies), see
-  :mod:`indexer.synth.config`. Extras draw from their own seeded streams, so that with them off
+  :mod:`synth.city.config`. Extras draw from their own seeded streams, so that with them off
   the plan is the historical one.
 """
 
@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from indexer.synth.config import Difficulty
+    from synth.city.config import Difficulty
 
 SIDEWALK_M = 3.5
 """Distance from the curb (carriageway edge) to the block edge, metres."""
@@ -154,7 +154,7 @@ _STREET_TREE_P = {"downtown": 0.4, "industrial": 0.15}
 
 
 def _apply_style(districts: list[District], style: str, rng: np.random.Generator) -> None:
-    """Adjust the districts for a town ``style`` (see :data:`indexer.synth.config.STYLES`); ``mixed`` is a no-op.
+    """Adjust the districts for a town ``style`` (see :data:`synth.city.config.STYLES`); ``mixed`` is a no-op.
 
     ``grid``: one unrotated street grid across the city; ``irregular``: uneven block pitches and
     buildings turned by up to ±20° against the street; ``suburban``: residential everywhere, each
@@ -242,10 +242,10 @@ def make_plan(seed: int, size_m: float, *, trajectory_km: float, n_trajectories:
               difficulty: Difficulty | None = None, style: str = "mixed") -> CityPlan:
     """Build the deterministic city plan for ``seed`` on a ``size_m × size_m`` square (metres).
 
-    ``difficulty`` (:class:`indexer.synth.config.Difficulty`, default: all off) sets the terrain
+    ``difficulty`` (:class:`synth.city.config.Difficulty`, default: all off) sets the terrain
     relief, park/square shares, overhangs and the amount of temporal change.
     """
-    from indexer.synth.config import Difficulty
+    from synth.city.config import Difficulty
 
     dif = difficulty or Difficulty()
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 1]))
