@@ -10,6 +10,7 @@ because the CPUs may be shared.
     .venv/bin/python bench/bench_model.py --configs small paper
     .venv/bin/python bench/bench_model.py --threads 1 --train-variants   # agloc-train step variants, bf16
     .venv/bin/python bench/bench_model.py --threads 1 --erank small --data data/ds-plan1 --sets 0 1 2
+    .venv/bin/python bench/bench_model.py --threads 1 --yaw-tta 1 4 8    # batch-1 query cost of heading TTA
 """
 
 from __future__ import annotations
@@ -240,6 +241,44 @@ def bench_erank(models: list[str], data: str, sets: list[int]) -> None:
                   f"{100 * sv[0] ** 2 / (sv ** 2).sum():.1f} % of the database variance", flush=True)
 
 
+def bench_yaw_tta(model: str, rs: list[int], reps: int, data: str, eval_set: int, rows: int) -> None:
+    """Batch-1 cost of heading test-time augmentation (:func:`model.pipeline.embed_query`: R rotated copies
+    embedded in one batch, each searched top-1): ``reps`` real held-out queries of ``data``'s ``eval_set``
+    (seeded yaws) against ``rows`` random unit descriptors (a flat search of that size); the R values are
+    interleaved per query so that load drift hits them alike. Prints wall p50/p95, CPU median, the ratio to
+    the first R and the embed-only share."""
+    from model.campus3d import Campus3D
+    from model.embed import Embedder
+    from model.pipeline import InMemoryDatabase, embed, embed_query, yaw_copies
+    from model.train import rotate_batch
+
+    emb = Embedder.load(model, device="cpu")
+    es = Campus3D(data).eval_sets[eval_set]
+    qs, _ = rotate_batch(np.stack([Campus3D.load(r) for r in es.queries[:reps]]), 0)
+    fd = np.random.default_rng(0).normal(size=(rows, emb.descriptor_dim)).astype(np.float32)
+    db = InMemoryDatabase(fd / np.linalg.norm(fd, axis=1, keepdims=True))
+    wall: dict[int, list[float]] = {r: [] for r in rs}
+    cpu: dict[int, list[float]] = {r: [] for r in rs}
+    emb_only: dict[int, list[float]] = {r: [] for r in rs}
+    for r in rs:  # warm-up
+        embed_query(emb, db, qs[:1], r)
+    for q in qs:
+        for r in rs:
+            c, t = time.process_time(), time.perf_counter()
+            embed_query(emb, db, q[None], r)
+            wall[r].append(time.perf_counter() - t)
+            cpu[r].append(time.process_time() - c)
+            copies = yaw_copies(q[None], r).reshape(r, *q.shape)
+            t = time.perf_counter()
+            embed(emb, copies)
+            emb_only[r].append(time.perf_counter() - t)
+    base = statistics.median(wall[rs[0]])
+    for r in rs:
+        print(f"[yaw_tta {model}] R={r:>2}: batch-1 query p50 {pct(wall[r], 0.5):.1f} ms, p95 {pct(wall[r], 0.95):.1f} ms, "
+              f"CPU median {statistics.median(cpu[r]) * 1e3:.1f} ms; x{statistics.median(wall[r]) / base:.2f} of R={rs[0]}; "
+              f"embedding alone p50 {pct(emb_only[r], 0.5):.1f} ms ({len(qs)} queries, {rows} rows)", flush=True)
+
+
 def main() -> None:
     """CLI."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -252,6 +291,11 @@ def main() -> None:
                     help="only the descriptors' effective rank of these models on --data's --sets")
     ap.add_argument("--data", default="data/ds-plan1", help="data set of --erank")
     ap.add_argument("--sets", nargs="+", type=int, default=[0], help="evaluation sets of --erank")
+    ap.add_argument("--yaw-tta", nargs="+", type=int, default=None, metavar="R",
+                    help="only the batch-1 query cost of heading TTA for these R (model --tta-model, queries of "
+                    "--data's first --sets set)")
+    ap.add_argument("--tta-model", default="small", help="model of --yaw-tta")
+    ap.add_argument("--tta-rows", type=int, default=20000, help="database rows searched by --yaw-tta")
     ap.add_argument("--train-variants", action="store_true",
                     help="only the agloc-train step variants (fp32/bf16, triplet/MS, hard negatives) and bf16 parity")
     args = ap.parse_args()
@@ -262,6 +306,10 @@ def main() -> None:
           f"load average before: {os.getloadavg()[0]:.2f} (CPUs: {os.cpu_count()})")
     if args.erank:
         bench_erank(args.erank, args.data, args.sets)
+        return
+    if args.yaw_tta:
+        bench_yaw_tta(args.tta_model, args.yaw_tta, args.reps, args.data, args.sets[0], args.tta_rows)
+        print(f"load average after: {os.getloadavg()[0]:.2f}")
         return
     if args.train_variants:
         for name in args.configs:

@@ -184,31 +184,33 @@ class Localizer:
         return int(self._config(top_k, rerank, k).er_k or 1)
 
     def _config(self, top_k: int, rerank: str, k: int | None, verify: bool = QueryConfig.verify,
-                verify_top: int = QueryConfig.verify_top) -> QueryConfig:
+                verify_top: int = QueryConfig.verify_top, yaw_tta: int = QueryConfig.yaw_tta) -> QueryConfig:
         return self.pipeline.resolve(top_k=int(top_k), rerank=rerank, er_k=k, verify=bool(verify),
-                                     verify_top=int(verify_top))
+                                     verify_top=int(verify_top), yaw_tta=int(yaw_tta))
 
     def localize(self, cloud: Any, *, top_k: int = QueryConfig.top_k, rerank: str = QueryConfig.rerank,
                  k: int | None = None, prior: GeoPrior | None = None, name: str = "query",
-                 verify: bool = QueryConfig.verify, verify_top: int = QueryConfig.verify_top) -> LocalizationResult:
+                 verify: bool = QueryConfig.verify, verify_top: int = QueryConfig.verify_top,
+                 yaw_tta: int = QueryConfig.yaw_tta) -> LocalizationResult:
         """Localise one scan (a :class:`indexer.io.PointCloud` in the sensor frame, ``cloud.xyz (N, 3)`` m).
 
         Raises :class:`model.errors.InvalidPointCloud` (incl. TooSparse) for an unusable scan and
         ValueError for bad parameters. ``timing_ms`` holds preprocess, embed, search, rerank, estimate
-        and total (ms).
+        and total (ms). ``yaw_tta``: heading test-time augmentation (:func:`model.pipeline.embed_query`).
         """
-        cfg = self._config(top_k, rerank, k, verify, verify_top)
+        cfg = self._config(top_k, rerank, k, verify, verify_top, yaw_tta)
         res = self.pipeline.run(Query(xyz=cloud.xyz, name=name), cfg, prior)
         return self._result(res, add_to_total=True)
 
     def localize_batch(self, clouds: Sequence[Any], *, top_k: int = QueryConfig.top_k,
                        rerank: str = QueryConfig.rerank, k: int | None = None, prior: GeoPrior | None = None,
                        names: Sequence[str] | None = None, verify: bool = QueryConfig.verify,
-                       verify_top: int = QueryConfig.verify_top) -> list[LocalizationResult]:
+                       verify_top: int = QueryConfig.verify_top,
+                       yaw_tta: int = QueryConfig.yaw_tta) -> list[LocalizationResult]:
         """Localise several scans; ER re-ranks them jointly (S = all queries ∪ database) over each scan's
         shortlist from the store's search. Each result's timing_ms holds its own preprocess time and an
         equal share of the batch's other stages. A bad scan raises InvalidPointCloud naming it."""
-        cfg = self._config(top_k, rerank, k, verify, verify_top)
+        cfg = self._config(top_k, rerank, k, verify, verify_top, yaw_tta)
         names = list(names) if names is not None else [f"query {i}" for i in range(len(clouds))]
         queries = [Query(xyz=c.xyz, name=n) for c, n in zip(clouds, names, strict=True)]
         return [self._result(r, add_to_total=False) for r in self.pipeline.run_batch(queries, cfg, prior)]

@@ -10,6 +10,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from model.train import TrainConfig
 
 
 def _passive_omp() -> None:
@@ -44,22 +48,59 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init", default=None,
                         help="start from these weights (shipped name or .safetensors of the same config)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:1, ...")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--threads", type=_positive_int, default=None,
+                        help="torch (and FAISS) CPU threads for the run (default: unchanged)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
-    parser.add_argument("--stop-after", type=int, default=None, help="stop after this many epochs (resume later)")
+    parser.add_argument("--stop-after", type=_positive_int, default=None,
+                        help="stop after this many epochs (resume later)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _positive_int(text: str) -> int:
+    """argparse type of a run control that must be >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+    return v
+
+
+# TrainConfig field -> the ``agloc train`` option that sets it (the others are ``--<field with dashes>``)
+_TRAIN_OPTION = {"network": "--config", "max_steps_per_epoch": "--steps-per-epoch", "global_loss": "--loss",
+                 "ssl": "--no-ssl"}
+
+
+def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The :class:`model.train.TrainConfig` of parsed ``agloc train`` options (pydantic's ``ValidationError``
+    on invalid values; the fields without an option keep their defaults)."""
+    from model.train import TrainConfig
+
+    return TrainConfig(network=args.config, epochs=args.epochs, max_steps_per_epoch=args.steps_per_epoch,
+                       seed=args.seed, ssl=not args.no_ssl, batch_queries=args.batch_queries, lr=args.lr,
+                       nce_weight=args.nce_weight, nce_temperature=args.nce_temperature, global_loss=args.loss,
+                       hard_negatives=args.hard_negatives, init=args.init)
+
+
 def run_train(args: argparse.Namespace) -> int:
-    """Train; prints the summary (epochs, final loss, weights path)."""
+    """Train; prints the summary (epochs, final loss, weights path). Invalid options: a message, exit code 2."""
+    import sys
+
     _passive_omp()
+    from pydantic import ValidationError
+
     from model.train import train
 
-    s = train(args.data, args.out, config=args.config, epochs=args.epochs, seed=args.seed, ssl=not args.no_ssl,
-              batch_queries=args.batch_queries, lr=args.lr, device=args.device, resume=args.resume,
-              max_steps_per_epoch=args.steps_per_epoch, num_threads=args.threads, progress=not args.no_progress,
-              stop_after_epochs=args.stop_after, nce_weight=args.nce_weight, nce_temperature=args.nce_temperature,
-              global_loss=args.loss, hard_negatives=args.hard_negatives, init=args.init)
+    try:
+        config = train_config_from_args(args)
+    except ValidationError as exc:
+        bad = "; ".join(f"{_TRAIN_OPTION.get(str(e['loc'][0]), '--' + str(e['loc'][0]).replace('_', '-'))}: "
+                        f"{e['msg']}" for e in exc.errors())
+        print(f"agloc train: error: {bad}", file=sys.stderr)
+        return 2
+    s = train(args.data, args.out, config, resume=args.resume, stop_after_epochs=args.stop_after,
+              device=args.device, num_threads=args.threads, progress=not args.no_progress)
     last = s["history"][-1] if s["history"] else {}
     print(json.dumps({k: s.get(k) for k in ("out_dir", "config", "epochs_done", "epochs", "global_step", "finished",
                                             "wall_s", "weights", "model_hash", "best")} | {"last_epoch": last},
@@ -68,6 +109,19 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 # ------------------------------------------------------------------------------------------- eval
+
+
+def _yaw_tta(text: str) -> int:
+    """``--yaw-tta``: an int in 1..:data:`model.pipeline.MAX_YAW_TTA`."""
+    from model.pipeline import MAX_YAW_TTA
+
+    try:
+        r = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 1 <= r <= MAX_YAW_TTA:
+        raise argparse.ArgumentTypeError(f"must be between 1 and {MAX_YAW_TTA}, got {r}")
+    return r
 
 
 def configure_eval(parser: argparse.ArgumentParser) -> None:
@@ -83,6 +137,9 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
                         help="queries in the east/north frame of the data set (default: random seeded yaw)")
     parser.add_argument("--both", action="store_true", help="report unknown-heading and aligned queries")
     parser.add_argument("--seed", type=int, default=0, help="seed of the query yaws")
+    parser.add_argument("--yaw-tta", type=_yaw_tta, default=1, metavar="R",
+                        help="heading test-time augmentation: embed every query under R rotations about z and keep"
+                        " the best-matching one, as /localize?yaw_tta=R does (1 = off, at most 16)")
     parser.add_argument("--no-baselines", action="store_true", help="skip KR / alpha-QE / SuperGlobal / ECN")
     parser.add_argument("--no-handcrafted", action="store_true", help="skip the hand-crafted baseline embedder")
     parser.add_argument("--also-within", action="store_true", help="also evaluate the within-city set(s)")
@@ -102,7 +159,7 @@ def run_eval(args: argparse.Namespace) -> int:
                   k_grid=[int(x) for x in str(args.k_grid).split(",") if x], rotate=not args.aligned,
                   both=args.both, seed=args.seed, baselines=not args.no_baselines,
                   handcrafted=not args.no_handcrafted, also_within=args.also_within, write_card=args.write_card,
-                  threads=args.threads, device=args.device)
+                  threads=args.threads, device=args.device, yaw_tta=args.yaw_tta)
     return 0
 
 

@@ -5,6 +5,9 @@ city's aerial submaps) and one embedder (a trained model or the hand-crafted bas
 
 * queries are rotated about z by seeded random yaws (``rotate_queries``; "unknown heading": the
   service receives scans in the sensor frame) or left in the data set's east/north frame ("aligned");
+  with ``yaw_tta`` = R > 1 each query is then embedded under R rotations and the best-matching one kept,
+  against the database it is evaluated on (:func:`model.pipeline.embed_rotations` and
+  :func:`model.pipeline.pick_rotation`: what ``/localize?yaw_tta=R`` runs);
 * rankings: ``initial`` (cosine), ``er_single`` (single-query ER, S = {q} ∪ D on the database graph:
   :class:`model.pipeline.Pipeline` over an :class:`model.pipeline.InMemoryDatabase`, the code
   ``/localize`` runs: the ``shortlist`` = 100 nearest by cosine re-ranked by d_final, the rest
@@ -62,7 +65,7 @@ from model.estimate import (
     fuse_position,
 )
 from model.metrics import mean_average_precision, positives_within, ranking_from_distances, recall_at_n
-from model.pipeline import Candidates, InMemoryDatabase, Pipeline, QueryConfig
+from model.pipeline import Candidates, InMemoryDatabase, Pipeline, QueryConfig, embed_rotations, pick_rotation
 from model.rerank.er import DEFAULT_K_MAX
 
 SHORTLIST: int = QueryConfig.shortlist
@@ -389,16 +392,44 @@ def _query_descriptors(embedder: Any, data: EvalSetData, rotate: bool, seed: int
     """``(Q, C)`` normalised descriptors of a set's queries, rotated by the seeded yaws or aligned (cached)."""
     key = ("fq", getattr(embedder, "model_hash", id(embedder)), data.index, bool(rotate), int(seed))
     if key not in cache:
-        pts = data.queries
-        if rotate:
-            from model.train import rotate_batch
-
-            qkey = ("qrot", data.index, seed)
-            if qkey not in cache:
-                cache[qkey] = rotate_batch(data.queries, seed)[0]
-            pts = cache[qkey]
-        cache[key] = _normalise(embed_points(embedder, pts))
+        cache[key] = _normalise(embed_points(embedder, _query_points(data, rotate, seed, cache)))
     return cache[key]
+
+
+def _query_points(data: EvalSetData, rotate: bool, seed: int, cache: dict[Any, Any]) -> np.ndarray:
+    """``(Q, N, 3)`` a set's query points, rotated by the seeded yaws (cached) or aligned."""
+    if not rotate:
+        return data.queries
+    from model.train import rotate_batch
+
+    qkey = ("qrot", data.index, seed)
+    if qkey not in cache:
+        cache[qkey] = rotate_batch(data.queries, seed)[0]
+    return cache[qkey]
+
+
+def _query_rotations(embedder: Any, data: EvalSetData, rotate: bool, seed: int, yaw_tta: int,
+                     cache: dict[Any, Any], batch: int = 32) -> np.ndarray:
+    """``(Q, R, C)`` descriptors of a set's queries (rotated by the seeded yaws or aligned) under the ``yaw_tta``
+    test-time rotations (:func:`model.pipeline.embed_rotations`, ``batch`` queries at a time; cached)."""
+    key = ("fq_rot", getattr(embedder, "model_hash", id(embedder)), data.index, bool(rotate), int(seed), int(yaw_tta))
+    if key not in cache:
+        pts = _query_points(data, rotate, seed, cache)
+        dim = int(embedder.descriptor_dim)
+        parts = [embed_rotations(embedder, pts[i : i + batch], yaw_tta) for i in range(0, len(pts), batch)]
+        cache[key] = np.concatenate(parts) if parts else np.zeros((0, int(yaw_tta), dim), np.float32)
+    return cache[key]
+
+
+def _queries_against(embedder: Any, data: EvalSetData, rotate: bool, seed: int, yaw_tta: int, fd: np.ndarray,
+                     cache: dict[Any, Any]) -> np.ndarray:
+    """``(Q, C)`` normalised query descriptors as the pipeline sees them against the database ``fd (M, C)``:
+    :func:`_query_descriptors` for ``yaw_tta`` 1, else each query's best rotation against ``fd``
+    (:func:`model.pipeline.pick_rotation`)."""
+    if int(yaw_tta) <= 1:
+        return _query_descriptors(embedder, data, rotate, seed, cache)
+    rot = _query_rotations(embedder, data, rotate, seed, yaw_tta, cache)
+    return _normalise(pick_rotation(InMemoryDatabase(fd), rot)[0]) if len(rot) else _normalise(rot[:, 0])
 
 
 def _database_graph(embedder: Any, data: EvalSetData, fd: np.ndarray, k: int, cache: dict[Any, Any]) -> Any:
@@ -474,6 +505,7 @@ def evaluate(
     cache: dict[Any, Any] | None = None,
     plots: bool = True,
     tag: str | None = None,
+    yaw_tta: int = 1,
 ) -> dict[str, Any]:
     """Evaluate ``embedder`` on one evaluation set; returns the results dict (see the module docstring).
 
@@ -489,7 +521,7 @@ def evaluate(
     fd = _database_descriptors(embedder, data, cache)
     t_db = time.time() - t0
     t0 = time.time()
-    fq = _query_descriptors(embedder, data, rotate_queries, seed, cache)
+    fq = _queries_against(embedder, data, rotate_queries, seed, yaw_tta, fd, cache)
     t_q = time.time() - t0
     graph = _database_graph(embedder, data, fd, k, cache)
     dists, secs, answers = method_distances(fq, fd, k, baselines=baselines, shortlist=shortlist, graph=graph,
@@ -504,8 +536,8 @@ def evaluate(
         "embedder": getattr(embedder, "name", "?"), "model_hash": str(emb_key), "eval_set": idx,
         "eval_set_name": data.name,
         "heading": "unknown (random seeded yaw)" if rotate_queries else "aligned (east/north frame)",
-        "rotate_queries": bool(rotate_queries), "seed": int(seed), "k": int(k), "shortlist": int(shortlist),
-        "n_queries": len(fq), "n_database": len(fd), "baseline_params": BASELINES if baselines else {},
+        "rotate_queries": bool(rotate_queries), "seed": int(seed), "yaw_tta": int(yaw_tta), "k": int(k),
+        "shortlist": int(shortlist), "n_queries": len(fq), "n_database": len(fd), "baseline_params": BASELINES if baselines else {},
         "seconds": {"embed_database": round(t_db, 2), "embed_queries": round(t_q, 2), **secs},
         "methods": methods,
         "estimate": _estimate_figures(est, est_init, ratios, r1_ok),
@@ -544,18 +576,19 @@ def _confidence_inputs(fq: np.ndarray, fd: np.ndarray, d_xy: np.ndarray, q_xy: n
 
 
 def out_of_area_split(embedder: Any, data_root: str | Path, eval_set: int, *, k: int, seed: int = 0,
-                      margin_m: float = OUTSIDE_MARGIN_M, cache: dict[Any, Any] | None = None) -> dict[str, Any]:
+                      margin_m: float = OUTSIDE_MARGIN_M, cache: dict[Any, Any] | None = None,
+                      yaw_tta: int = 1) -> dict[str, Any]:
     """Out-of-area test inside one (held-out) city: four folds, each indexing the west, east, south or
     north half of its database (split at the median centre). Scans (rotated, ``seed``) with a true match
     among the indexed tiles are *in area*; scans farther than ``margin_m`` from every indexed centre lie
     *outside*. Returns the pooled per-query fusion confidences and density ratios of both groups
-    (``inside``: also ``rank1_ok``) and the per-fold counts."""
+    (``inside``: also ``rank1_ok``) and the per-fold counts. With ``yaw_tta`` > 1 each fold's queries keep
+    their best rotation against that fold's indexed half (what the service indexing only it would keep)."""
     from model.rerank import build_database_graph
 
     cache = {} if cache is None else cache
     data = _eval_set(data_root, eval_set, cache)
     fd = _database_descriptors(embedder, data, cache)
-    fq = _query_descriptors(embedder, data, True, seed, cache)
     inside: list[dict[str, np.ndarray]] = []
     outside: list[dict[str, np.ndarray]] = []
     folds = []
@@ -568,6 +601,7 @@ def out_of_area_split(embedder: Any, data_root: str | Path, eval_set: int, *, k:
         if not q_in.any() or not q_out.any():
             continue
         graph = build_database_graph(fd[keep], k_max=max(DEFAULT_K_MAX, int(k)), k_default=int(k))
+        fq = _queries_against(embedder, data, True, seed, yaw_tta, fd[keep], cache)
         for sel, acc in ((q_in, inside), (q_out, outside)):
             acc.append(_confidence_inputs(fq[sel], fd[keep], data.d_xy[keep], data.q_xy[sel], graph, k))
         folds.append({"indexed": label, "n_database": int(keep.sum()), "n_inside": int(q_in.sum()),
@@ -582,14 +616,14 @@ def out_of_area_split(embedder: Any, data_root: str | Path, eval_set: int, *, k:
 
 
 def ood_confidence(embedder: Any, data_root: str | Path, query_set: int, database_set: int, *, k: int,
-                   seed: int = 0, cache: dict[Any, Any] | None = None) -> dict[str, Any]:
+                   seed: int = 0, cache: dict[Any, Any] | None = None, yaw_tta: int = 1) -> dict[str, Any]:
     """Queries of ``query_set`` (rotated) against the database of another city (``database_set``): every
     answer is wrong (the scan lies outside the indexed area); returns their fusion confidences and
     density ratios."""
     cache = {} if cache is None else cache
     qdata, ddata = _eval_set(data_root, query_set, cache), _eval_set(data_root, database_set, cache)
-    fq = _query_descriptors(embedder, qdata, True, seed, cache)
     fd = _database_descriptors(embedder, ddata, cache)
+    fq = _queries_against(embedder, qdata, True, seed, yaw_tta, fd, cache)
     graph = _database_graph(embedder, ddata, fd, k, cache)
     inp = _confidence_inputs(fq, fd, ddata.d_xy, np.zeros((len(fq), 2)), graph, k)
     return {"query_set": qdata.name, "database_set": ddata.name, "n_queries": len(fq),
@@ -603,7 +637,7 @@ def _ratio_scores(ratios: np.ndarray) -> np.ndarray:
 
 def out_of_area_figures(embedder: Any, data_root: str | Path, test_idx: int, head: dict[str, Any],
                         max_ratio: float | None, *, k: int, seed: int = 0, cache: dict[Any, Any] | None = None,
-                        other_city: int | None = None) -> dict[str, Any]:
+                        other_city: int | None = None, yaw_tta: int = 1) -> dict[str, Any]:
     """The out-of-area test's figures under the calibrated ``max_ratio``: on :func:`out_of_area_split` of
     the held-out set (``split``) and, with ``other_city``, held-out scans against that city's database
     (``other_city``: in-area = the held-out run ``head``); each with the fusion confidence alone for
@@ -613,7 +647,7 @@ def out_of_area_figures(embedder: Any, data_root: str | Path, test_idx: int, hea
                            "k": DEFAULT_DENSITY_K, "max_density_ratio": max_ratio, "keep": AREA_TEST_KEEP,
                            "calibrated_on": f"{head['eval_set_name']}, {head['heading']}: rank-1 correct queries",
                            "n_rank1_correct": int(np.sum(head["per_query"]["rank1_correct"]))}
-    sp = out_of_area_split(embedder, data_root, test_idx, k=k, seed=seed, cache=cache)
+    sp = out_of_area_split(embedder, data_root, test_idx, k=k, seed=seed, cache=cache, yaw_tta=yaw_tta)
     ins, outs = sp["inside"], sp["outside"]
     c_in = capped_confidences(ins["confidence"], ins["density_ratio"], max_ratio)
     c_out = capped_confidences(outs["confidence"], outs["density_ratio"], max_ratio)
@@ -630,7 +664,7 @@ def out_of_area_figures(embedder: Any, data_root: str | Path, test_idx: int, hea
         **area_test_figures(ins["confidence"], outs["confidence"], prefix="fusion_only_"),
     }
     if other_city is not None:
-        ood = ood_confidence(embedder, data_root, test_idx, other_city, k=k, seed=seed, cache=cache)
+        ood = ood_confidence(embedder, data_root, test_idx, other_city, k=k, seed=seed, cache=cache, yaw_tta=yaw_tta)
         c_head = np.asarray(head["per_query"]["confidence"], np.float64)
         c_o = capped_confidences(ood["confidence"], ood["density_ratio"], max_ratio)
         out["other_city"] = {
@@ -677,13 +711,14 @@ def area_test_text(area: dict[str, Any]) -> str:
 
 
 def select_k(embedder: Any, data_root: str | Path, ks: list[int], *, eval_set: str | int = "within",
-             rotate_queries: bool = True, seed: int = 0, cache: dict[Any, Any] | None = None) -> tuple[int, list[dict]]:
+             rotate_queries: bool = True, seed: int = 0, cache: dict[Any, Any] | None = None,
+             yaw_tta: int = 1) -> tuple[int, list[dict]]:
     """Choose ER's k on a within-city set (never the held-out city): the k maximising AR@1 + mAP of
     single-query ER (the service's re-ranker); returns ``(k, table)``."""
     table = []
     for k in ks:
         r = evaluate(embedder, data_root, eval_set=eval_set, k=k, rotate_queries=rotate_queries, seed=seed,
-                     baselines=False, cache=cache, plots=False)
+                     baselines=False, cache=cache, plots=False, yaw_tta=yaw_tta)
         row = {"k": k, "eval_set": r["eval_set_name"]}
         for m in ("initial", "er_single", "er_joint"):
             row[m] = {x: round(r["methods"][m][x], 4) for x in ("AR@1", "AR@5", "mAP")}
@@ -813,8 +848,14 @@ def run_full_eval(
     write_card: bool = False,
     threads: int | None = None,
     device: str | None = None,
+    yaw_tta: int = 1,
 ) -> dict[str, Any]:
-    """The ``agloc eval`` pipeline (module docstring); prints the tables, writes ``results.json``."""
+    """The ``agloc eval`` pipeline (module docstring); prints the tables, writes ``results.json``.
+    ``yaw_tta``: heading test-time augmentation of every query (1 = off; validated as the service does)."""
+    from model.pipeline import MAX_YAW_TTA, LocalizeParameterError
+
+    if not 1 <= int(yaw_tta) <= MAX_YAW_TTA:
+        raise LocalizeParameterError(f"yaw_tta must be between 1 and {MAX_YAW_TTA}, got {yaw_tta}")
     import torch
 
     from model.embed import Embedder, load_any
@@ -832,27 +873,30 @@ def run_full_eval(
     names = set_names(data_root, n)
     within = [i for i, nm in enumerate(names) if "within-city" in nm and i != test_idx]
     summary: dict[str, Any] = {"model": str(model), "embedder": emb.name, "model_hash": emb.model_hash,
-                               "data_root": str(data_root), "test_set": names[test_idx], "seed": seed}
+                               "data_root": str(data_root), "test_set": names[test_idx], "seed": seed,
+                               "yaw_tta": int(yaw_tta)}
     t_all = time.time()
     if str(k) == "auto":
-        summary["k_selection"] = _select_k_on_within(emb, data_root, names, within, k_grid, rotate, seed, cache)
+        summary["k_selection"] = _select_k_on_within(emb, data_root, names, within, k_grid, rotate, seed, cache,
+                                                     yaw_tta)
         k_val = summary["k_selection"]["k"]
     else:
         k_val = int(k)
     summary["k"] = k_val
     variants = [rotate] if not both else [True, False]
     runs, tables = _heldout_runs(emb, data_root, names[test_idx], test_idx, k_val, variants, seed=seed, out=out,
-                                 baselines=baselines, handcrafted=handcrafted, cache=cache)
+                                 baselines=baselines, handcrafted=handcrafted, cache=cache, yaw_tta=yaw_tta)
     if also_within:
         for i in within:
             r = evaluate(emb, data_root, eval_set=i, k=k_val, rotate_queries=rotate, seed=seed, out_dir=out,
-                         baselines=baselines, cache=cache, tag=f"within{i}_{'unknown_heading' if rotate else 'aligned'}")
+                         baselines=baselines, cache=cache, tag=f"within{i}_{'unknown_heading' if rotate else 'aligned'}",
+                         yaw_tta=yaw_tta)
             runs[f"within{i}"] = r
             tables.append(_run_table(names[i], r, k_val, result_rows(r)))
     head = runs[f"heldout_{'unknown_heading' if variants[0] else 'aligned'}"]
     summary["out_of_area"], summary["calibration"] = _calibrate(
         emb, data_root, test_idx, runs, head, k=k_val, seed=seed, cache=cache, out=out,
-        other_city=within[0] if also_within and within else None)
+        other_city=within[0] if also_within and within else None, yaw_tta=yaw_tta)
     summary["runs"] = {name: _compact(r) for name, r in runs.items()}
     summary["seconds"] = round(time.time() - t_all, 1)
     (out / "results.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -865,13 +909,14 @@ def run_full_eval(
 
 
 def _select_k_on_within(emb: Any, data_root: str | Path, names: list[str], within: list[int],
-                        k_grid: list[int] | None, rotate: bool, seed: int, cache: dict[Any, Any]) -> dict[str, Any]:
+                        k_grid: list[int] | None, rotate: bool, seed: int, cache: dict[Any, Any],
+                        yaw_tta: int = 1) -> dict[str, Any]:
     """``--k auto``: the ER ``k`` chosen on the first within-city set (never the held-out city); prints
     the grid and returns the summary's ``k_selection`` (set, criterion, ``k``, table)."""
     if not within:
         raise ValueError("--k auto needs a within-city evaluation set (pass --k)")
     k_val, k_table = select_k(emb, data_root, k_grid or [5, 10, 20, 30], eval_set=within[0],
-                              rotate_queries=rotate, seed=seed, cache=cache)
+                              rotate_queries=rotate, seed=seed, cache=cache, yaw_tta=yaw_tta)
     print(f"k chosen on {names[within[0]]}: {k_val}")
     for row in k_table:
         print(f"  k={row['k']:>3}: " + "  ".join(f"{m} AR@1 {100 * row[m]['AR@1']:.1f} mAP {100 * row[m]['mAP']:.1f}"
@@ -881,7 +926,7 @@ def _select_k_on_within(emb: Any, data_root: str | Path, names: list[str], withi
 
 def _heldout_runs(emb: Any, data_root: str | Path, set_name: str, test_idx: int, k_val: int, variants: list[bool],
                   *, seed: int, out: Path, baselines: bool, handcrafted: bool,
-                  cache: dict[Any, Any]) -> tuple[dict[str, Any], list[str]]:
+                  cache: dict[Any, Any], yaw_tta: int = 1) -> tuple[dict[str, Any], list[str]]:
     """:func:`evaluate` on the held-out set per heading variant (``True`` = unknown heading), beside the
     hand-crafted embedder when ``handcrafted``; returns ``(runs by tag, printed tables)``."""
     from model.handcrafted import HandcraftedEmbedder
@@ -891,13 +936,13 @@ def _heldout_runs(emb: Any, data_root: str | Path, set_name: str, test_idx: int,
     for rot in variants:
         vname = "unknown_heading" if rot else "aligned"
         r = evaluate(emb, data_root, eval_set=test_idx, k=k_val, rotate_queries=rot, seed=seed, out_dir=out,
-                     baselines=baselines, cache=cache, tag=f"heldout_{vname}")
+                     baselines=baselines, cache=cache, tag=f"heldout_{vname}", yaw_tta=yaw_tta)
         runs[f"heldout_{vname}"] = r
         rows = result_rows(r)
         if handcrafted and not isinstance(emb, HandcraftedEmbedder):
             hc = HandcraftedEmbedder()
             rh = evaluate(hc, data_root, eval_set=test_idx, k=k_val, rotate_queries=rot, seed=seed, out_dir=out,
-                          baselines=False, cache=cache, tag=f"heldout_{vname}_handcrafted")
+                          baselines=False, cache=cache, tag=f"heldout_{vname}_handcrafted", yaw_tta=yaw_tta)
             runs[f"heldout_{vname}_handcrafted"] = rh
             rows += result_rows(rh, prefix="hand-crafted: ")
         tables.append(_run_table(set_name, r, k_val, rows))
@@ -906,13 +951,14 @@ def _heldout_runs(emb: Any, data_root: str | Path, set_name: str, test_idx: int,
 
 def _run_table(set_name: str, r: dict[str, Any], k_val: int, rows: list[tuple[str, dict[str, Any]]]) -> str:
     """One evaluated set's printed block: a title line, the methods table, the chance line."""
-    return (f"== {set_name}, {r['heading']}, k={k_val}, {r['n_queries']} queries x "
+    tta = f", yaw TTA {r['yaw_tta']}" if int(r.get("yaw_tta", 1)) > 1 else ""
+    return (f"== {set_name}, {r['heading']}{tta}, k={k_val}, {r['n_queries']} queries x "
             f"{r['n_database']} db ==\n" + format_table(rows) + "\n" + chance_line(r))
 
 
 def _calibrate(emb: Any, data_root: str | Path, test_idx: int, runs: dict[str, Any], head: dict[str, Any], *,
                k: int, seed: int, cache: dict[Any, Any], out: Path,
-               other_city: int | None) -> tuple[dict[str, Any], dict[str, Any]]:
+               other_city: int | None, yaw_tta: int = 1) -> tuple[dict[str, Any], dict[str, Any]]:
     """Area test calibrated on ``head`` (the first held-out run) and applied to the embedder's runs (their
     ``<tag>.json`` rewritten), the out-of-area figures and the radius calibration (with a within-city
     cross-check when a within run exists); returns ``(out_of_area, calibration)``."""
@@ -922,7 +968,7 @@ def _calibrate(emb: Any, data_root: str | Path, test_idx: int, runs: dict[str, A
         if not name.endswith("handcrafted"):  # the threshold belongs to the evaluated embedder
             apply_area_test(r, max_ratio, out)
     area = out_of_area_figures(emb, data_root, test_idx, head, max_ratio, k=k, seed=seed, cache=cache,
-                               other_city=other_city)
+                               other_city=other_city, yaw_tta=yaw_tta)
     calibration: dict[str, Any] = {
         "radius_m_90": round(float(est["radius_m_90"]), 2), "coverage": est["coverage_at_radius"],
         "n_queries": head["n_queries"], "eval_set": head["eval_set_name"], "heading": head["heading"],

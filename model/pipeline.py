@@ -11,6 +11,15 @@ Stages, each a function over numpy and the database protocol:
    on the sensor (a scan is in its local frame: metres, z up, origin at the sensor, no CRS). The
    full-resolution scan stays in :attr:`Query.xyz` for the verification stage.
 2. :func:`embed` — ``embedder.embed((B, 4096, 3) float32) -> (B, C)`` L2-normalised descriptors.
+   With heading test-time augmentation (``QueryConfig.yaw_tta`` = R > 1, :func:`embed_query`) the
+   preprocessed cloud is rotated about z by 2πr/R, r = 0..R-1 (:func:`yaw_copies`), the R copies are
+   embedded in one batch and each is searched (the database's own search, top 1, inside the prior when
+   there is one); the copy whose best cosine similarity is highest is kept (ties: the smallest r, so the
+   scan as uploaded) and its descriptor is the query's for every later stage. "Keep the best" rather
+   than a mean of the R descriptors: the network is not rotation invariant, so a mean blurs the one
+   heading that matches the map with R - 1 that do not; a max over the shortlists would mix R
+   different rankings and break ER's single-query graph. R = 1 is the plain path, unchanged. The
+   searches of the R copies count in the ``embed`` timing.
 3. :func:`search` — the database's own first-stage search (FAISS flat or IVF-PQ for a store, an
    exact product for an in-memory set), optionally restricted to allowed rows (a geo prior), for a
    shortlist of ``max(shortlist, top_k)`` rows per query; also the out-of-area density ratio
@@ -75,6 +84,13 @@ MAX_TOP_K: int = 100
 MAX_VERIFY_TOP: int = 50
 """Most matches one query may have registered."""
 
+MAX_YAW_TTA: int = 16
+"""Most heading rotations one query may be embedded under (:attr:`QueryConfig.yaw_tta`)."""
+
+YAW_TTA_SEED: int = 7919
+"""Seeds the resampling of the corners a rotation moves outside ``[-1, 1]^2`` (per rotation index r, so the
+copies of a scan are the same whatever batch it arrives in)."""
+
 QUERY_SEED_ID = "query"
 """``submap_id`` given to the preprocessing of every query (it seeds the downsampling)."""
 
@@ -95,7 +111,9 @@ class QueryConfig:
     of ``verify_window_m`` metres around its centre, and the pose over the whole map when it spans at
     most ``verify_max_blocks`` coarse registration blocks (about 4 km² by default; else over the
     blocks the matches touch, see :func:`model.registration.register_candidates`). max_prior_radius_m: largest prior radius registered
-    directly over the prior circle (larger priors only restrict the retrieval).
+    directly over the prior circle (larger priors only restrict the retrieval). yaw_tta: heading test-time
+    augmentation, 1..:data:`MAX_YAW_TTA` rotations of the query embedded, the best-matching one kept
+    (:func:`embed_query`; 1 = off).
     """
 
     top_k: int = 10
@@ -108,6 +126,7 @@ class QueryConfig:
     verify_window_m: float = TILE_SIZE_M
     verify_max_blocks: int = 64
     max_prior_radius_m: float = 500.0
+    yaw_tta: int = 1
 
     @property
     def n_short(self) -> int:
@@ -423,6 +442,59 @@ def embed(embedder: Any, points: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(desc.reshape(points.shape[0], -1))
 
 
+def yaw_copies(points: np.ndarray, n_rot: int) -> np.ndarray:
+    """``points (B, N, 3)`` -> ``(B, R, N, 3)`` float32: each cloud rotated about z by 2πr/R, r = 0..R-1
+    (r = 0: the cloud itself) with :func:`model.train.rotate_z`, the augmentation and the eval's "unknown
+    heading" rotation (corners moved outside ``[-1, 1]^2`` replaced by copies of inside points, seeded by
+    :data:`YAW_TTA_SEED` and r)."""
+    from model.train import rotate_z
+
+    pts = np.asarray(points, np.float32)
+    out = np.repeat(pts[:, None], int(n_rot), axis=1)
+    for r in range(1, int(n_rot)):
+        yaw = 2.0 * math.pi * r / int(n_rot)
+        for b in range(len(pts)):
+            out[b, r] = rotate_z(pts[b], yaw, np.random.default_rng([YAW_TTA_SEED, r]))
+    return out
+
+
+def embed_rotations(embedder: Any, points: np.ndarray, n_rot: int) -> np.ndarray:
+    """``points (B, N, 3)`` -> ``(B, R, C)``: the :func:`yaw_copies` of every cloud, embedded in one batch."""
+    b, n_rot = len(points), int(n_rot)
+    copies = yaw_copies(points, n_rot).reshape(b * n_rot, *np.shape(points)[1:])
+    return embed(embedder, copies).reshape(b, n_rot, -1)
+
+
+def best_cosine_distance(db: QueryDatabase, desc: np.ndarray, rows_allowed: np.ndarray | None = None) -> np.ndarray:
+    """``(K,)`` cosine distance from each of ``desc (K, C)`` to its nearest (allowed) row, by the database's
+    own first-stage search (+inf when no row may be searched)."""
+    desc = np.atleast_2d(np.asarray(desc, np.float32))
+    if len(db) == 0 or (rows_allowed is not None and len(rows_allowed) == 0):
+        return np.full(len(desc), np.inf)
+    dist, rows = db.search(desc, 1, rows_allowed=rows_allowed)
+    return np.where(rows[:, 0] >= 0, np.asarray(dist[:, 0], np.float64), np.inf)
+
+
+def pick_rotation(db: QueryDatabase, desc: np.ndarray, rows_allowed: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """``desc (B, R, C)`` -> ``(B, C)`` the descriptor of each query's best rotation (smallest
+    :func:`best_cosine_distance`; ties and nothing to search: the smallest r) and ``(B,)`` its r."""
+    b, n_rot = desc.shape[:2]
+    best = best_cosine_distance(db, desc.reshape(b * n_rot, -1), rows_allowed).reshape(b, n_rot)
+    pick = np.argmin(best, axis=1).astype(np.int64)
+    return np.ascontiguousarray(desc[np.arange(b), pick]), pick
+
+
+def embed_query(embedder: Any, db: QueryDatabase, points: np.ndarray, yaw_tta: int = 1,
+                rows_allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 2 with heading test-time augmentation: ``points (B, N, 3)`` -> ``(B, C)`` descriptors and ``(B,)``
+    the rotation kept (r of 2πr/R). ``yaw_tta`` 1: :func:`embed` (r = 0); R > 1: :func:`embed_rotations`,
+    then :func:`pick_rotation` over ``rows_allowed``."""
+    if int(yaw_tta) <= 1:
+        return embed(embedder, points), np.zeros(len(points), np.int64)
+    return pick_rotation(db, embed_rotations(embedder, points, int(yaw_tta)), rows_allowed)
+
+
 def search(db: QueryDatabase, desc: np.ndarray, n_short: int, rows_allowed: np.ndarray | None = None, *,
            density_k: int = 20) -> list[Candidates]:
     """Stage 3: the database's first-stage search for ``desc (Q, C)``, ``n_short`` rows per query.
@@ -633,6 +705,8 @@ class Pipeline:
             raise LocalizeParameterError(f"top_k must be between 1 and {MAX_TOP_K}, got {cfg.top_k}")
         if not 1 <= int(cfg.verify_top) <= MAX_VERIFY_TOP:
             raise LocalizeParameterError(f"verify_top must be between 1 and {MAX_VERIFY_TOP}, got {cfg.verify_top}")
+        if not 1 <= int(cfg.yaw_tta) <= MAX_YAW_TTA:
+            raise LocalizeParameterError(f"yaw_tta must be between 1 and {MAX_YAW_TTA}, got {cfg.yaw_tta}")
         if cfg.rerank not in self.available_rerankers():
             raise LocalizeParameterError(f"rerank {cfg.rerank!r} is not available for this store; "
                                          f"available: {', '.join(self.available_rerankers())}")
@@ -684,11 +758,11 @@ class Pipeline:
         cfg = self.resolve(config)
         preprocess(query)
         t0 = time.perf_counter()
-        query.descriptor = embed(self.embedder, query.points[None])[0]
-        query.timing_ms["embed"] = _ms(t0)
-        t0 = time.perf_counter()
         allowed = self.allowed_rows(prior)
         t_allowed = _ms(t0)
+        t0 = time.perf_counter()
+        query.descriptor = embed_query(self.embedder, self.db, query.points[None], int(cfg.yaw_tta), allowed)[0][0]
+        query.timing_ms["embed"] = _ms(t0)
         [(cand, est)] = self.locate(query.descriptor[None], cfg, allowed, queries=[query], prior=prior,
                                     timing=query.timing_ms)
         query.timing_ms["search"] += t_allowed
@@ -708,11 +782,11 @@ class Pipeline:
             return []
         shared: dict[str, float] = {}
         t0 = time.perf_counter()
-        desc = embed(self.embedder, np.stack([q.points for q in queries]))
-        shared["embed"] = _ms(t0)
-        t0 = time.perf_counter()
         allowed = self.allowed_rows(prior)
         t_allowed = _ms(t0)
+        t0 = time.perf_counter()
+        desc, _ = embed_query(self.embedder, self.db, np.stack([q.points for q in queries]), int(cfg.yaw_tta), allowed)
+        shared["embed"] = _ms(t0)
         for q, d in zip(queries, desc, strict=True):
             q.descriptor = d
         answers = self.locate(desc, cfg, allowed, joint=True, queries=queries, prior=prior, timing=shared)

@@ -28,8 +28,9 @@ the **edges** of everything that stands above the ground. Registration aligns th
    half outside the map would otherwise be matched on its empty half.
 4. **Fine search**: the best coarse peak is searched again on the ``fine_res_m`` grid,
    ``±fine_yaw_span_deg`` in ``fine_yaw_step_deg`` steps and ``±fine_shift_m``, then refined to
-   sub-cell precision by a parabola through its neighbours in x, y and yaw. The place itself is chosen
-   at the coarse level, which is the more robust of the two (see :meth:`Registrar.best`).
+   sub-cell precision by a parabola through its neighbours in x, y and yaw. When the coarse search is
+   ambiguous (the best place under ``rescore_below_ratio`` times the next), the first ``rescore_top``
+   coarse places are all refined and the best fine ZNCC chooses among them (see :meth:`Registrar.best`).
 
 Scores (:class:`Registration`): ``score`` is the coarse ZNCC of the chosen place; ``peak_ratio`` is
 that over the coarse ZNCC of the best other place at least ``exclusion_m`` away (any yaw) within the
@@ -114,6 +115,8 @@ class RegistrationConfig:
     fine_yaw_span_deg: float = 4.0
     fine_shift_m: float = 4.0
     exclusion_m: float = 10.0
+    rescore_top: int = 6
+    rescore_below_ratio: float = 1.25
 
 
 DEFAULT_REGISTRATION = RegistrationConfig()
@@ -125,7 +128,8 @@ class Registration:
 
     easting/northing: metres UTM; yaw_rad: counter-clockwise from east; score: the coarse ZNCC of the
     chosen place in [-1, 1]; peak_ratio: that over the coarse ZNCC of the best other place ≥ ``exclusion_m``
-    away (see :meth:`Registrar.best`); fine_score: the fine ZNCC at the refined pose; n_structure:
+    away (below 1 when the fine search chose a place other than the coarse best, see
+    :meth:`Registrar.best`); fine_score: the fine ZNCC at the refined pose; n_structure:
     structure cells of the scan used.
     """
 
@@ -569,18 +573,27 @@ class Registrar:
         return e, n, float(np.angle(np.exp(1j * yaw))), float(zmax[p, q])
 
     def best(self, peaks: list[Peak]) -> Registration | None:
-        """The place of ``peaks[0]`` (the best coarse peak; ``peaks`` best first, distinct places), refined
-        by the fine search. ``score``: its coarse ZNCC; ``peak_ratio``: that over the next distinct peak's
-        (1.0 when there is none: nothing shows the place is distinct). The place is chosen at the coarse
-        level: re-scoring the top coarse places with the finer, narrower fit picked the wrong one more
-        often on the hard synthetic cities (0.5–0.58 vs 0.8 right, ``agloc eval-pose`` scans)."""
+        """The best place among ``peaks`` (best coarse ZNCC first, distinct places), refined by the fine
+        search. ``score``: the chosen place's coarse ZNCC; ``peak_ratio``: that over the best other
+        peak's (1.0 when there is none: nothing shows the place is distinct).
+
+        The coarse best is chosen unless it is ambiguous (ratio under ``rescore_below_ratio``); then the
+        first ``rescore_top`` places are refined and the highest fine ZNCC wins, its ratio below 1 when
+        it is not the coarse best. On the hard synthetic city (seed 77, 200 scans) the coarse best was the
+        truth for 181 scans, and the truth was among the first six places of 12 of the other 19; the fine
+        ZNCC chose the truth in all 193 (0.19–0.22 at the truth, at most 0.16 elsewhere)."""
         if not peaks:
             return None
-        top = peaks[0]
+        cfg = self.cfg
         second = peaks[1].zncc if len(peaks) > 1 else 0.0
-        ratio = top.zncc / second if second > 1e-6 else (math.inf if len(peaks) > 1 else 1.0)
-        e, n, yaw, fine = self.refine(top)
-        return Registration(e, n, yaw, top.zncc, float(ratio), fine, len(self.structure))
+        ratio = peaks[0].zncc / second if second > 1e-6 else (math.inf if len(peaks) > 1 else 1.0)
+        shortlist = peaks[: cfg.rescore_top] if ratio < cfg.rescore_below_ratio else peaks[:1]
+        fits = [self.refine(p) for p in shortlist]
+        i = max(range(len(fits)), key=lambda j: (fits[j][3], -j))
+        if i > 0:
+            ratio = shortlist[i].zncc / peaks[0].zncc
+        e, n, yaw, fine = fits[i]
+        return Registration(e, n, yaw, shortlist[i].zncc, float(ratio), fine, len(self.structure))
 
 
 def correlate(window: BandWindow, templates: np.ndarray, yaws: np.ndarray, min_coverage: float = 0.5
@@ -612,7 +625,7 @@ def register(structure: ScanStructure, region: Bounds, read_window: ReadWindow,
     reg = Registrar(structure, EdgeMap(read_window, cfg))
     if not reg.usable:
         return None
-    return reg.best(reg.coarse_peaks(region, 2))
+    return reg.best(reg.coarse_peaks(region, cfg.rescore_top))
 
 
 def array_reader(values: np.ndarray, x_min: float, y_max: float, res: float) -> ReadWindow:
@@ -674,7 +687,7 @@ def register_candidates(reg: Registrar, centers: np.ndarray, half_size: float, *
     blocks = reg.blocks_of(extent) if extent is not None else []
     if not blocks or len(blocks) > max_blocks:
         blocks = list(dict.fromkeys(b for sq in _squares(centers, half_size) for b in reg.blocks_of(sq)))[:max_blocks]
-    peaks = _merge_peaks([reg.coarse_peaks(b, 3) for b in blocks], reg.cfg.exclusion_m)
+    peaks = _merge_peaks([reg.coarse_peaks(b, reg.cfg.rescore_top) for b in blocks], reg.cfg.exclusion_m)
     return fits, reg.best(peaks)
 
 
@@ -685,5 +698,5 @@ def register_prior(reg: Registrar, center: tuple[float, float], radius_m: float)
     cx, cy = center
     r2 = radius_m * radius_m
     peaks = reg.coarse_peaks((cx - radius_m, cy - radius_m, cx + radius_m, cy + radius_m),
-                             2, mask=lambda x, y: (x - cx) ** 2 + (y - cy) ** 2 <= r2)
+                             reg.cfg.rescore_top, mask=lambda x, y: (x - cx) ** 2 + (y - cy) ** 2 <= r2)
     return reg.best(peaks)

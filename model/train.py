@@ -44,7 +44,11 @@ resuming from ``out_dir/checkpoint.pt`` (written atomically at every epoch end: 
 teacher, SSL centres, optimiser, epoch, step, history) gives the same weights as an uninterrupted run.
 An "epoch" is one pass over the permuted ground queries, or ``max_steps_per_epoch`` steps if fewer.
 
-Outputs in ``out_dir``: ``log.jsonl`` (one line per step: losses, triplet distances, teacher entropy,
+Parameters: a :class:`TrainConfig` (pydantic, validated; the ``agloc train`` options build one), whose field
+names the text above uses (``ssl``, ``nce_weight``, ``global_loss``, ``hard_negatives``, ...); how a call runs
+(device, threads, progress, resume, stop) are :func:`train`'s keyword arguments.
+
+Outputs in ``out_dir``: ``train_config.json`` (the :class:`TrainConfig`, versioned), ``log.jsonl`` (one line per step: losses, triplet distances, teacher entropy,
 lr, seconds), ``epochs.jsonl`` (per epoch: mean losses, quick validation), ``checkpoint.pt``,
 ``best.safetensors`` (best quick-validation AR@1) and ``final.safetensors`` with their JSON cards.
 Quick validation: AR@1 / AR@5 of ``val_queries`` within-city test queries (rotated by seeded random
@@ -65,16 +69,18 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TextIO
+from typing import TYPE_CHECKING, Any, Literal, TextIO
 
 import numpy as np
 import torch
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from model.campus3d import Campus3D, SubmapRecord
 from model.contract import POSITIVE_RADIUS_M
-from model.network.config import NetworkConfig, get_config
+from model.network.config import CONFIGS, NetworkConfig, get_config
 from model.network.losses import batch_hard_triplet, effective_rank, multi_similarity
 from model.network.model import RetrievalModel
+from model.runtime import threads
 
 if TYPE_CHECKING:
     from model.network.objective import TrainingObjective
@@ -89,6 +95,109 @@ AUGMENTATION: dict[str, Any] = {
     "jitter_clip": 0.02,
     "dropout_max": 0.2,
 }
+
+TRAIN_CONFIG_FILE = "train_config.json"
+TRAIN_CONFIG_FORMAT = "agloc-train-config-v1"
+"""``train_config.json`` (in the run folder) is ``{"format": TRAIN_CONFIG_FORMAT, **TrainConfig}``; the version
+is bumped when a field changes meaning (:func:`load_train_config` refuses another version)."""
+
+
+# --------------------------------------------------------------------------------------- config
+
+
+class Augmentation(BaseModel):
+    """Training augmentation (:func:`augment`), drawn for ground and aerial submaps independently. Lengths in
+    the normalised submap frame (``[-1, 1]``, i.e. 1 = 50 m of a 100 m submap)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    rotate: bool = Field(True, description="rotate about z by a uniform random yaw in [0, 2 pi), then crop the "
+                         "square (the corners outside [-1, 1]^2 replaced by copies of inside points)")
+    jitter_sigma: float = Field(0.005, ge=0, description="Gaussian jitter sigma, normalised units (0.005 = 0.25 m; "
+                                "0 = none)")
+    jitter_clip: float = Field(0.02, ge=0, description="jitter clipped at +-this, normalised units (0.02 = 1 m)")
+    dropout_max: float = Field(0.2, ge=0, lt=1, description="point dropout: a uniform random fraction in [0, this) "
+                               "of the points replaced by copies of the kept ones (0 = none)")
+
+
+class TrainConfig(BaseModel):
+    """What one training run is (the ``agloc train`` options): network, schedule, optimiser, losses,
+    augmentation, quick validation. Resuming needs the same config (the checkpoint holds it). How a call runs
+    (``device``, ``num_threads``, ``progress``, ``resume``, ``stop_after_epochs``) are :func:`train`'s keyword
+    arguments, not part of it. Written to ``<run>/train_config.json`` (:data:`TRAIN_CONFIG_FORMAT`)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    network: str = Field("small", description="network preset (model.network.config.CONFIGS: paper, small, tiny)")
+    epochs: int = Field(10, ge=1, description="epochs of the schedule (learning-rate decay and SSL teacher warm-up)")
+    max_steps_per_epoch: int | None = Field(None, ge=1, description="cap on steps per epoch (None: one pass over "
+                                            "the ground queries with an aerial positive)")
+    seed: int = Field(0, ge=0, description="seed of the initial weights, sampling and augmentation")
+    ssl: bool = Field(True, description="add the patch-level SSL term with the EMA teacher (False: the ablation)")
+    batch_queries: int = Field(8, ge=2, description="ground queries per step (+ one aerial positive each; "
+                               "at least 2 so the in-batch database holds a negative)")
+    lr: float = Field(5e-4, ge=0, description="peak AdamW learning rate, per step (0 keeps the initial weights)")
+    weight_decay: float = Field(1e-4, ge=0, description="AdamW decoupled weight decay")
+    grad_clip: float = Field(1.0, ge=0, description="gradient L2-norm clip (0 = no clipping)")
+    nce_weight: float = Field(1.0, ge=0, description="weight of the in-batch symmetric InfoNCE term (0 = none)")
+    nce_temperature: float = Field(0.1, gt=0, description="InfoNCE temperature (cosine similarity units)")
+    global_loss: Literal["triplet", "ms"] = Field("triplet", description="scene-level loss: the paper's "
+                                                  "batch-hard triplet or multi-similarity")
+    ms_alpha: float = Field(2.0, gt=0, description="multi-similarity positive scale")
+    ms_beta: float = Field(50.0, gt=0, description="multi-similarity negative scale")
+    ms_base: float = Field(0.5, ge=-1, le=1, description="multi-similarity base (cosine similarity)")
+    ms_eps: float = Field(0.1, ge=0, description="multi-similarity mining margin (cosine similarity)")
+    hard_negatives: int = Field(0, ge=0, description="extra aerial submaps per step, negatives of every query, "
+                                "mined from the descriptor bank")
+    augmentation: Augmentation = Field(default_factory=Augmentation, description="training augmentation")
+    init: str | None = Field(None, description="initial weights (shipped name or .safetensors path of the same "
+                             "network; None: the seed's random init)")
+    val_queries: int = Field(32, ge=0, description="quick-validation queries per epoch (0 = no quick validation)")
+    val_database: int = Field(320, ge=1, description="quick-validation database size (submaps)")
+
+    @field_validator("network")
+    @classmethod
+    def _known_network(cls, v: str) -> str:
+        if v not in CONFIGS:
+            raise ValueError(f"unknown network preset {v!r}; known: {', '.join(sorted(CONFIGS))}")
+        return v
+
+    @field_validator("init", mode="before")
+    @classmethod
+    def _path_as_text(cls, v: Any) -> Any:
+        """Accept a path as well as a string."""
+        return os.fspath(v) if isinstance(v, os.PathLike) else v
+
+    def global_loss_fn(self) -> GlobalLoss:
+        """The :class:`GlobalLoss` of this config."""
+        return GlobalLoss(kind=self.global_loss, ms_alpha=self.ms_alpha, ms_beta=self.ms_beta, ms_base=self.ms_base,
+                          ms_eps=self.ms_eps)
+
+    def network_config(self) -> NetworkConfig:
+        """The network preset with this run's schedule (epochs, SSL warm-up, lr, weight decay, batch)."""
+        return dataclasses.replace(get_config(self.network), epochs=self.epochs,
+                                   warmup_epochs=ssl_warmup_epochs(self.epochs), lr=self.lr,
+                                   weight_decay=self.weight_decay, batch_queries=self.batch_queries)
+
+
+def write_train_config(config: TrainConfig, out_dir: str | Path) -> Path:
+    """Write ``out_dir/train_config.json`` (atomically); returns its path."""
+    p = Path(out_dir) / TRAIN_CONFIG_FILE
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(json.dumps({"format": TRAIN_CONFIG_FORMAT, **config.model_dump(mode="json")}, indent=2) + "\n")
+    os.replace(tmp, p)
+    return p
+
+
+def load_train_config(path: str | Path) -> TrainConfig:
+    """The :class:`TrainConfig` of a run folder or of a ``train_config.json`` (``ValueError`` on another
+    format version; pydantic's ``ValidationError``, a ``ValueError``, on invalid fields)."""
+    p = Path(path)
+    p = p / TRAIN_CONFIG_FILE if p.is_dir() else p
+    d = json.loads(p.read_text())
+    if d.pop("format", None) != TRAIN_CONFIG_FORMAT:
+        raise ValueError(f"{p}: not an {TRAIN_CONFIG_FORMAT} file")
+    return TrainConfig.model_validate(d)
 
 
 # ----------------------------------------------------------------------------------------- data
@@ -460,61 +569,38 @@ def within_city_sets(root: str | Path, n_sets: int) -> list[int]:
     return sets or ([0] if n_sets else [])
 
 
-def train(
-    data_root: str | Path,
-    out_dir: str | Path,
-    *,
-    config: str | NetworkConfig = "small",
-    epochs: int = 10,
-    seed: int = 0,
-    ssl: bool = True,
-    batch_queries: int = 8,
-    lr: float = 5e-4,
-    weight_decay: float = 1e-4,
-    grad_clip: float = 1.0,
-    device: str = "auto",
-    resume: bool = False,
-    max_steps_per_epoch: int | None = None,
-    num_threads: int | None = None,
-    val_queries: int = 32,
-    val_database: int = 320,
-    progress: bool = True,
-    stop_after_epochs: int | None = None,
-    augmentation: dict[str, Any] | None = None,
-    nce_weight: float = 1.0,
-    nce_temperature: float = 0.1,
-    global_loss: GlobalLoss | str = "triplet",
-    hard_negatives: int = 0,
-    init: str | Path | None = None,
-) -> dict[str, Any]:
-    """Train a retrieval network; returns a summary dict (history, paths, hyper-parameters).
+def train(data_root: str | Path, out_dir: str | Path, config: TrainConfig, *, resume: bool = False,
+          stop_after_epochs: int | None = None, device: str = "auto", num_threads: int | None = None,
+          progress: bool = True) -> dict[str, Any]:
+    """Train a retrieval network as ``config`` says; returns a summary dict (history, paths, hyper-parameters).
 
-    ``config``: preset name or a :class:`NetworkConfig`. ``epochs``: total epochs of the schedule.
-    ``stop_after_epochs``: stop (with a checkpoint) after that many epochs of this call's run, for
-    tests of resume and for splitting a run over sessions; the schedule still spans ``epochs``.
-    ``augmentation``: keyword overrides of :func:`augment` (``rotate``, ``jitter_sigma``, ...).
-    ``nce_weight``: weight of an extra symmetric InfoNCE term on the in-batch pairs (default 1; 0 = the
-    paper's loss, whose batch-hard triplet collapsed on our data: every descriptor to one point, loss =
-    margin, within ~40 steps at lr 5e-4 and ~100 at 1e-4; see :func:`objective_step`).
-    ``global_loss``: :class:`GlobalLoss` or its kind (``"triplet"``, ``"ms"``). ``hard_negatives``: extra
-    aerial submaps per step, geographically distant from every query of the batch and mined by the
-    similarity of their last descriptors to the batch's positives (:func:`pick_hard_negatives`; the
-    descriptor bank is part of the checkpoint). ``init``: start the network from these weights (a
-    shipped name or a ``.safetensors`` path of the same config) instead of the seed's random init.
+    Run controls (not part of the run's identity, free to change on resume): ``resume`` continues from
+    ``out_dir/checkpoint.pt`` (one of the same ``config``; else ``ValueError``); ``stop_after_epochs`` stops
+    (with a checkpoint) after that many epochs of this call, for tests of resume and for splitting a run over
+    sessions (the schedule still spans ``config.epochs``); ``device`` ``auto`` (CUDA when available), ``cpu``,
+    ``cuda:1``, ...; ``num_threads`` torch (and FAISS) CPU threads for the call (:func:`model.runtime.threads`,
+    restored on return; None: unchanged); ``progress`` a progress bar and the epoch lines on stdout.
+
+    On ``config.nce_weight``: the paper's loss alone (0) collapsed on our data (every descriptor to one point,
+    loss = margin, within ~40 steps at lr 5e-4 and ~100 at 1e-4; see :func:`objective_step`). On
+    ``config.hard_negatives``: :func:`pick_hard_negatives` (the descriptor bank is part of the checkpoint).
     bf16 autocast is not offered: the octree ops' hand-written backward (``model/network/ops.py``) mixes
     dtypes under it, and its forward gain was 8 % CPU time (``bench/bench_model.py --train-variants``).
     """
+    if not isinstance(config, TrainConfig):
+        raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
+    if stop_after_epochs is not None and (isinstance(stop_after_epochs, bool) or int(stop_after_epochs) < 1):
+        raise ValueError(f"stop_after_epochs must be a positive integer or None, got {stop_after_epochs!r}")
     t_start = time.time()
-    spec = _run_spec(data_root, out_dir, config=config, epochs=epochs, seed=seed, ssl=ssl, lr=lr,
-                     weight_decay=weight_decay, batch_queries=batch_queries, grad_clip=grad_clip, device=device,
-                     num_threads=num_threads, progress=progress, augmentation=augmentation, nce_weight=nce_weight,
-                     nce_temperature=nce_temperature, global_loss=global_loss, hard_negatives=hard_negatives)
-    data = _load_train_data(data_root, batch_queries, max_steps_per_epoch, epochs, val_queries, val_database, seed)
-    hparams = _hparams(spec, data, init)
-    trainee = _build_trainee(spec, init)
-    state = _start_state(spec, hparams, trainee, len(data.aerial.xy), resume)
-    run_wall = _train_epochs(spec, data, hparams, trainee, state, stop_after_epochs)
-    return _finish(spec, data, hparams, trainee, state, t_start, run_wall)
+    with threads(num_threads):
+        spec = _run_spec(data_root, out_dir, config, device=device, progress=progress)
+        data = _load_train_data(data_root, config)
+        hparams = _hparams(spec, data)
+        trainee = _build_trainee(spec)
+        state = _start_state(spec, hparams, trainee, len(data.aerial.xy), resume)
+        write_train_config(config, spec.out)
+        run_wall = _train_epochs(spec, data, hparams, trainee, state, stop_after_epochs)
+        return _finish(spec, data, hparams, trainee, state, t_start, run_wall)
 
 
 # ------------------------------------------------------------------------------ train: the parts
@@ -526,25 +612,30 @@ _EPOCH_MEAN_FIELDS = ("loss/total", "loss/global", "loss/triplet", "loss/nce", "
 
 @dataclass(frozen=True)
 class _RunSpec:
-    """The resolved arguments of one :func:`train` call (network config with the run's schedule,
-    device, global loss, augmentation overrides); ``out`` the run directory (created)."""
+    """The resolved arguments of one :func:`train` call: its :class:`TrainConfig` ``config``, the network
+    config with the run's schedule ``cfg``, device, global loss, augmentation keywords; ``out`` the run
+    directory (created)."""
 
     data_root: str | Path
     out: Path
+    config: TrainConfig
     cfg: NetworkConfig
     dev: torch.device
-    epochs: int
-    seed: int
-    ssl: bool
-    lr: float
-    weight_decay: float
-    grad_clip: float
-    nce_weight: float
-    nce_temperature: float
     gl: GlobalLoss
-    n_hard: int
     aug_kw: dict[str, Any]
     progress: bool
+
+    @property
+    def epochs(self) -> int:
+        return self.config.epochs
+
+    @property
+    def seed(self) -> int:
+        return self.config.seed
+
+    @property
+    def ssl(self) -> bool:
+        return self.config.ssl
 
 
 @dataclass
@@ -597,28 +688,17 @@ class _TrainState:
     seen: np.ndarray
 
 
-def _run_spec(data_root: str | Path, out_dir: str | Path, *, config: str | NetworkConfig, epochs: int, seed: int,
-              ssl: bool, lr: float, weight_decay: float, batch_queries: int, grad_clip: float, device: str,
-              num_threads: int | None, progress: bool, augmentation: dict[str, Any] | None, nce_weight: float,
-              nce_temperature: float, global_loss: GlobalLoss | str, hard_negatives: int) -> _RunSpec:
-    """Resolve :func:`train`'s arguments; sets the torch thread count and creates ``out_dir``."""
-    gl = GlobalLoss(kind=global_loss) if isinstance(global_loss, str) else global_loss
-    n_hard = max(0, int(hard_negatives))
-    aug_kw = dict(augmentation or {})
-    if num_threads:
-        torch.set_num_threads(int(num_threads))
+def _run_spec(data_root: str | Path, out_dir: str | Path, config: TrainConfig, *, device: str,
+              progress: bool) -> _RunSpec:
+    """Resolve :func:`train`'s arguments; creates ``out_dir``."""
     dev = resolve_device(device)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    base = get_config(config) if isinstance(config, str) else config
-    cfg = dataclasses.replace(base, epochs=int(epochs), warmup_epochs=ssl_warmup_epochs(int(epochs)), lr=float(lr),
-                              weight_decay=float(weight_decay), batch_queries=int(batch_queries))
-    return _RunSpec(data_root, out, cfg, dev, int(epochs), int(seed), bool(ssl), float(lr), float(weight_decay),
-                    grad_clip, float(nce_weight), float(nce_temperature), gl, n_hard, aug_kw, progress)
+    return _RunSpec(data_root, out, config, config.network_config(), dev, config.global_loss_fn(),
+                    config.augmentation.model_dump(), bool(progress))
 
 
-def _load_train_data(data_root: str | Path, batch_queries: int, max_steps_per_epoch: int | None, epochs: int,
-                     val_queries: int, val_database: int, seed: int) -> _TrainData:
+def _load_train_data(data_root: str | Path, config: TrainConfig) -> _TrainData:
     """Read the training submaps, their positives, the step counts and the quick-validation subset."""
     ds = Campus3D(data_root)
     build = read_build_info(data_root)
@@ -631,48 +711,50 @@ def _load_train_data(data_root: str | Path, batch_queries: int, max_steps_per_ep
     usable = np.array([i for i, p in enumerate(positives) if len(p)], np.int64)
     if len(usable) < 2:
         raise ValueError(f"{data_root}: fewer than 2 ground submaps with an aerial positive")
-    bq = min(int(batch_queries), len(usable))
+    bq = min(config.batch_queries, len(usable))
     steps_per_epoch = len(usable) // bq
-    if max_steps_per_epoch:
-        steps_per_epoch = min(steps_per_epoch, int(max_steps_per_epoch))
-    total_steps = steps_per_epoch * int(epochs)
+    if config.max_steps_per_epoch is not None:
+        steps_per_epoch = min(steps_per_epoch, config.max_steps_per_epoch)
+    total_steps = steps_per_epoch * config.epochs
     val_sets = within_city_sets(data_root, len(ds.eval_sets))
-    qv = make_quick_val(ds, val_sets[0], val_queries, val_database, seed) if val_sets else None
+    qv = (make_quick_val(ds, val_sets[0], config.val_queries, config.val_database, config.seed)
+          if val_sets else None)
     return _TrainData(build, ground, aerial, positives, usable, pos_r, neg_r, bq, steps_per_epoch, total_steps, qv)
 
 
-def _hparams(spec: _RunSpec, data: _TrainData, init: str | Path | None) -> dict[str, Any]:
-    """The run's hyper-parameters (summary, model cards; their scalars go into the checkpoint)."""
-    cfg, gl, qv = spec.cfg, spec.gl, data.qv
+def _hparams(spec: _RunSpec, data: _TrainData) -> dict[str, Any]:
+    """The run's hyper-parameters (summary, model cards; their scalars go into the checkpoint). The keys are
+    read back (resume checks, ``runs/card_extra.py``): keep them."""
+    cfg, gl, qv, tc = spec.cfg, spec.gl, data.qv, spec.config
     return {
-        "epochs": spec.epochs, "steps_per_epoch": data.steps_per_epoch, "total_steps": data.total_steps,
-        "batch_queries": data.bq, "clouds_per_step": 2 * data.bq, "lr": spec.lr, "weight_decay": spec.weight_decay,
+        "epochs": tc.epochs, "steps_per_epoch": data.steps_per_epoch, "total_steps": data.total_steps,
+        "batch_queries": data.bq, "clouds_per_step": 2 * data.bq, "lr": tc.lr, "weight_decay": tc.weight_decay,
         "optimizer": "AdamW(betas=(0.9, 0.999))", "schedule": "linear warm-up 3% of steps, cosine to 0 (per step)",
-        "grad_clip": spec.grad_clip, "triplet_margin": cfg.triplet_margin, "mining": "batch-hard (in-batch aerial "
+        "grad_clip": tc.grad_clip, "triplet_margin": cfg.triplet_margin, "mining": "batch-hard (in-batch aerial "
         f"submaps as the database; positives < {data.pos_r:g} m same city, negatives >= {data.neg_r:g} m or other city)",
         "global_loss": ("batch-hard triplet" if gl.kind == "triplet" else
                         f"multi-similarity (alpha {gl.ms_alpha:g}, beta {gl.ms_beta:g}, base {gl.ms_base:g}, "
                         f"eps {gl.ms_eps:g})")
-        + (f" + {spec.nce_weight:g} x symmetric InfoNCE (tau {spec.nce_temperature:g}, in-batch pairs)"
-           if spec.nce_weight > 0 else ""),
-        "loss_kind": gl.kind, "ms": dataclasses.asdict(gl), "hard_negatives": spec.n_hard,
-        "init": _init_label(init),
-        "nce_weight": spec.nce_weight, "nce_temperature": spec.nce_temperature,
-        "ssl": spec.ssl, "ssl_weight": cfg.ssl_weight if spec.ssl else 0.0, "ssl_warmup_epochs": cfg.warmup_epochs,
+        + (f" + {tc.nce_weight:g} x symmetric InfoNCE (tau {tc.nce_temperature:g}, in-batch pairs)"
+           if tc.nce_weight > 0 else ""),
+        "loss_kind": gl.kind, "ms": dataclasses.asdict(gl), "hard_negatives": tc.hard_negatives,
+        "init": _init_label(tc.init),
+        "nce_weight": tc.nce_weight, "nce_temperature": tc.nce_temperature,
+        "ssl": tc.ssl, "ssl_weight": cfg.ssl_weight if tc.ssl else 0.0, "ssl_warmup_epochs": cfg.warmup_epochs,
         "ema_momentum": cfg.ema_momentum, "teacher_temp": cfg.teacher_temp, "student_temp": cfg.student_temp,
-        "augmentation": {**AUGMENTATION, **spec.aug_kw}, "seed": spec.seed, "device": str(spec.dev),
+        "augmentation": {**AUGMENTATION, **spec.aug_kw}, "seed": tc.seed, "device": str(spec.dev),
         "num_threads": torch.get_num_threads(), "positive_radius": data.pos_r, "negative_radius": data.neg_r,
         "quick_val": {"eval_set": qv.eval_set if qv else None, "queries": len(qv.queries) if qv else 0,
                       "database": len(qv.database) if qv else 0, "rotated": True},
     }
 
 
-def _build_trainee(spec: _RunSpec, init: str | Path | None) -> _Trainee:
-    """The model from ``torch.manual_seed(seed)`` (or ``init``'s weights), the SSL objective, AdamW."""
+def _build_trainee(spec: _RunSpec) -> _Trainee:
+    """The model from ``torch.manual_seed(seed)`` (or the config's ``init`` weights), the SSL objective, AdamW."""
     torch.manual_seed(spec.seed)
     model = RetrievalModel(spec.cfg)
-    if init is not None:
-        _load_init(model, spec.cfg, init)
+    if spec.config.init is not None:
+        _load_init(model, spec.cfg, spec.config.init)
     objective = None
     if spec.ssl:
         from model.network.objective import TrainingObjective
@@ -683,7 +765,7 @@ def _build_trainee(spec: _RunSpec, init: str | Path | None) -> _Trainee:
     else:
         model.to(spec.dev)
         params = list(model.parameters())
-    opt = torch.optim.AdamW(params, lr=spec.lr, betas=(0.9, 0.999), weight_decay=spec.weight_decay)
+    opt = torch.optim.AdamW(params, lr=spec.config.lr, betas=(0.9, 0.999), weight_decay=spec.config.weight_decay)
     return _Trainee(model, objective, params, opt)
 
 
@@ -698,13 +780,7 @@ def _start_state(spec: _RunSpec, hparams: dict[str, Any], trainee: _Trainee, n_a
         ck = torch.load(ck_path, map_location=spec.dev, weights_only=True)
         if ck.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{ck_path}: not an agloc training checkpoint")
-        old = {"loss_kind": "triplet", "hard_negatives": 0, "init": "random"}  # before these options existed
-        same = {k: ck["hparams"].get(k, old.get(k)) for k in ("epochs", "steps_per_epoch", "batch_queries", "seed",
-                                                              "ssl", "lr", "nce_weight", *old)}
-        mine = {k: hparams[k] for k in same}
-        if same != mine or ck["config_name"] != spec.cfg.name:
-            raise ValueError(f"{ck_path}: checkpoint of a different run ({same}, {ck['config_name']}); "
-                             f"this run: {mine}, {spec.cfg.name}")
+        _check_same_run(ck, ck_path, spec, hparams)
         trainee.trained.load_state_dict(ck["state"])
         trainee.opt.load_state_dict(ck["optimizer"])
         state.start_epoch, state.global_step = int(ck["epoch"]), int(ck["global_step"])
@@ -717,6 +793,25 @@ def _start_state(spec: _RunSpec, hparams: dict[str, Any], trainee: _Trainee, n_a
         for name in ("log.jsonl", "epochs.jsonl"):
             (spec.out / name).unlink(missing_ok=True)
     return state
+
+
+def _check_same_run(ck: dict[str, Any], ck_path: Path, spec: _RunSpec, hparams: dict[str, Any]) -> None:
+    """``ValueError`` unless checkpoint ``ck`` is of this run: the same :class:`TrainConfig` (checkpoints
+    written since it exists hold it) and the same schedule-defining hyper-parameters (every checkpoint;
+    ``hparams["init"]`` includes the initial weights' hash)."""
+    old = {"loss_kind": "triplet", "hard_negatives": 0, "init": "random"}  # before these options existed
+    same = {k: ck["hparams"].get(k, old.get(k)) for k in ("epochs", "steps_per_epoch", "batch_queries", "seed",
+                                                          "ssl", "lr", "nce_weight", *old)}
+    mine = {k: hparams[k] for k in same}
+    if same != mine or ck["config_name"] != spec.cfg.name:
+        raise ValueError(f"{ck_path}: checkpoint of a different run ({same}, {ck['config_name']}); "
+                         f"this run: {mine}, {spec.cfg.name}")
+    if "train_config" in ck:
+        theirs, ours = json.loads(ck["train_config"]), spec.config.model_dump(mode="json")
+        diff = [f"{k} {theirs.get(k)!r} (checkpoint) vs {ours.get(k)!r}" for k in sorted(set(theirs) | set(ours))
+                if theirs.get(k) != ours.get(k)]
+        if diff:
+            raise ValueError(f"{ck_path}: checkpoint of a different run: {'; '.join(diff)}")
 
 
 def _train_epochs(spec: _RunSpec, data: _TrainData, hparams: dict[str, Any], trainee: _Trainee,
@@ -770,9 +865,9 @@ def _sample_batch(spec: _RunSpec, data: _TrainData, state: _TrainState, qi: np.n
     random positive per query, then ``H`` hard negatives), the augmented clouds ``(B, N, 3)`` and
     ``(B + H, N, 3)`` float32 and the ``(B, B + H)`` bool positive and negative masks."""
     pi = np.array([rng.choice(data.positives[i]) for i in qi], np.int64)
-    if spec.n_hard:
+    if spec.config.hard_negatives:
         allowed = distant_mask(data.aerial, data.ground.xy[qi], data.ground.city[qi], data.neg_r)
-        pi = np.concatenate([pi, pick_hard_negatives(state.bank, state.seen, pi, allowed, spec.n_hard, rng)])
+        pi = np.concatenate([pi, pick_hard_negatives(state.bank, state.seen, pi, allowed, spec.config.hard_negatives, rng)])
     qpts = np.stack([augment(data.ground.points[i], rng, **spec.aug_kw) for i in qi])
     dpts = np.stack([augment(data.aerial.points[i], rng, **spec.aug_kw) for i in pi])
     pmask, nmask = pair_masks(data.ground.xy[qi], data.ground.city[qi], data.aerial.xy[pi], data.aerial.city[pi],
@@ -787,18 +882,18 @@ def _train_step(spec: _RunSpec, data: _TrainData, trainee: _Trainee, state: _Tra
     t0 = time.time()
     cfg, opt, objective = spec.cfg, trainee.opt, trainee.objective
     pi, qpts, dpts, pmask, nmask = _sample_batch(spec, data, state, qi, rng)
-    lr_now = lr_at(state.global_step, data.total_steps, spec.lr)
+    lr_now = lr_at(state.global_step, data.total_steps, spec.config.lr)
     for g in opt.param_groups:
         g["lr"] = lr_now
     q_t, d_t, p_t, n_t = (torch.from_numpy(a).to(spec.dev) for a in (qpts, dpts, pmask, nmask))
     loss, desc, stats = objective_step(objective, trainee.model, q_t, d_t, p_t, n_t, margin=cfg.triplet_margin,
-                                       ssl_weight=cfg.ssl_weight, nce_weight=spec.nce_weight,
-                                       nce_temperature=spec.nce_temperature, global_loss=spec.gl)
+                                       ssl_weight=cfg.ssl_weight, nce_weight=spec.config.nce_weight,
+                                       nce_temperature=spec.config.nce_temperature, global_loss=spec.gl)
     state.bank[pi] = desc[len(qi):].cpu().numpy()
     state.seen[pi] = True
     opt.zero_grad(set_to_none=True)
     loss.backward()
-    gnorm = float(torch.nn.utils.clip_grad_norm_(trainee.params, spec.grad_clip)) if spec.grad_clip else float("nan")
+    gnorm = float(torch.nn.utils.clip_grad_norm_(trainee.params, spec.config.grad_clip)) if spec.config.grad_clip else float("nan")
     opt.step()
     mom = objective.update_teacher(epoch) if objective is not None else None
     state.global_step += 1
@@ -842,8 +937,7 @@ def _end_epoch(spec: _RunSpec, data: _TrainData, hparams: dict[str, Any], traine
     if is_best:
         state.best = {"val/ar1": erec["val/ar1"], "epoch": epoch + 1}
     wall = state.wall_prev + time.time() - run_wall
-    card = _card(spec.data_root, data.build, cfg, hparams, state.history, wall, epoch + 1, state.global_step,
-                 spec.ssl, spec.seed)
+    card = _card(spec, data.build, hparams, state.history, wall, epoch + 1, state.global_step)
     if is_best:
         from model.embed import save_model
 
@@ -851,6 +945,7 @@ def _end_epoch(spec: _RunSpec, data: _TrainData, hparams: dict[str, Any], traine
                                                                         "selected": "best quick-validation AR@1"})
     _atomic_torch_save({
         "format": CHECKPOINT_FORMAT, "config_name": cfg.name, "config": cfg.to_json(),
+        "train_config": spec.config.model_dump_json(),
         "hparams": {k: v for k, v in hparams.items() if isinstance(v, int | float | str | bool)},
         "state": trainee.trained.state_dict(), "optimizer": trainee.opt.state_dict(), "epoch": epoch + 1,
         "global_step": state.global_step, "history": json.dumps(state.history), "best": json.dumps(state.best),
@@ -869,12 +964,12 @@ def _finish(spec: _RunSpec, data: _TrainData, hparams: dict[str, Any], trainee: 
     summary: dict[str, Any] = {"out_dir": str(spec.out), "config": cfg.name, "epochs_done": len(state.history),
                                "epochs": spec.epochs, "global_step": state.global_step, "finished": done,
                                "history": state.history, "best": state.best, "hparams": hparams,
+                               "train_config": spec.config.model_dump(mode="json"),
                                "wall_s": round(wall, 1), "setup_s": round(run_wall - t_start, 1)}
     if done:
         from model.embed import save_model
 
-        card = _card(spec.data_root, data.build, cfg, hparams, state.history, wall, len(state.history),
-                     state.global_step, spec.ssl, spec.seed)
+        card = _card(spec, data.build, hparams, state.history, wall, len(state.history), state.global_step)
         summary["model_hash"] = save_model(trainee.model, cfg, spec.out / "final.safetensors",
                                            {**card, "name": cfg.name, "selected": "final epoch"})
         summary["weights"] = str(spec.out / "final.safetensors")
@@ -902,15 +997,15 @@ def _load_init(model: RetrievalModel, cfg: NetworkConfig, init: str | Path) -> N
     model.load_state_dict(emb.model.state_dict(), strict=True)
 
 
-def _card(data_root: str | Path, build: dict, cfg: NetworkConfig, hparams: dict, history: list, wall: float,
-          epochs_done: int, steps: int, ssl: bool, seed: int) -> dict[str, Any]:
+def _card(spec: _RunSpec, build: dict, hparams: dict, history: list, wall: float, epochs_done: int,
+          steps: int) -> dict[str, Any]:
     """Model-card fields of a training run (``save_model`` adds config, hash, parameters, design)."""
     cities = {k: {"seed": v.get("seed"), "role": v.get("role")} for k, v in build.get("cities", {}).items()}
     return {
         "training": {
-            "data_root": str(data_root), "cities": cities, "train_seed": int(seed), "ssl": bool(ssl),
+            "data_root": str(spec.data_root), "cities": cities, "train_seed": spec.seed, "ssl": spec.ssl,
             "epochs": epochs_done, "steps": steps, "wall_time_s": round(wall, 1), "hyperparameters": hparams,
-            "history": history,
+            "train_config": spec.config.model_dump(mode="json"), "history": history,
         },
         "metrics": {},
     }

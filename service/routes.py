@@ -16,6 +16,7 @@ from fastapi.security import APIKeyHeader, HTTPBearer
 
 from indexer.localizer import GeoPrior, LocalizationResult, LocalizeParameterError
 from model.errors import InvalidPointCloud
+from model.pipeline import MAX_YAW_TTA
 from service.errors import NotReady, UnsupportedMediaType
 from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from service.pool import WorkPool
@@ -103,6 +104,7 @@ def _prior(lat: float | None, lon: float | None, radius_m: float | None) -> GeoP
 
 
 def localize_params(
+    request: Request,
     top_k: int = Query(10, ge=1, le=100, description="matches returned"),
     rerank: RerankMethod = Query(RerankMethod.er, description="re-ranking method"),
     k: int | None = Query(None, ge=1, le=10000, description="ER neighbourhood (default: the store's; at most its K_max)"),
@@ -113,12 +115,17 @@ def localize_params(
     verify: bool = Query(True, description="register the scan against the ALS rasters and answer with a metric"
                          " pose; false: retrieval only (the matches in ER order, no pose)"),
     verify_top: int = Query(20, ge=1, le=50, description="matches registered and re-ranked by their fit"),
+    yaw_tta: int | None = Query(None, ge=1, le=MAX_YAW_TTA, description="heading test-time augmentation: the scan"
+                                " embedded under this many rotations about z (360°/R apart), the one closest to a"
+                                " tile kept; 1 = off (default: AGLOC_YAW_TTA); the embedding costs about R times"),
     res: Any = Depends(get_resources),
 ) -> dict[str, Any]:
     """The query parameters /localize and /localize/batch share, checked against the loaded store."""
     prior = _prior(prior_lat, prior_lon, prior_radius_m)
     res.localizer.check_params(top_k, rerank.value, k)
-    return {"top_k": top_k, "rerank": rerank.value, "k": k, "prior": prior, "verify": verify, "verify_top": verify_top}
+    tta = int(request.app.state.settings.yaw_tta if yaw_tta is None else yaw_tta)
+    return {"top_k": top_k, "rerank": rerank.value, "k": k, "prior": prior, "verify": verify, "verify_top": verify_top,
+            "yaw_tta": tta}
 
 
 SCAN_POINTS_QUERY = Query(0, ge=0, le=MAX_SCAN_POINTS, description="with a pose: also answer up to this many of the"

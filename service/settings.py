@@ -11,6 +11,7 @@
 | retry_after_s | ``AGLOC_RETRY_AFTER_S`` | 1 (``Retry-After`` of a 503) |
 | model | ``AGLOC_MODEL`` | none = the model the store manifest names |
 | shortlist | ``AGLOC_SHORTLIST`` | 100 (rows re-ranked per query) |
+| yaw_tta | ``AGLOC_YAW_TTA`` | 1 = off (default ``yaw_tta`` of ``/localize``: rotations of the scan embedded, 1..16) |
 | linger_s | ``AGLOC_LINGER_S`` | 5 (seconds spent discarding the rest of an oversized upload) |
 | parse_memory_mb | ``AGLOC_PARSE_MEMORY_MB`` | 2048 (address-space cap of an upload-decoding process, MiB) |
 | parse_timeout_s | ``AGLOC_PARSE_TIMEOUT_S`` | 20 (wall-clock budget to decode one upload) |
@@ -54,6 +55,8 @@ class ServiceSettings(BaseSettings):
     retry_after_s: int = Field(1, ge=1)
     model: str | None = Field(None, description="model name or path; default: the store manifest's")
     shortlist: int = Field(100, ge=1, le=10000)
+    yaw_tta: int = Field(1, ge=1, le=16, description="default heading test-time augmentation of /localize: rotations"
+                         " of the scan embedded, the best kept (1 = off; at most model.pipeline.MAX_YAW_TTA)")
     linger_s: float = Field(5.0, ge=0, description="max seconds discarding an oversized upload after 413")
     parse_memory_mb: int = Field(2048, ge=256, description="address-space cap of an upload-decoding process, MiB")
     parse_timeout_s: float = Field(20.0, gt=0, le=3600, description="wall-clock seconds to decode one upload")

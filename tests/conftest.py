@@ -44,13 +44,12 @@ def als_data() -> Path:
 @pytest.fixture
 def single_torch_thread():  # noqa: ANN201
     """One intra-op torch thread for a test: tiny tensors gain nothing from two, and under CPU
-    contention libgomp's spin-waiting makes 2-thread runs several times slower (bench/bench_model.py)."""
-    import torch
+    contention libgomp's spin-waiting makes 2-thread runs several times slower (bench/bench_model.py).
+    The previous counts are restored after the test (:func:`model.runtime.threads`)."""
+    from model.runtime import threads
 
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    with threads(1):
+        yield
 
 
 def _store_resources(store_dir: Path) -> Iterator[Any]:

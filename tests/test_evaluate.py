@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -35,6 +36,7 @@ def test_evaluate_handcrafted(tiny_root: Path, tmp_path: Path) -> None:
     from model.evaluate import evaluate
     from model.handcrafted import HandcraftedEmbedder
 
+    data_before = _tree_digest(tiny_root)
     r = evaluate(HandcraftedEmbedder(), tiny_root, eval_set="heldout", k=5, seed=1, out_dir=tmp_path, tag="hc")
     assert r["eval_set"] == 1 and r["n_queries"] == 20 and r["n_database"] == 49
     assert set(r["methods"]) == {"initial", "er_single", "er_joint", "kr", "alpha_qe", "superglobal", "ecn"}
@@ -58,10 +60,22 @@ def test_evaluate_handcrafted(tiny_root: Path, tmp_path: Path) -> None:
     # message then says whether the descriptors, the cosine ranking or only ER differ); aligned
     # differs in the heading label only
     r2 = evaluate(HandcraftedEmbedder(), tiny_root, eval_set="heldout", k=5, seed=1, baselines=False)
+    # both calls must have read the same bytes: a data set changed under the test is a different failure
+    # from a nondeterministic evaluation (issue 13's flip moved er_joint's mAP by 0.01; on these inputs no
+    # rounding, tie or thread-count difference of this pipeline moves it at all, different inputs do)
+    assert _tree_digest(tiny_root) == data_before, "the data set's files changed during the test"
     assert r2["methods"]["er_joint"]["mAP"] == r["methods"]["er_joint"]["mAP"], _differences(r, r2)
     assert not _differences(r, r2), _differences(r, r2)
     a = evaluate(HandcraftedEmbedder(), tiny_root, eval_set="heldout", k=5, rotate_queries=False, baselines=False)
     assert a["heading"].startswith("aligned")
+
+
+def _tree_digest(root: Path) -> str:
+    """sha256 over every file under ``root`` (relative path and bytes, in sorted path order)."""
+    h = hashlib.sha256()
+    for f in sorted(p for p in root.rglob("*") if p.is_file()):
+        h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
 
 
 REPRODUCIBLE_METHODS: tuple[str, ...] = ("initial", "er_single", "er_joint")
@@ -108,13 +122,32 @@ def _differences(a: dict, b: dict, limit: int = 8) -> str:
 _FRESH_PROCESS_EVAL = """
 import json, sys
 from pathlib import Path
+import torch
 from model.evaluate import evaluate
 from model.handcrafted import HandcraftedEmbedder
 root, out = sys.argv[1], Path(sys.argv[2])
 evaluate(HandcraftedEmbedder(), root, eval_set="heldout", k=5, seed=1, out_dir=out, tag="first")
 second = evaluate(HandcraftedEmbedder(), root, eval_set="heldout", k=5, seed=1, baselines=False)
 (out / "second.json").write_text(json.dumps(second))
+(out / "threads.json").write_text(json.dumps(torch.get_num_threads()))
 """
+
+
+def _fresh_process_eval(tiny_root: Path, tmp_path: Path, name: str, **env_over: str) -> tuple[dict, dict, int]:
+    """``test_evaluate_handcrafted``'s two calls as a brand-new machine makes them: a fresh interpreter with an
+    empty HOME (no matplotlib font cache, no XDG caches) and an empty temp dir, plus ``env_over``. Returns the
+    first call's and the second call's results (as ``<tag>.json`` holds them) and the child's torch threads."""
+    home, out = tmp_path / f"{name}_home", tmp_path / name
+    env = dict(os.environ, HOME=str(home), XDG_CACHE_HOME=str(home / ".cache"), XDG_CONFIG_HOME=str(home / ".config"),
+               MPLCONFIGDIR=str(home / ".config" / "matplotlib"), TMPDIR=str(tmp_path / f"{name}_tmp"), **env_over)
+    for d in (home, tmp_path / f"{name}_tmp"):
+        d.mkdir()
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", _FRESH_PROCESS_EVAL, str(tiny_root), str(out)],
+                          cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    first, second, threads = (json.loads((out / f).read_text()) for f in ("first.json", "second.json", "threads.json"))
+    return first, second, threads
 
 
 @pytest.mark.slow
@@ -126,19 +159,28 @@ def test_evaluate_is_independent_of_process_history(tiny_root: Path, tmp_path: P
     from model.evaluate import evaluate
     from model.handcrafted import HandcraftedEmbedder
 
-    home = tmp_path / "home"
-    env = dict(os.environ, HOME=str(home), XDG_CACHE_HOME=str(home / ".cache"), XDG_CONFIG_HOME=str(home / ".config"),
-               MPLCONFIGDIR=str(home / ".config" / "matplotlib"), TMPDIR=str(tmp_path / "tmp"))
-    for d in (home, tmp_path / "tmp"):
-        d.mkdir()
-    repo = Path(__file__).resolve().parents[1]
-    proc = subprocess.run([sys.executable, "-c", _FRESH_PROCESS_EVAL, str(tiny_root), str(tmp_path / "fresh")],
-                          cwd=repo, env=env, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    first, second = (json.loads((tmp_path / "fresh" / f).read_text()) for f in ("first.json", "second.json"))
+    first, second, _ = _fresh_process_eval(tiny_root, tmp_path, "fresh")
     assert not _differences(first, second), "fresh process, first vs second call: " + _differences(first, second)
     here = evaluate(HandcraftedEmbedder(), tiny_root, eval_set="heldout", k=5, seed=1, baselines=False)
     assert not _differences(first, here), "fresh process vs this process: " + _differences(first, here)
+
+
+@pytest.mark.slow
+def test_evaluate_is_independent_of_hash_seed_and_threads(tiny_root: Path, tmp_path: Path) -> None:
+    """Two fresh interpreters that differ in what else a first run can differ in besides the data: the
+    string-hash order (``PYTHONHASHSEED`` 0 vs 4242: set and dict-of-str iteration) and the OpenMP / MKL /
+    torch thread count (1 vs 2: how reductions and GEMMs are split). Every ranking, estimate and per-query
+    figure of both calls agrees bit for bit across them (issue 13). The child's thread count is checked, so
+    the variation is real and not swallowed by a fixed setting."""
+    one, one_second, t1 = _fresh_process_eval(tiny_root, tmp_path, "seed0_t1", PYTHONHASHSEED="0",
+                                              OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    two, two_second, t2 = _fresh_process_eval(tiny_root, tmp_path, "seed4242_t2", PYTHONHASHSEED="4242",
+                                              OMP_NUM_THREADS="2", MKL_NUM_THREADS="2")
+    assert (t1, t2) == (1, 2)
+    for a, b, what in ((one, one_second, "1 thread, first vs second call"),
+                       (two, two_second, "2 threads, first vs second call"),
+                       (one, two, "PYTHONHASHSEED 0 / 1 thread vs 4242 / 2 threads")):
+        assert not _differences(a, b), f"{what}: " + _differences(a, b)
 
 
 def test_er_single_matches_reference_for_one_query() -> None:

@@ -15,6 +15,7 @@ from model.registration import (
     BandWindow,
     EdgeMap,
     MapWindow,
+    Peak,
     Registrar,
     Registration,
     array_reader,
@@ -150,6 +151,23 @@ def test_register_candidates_ranks_the_true_place_first():
     assert best is not None and math.hypot(best.easting - sensor[0], best.northing - sensor[1]) < 0.5
     scores = [p.zncc for p in peaks]
     assert int(np.argmax(scores)) == 1
+
+
+def test_ambiguous_coarse_places_are_chosen_by_the_fine_fit():
+    """Two coarse places nearly tied (ratio under ``rescore_below_ratio``): the one the fine search fits
+    better wins, and its ratio says it was not the coarse best; a clear coarse best is kept unrefined."""
+    ndsm, boxes = town(16)
+    sensor = (ORIGIN[0] + 200, ORIGIN[1] + 210)
+    reg = Registrar(scan_structure(wall_scan(boxes, sensor, 0.9, seed=17)), EdgeMap(town_reader(ndsm)))
+    true = next(p for p in reg.coarse_peaks((sensor[0] - 5, sensor[1] - 5, sensor[0] + 5, sensor[1] + 5), 1))
+    wrong = Peak(ORIGIN[0] + 90, ORIGIN[1] + 300, true.yaw + 1.0, true.zncc * 1.05)
+    picked = reg.best([wrong, true])
+    assert picked is not None and math.hypot(picked.easting - sensor[0], picked.northing - sensor[1]) < 0.5
+    assert picked.score == true.zncc and picked.peak_ratio == pytest.approx(1 / 1.05)
+    clear = Peak(wrong.easting, wrong.northing, wrong.yaw, true.zncc * 1.3)
+    kept = reg.best([clear, true])
+    assert kept is not None and math.hypot(kept.easting - sensor[0], kept.northing - sensor[1]) > 50
+    assert kept.peak_ratio == pytest.approx(1.3)
 
 
 def test_register_prior_searches_a_circle():

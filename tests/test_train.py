@@ -117,9 +117,17 @@ def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_tiny_dataset(tmp_path_factory.mktemp("tinyds") / "ds")
 
 
-def _kw() -> dict:
-    return dict(config="tiny", seed=3, batch_queries=4, lr=2e-3, device="cpu", max_steps_per_epoch=2,
-                val_queries=3, val_database=8, progress=False, num_threads=1)
+# the run controls of every test run (not part of the TrainConfig)
+RUN = {"device": "cpu", "progress": False, "num_threads": 1}
+
+
+def _cfg(**over: object):  # noqa: ANN202
+    """A tiny run's :class:`model.train.TrainConfig` with ``over`` replacing fields."""
+    from model.train import TrainConfig
+
+    base = dict(network="tiny", seed=3, batch_queries=4, lr=2e-3, max_steps_per_epoch=2, val_queries=3,
+                val_database=8)
+    return TrainConfig(**(base | over))
 
 
 def test_augment_keeps_shape_and_range() -> None:
@@ -154,9 +162,9 @@ def test_tiny_training_lowers_loss(tiny_root: Path, tmp_path: Path) -> None:
     from model.train import train
 
     # one full batch (all 12 training queries) per epoch, no augmentation: the epochs are comparable
-    kw = _kw() | {"batch_queries": 12, "max_steps_per_epoch": 1}
-    s = train(tiny_root, tmp_path / "run", epochs=6, ssl=True, augmentation={"rotate": False, "jitter_sigma": 0.0,
-              "dropout_max": 0.0}, **kw)
+    cfg = _cfg(batch_queries=12, max_steps_per_epoch=1, epochs=6, ssl=True,
+               augmentation={"rotate": False, "jitter_sigma": 0.0, "dropout_max": 0.0})
+    s = train(tiny_root, tmp_path / "run", cfg, **RUN)
     h = s["history"]
     assert s["finished"] and len(h) == 6 and s["global_step"] == 6
     for key in ("mean/loss/total", "mean/loss/global"):
@@ -173,15 +181,16 @@ def test_tiny_training_lowers_loss(tiny_root: Path, tmp_path: Path) -> None:
 
 
 def test_resume_is_exact(tiny_root: Path, tmp_path: Path) -> None:
-    from model.train import CHECKPOINT, load_checkpoint_model, train
+    from model.train import CHECKPOINT, load_checkpoint_model, load_train_config, train
 
-    kw = _kw() | {"nce_weight": 1.0}
-    train(tiny_root, tmp_path / "full", epochs=2, ssl=True, **kw)
-    part = train(tiny_root, tmp_path / "split", epochs=2, ssl=True, stop_after_epochs=1, **kw)
+    cfg = _cfg(epochs=2, ssl=True, nce_weight=1.0)
+    train(tiny_root, tmp_path / "full", cfg, **RUN)
+    part = train(tiny_root, tmp_path / "split", cfg, stop_after_epochs=1, **RUN)
     assert not part["finished"] and part["epochs_done"] == 1
     ck = torch.load(tmp_path / "split" / CHECKPOINT, weights_only=True)
     assert ck["epoch"] == 1
-    done = train(tiny_root, tmp_path / "split", epochs=2, ssl=True, resume=True, **kw)
+    assert load_train_config(tmp_path / "split") == cfg and part["train_config"] == cfg.model_dump(mode="json")
+    done = train(tiny_root, tmp_path / "split", cfg, resume=True, **RUN)
     assert done["finished"] and done["global_step"] == 4
     a, _, cka = load_checkpoint_model(tmp_path / "full" / CHECKPOINT)
     b, _, ckb = load_checkpoint_model(tmp_path / "split" / CHECKPOINT)
@@ -190,7 +199,10 @@ def test_resume_is_exact(tiny_root: Path, tmp_path: Path) -> None:
     for k in cka["state"]:
         assert torch.equal(cka["state"][k], ckb["state"][k]), k
     with pytest.raises(ValueError, match="different run"):
-        train(tiny_root, tmp_path / "split", epochs=3, ssl=True, resume=True, **kw)
+        train(tiny_root, tmp_path / "split", _cfg(epochs=3, ssl=True, nce_weight=1.0), resume=True, **RUN)
+    # a field the old hyper-parameter check did not compare: the checkpoint's TrainConfig catches it
+    with pytest.raises(ValueError, match="different run: weight_decay"):
+        train(tiny_root, tmp_path / "split", cfg.model_copy(update={"weight_decay": 0.0}), resume=True, **RUN)
 
 
 def test_info_nce() -> None:
@@ -206,9 +218,13 @@ def test_info_nce() -> None:
 
 
 def test_no_ssl_run(tiny_root: Path, tmp_path: Path) -> None:
+    from model.runtime import threads
     from model.train import train
 
-    s = train(tiny_root, tmp_path / "nossl", epochs=1, ssl=False, nce_weight=0.0, **_kw())
+    with threads(2):  # train(num_threads=1) sets 1 for the run and puts 2 back
+        s = train(tiny_root, tmp_path / "nossl", _cfg(epochs=1, ssl=False, nce_weight=0.0), **RUN)
+        assert torch.get_num_threads() == 2
+    assert s["hparams"]["num_threads"] == 1
     assert s["finished"] and "mean/ssl/loss" not in s["history"][0]
     assert s["hparams"]["ssl_weight"] == 0.0 and s["hparams"]["global_loss"] == "batch-hard triplet"
 
@@ -230,6 +246,101 @@ def test_cli_train_and_info(tiny_root: Path, tmp_path: Path, capsys: pytest.Capt
     assert run_info(p.parse_args(["--config", "tiny", "--weights", str(tmp_path / "cli" / "final.safetensors")])) == 0
     out = capsys.readouterr().out
     assert "parameters (retrieval network)" in out and "ssl False" in out
+
+
+def _train_args(*argv: str) -> object:
+    import argparse
+
+    from model.commands import configure_train
+
+    p = argparse.ArgumentParser()
+    configure_train(p)
+    return p.parse_args(["DATA", "--out", "OUT", *argv])
+
+
+def test_cli_builds_the_api_config() -> None:
+    from model.commands import train_config_from_args
+    from model.train import TrainConfig
+
+    assert train_config_from_args(_train_args()) == TrainConfig()  # the CLI's defaults are the config's
+    args = _train_args("--config", "tiny", "--epochs", "3", "--steps-per-epoch", "5", "--seed", "7", "--no-ssl",
+                       "--batch-queries", "6", "--lr", "1e-3", "--nce-weight", "0", "--nce-temperature", "0.05",
+                       "--loss", "ms", "--hard-negatives", "2", "--init", "small")
+    want = TrainConfig(network="tiny", epochs=3, max_steps_per_epoch=5, seed=7, ssl=False, batch_queries=6, lr=1e-3,
+                       nce_weight=0.0, nce_temperature=0.05, global_loss="ms", hard_negatives=2, init="small")
+    assert train_config_from_args(args) == want
+    for bad in (["--threads", "0"], ["--stop-after=-1"]):  # run controls: argparse rejects them
+        with pytest.raises(SystemExit):
+            _train_args(*bad)
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--lr=-1e-4"], "--lr: Input should be greater than or equal to 0"),
+    (["--epochs", "0"], "--epochs: Input should be greater than or equal to 1"),
+    (["--steps-per-epoch", "0"], "--steps-per-epoch: Input should be greater than or equal to 1"),
+    (["--batch-queries", "1"], "--batch-queries: Input should be greater than or equal to 2"),
+    (["--nce-temperature", "0"], "--nce-temperature: Input should be greater than 0"),
+    (["--lr", "nan"], "--lr: Input should be a finite number"),
+])
+def test_cli_rejects_invalid_options(argv: list[str], message: str, capsys: pytest.CaptureFixture[str],
+                                     tmp_path: Path) -> None:
+    from model.commands import run_train
+
+    args = _train_args(*argv)
+    args.out = str(tmp_path / "run")
+    assert run_train(args) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # nothing written, no data read
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("epochs", 0, "greater than or equal to 1"),
+    ("batch_queries", 1, "greater than or equal to 2"),
+    ("lr", -0.1, "greater than or equal to 0"),
+    ("lr", float("inf"), "finite number"),
+    ("weight_decay", -1e-4, "greater than or equal to 0"),
+    ("grad_clip", -1.0, "greater than or equal to 0"),
+    ("nce_temperature", 0.0, "greater than 0"),
+    ("seed", -1, "greater than or equal to 0"),
+    ("hard_negatives", -1, "greater than or equal to 0"),
+    ("val_database", 0, "greater than or equal to 1"),
+    ("max_steps_per_epoch", 0, "greater than or equal to 1"),
+    ("epochs", 2.5, "fractional part"),
+    ("network", "huge", "unknown network preset 'huge'; known: paper, small, tiny"),
+    ("global_loss", "arcface", "'triplet' or 'ms'"),
+    ("augmentation", {"dropout_max": 1.0}, "less than 1"),
+    ("augmentation", {"jiter_sigma": 0.0}, "Extra inputs are not permitted"),
+    ("epoch", 3, "Extra inputs are not permitted"),  # a misspelt field is an error, not ignored
+])
+def test_train_config_rejects_bad_values(field: str, value: object, message: str) -> None:
+    from pydantic import ValidationError
+
+    from model.train import TrainConfig
+
+    with pytest.raises(ValidationError, match=field) as exc:
+        TrainConfig(**{field: value})
+    assert message in str(exc.value)
+
+
+def test_train_config_is_frozen_and_round_trips(tmp_path: Path) -> None:
+    from pydantic import ValidationError
+
+    from model.train import TRAIN_CONFIG_FILE, TrainConfig, load_train_config, train, write_train_config
+
+    cfg = TrainConfig(network="tiny", init=tmp_path / "w.safetensors", augmentation={"rotate": False})
+    assert cfg.init == str(tmp_path / "w.safetensors") and cfg.augmentation.rotate is False
+    with pytest.raises(ValidationError, match="frozen"):
+        cfg.epochs = 3  # type: ignore[misc]
+    write_train_config(cfg, tmp_path)
+    assert load_train_config(tmp_path) == cfg
+    d = json.loads((tmp_path / TRAIN_CONFIG_FILE).read_text())
+    (tmp_path / TRAIN_CONFIG_FILE).write_text(json.dumps(d | {"format": "agloc-train-config-v0"}))
+    with pytest.raises(ValueError, match="not an agloc-train-config-v1 file"):
+        load_train_config(tmp_path)
+    with pytest.raises(TypeError, match="TrainConfig"):
+        train(tmp_path, tmp_path / "run", {"network": "tiny"})  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="stop_after_epochs"):
+        train(tmp_path, tmp_path / "run", cfg, stop_after_epochs=0)
 
 
 def test_multi_similarity_value_and_gradient_sign() -> None:
@@ -333,11 +444,11 @@ def test_hard_negatives_are_distant_and_similar() -> None:
 def test_ms_hard_negatives_resume_is_exact(tiny_root: Path, tmp_path: Path) -> None:
     from model.train import CHECKPOINT, train
 
-    kw = _kw() | {"nce_weight": 0.0, "global_loss": "ms", "hard_negatives": 3, "ssl": False}
-    full = train(tiny_root, tmp_path / "full", epochs=2, **kw)
+    kw = {"nce_weight": 0.0, "global_loss": "ms", "hard_negatives": 3, "ssl": False, "epochs": 2}
+    full = train(tiny_root, tmp_path / "full", _cfg(**kw), **RUN)
     assert full["hparams"]["global_loss"].startswith("multi-similarity") and full["hparams"]["hard_negatives"] == 3
-    train(tiny_root, tmp_path / "split", epochs=2, stop_after_epochs=1, **kw)
-    train(tiny_root, tmp_path / "split", epochs=2, resume=True, **kw)
+    train(tiny_root, tmp_path / "split", _cfg(**kw), stop_after_epochs=1, **RUN)
+    train(tiny_root, tmp_path / "split", _cfg(**kw), resume=True, **RUN)
     a = torch.load(tmp_path / "full" / CHECKPOINT, weights_only=True)
     b = torch.load(tmp_path / "split" / CHECKPOINT, weights_only=True)
     assert bool(a["bank_seen"].any()) and torch.equal(a["bank"], b["bank"])
@@ -345,22 +456,22 @@ def test_ms_hard_negatives_resume_is_exact(tiny_root: Path, tmp_path: Path) -> N
         assert torch.equal(a["state"][k], b["state"][k]), k
     assert "val/erank_db" in full["history"][-1] and "val/ar20" in full["history"][-1]
     with pytest.raises(ValueError, match="different run"):
-        train(tiny_root, tmp_path / "split", epochs=2, resume=True, **(kw | {"global_loss": "triplet"}))
+        train(tiny_root, tmp_path / "split", _cfg(**(kw | {"global_loss": "triplet"})), resume=True, **RUN)
 
 
 def test_init_from_weights(tiny_root: Path, tmp_path: Path) -> None:
     from model.embed import Embedder
     from model.train import train
 
-    first = train(tiny_root, tmp_path / "a", epochs=1, ssl=False, **_kw())
+    first = train(tiny_root, tmp_path / "a", _cfg(epochs=1, ssl=False), **RUN)
     # zero steps of training after the init: the weights must be the init's, not the seed's
-    kw = _kw() | {"lr": 0.0, "seed": 99}
-    s = train(tiny_root, tmp_path / "b", epochs=1, ssl=False, init=first["weights"], **kw)
+    kw = {"lr": 0.0, "seed": 99, "epochs": 1, "ssl": False}
+    s = train(tiny_root, tmp_path / "b", _cfg(init=first["weights"], **kw), **RUN)
     assert s["hparams"]["init"].startswith(first["weights"])
     a = dict(Embedder.load(first["weights"], device="cpu").model.named_parameters())
     b = dict(Embedder.load(s["weights"], device="cpu").model.named_parameters())  # (norm statistics move)
     assert all(torch.equal(a[k], b[k]) for k in a)
-    assert train(tiny_root, tmp_path / "c", epochs=1, ssl=False, **kw)["model_hash"] != s["model_hash"]
+    assert train(tiny_root, tmp_path / "c", _cfg(**kw), **RUN)["model_hash"] != s["model_hash"]
 
 
 def test_training_objective_ms() -> None:
