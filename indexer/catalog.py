@@ -63,6 +63,7 @@ from typing import Any
 
 import numpy as np
 
+from indexer.manifest import StoreManifest
 from indexer.store import MANIFEST, Store, StoreError, Tile, TileRecord, build_store, read_manifest
 from model.files import sha256_file
 
@@ -184,7 +185,7 @@ def build_catalog(out_dir: str | os.PathLike[str], stores: Sequence[str | os.Pat
         raise CatalogError("a catalog needs at least one shard store")
     out.mkdir(parents=True, exist_ok=True)
     infos: list[ShardInfo] = []
-    manifests: list[dict[str, Any]] = []
+    manifests: list[StoreManifest] = []
     taken: set[str] = set()
     for s in stores:
         root = Path(s).resolve()
@@ -192,16 +193,14 @@ def build_catalog(out_dir: str | os.PathLike[str], stores: Sequence[str | os.Pat
         geo, utm = _shard_bboxes(root)
         sid = _shard_id(root, taken)
         taken.add(sid)
-        infos.append(ShardInfo(sid, root, int(m["utm_epsg"]), str(m["utm_zone"]), str(m["city"]),
-                               int(m["counts"]["tiles"]), geo, utm, sha256_file(root / MANIFEST)))  # type: ignore[arg-type]
+        infos.append(ShardInfo(sid, root, m.utm_epsg, m.utm_zone, m.city, m.counts.tiles, geo, utm,
+                               sha256_file(root / MANIFEST)))  # type: ignore[arg-type]
         manifests.append(m)
     ref = manifests[0]
     for info, m in zip(infos[1:], manifests[1:], strict=True):
-        for key, what in ((("model", "sha256"), "model weights"), (("descriptor_dim",), "descriptor size"),
-                          (("tile_size_m",), "tile size"), (("stride_m",), "stride")):
-            a, b = ref, m
-            for k in key:
-                a, b = a[k], b[k]
+        for a, b, what in ((ref.model.sha256, m.model.sha256, "model weights"),
+                           (ref.descriptor_dim, m.descriptor_dim, "descriptor size"),
+                           (ref.tile_size_m, m.tile_size_m, "tile size"), (ref.stride_m, m.stride_m, "stride")):
             if a != b:
                 raise CatalogError(f"{info.path}: {what} {b!r} differs from {infos[0].path}'s {a!r}; a catalog's"
                                    " shards share one model and grid")
@@ -214,7 +213,7 @@ def build_catalog(out_dir: str | os.PathLike[str], stores: Sequence[str | os.Pat
                                    {"rel": "root", "href": f"./{COLLECTION}", "type": "application/json"}]
     for info, m in zip(infos, manifests, strict=True):
         rel = Path(os.path.relpath(info.path, items_dir.resolve())).as_posix()  # STAC: relative to the item
-        item = _shard_item(info, rel, m.get("created_utc"))
+        item = _shard_item(info, rel, m.created_utc)
         item["collection"] = name or out.resolve().name
         (items_dir / f"{info.shard_id}.json").write_text(json.dumps(item, indent=1) + "\n", encoding="utf-8")
         links.append({"rel": "item", "href": f"./{ITEMS_DIR}/{info.shard_id}.json", "type": "application/geo+json",
@@ -231,9 +230,8 @@ def build_catalog(out_dir: str | os.PathLike[str], stores: Sequence[str | os.Pat
                    "temporal": {"interval": [[None, None]]}},
         "summaries": {"proj:code": sorted({f"EPSG:{i.epsg}" for i in infos}), "agloc:city": cities},
         "agloc:format": CATALOG_FORMAT, "agloc:format_version": CATALOG_VERSION,
-        "agloc:model": {"name": ref["model"]["name"], "sha256": ref["model"]["sha256"],
-                        "descriptor_dim": int(ref["descriptor_dim"])},
-        "agloc:tile_size_m": float(ref["tile_size_m"]), "agloc:stride_m": float(ref["stride_m"]),
+        "agloc:model": {"name": ref.model.name, "sha256": ref.model.sha256, "descriptor_dim": ref.descriptor_dim},
+        "agloc:tile_size_m": ref.tile_size_m, "agloc:stride_m": ref.stride_m,
         "agloc:tiles": int(sum(i.tiles for i in infos)),
         "agloc:graph": _build_global_graph(out, infos, ref) if graph == "global" else _no_global_graph(out),
         "links": links,
@@ -244,16 +242,15 @@ def build_catalog(out_dir: str | os.PathLike[str], stores: Sequence[str | os.Pat
     return out
 
 
-def _build_global_graph(out: Path, infos: Sequence[ShardInfo], ref: dict[str, Any]) -> dict[str, Any]:
+def _build_global_graph(out: Path, infos: Sequence[ShardInfo], ref: StoreManifest) -> dict[str, Any]:
     """Build the ER kNN graph over every shard's descriptors (catalog row order) into ``out/graph/``; returns the
     collection's ``agloc:graph`` entry."""
     from model.rerank import build_database_graph
 
     desc = np.concatenate([np.load(i.path / "descriptors.npy", mmap_mode="r") for i in infos]).astype(np.float32)
-    gi = ref.get("graph") or {}
     m = len(desc)
-    k_max = max(1, min(int(gi.get("k_max", 64)), m - 1))
-    k_def = max(1, min(int(gi.get("k_default", 30)), k_max))
+    k_max = max(1, min(ref.graph.k_max if ref.graph else 64, m - 1))
+    k_def = max(1, min(ref.graph.k_default if ref.graph else 30, k_max))
     gdir = out / GRAPH_DIR
     if gdir.exists():
         shutil.rmtree(gdir)
@@ -350,7 +347,7 @@ def split_store(store_dir: str | os.PathLike[str], out_dir: str | os.PathLike[st
     if (out / SHARDS_DIR).exists() and any((out / SHARDS_DIR).iterdir()):
         raise CatalogError(f"{out / SHARDS_DIR}: not empty")
     with Store.open(store_dir) as st:
-        m = st.manifest
+        m = st.info
         tiles = st.tiles_by_rows(range(len(st)))
         e = np.array([t.easting for t in tiles])
         n = np.array([t.northing for t in tiles])
@@ -358,11 +355,9 @@ def split_store(store_dir: str | os.PathLike[str], out_dir: str | os.PathLike[st
         keys = sorted({(int(a), int(b)) for a, b in blocks}, key=lambda k: (k[1], k[0]))
         from indexer.store import ModelInfo
 
-        mm = m["model"]
-        model = ModelInfo(name=mm["name"], config=mm.get("config") or {}, sha256=mm["sha256"],
-                          dim=int(m["descriptor_dim"]), source=mm.get("source"))
-        srcs = {str(s.get("path")): s for s in m.get("sources") or []}
-        graph_info = m.get("graph") or {}
+        model = ModelInfo(name=m.model.name, config=dict(m.model.config), sha256=m.model.sha256,
+                          dim=m.descriptor_dim, source=m.model.source)
+        srcs = {s.path: s.to_json() for s in m.sources}
         paths = []
         for bx, by in keys:
             rows = np.flatnonzero((blocks[:, 0] == bx) & (blocks[:, 1] == by))
@@ -379,13 +374,12 @@ def split_store(store_dir: str | os.PathLike[str], out_dir: str | os.PathLike[st
             try:
                 build_store(shard, descriptors=np.asarray(st.descriptors[rows]), tiles=[_tile_record(t) for t in sub],
                             model=model, city=st.city, utm_epsg=st.utm_epsg, tile_size=st.tile_size,
-                            stride=st.stride, min_points=int(m.get("min_points", 0)), sources=sources,
-                            index=str((m.get("index") or {}).get("type", "auto")),
-                            k_max=int(graph_info.get("k_max", 64)),
-                            default_k=int(graph_info.get("k_default", 30)),
-                            extra=dict(m.get("extra") or {}, shard_of=str(st.path), block=[bx, by],
-                                       block_m=float(block_m)),
-                            created_utc=m.get("created_utc"), rasters=raster_dir)
+                            stride=st.stride, min_points=m.min_points, sources=sources, index=m.index.type,
+                            k_max=m.graph.k_max if m.graph else 64,
+                            default_k=m.graph.k_default if m.graph else 30,
+                            extra={**m.extra.to_json(), "shard_of": str(st.path), "block": [bx, by],
+                                   "block_m": float(block_m)},
+                            created_utc=m.created_utc, rasters=raster_dir)
             finally:
                 if raster_dir is not None:
                     shutil.rmtree(raster_dir, ignore_errors=True)
@@ -492,6 +486,8 @@ class Catalog:
         first = stores[0]
         self.manifest: dict[str, Any] = first.manifest
         """The first shard's manifest (model, calibration under ``extra``): shards share one model."""
+        self.info: StoreManifest = first.info
+        """The same, typed (:class:`indexer.manifest.StoreManifest`)."""
         self.utm_epsg: int = first.utm_epsg
         self.utm_zone: str = first.utm_zone
         cities = sorted({s.city for s in stores})
@@ -721,8 +717,9 @@ def open_store_or_catalog(path: str | os.PathLike[str], *, expected_model_hash: 
 
 
 def reference_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The manifest naming the model to load: the store's, or a catalog's first shard's."""
+    """The manifest naming the model to load: the store's, or a catalog's first shard's, as the JSON dict
+    (:meth:`indexer.manifest.StoreManifest.to_json`; :func:`indexer.store.read_manifest` gives it typed)."""
     if is_catalog(path):
         _, shards = read_collection(path)
-        return read_manifest(shards[0].path)
-    return read_manifest(path)
+        return read_manifest(shards[0].path).to_json()
+    return read_manifest(path).to_json()

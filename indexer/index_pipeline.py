@@ -408,6 +408,7 @@ def build_and_swap(plan: IndexPlan, desc: np.ndarray, recs: list[Any], raster_di
                    secs: dict[str, float]) -> None:
     """Stage 7: ``build_store`` into ``partial/store``, then the swap (an append moves ``STORE`` to ``STORE.prev``
     first) and the partial directory removed."""
+    from indexer.manifest import ManifestExtra
     from indexer.store import build_store
 
     cfg = plan.cfg
@@ -416,7 +417,7 @@ def build_and_swap(plan: IndexPlan, desc: np.ndarray, recs: list[Any], raster_di
     build_store(plan.partial / "store", descriptors=desc, tiles=recs, model=plan.model, city=cfg.city,
                 utm_epsg=plan.utm_epsg, tile_size=cfg.tile_size, stride=cfg.stride, min_points=cfg.min_points,
                 sources=[s.record() for s in plan.sources], index=cfg.index, default_k=plan.er_k,
-                extra={"ground": cfg.ground, "edge_policy": cfg.policy, "crs": cfg.crs, "batch_size": cfg.batch_size},
+                extra=ManifestExtra(ground=cfg.ground, edge_policy=cfg.policy, crs=cfg.crs, batch_size=cfg.batch_size),
                 timings=timings, rasters=raster_dir, skipped_sources=plan.skipped_sources)
     secs["graph"] += timings.get("graph", 0.0)
     secs["write"] += time.perf_counter() - t - timings.get("graph", 0.0)

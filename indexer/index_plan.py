@@ -22,12 +22,15 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from model.contract import MIN_POINTS, STRIDE_M, TILE_SIZE_M
+
+if TYPE_CHECKING:
+    from indexer.manifest import SourceRecord
 
 JOB_FORMAT = 2
 """Part of ``job.json``: bumped when the submap stream's order or the shards' content changes, so ``--resume``
@@ -109,12 +112,15 @@ class SourceFile:
         return d
 
     @classmethod
-    def from_record(cls, s: dict[str, Any]) -> SourceFile:
-        """Inverse of :meth:`record` (an append reads the old store's sources back)."""
-        return cls(path=Path(s["path"]), size_bytes=int(s["size_bytes"]), sha256=s["sha256"], crs_name=s["crs_name"],
-                   point_count=int(s["point_count"]), utm_bounds=tuple(s["utm_bounds"]),  # type: ignore[arg-type]
-                   creation_date=s.get("creation_date"), gps_time_type=s.get("gps_time_type"),
-                   acquisition_date=s.get("acquisition_date"), date_source=s.get("date_source"))
+    def from_record(cls, s: SourceRecord) -> SourceFile:
+        """Inverse of :meth:`record` (an append reads the old store's sources back); ``IndexJobError`` when the
+        record lacks the CRS, point count or bounds (a store not written by ``agloc index``)."""
+        if s.crs_name is None or s.point_count is None or s.utm_bounds is None:
+            raise IndexJobError(f"--append: the store's record of {s.path} lacks its CRS, point count or bounds")
+        return cls(path=Path(s.path), size_bytes=s.size_bytes, sha256=s.sha256, crs_name=s.crs_name,
+                   point_count=s.point_count, utm_bounds=tuple(s.utm_bounds),  # type: ignore[arg-type]
+                   creation_date=s.creation_date, gps_time_type=s.gps_time_type,
+                   acquisition_date=s.acquisition_date, date_source=s.date_source)
 
 
 @dataclass
@@ -341,12 +347,12 @@ def open_append_base(out: Path) -> Any:
         old = Store.open(out)
     except StoreError as exc:
         raise IndexJobError(f"--append: {exc}") from exc
-    for s in old.manifest.get("sources") or []:
-        p = Path(s["path"])
+    for s in old.info.sources:
+        p = Path(s.path)
         if not p.is_file():
             raise IndexJobError(f"--append: source file {p} of {out} is missing (tiles touched by new files are "
                                 "re-tiled from all files)")
-        if p.stat().st_size != int(s["size_bytes"]) or sha256_file(p) != s["sha256"]:
+        if p.stat().st_size != s.size_bytes or sha256_file(p) != s.sha256:
             raise IndexJobError(f"--append: source file {p} changed since {out} was built (checksum differs)")
     return old
 
@@ -360,15 +366,15 @@ def check_append(cfg: IndexConfig, old: Any) -> int:
     for name, mine, theirs in (("--tile-size", cfg.tile_size, old.tile_size), ("--stride", cfg.stride, old.stride)):
         if float(mine) != float(theirs):
             raise IndexJobError(f"--append: {name} {mine} differs from the store's {theirs}")
-    if int(old.manifest["min_points"]) != int(cfg.min_points):
-        raise IndexJobError(f"--append: --min-points {cfg.min_points} differs from the store's {old.manifest['min_points']}")
+    if old.info.min_points != cfg.min_points:
+        raise IndexJobError(f"--append: --min-points {cfg.min_points} differs from the store's {old.info.min_points}")
     if cfg.city != old.city:
         raise IndexJobError(f"--append: --city {cfg.city!r} differs from the store's {old.city!r}")
-    extra = old.manifest.get("extra") or {}
+    extra = old.info.extra
     for name, mine, key in (("--ground", cfg.ground, "ground"), ("--edge-policy", cfg.policy, "edge_policy"),
                             ("--crs", cfg.crs, "crs")):
-        if key in extra and extra[key] != mine:
-            raise IndexJobError(f"--append: {name} {mine!r} differs from the store's {extra[key]!r}")
+        if extra.given(key) and getattr(extra, key) != mine:
+            raise IndexJobError(f"--append: {name} {mine!r} differs from the store's {getattr(extra, key)!r}")
     return int(old.utm_epsg)
 
 
@@ -377,15 +383,14 @@ def select_inputs(cfg: IndexConfig, old: Any) -> tuple[list[Path], list[dict[str
     ``skipped_sources`` (an append keeps the old store's, less the files now given again)."""
     new_paths = expand_inputs(cfg.inputs)
     if old is not None:
-        known = {str(Path(s["path"]).resolve()) for s in old.manifest.get("sources") or []}
+        known = {str(Path(s.path).resolve()) for s in old.info.sources}
         new_paths = [p for p in new_paths if str(p) not in known]
         if not new_paths:
             raise IndexJobError("--append: all given files are already in the store")
     new_paths, bad_files = probe_inputs(new_paths, cfg)
     if not new_paths:
         raise IndexJobError("no readable input files (skipped: " + ", ".join(b["name"] for b in bad_files) + ")")
-    prior = [b for b in (old.manifest.get("skipped_sources") or []) if Path(b["path"]) not in new_paths] \
-        if old is not None else []
+    prior = [b.to_json() for b in old.info.skipped_sources if Path(b.path) not in new_paths] if old is not None else []
     skipped = sorted({b["path"]: b for b in prior + bad_files}.values(), key=lambda b: b["path"])
     return new_paths, bad_files, skipped
 
@@ -423,7 +428,7 @@ def job_fingerprint(plan: IndexPlan) -> dict[str, Any]:
     return {
         "inputs": [[str(s.path), s.size_bytes, s.sha256] for s in plan.sources],
         "new_inputs": [str(s.path) for s in plan.new_sources],
-        "append_base": plan.old.manifest["files"] if plan.old is not None else None,
+        "append_base": {k: v.to_json() for k, v in plan.old.info.files.items()} if plan.old is not None else None,
         "utm_epsg": plan.utm_epsg, "city": cfg.city, "tile_size": cfg.tile_size, "stride": cfg.stride,
         "min_points": cfg.min_points, "ground": cfg.ground, "policy": cfg.policy, "batch_size": cfg.batch_size,
         "strip_width": cfg.strip_width, "raster_res": cfg.raster_res,
@@ -446,7 +451,7 @@ def plan_job(cfg: IndexConfig, paths: tuple[Path, Path, Path], model: Any, er_k:
     if old is not None and old.model_hash != model.sha256:
         raise IndexJobError(f"--append: {out} was indexed with model {old.model_name!r} (sha256 {old.model_hash[:12]}…);"
                             f" the loaded model {model.name!r} differs")
-    old_sources = [SourceFile.from_record(s) for s in (old.manifest.get("sources") or [])] if old is not None else []
+    old_sources = [SourceFile.from_record(s) for s in old.info.sources] if old is not None else []
     extent, tile_extent, restrict = cells_to_compute(cfg, [s.utm_bounds for s in old_sources], new_sources)
     return IndexPlan(cfg=cfg, out=out, partial=partial, prev=prev, model=model, er_k=er_k, utm_epsg=utm_epsg,
                      zone=utm_zone_label(utm_epsg), sources=sorted(old_sources + new_sources, key=lambda s: str(s.path)),

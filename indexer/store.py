@@ -27,7 +27,8 @@ Layout of a store directory (``FORMAT_VERSION`` 2)::
                            ``Store.rasters`` None.
 
 Version 2 added the raster layer; :meth:`Store.open` refuses a version-1 store with a message that says how to
-rebuild it (``agloc index ALS... --out STORE``).
+rebuild it (``agloc index ALS... --out STORE``). The manifest's fields are the typed model
+:class:`indexer.manifest.StoreManifest` (what a manifest with a missing or unknown field gets: see there).
 
 Rows are ordered by FAISS id, so the same tiles always give byte-identical files (``created_utc`` in the
 manifest aside). A tile's FAISS id packs its UTM zone and grid indices (``indexer.tiling.faiss_id``), so ids
@@ -53,13 +54,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
+from indexer.manifest import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    FileEntry,
+    ManifestExtra,
+    SkippedSource,
+    SourceRecord,
+    StoreManifest,
+)
+from indexer.manifest import validation_problems as _validation_problems
 from model.files import sha256_file
 from model.rerank.er import DEFAULT_K, DEFAULT_K_MAX
-
-FORMAT_NAME = "agloc-store"
-FORMAT_VERSION = 2
-"""Bumped on any incompatible change of the layout; :meth:`Store.open` refuses other versions (2: rasters/)."""
 
 MANIFEST = "manifest.json"
 DESCRIPTORS = "descriptors.npy"
@@ -460,37 +468,37 @@ def _write_vectors(out: Path, desc: np.ndarray, ids: np.ndarray, index: str) -> 
 def _manifest(out: Path, *, model: ModelInfo, dim: int, m: int, city: str, utm_epsg: int, tile_size: float,
               stride: float, min_points: int, faiss_ntotal: int, index_info: dict[str, Any],
               graph_info: dict[str, Any] | None, raster_info: dict[str, Any] | None, default_k: int,
-              sources: Sequence[dict[str, Any]], skipped_sources: Sequence[dict[str, Any]],
-              extra: dict[str, Any] | None, created_utc: str | None) -> dict[str, Any]:
+              sources: list[SourceRecord], skipped_sources: list[SkippedSource], extra: ManifestExtra,
+              created_utc: str | None) -> StoreManifest:
     """The manifest of the store written in ``out`` (``dim``: descriptor size C, ``m``: tiles), "files" included:
     size and sha256 of every file already there."""
     from indexer.crs import utm_zone_label
 
-    return {
-        "format": FORMAT_NAME,
-        "format_version": FORMAT_VERSION,
-        "created_utc": created_utc or _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "model": {"name": model.name, "config": model.config, "sha256": model.sha256, "descriptor_dim": int(dim),
-                  "source": model.source},
-        "descriptor_dim": int(dim),
-        "city": city,
-        "utm_epsg": int(utm_epsg),
-        "utm_zone": utm_zone_label(int(utm_epsg)),
-        "tile_size_m": float(tile_size),
-        "stride_m": float(stride),
-        "min_points": int(min_points),
-        "counts": {"tiles": m, "descriptors": m, "faiss_ntotal": faiss_ntotal,
-                   "graph_rows": graph_info["rows"] if graph_info else 0, "sources": len(sources)},
-        "index": index_info,
-        "graph": graph_info,
-        "rasters": raster_info,
-        "rerank": {"default_k": int(graph_info["k_default"] if graph_info else default_k),
-                   "k_max": graph_info["k_max"] if graph_info else 0},
-        "sources": [dict(s) for s in sources],
-        "skipped_sources": [dict(s) for s in skipped_sources],
-        "extra": extra or {},
-        "files": _file_entries(out),
-    }
+    return StoreManifest(
+        format=FORMAT_NAME,
+        format_version=FORMAT_VERSION,
+        created_utc=created_utc or _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        model={"name": model.name, "config": model.config, "sha256": model.sha256, "descriptor_dim": int(dim),
+               "source": model.source},
+        descriptor_dim=int(dim),
+        city=city,
+        utm_epsg=int(utm_epsg),
+        utm_zone=utm_zone_label(int(utm_epsg)),
+        tile_size_m=float(tile_size),
+        stride_m=float(stride),
+        min_points=int(min_points),
+        counts={"tiles": m, "descriptors": m, "faiss_ntotal": faiss_ntotal,
+                "graph_rows": graph_info["rows"] if graph_info else 0, "sources": len(sources)},
+        index=index_info,
+        graph=graph_info,
+        rasters=raster_info,
+        rerank={"default_k": int(graph_info["k_default"] if graph_info else default_k),
+                "k_max": graph_info["k_max"] if graph_info else 0},
+        sources=sources,
+        skipped_sources=skipped_sources,
+        extra=extra,
+        files=_file_entries(out),
+    )
 
 
 def build_store(
@@ -508,7 +516,7 @@ def build_store(
     index: str = "auto",
     k_max: int = DEFAULT_K_MAX,
     default_k: int = DEFAULT_K,
-    extra: dict[str, Any] | None = None,
+    extra: ManifestExtra | dict[str, Any] | None = None,
     created_utc: str | None = None,
     timings: dict[str, float] | None = None,
     rasters: str | os.PathLike[str] | None = None,
@@ -517,18 +525,25 @@ def build_store(
     """Write a complete store into ``out_dir`` (created; must be empty or absent) and return its path.
 
     ``descriptors``: (M, C) float32, row ``r`` describing ``tiles[r]``; rows are re-ordered by FAISS id.
-    ``sources``: one JSON-safe dict per source file (path, size_bytes, sha256, crs, ...), recorded as given.
+    ``sources``: one dict per source file (:class:`indexer.manifest.SourceRecord`: path, size_bytes, sha256 and
+    optionally the other keys of ``indexer.index_plan.SourceFile.record``), recorded as given. ``extra``: the
+    manifest's open ``extra`` section (:class:`indexer.manifest.ManifestExtra` or a dict), recorded as given.
     ``index``: "flat" | "ivfpq" | "auto" (IVF-PQ from :data:`IVFPQ_AUTO_MIN_TILES` tiles).
     The manifest is written last, so a directory without one is never a store. ``timings``, when given, receives
     seconds per step (``faiss``, ``sqlite``, ``graph``, ``checksums``). ``rasters``: a directory written by
     ``indexer.raster.build_rasters``; its COGs are hard-linked (else copied) into ``rasters/`` (None: no raster
     layer, ``manifest["rasters"]`` null). ``skipped_sources``: input files left out as unreadable (path, name,
-    reason), recorded as given in ``manifest["skipped_sources"]``.
+    reason), recorded as given in ``manifest["skipped_sources"]``. A source or skipped record, or ``extra``, of the
+    wrong shape raises pydantic's ``ValidationError`` (a ``ValueError``) before anything is written.
     """
     import time
 
     tm = timings if timings is not None else {}
     t0 = time.perf_counter()
+    # the caller-given records first, so that a wrong one (pydantic's ValidationError) stops before any write
+    srcs = [SourceRecord.model_validate(dict(s)) for s in sources]
+    skipped = [SkippedSource.model_validate(dict(s)) for s in skipped_sources]
+    extra_sec = extra if isinstance(extra, ManifestExtra) else ManifestExtra.model_validate(dict(extra or {}))
     out = _empty_out_dir(out_dir)
     desc, ids, recs = _sorted_by_faiss_id(descriptors, tiles, model)
     m, c = desc.shape
@@ -546,9 +561,9 @@ def build_store(
     raster_info = _add_rasters(out, rasters, utm_epsg) if rasters is not None else None
     manifest = _manifest(out, model=model, dim=c, m=m, city=city, utm_epsg=utm_epsg, tile_size=tile_size,
                          stride=stride, min_points=min_points, faiss_ntotal=faiss_ntotal, index_info=index_info,
-                         graph_info=graph_info, raster_info=raster_info, default_k=default_k, sources=sources,
-                         skipped_sources=skipped_sources, extra=extra, created_utc=created_utc)
-    _atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+                         graph_info=graph_info, raster_info=raster_info, default_k=default_k, sources=srcs,
+                         skipped_sources=skipped, extra=extra_sec, created_utc=created_utc)
+    _atomic_write_text(out / MANIFEST, manifest.dumps())
     tm["checksums"] = time.perf_counter() - t3
     return out
 
@@ -556,8 +571,9 @@ def build_store(
 # --------------------------------------------------------------------------------------------- read
 
 
-def read_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The manifest of the store at ``path``, with its format checked (raises :class:`StoreError`)."""
+def read_manifest(path: str | os.PathLike[str]) -> StoreManifest:
+    """The manifest of the store at ``path``, its format and version checked first (an older version gets how to
+    rebuild the store), then its fields (:class:`indexer.manifest.StoreManifest`); raises :class:`StoreError`."""
     root = Path(path)
     if not root.is_dir():
         raise StoreError(f"{root}: no such store directory")
@@ -568,8 +584,9 @@ def read_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
         manifest = json.loads(mp.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise StoreError(f"{mp}: unreadable manifest ({exc})") from exc
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
-        raise StoreError(f"{root}: not an agloc store (manifest format is {manifest.get('format')!r})")
+    fmt = manifest.get("format") if isinstance(manifest, dict) else None
+    if fmt != FORMAT_NAME:
+        raise StoreError(f"{root}: not an agloc store (manifest format is {fmt!r})")
     ver = manifest.get("format_version")
     if isinstance(ver, int) and ver < FORMAT_VERSION:
         raise StoreError(
@@ -582,29 +599,95 @@ def read_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
             f"{root}: store format version {ver} is not supported by this agloc (it reads version {FORMAT_VERSION});"
             " re-index the city with this version"
         )
-    return manifest
+    try:
+        return StoreManifest.model_validate(manifest)
+    except ValidationError as exc:
+        raise StoreError(f"{mp}: invalid manifest ({_validation_problems(exc)})") from None
 
 
-def _open_rasters(root: Path, manifest: dict[str, Any]) -> Any:
-    """The store's ``RasterLayer`` (None when ``manifest["rasters"]`` is null), checked against the manifest."""
-    sec = manifest.get("rasters")
-    if not sec:
+def _open_rasters(root: Path, info: StoreManifest) -> Any:
+    """The store's ``RasterLayer`` (None when the manifest's ``rasters`` is null), checked against the manifest."""
+    sec = info.rasters
+    if sec is None:
         return None
     from indexer.raster import RasterError, RasterLayer
 
     try:
-        layer = RasterLayer.open(root / str(sec.get("dir", RASTER_DIR)))
+        layer = RasterLayer.open(root / sec.dir)
     except RasterError as exc:
         raise StoreError(f"{root}: {exc}") from exc
-    got = layer.section(str(sec.get("dir", RASTER_DIR)))
+    got = layer.section(sec.dir)
     for key in ("epsg", "res", "width", "height", "transform"):
-        if got[key] != sec.get(key):
+        if got[key] != getattr(sec, key):
             layer.close()
-            raise StoreError(f"{root}: rasters {key} {got[key]} differs from the manifest's {sec.get(key)}")
-    if int(sec["epsg"]) != int(manifest["utm_epsg"]):
+            raise StoreError(f"{root}: rasters {key} {got[key]} differs from the manifest's {getattr(sec, key)}")
+    if sec.epsg != info.utm_epsg:
         layer.close()
-        raise StoreError(f"{root}: rasters are in EPSG:{sec['epsg']}, the store in EPSG:{manifest['utm_epsg']}")
+        raise StoreError(f"{root}: rasters are in EPSG:{sec.epsg}, the store in EPSG:{info.utm_epsg}")
     return layer
+
+
+def _check_model(root: Path, info: StoreManifest, expected_hash: str | None, expected_name: str | None) -> None:
+    """:class:`StoreError` when the manifest's model differs from the expected weights hash or name (None: any)."""
+    mm = info.model
+    if expected_hash is not None and mm.sha256 != expected_hash:
+        raise StoreError(
+            f"{root}: the store was indexed with model {mm.name!r} (weights sha256 {mm.sha256[:12]}…),"
+            f" not with the loaded model (sha256 {expected_hash[:12]}…); re-index or load the store's model"
+        )
+    if expected_name is not None and mm.name != expected_name:
+        raise StoreError(f"{root}: the store was indexed with model {mm.name!r}, not {expected_name!r}")
+
+
+def _check_file_sizes(root: Path, info: StoreManifest) -> None:
+    """:class:`StoreError` when a file the manifest lists is missing or resized, or a core file is missing."""
+    for rel, ent in info.files.items():
+        p = root / rel
+        if not p.is_file():
+            raise StoreError(f"{root}: missing store file {rel}")
+        if p.stat().st_size != ent.size:
+            raise StoreError(f"{root}: {rel} has {p.stat().st_size} bytes, the manifest says {ent.size}")
+    for rel in (DESCRIPTORS, FAISS_IDS, FAISS_INDEX, TILES_DB):
+        if not (root / rel).is_file():
+            raise StoreError(f"{root}: missing store file {rel}")
+
+
+def _open_vectors(root: Path, info: StoreManifest) -> tuple[np.ndarray, np.ndarray]:
+    """descriptors.npy ((M, C)) and faiss_ids.npy ((M,)) memory-mapped, checked against the manifest's counts."""
+    try:
+        desc = np.load(root / DESCRIPTORS, mmap_mode="r")
+        fids = np.load(root / FAISS_IDS, mmap_mode="r")
+    except (OSError, ValueError) as exc:
+        raise StoreError(f"{root}: unreadable descriptors ({exc})") from exc
+    m = info.counts.tiles
+    if desc.ndim != 2 or desc.shape[0] != m or desc.shape[1] != info.descriptor_dim:
+        raise StoreError(f"{root}: descriptors {desc.shape} do not match the manifest ({m} tiles,"
+                         f" {info.descriptor_dim} dims)")
+    if fids.shape != (m,):
+        raise StoreError(f"{root}: faiss_ids {fids.shape} do not match the manifest ({m} tiles)")
+    return desc, fids
+
+
+def _open_faiss(root: Path, info: StoreManifest) -> Any:
+    """descriptors.faiss read-only (memory-mapped where FAISS allows), its size checked, the IVF ``nprobe`` set."""
+    import faiss
+
+    fpath = str(root / FAISS_INDEX)
+    try:
+        index = faiss.read_index(fpath, faiss.IO_FLAG_MMAP | faiss.IO_FLAG_READ_ONLY)
+    except RuntimeError:
+        try:
+            index = faiss.read_index(fpath, faiss.IO_FLAG_READ_ONLY)
+        except RuntimeError as exc:
+            raise StoreError(f"{root}: unreadable {FAISS_INDEX} ({exc})") from exc
+    if index.ntotal != info.counts.tiles:
+        raise StoreError(f"{root}: {FAISS_INDEX} holds {index.ntotal} vectors, the manifest says {info.counts.tiles}")
+    if info.index.type == "ivfpq":
+        try:
+            faiss.extract_index_ivf(index).nprobe = info.index.nprobe or DEFAULT_NPROBE
+        except RuntimeError:
+            pass
+    return index
 
 
 def _tile_from_row(r: sqlite3.Row | tuple[Any, ...]) -> Tile:
@@ -623,14 +706,16 @@ class Store:
 
     Thread-safe for concurrent searches, tile look-ups and raster windows (SQLite access is serialised by a lock;
     the raster layer lends each reader its own GDAL handle). ``rasters``: the ``indexer.raster.RasterLayer``, or None
-    for a store without rasters.
+    for a store without rasters. ``info``: the typed manifest (:class:`indexer.manifest.StoreManifest`);
+    ``manifest``: the same as the JSON dict it was read from (``info.to_json()``), for callers that pass it on.
     """
 
-    def __init__(self, path: Path, manifest: dict[str, Any], descriptors: np.ndarray, faiss_ids: np.ndarray,
+    def __init__(self, path: Path, info: StoreManifest, descriptors: np.ndarray, faiss_ids: np.ndarray,
                  index: Any, con: sqlite3.Connection, graph: Any, rasters: Any = None) -> None:
         self.path = path
         self.rasters = rasters
-        self.manifest = manifest
+        self.info = info
+        self.manifest: dict[str, Any] = info.to_json()
         self.descriptors = descriptors
         self.faiss_ids = faiss_ids
         self.index = index
@@ -638,18 +723,17 @@ class Store:
         self._con = con
         self._lock = threading.Lock()
         self._coverage: dict[str, Any] | None = None
-        self.utm_epsg: int = int(manifest["utm_epsg"])
-        self.utm_zone: str = str(manifest["utm_zone"])
-        self.city: str = str(manifest["city"])
-        self.model_name: str = str(manifest["model"]["name"])
-        self.model_hash: str = str(manifest["model"]["sha256"])
-        self.model_config: dict[str, Any] = dict(manifest["model"].get("config") or {})
-        self.dim: int = int(manifest["descriptor_dim"])
-        self.tile_size: float = float(manifest["tile_size_m"])
-        self.stride: float = float(manifest["stride_m"])
-        rr = manifest.get("rerank") or {}
-        self.default_k: int = int(rr.get("default_k", DEFAULT_K))
-        self.k_max: int = int(rr.get("k_max", 0))
+        self.utm_epsg: int = info.utm_epsg
+        self.utm_zone: str = info.utm_zone
+        self.city: str = info.city
+        self.model_name: str = info.model.name
+        self.model_hash: str = info.model.sha256
+        self.model_config: dict[str, Any] = dict(info.model.config)
+        self.dim: int = info.descriptor_dim
+        self.tile_size: float = info.tile_size_m
+        self.stride: float = info.stride_m
+        self.default_k: int = info.rerank.default_k
+        self.k_max: int = info.rerank.k_max
 
     # -- opening ------------------------------------------------------------------------------------
     @classmethod
@@ -657,59 +741,17 @@ class Store:
              expected_model_name: str | None = None) -> Store:
         """Open the store at ``path`` read-only and memory-mapped.
 
-        Refuses (``StoreError``) a missing/foreign directory, another format version, missing or resized files,
-        and, when given, a model hash (sha256 of the weights) or model name that differs from the manifest's.
-        Full checksums are not recomputed here (see :func:`verify_store`); file sizes are.
+        Refuses (``StoreError``) a missing/foreign directory, another format version, an invalid manifest, missing
+        or resized files, and, when given, a model hash (sha256 of the weights) or model name that differs from the
+        manifest's. Full checksums are not recomputed here (see :func:`verify_store`); file sizes are.
         """
-        import faiss
-
         root = Path(path).resolve()
-        manifest = read_manifest(root)
-        mm = manifest.get("model") or {}
-        if expected_model_hash is not None and mm.get("sha256") != expected_model_hash:
-            raise StoreError(
-                f"{root}: the store was indexed with model {mm.get('name')!r} (weights sha256 {str(mm.get('sha256'))[:12]}…),"
-                f" not with the loaded model (sha256 {expected_model_hash[:12]}…); re-index or load the store's model"
-            )
-        if expected_model_name is not None and mm.get("name") != expected_model_name:
-            raise StoreError(f"{root}: the store was indexed with model {mm.get('name')!r}, not {expected_model_name!r}")
-        for rel, ent in (manifest.get("files") or {}).items():
-            p = root / rel
-            if not p.is_file():
-                raise StoreError(f"{root}: missing store file {rel}")
-            if p.stat().st_size != int(ent["size"]):
-                raise StoreError(f"{root}: {rel} has {p.stat().st_size} bytes, the manifest says {ent['size']}")
-        for rel in (DESCRIPTORS, FAISS_IDS, FAISS_INDEX, TILES_DB):
-            if not (root / rel).is_file():
-                raise StoreError(f"{root}: missing store file {rel}")
-        counts = manifest.get("counts") or {}
-        try:
-            desc = np.load(root / DESCRIPTORS, mmap_mode="r")
-            fids = np.load(root / FAISS_IDS, mmap_mode="r")
-        except (OSError, ValueError) as exc:
-            raise StoreError(f"{root}: unreadable descriptors ({exc})") from exc
-        m = int(counts.get("tiles", -1))
-        if desc.ndim != 2 or desc.shape[0] != m or desc.shape[1] != int(manifest.get("descriptor_dim", -1)):
-            raise StoreError(f"{root}: descriptors {desc.shape} do not match the manifest ({m} tiles,"
-                             f" {manifest.get('descriptor_dim')} dims)")
-        if fids.shape != (m,):
-            raise StoreError(f"{root}: faiss_ids {fids.shape} do not match the manifest ({m} tiles)")
-        fpath = str(root / FAISS_INDEX)
-        try:
-            index = faiss.read_index(fpath, faiss.IO_FLAG_MMAP | faiss.IO_FLAG_READ_ONLY)
-        except RuntimeError:
-            try:
-                index = faiss.read_index(fpath, faiss.IO_FLAG_READ_ONLY)
-            except RuntimeError as exc:
-                raise StoreError(f"{root}: unreadable {FAISS_INDEX} ({exc})") from exc
-        if index.ntotal != m:
-            raise StoreError(f"{root}: {FAISS_INDEX} holds {index.ntotal} vectors, the manifest says {m}")
-        info = manifest.get("index") or {}
-        if info.get("type") == "ivfpq":
-            try:
-                faiss.extract_index_ivf(index).nprobe = int(info.get("nprobe", DEFAULT_NPROBE))
-            except RuntimeError:
-                pass
+        info = read_manifest(root)
+        _check_model(root, info, expected_model_hash, expected_model_name)
+        _check_file_sizes(root, info)
+        m = info.counts.tiles
+        desc, fids = _open_vectors(root, info)
+        index = _open_faiss(root, info)
         try:
             con = sqlite3.connect(f"{(root / TILES_DB).as_uri()}?mode=ro", uri=True, check_same_thread=False)
             n_db = con.execute("SELECT COUNT(*) FROM tiles").fetchone()[0]
@@ -719,18 +761,18 @@ class Store:
             con.close()
             raise StoreError(f"{root}: {TILES_DB} holds {n_db} tiles, the manifest says {m}")
         graph = None
-        if manifest.get("graph"):
-            gdir = root / str(manifest["graph"].get("dir", GRAPH_DIR))
+        if info.graph is not None:
+            gdir = root / info.graph.dir
             if not gdir.is_dir():
                 con.close()
                 raise StoreError(f"{root}: missing the kNN graph directory {gdir.name}/")
             graph = _load_graph(gdir)
         try:
-            rasters = _open_rasters(root, manifest)
+            rasters = _open_rasters(root, info)
         except StoreError:
             con.close()
             raise
-        return cls(root, manifest, desc, fids, index, con, graph, rasters)
+        return cls(root, info, desc, fids, index, con, graph, rasters)
 
     def close(self) -> None:
         """Close the SQLite connection and the raster handles (the memory maps go with the object)."""
@@ -810,9 +852,8 @@ class Store:
                 rows[:, :kk] = allowed[order]
                 return dist, rows
             sel = faiss.IDSelectorBatch(np.ascontiguousarray(np.asarray(self.faiss_ids)[allowed]))
-            info = self.manifest.get("index") or {}
-            if info.get("type") == "ivfpq":
-                params: Any = faiss.SearchParametersIVF(sel=sel, nprobe=int(info.get("nprobe", DEFAULT_NPROBE)))
+            if self.info.index.type == "ivfpq":
+                params: Any = faiss.SearchParametersIVF(sel=sel, nprobe=self.info.index.nprobe or DEFAULT_NPROBE)
             else:
                 params = faiss.SearchParameters(sel=sel)
             sims, ids = self.index.search(q, k, params=params)
@@ -946,7 +987,7 @@ _Check = Callable[[bool, str], None]
 """``check(ok, msg)``: record one verification line (a failure when ``ok`` is false)."""
 
 
-def _verify_files(root: Path, files: dict[str, Any], check: _Check) -> None:
+def _verify_files(root: Path, files: dict[str, FileEntry], check: _Check) -> None:
     """Size and sha256 of every file the manifest lists, then no unlisted files under ``root``."""
     for rel, ent in sorted(files.items()):
         p = root / rel
@@ -954,25 +995,25 @@ def _verify_files(root: Path, files: dict[str, Any], check: _Check) -> None:
             check(False, f"{rel}: missing")
             continue
         size = p.stat().st_size
-        if size != int(ent["size"]):
-            check(False, f"{rel}: {size} bytes, manifest {ent['size']}")
+        if size != ent.size:
+            check(False, f"{rel}: {size} bytes, manifest {ent.size}")
             continue
         digest = sha256_file(p)
-        check(digest == ent["sha256"], f"{rel}: sha256 {'matches' if digest == ent['sha256'] else 'differs'}")
+        check(digest == ent.sha256, f"{rel}: sha256 {'matches' if digest == ent.sha256 else 'differs'}")
     present = {p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file() and p.name != MANIFEST}
     extra = sorted(present - set(files))
     check(not extra, "no unlisted files" if not extra else f"files not in the manifest: {', '.join(extra)}")
 
 
-def _verify_descriptors(root: Path, manifest: dict[str, Any], got: dict[str, int | None],
+def _verify_descriptors(root: Path, info: StoreManifest, got: dict[str, int | None],
                         check: _Check) -> np.ndarray | None:
     """Check descriptors.npy (dtype, descriptor size) and faiss_ids.npy (strictly increasing), recording their row
     counts in ``got``. Returns the (M,) int64 FAISS ids (memory-mapped), None when unreadable."""
     try:
         desc = np.load(root / DESCRIPTORS, mmap_mode="r")
         got["descriptors.npy rows"] = int(desc.shape[0])
-        check(desc.ndim == 2 and desc.shape[1] == int(manifest["descriptor_dim"]) and desc.dtype == np.float32,
-              f"descriptors.npy {desc.dtype} {desc.shape}, descriptor_dim {manifest['descriptor_dim']}")
+        check(desc.ndim == 2 and desc.shape[1] == info.descriptor_dim and desc.dtype == np.float32,
+              f"descriptors.npy {desc.dtype} {desc.shape}, descriptor_dim {info.descriptor_dim}")
         fids = np.load(root / FAISS_IDS, mmap_mode="r")
         got["faiss_ids.npy rows"] = int(fids.shape[0])
         check(bool(np.all(np.diff(fids) > 0)), "faiss ids strictly increasing")
@@ -1016,46 +1057,45 @@ def _verify_sqlite(root: Path, fids: np.ndarray | None, got: dict[str, int | Non
         check(False, f"{TILES_DB} unreadable: {exc}")
 
 
-def _verify_graph(root: Path, manifest: dict[str, Any], counts: dict[str, Any], got: dict[str, int | None],
-                  check: _Check) -> None:
+def _verify_graph(root: Path, info: StoreManifest, got: dict[str, int | None], check: _Check) -> None:
     """When the manifest has a graph: record its ``counts`` entry and the loaded graph's rows in ``got``."""
-    if manifest.get("graph"):
-        got["manifest graph_rows"] = int(counts.get("graph_rows", -1))
+    if info.graph is not None:
+        got["manifest graph_rows"] = info.counts.graph_rows
         try:
-            got["graph rows"] = _graph_rows(_load_graph(root / str(manifest["graph"].get("dir", GRAPH_DIR))))
+            got["graph rows"] = _graph_rows(_load_graph(root / info.graph.dir))
         except Exception as exc:  # noqa: BLE001 - any failure to load is a verification failure
             check(False, f"graph unreadable: {exc}")
 
 
-def _verify_rasters(root: Path, manifest: dict[str, Any], files: dict[str, Any], check: _Check) -> None:
-    """When the manifest has rasters: their EPSG is the store's, every band is in ``files`` (the manifest's
-    "files"), and ``indexer.raster.check_rasters`` passes."""
-    sec = manifest.get("rasters")
-    if sec:
+def _verify_rasters(root: Path, info: StoreManifest, check: _Check) -> None:
+    """When the manifest has rasters: their EPSG is the store's, every band is in the manifest's ``files``, and
+    ``indexer.raster.check_rasters`` passes."""
+    sec = info.rasters
+    if sec is not None:
         from indexer.raster import check_rasters
 
-        if int(sec.get("epsg", -1)) != int(manifest["utm_epsg"]):
-            check(False, f"rasters: EPSG:{sec.get('epsg')} in the manifest, the store is EPSG:{manifest['utm_epsg']}")
-        for b, ent in sorted((sec.get("bands") or {}).items()):
-            if str(ent.get("path")) not in files:
-                check(False, f"{ent.get('path')}: raster band {b} not listed in the manifest's files")
-        for ok, msg in check_rasters(root, sec):
+        if sec.epsg != info.utm_epsg:
+            check(False, f"rasters: EPSG:{sec.epsg} in the manifest, the store is EPSG:{info.utm_epsg}")
+        for b, ent in sorted(sec.bands.items()):
+            if ent.path not in info.files:
+                check(False, f"{ent.path}: raster band {b} not listed in the manifest's files")
+        for ok, msg in check_rasters(root, sec.to_json()):
             check(ok, msg)
 
 
-def _verify_sources(manifest: dict[str, Any], counts: dict[str, Any], check_sources: bool, check: _Check) -> None:
+def _verify_sources(info: StoreManifest, check_sources: bool, check: _Check) -> None:
     """With ``check_sources``, size and sha256 of each source ALS file at its recorded path; always, the number of
     sources listed against ``counts``."""
     if check_sources:
-        for src in manifest.get("sources") or []:
-            sp = Path(src["path"])
+        for src in info.sources:
+            sp = Path(src.path)
             if not sp.is_file():
                 check(False, f"source {sp}: missing")
                 continue
-            ok = sp.stat().st_size == int(src["size_bytes"]) and sha256_file(sp) == src["sha256"]
+            ok = sp.stat().st_size == src.size_bytes and sha256_file(sp) == src.sha256
             check(ok, f"source {sp}: sha256 {'matches' if ok else 'differs'}")
-    n_src = len(manifest.get("sources") or [])
-    check(n_src == int(counts.get("sources", -1)), f"sources: {n_src} listed, counts say {counts.get('sources')}")
+    n_src = len(info.sources)
+    check(n_src == info.counts.sources, f"sources: {n_src} listed, counts say {info.counts.sources}")
 
 
 def verify_store(path: str | os.PathLike[str], *, check_sources: bool = False) -> VerifyReport:
@@ -1074,23 +1114,20 @@ def verify_store(path: str | os.PathLike[str], *, check_sources: bool = False) -
             problems.append(msg)
 
     try:
-        manifest = read_manifest(root)
+        info = read_manifest(root)
     except StoreError as exc:
         return VerifyReport(False, [f"FAIL  {exc}"], [str(exc)])
-    check(True, f"manifest: format {FORMAT_NAME} v{FORMAT_VERSION}, model {manifest['model']['name']}")
-    files = manifest.get("files") or {}
-    _verify_files(root, files, check)
-
-    counts = manifest.get("counts") or {}
-    got: dict[str, int | None] = {"manifest tiles": int(counts.get("tiles", -1)),
-                                  "manifest descriptors": int(counts.get("descriptors", -1)),
-                                  "manifest faiss_ntotal": int(counts.get("faiss_ntotal", -1))}
-    fids = _verify_descriptors(root, manifest, got, check)
+    check(True, f"manifest: format {FORMAT_NAME} v{FORMAT_VERSION}, model {info.model.name}")
+    _verify_files(root, info.files, check)
+    got: dict[str, int | None] = {"manifest tiles": info.counts.tiles,
+                                  "manifest descriptors": info.counts.descriptors,
+                                  "manifest faiss_ntotal": info.counts.faiss_ntotal}
+    fids = _verify_descriptors(root, info, got, check)
     _verify_faiss_index(faiss, root, fids, got, check)
     _verify_sqlite(root, fids, got, check)
-    _verify_graph(root, manifest, counts, got, check)
-    _verify_rasters(root, manifest, files, check)
-    _verify_sources(manifest, counts, check_sources, check)
+    _verify_graph(root, info, got, check)
+    _verify_rasters(root, info, check)
+    _verify_sources(info, check_sources, check)
     known = {k: v for k, v in got.items() if v is not None}
     same = len(set(known.values())) == 1
     check(same, "counts agree: " + ", ".join(f"{k}={v}" for k, v in known.items()))

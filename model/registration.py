@@ -116,7 +116,7 @@ class RegistrationConfig:
     fine_shift_m: float = 4.0
     exclusion_m: float = 10.0
     rescore_top: int = 6
-    rescore_below_ratio: float = 1.25
+    rescore_below_ratio: float = 1.1
 
 
 DEFAULT_REGISTRATION = RegistrationConfig()

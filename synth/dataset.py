@@ -30,13 +30,92 @@ import pickle
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 from scipy.spatial import cKDTree
 
 from model.campus3d import BUILD_JSON, EVAL_DATABASE_PICKLE, EVAL_QUERY_PICKLE, SUBMAP_DIR, TRAIN_PICKLE
 from model.contract import MIN_POINTS, N_POINTS, POSITIVE_RADIUS_M, STRIDE_M, TILE_SIZE_M
 from model.errors import InvalidPointCloud, TooSparse
+
+
+class DatasetConfig(BaseModel):
+    """How :func:`build_dataset` (``agloc dataset``) cuts, preprocesses and pairs the submaps. Lengths in metres
+    (UTM). Recorded in ``build.json`` as ``params`` (:meth:`params`: the resolved values, the defaults of
+    ``negative_radius`` and ``ground_half_size`` filled in); ``test_trajectories`` is recorded per city, as its
+    ``split``. Which cities are read and where the set is written are :func:`build_dataset`'s arguments."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    test_trajectories: tuple[str, ...] | None = Field(
+        None, description="trajectory names of the within-city test split: 'traj3' (every train city) or "
+        "'CITY:traj3' (one city); None: the last test_fraction of each city's sorted trajectories")
+    test_fraction: float = Field(0.2, ge=0, le=1, description="test share of a city's trajectories when "
+                                 "test_trajectories is None (ceil; at least one of two or more)")
+    positive_radius: float = Field(POSITIVE_RADIUS_M, gt=0, description="m: same-city submaps whose centres lie "
+                                   "closer than this are positives")
+    negative_radius: float | None = Field(None, gt=0, description="m: same-city submaps at least this far apart "
+                                          "are negatives (None: 2 x positive_radius; at least positive_radius)")
+    stride: float = Field(STRIDE_M, gt=0, description="m: ALS grid stride (submap centres)")
+    tile_size: float = Field(TILE_SIZE_M, gt=0, description="m: submap edge")
+    ground_half_size: float | None = Field(None, gt=0, description="m: half edge of the square kept around a "
+                                           "ground scan's sensor (None: tile_size / 2)")
+    min_points: int = Field(MIN_POINTS, ge=1, description="minimum non-ground points per submap")
+    n_points: int = Field(N_POINTS, ge=1, description="points per written submap (the .bin files)")
+    edge_policy: Literal["center", "contained", "intersects"] = Field(
+        "center", description="which grid centres at the data's edge get an ALS submap (indexer.tiling)")
+    als_ground_method: Literal["classification", "csf", "fast"] = Field(
+        "classification", description="ground removal of the ALS submaps (synthetic ALS is classified)")
+    ground_method: Literal["classification", "csf", "fast"] = Field(
+        "fast", description="ground removal of the ground submaps (the service's query method)")
+    rotate_to_enu: bool = Field(True, description="rotate ground scans by their pose yaw into east/north")
+    write_negatives: bool = Field(True, description="write the O(N^2) 'negatives' lists of the training pickle")
+    scan_step: int = Field(1, ge=1, description="keep every k-th ground scan")
+    workers: int = Field(2, ge=1, description="preprocessing processes (1 = inline)")
+
+    @field_validator("test_trajectories")
+    @classmethod
+    def _trajectory_names(cls, v: tuple[str, ...] | None) -> tuple[str, ...] | None:
+        for t in v or ():
+            if not t or t.startswith(":") or t.endswith(":"):
+                raise ValueError(f"{t!r} is not a trajectory name ('traj3' or 'CITY:traj3')")
+        return v
+
+    @field_validator("negative_radius")
+    @classmethod
+    def _not_inside_positives(cls, v: float | None, info: ValidationInfo) -> float | None:
+        pos = info.data.get("positive_radius")
+        if v is not None and pos is not None and v < pos:
+            raise ValueError(f"{v} m is less than the positive radius {pos} m (a pair would be both)")
+        return v
+
+    @property
+    def effective_negative_radius(self) -> float:
+        """``negative_radius``, or ``2 * positive_radius`` when unset (m)."""
+        return 2.0 * self.positive_radius if self.negative_radius is None else float(self.negative_radius)
+
+    @property
+    def effective_ground_half_size(self) -> float:
+        """``ground_half_size``, or ``tile_size / 2`` when unset (m)."""
+        return self.tile_size / 2.0 if self.ground_half_size is None else float(self.ground_half_size)
+
+    def params(self) -> dict[str, Any]:
+        """``build.json``'s ``params``: every field but ``test_trajectories``, the defaults resolved."""
+        return {
+            "stride": self.stride, "tile_size": self.tile_size, "min_points": self.min_points,
+            "n_points": self.n_points, "edge_policy": self.edge_policy, "als_ground_method": self.als_ground_method,
+            "ground_method": self.ground_method, "rotate_to_enu": self.rotate_to_enu, "scan_step": self.scan_step,
+            "workers": self.workers, "ground_half_size": self.effective_ground_half_size,
+            "positive_radius": self.positive_radius, "negative_radius": self.effective_negative_radius,
+            "test_fraction": self.test_fraction, "write_negatives": self.write_negatives,
+        }
+
+    @classmethod
+    def from_params(cls, params: dict[str, Any], test_trajectories: Sequence[str] | None = None) -> DatasetConfig:
+        """The config ``build.json``'s ``params`` records (:meth:`params` of the result equals ``params``)."""
+        return cls.model_validate({**params, "test_trajectories": test_trajectories})
 
 
 @dataclass
@@ -148,7 +227,8 @@ def _rel(seq: str, name: str) -> str:
     return f"umd/{seq}/{SUBMAP_DIR}/{name}.bin"
 
 
-def _aerial_jobs(city_dir: Path, name: str, out_dir: Path, p: dict, result: CityResult) -> Iterator[dict]:
+def _aerial_jobs(city_dir: Path, name: str, out_dir: Path, cfg: DatasetConfig, result: CityResult
+                 ) -> Iterator[dict]:
     from indexer.crs import utm_zone_label
     from indexer.tiling import TilingReport, iter_submaps, tile_id
 
@@ -159,14 +239,14 @@ def _aerial_jobs(city_dir: Path, name: str, out_dir: Path, p: dict, result: City
     zone = utm_zone_label(epsg)
     seq = f"{name}_aerial"
     for sm in iter_submaps(
-        files, utm_epsg=epsg, stride=p["stride"], tile_size=p["tile_size"], min_points=p["min_points"],
-        policy=p["edge_policy"], report=report,
+        files, utm_epsg=epsg, stride=cfg.stride, tile_size=cfg.tile_size, min_points=cfg.min_points,
+        policy=cfg.edge_policy, report=report,
     ):
         tid = tile_id(name, zone, sm.center[0], sm.center[1])
         yield {
             "xyz": sm.points, "classification": sm.classification, "center": sm.center, "id": tid,
-            "ground": p["als_ground_method"], "n_points": p["n_points"], "tile_size": p["tile_size"],
-            "min_points": p["min_points"], "out_path": str(out_dir / _rel(seq, tid)),
+            "ground": cfg.als_ground_method, "n_points": cfg.n_points, "tile_size": cfg.tile_size,
+            "min_points": cfg.min_points, "out_path": str(out_dir / _rel(seq, tid)),
             "rel_path": _rel(seq, tid), "easting": float(sm.center[0]), "northing": float(sm.center[1]),
             "kind": "aerial", "city": name,
         }
@@ -174,26 +254,27 @@ def _aerial_jobs(city_dir: Path, name: str, out_dir: Path, p: dict, result: City
         result.skipped_aerial.append({"id": tile_id(name, zone, *s.center), "reason": s.reason})
 
 
-def _ground_jobs(city_dir: Path, name: str, out_dir: Path, p: dict, trajs: set[str]) -> Iterator[dict]:
+def _ground_jobs(city_dir: Path, name: str, out_dir: Path, cfg: DatasetConfig, trajs: set[str]
+                 ) -> Iterator[dict]:
     from indexer.io import read_point_cloud
 
     for i, r in enumerate(read_poses(city_dir)):
-        if r["trajectory"] not in trajs or i % p["scan_step"]:
+        if r["trajectory"] not in trajs or i % cfg.scan_step:
             continue
         # ``file`` is relative to the city folder (or to ground/); fall back to ground/<traj>/<name>.
         cands = [city_dir / r["file"], city_dir / "ground" / r["file"],
                  city_dir / "ground" / r["trajectory"] / Path(r["file"]).name]
         path = next((c for c in cands if c.exists()), cands[0])
         xyz = read_point_cloud(path).xyz
-        if p["rotate_to_enu"]:
+        if cfg.rotate_to_enu:
             c, s = math.cos(r["yaw_rad"]), math.sin(r["yaw_rad"])
             xyz = np.column_stack([c * xyz[:, 0] - s * xyz[:, 1], s * xyz[:, 0] + c * xyz[:, 1], xyz[:, 2]])
         seq = f"{name}_ground_{r['trajectory']}"
         sid = str(r["scan_id"])
         yield {
-            "xyz": xyz, "center": (0.0, 0.0), "id": f"{name}/{sid}", "ground": p["ground_method"],
-            "sensor_z": 0.0, "crop_half_size": p["ground_half_size"], "n_points": p["n_points"],
-            "tile_size": p["tile_size"], "min_points": p["min_points"],
+            "xyz": xyz, "center": (0.0, 0.0), "id": f"{name}/{sid}", "ground": cfg.ground_method,
+            "sensor_z": 0.0, "crop_half_size": cfg.effective_ground_half_size, "n_points": cfg.n_points,
+            "tile_size": cfg.tile_size, "min_points": cfg.min_points,
             "out_path": str(out_dir / _rel(seq, sid)), "rel_path": _rel(seq, sid),
             "easting": r["easting"], "northing": r["northing"], "kind": "ground", "city": name,
             "trajectory": r["trajectory"],
@@ -201,7 +282,7 @@ def _ground_jobs(city_dir: Path, name: str, out_dir: Path, p: dict, trajs: set[s
 
 
 def _process_city(
-    city_dir: Path, out_dir: Path, p: dict, trajs: set[str], *, aerial: bool = True
+    city_dir: Path, out_dir: Path, cfg: DatasetConfig, trajs: set[str], *, aerial: bool = True
 ) -> CityResult:
     name = city_dir.name
     result = CityResult(name=name, seed=read_city_json(city_dir).get("seed"))
@@ -219,9 +300,9 @@ def _process_city(
         (result.aerial if job["kind"] == "aerial" else result.ground).append(entry)
 
     if aerial:
-        _run_jobs(_aerial_jobs(city_dir, name, out_dir, p, result), p["workers"], on_result)
+        _run_jobs(_aerial_jobs(city_dir, name, out_dir, cfg, result), cfg.workers, on_result)
     try:
-        _run_jobs(_ground_jobs(city_dir, name, out_dir, p, trajs), p["workers"], on_result)
+        _run_jobs(_ground_jobs(city_dir, name, out_dir, cfg, trajs), cfg.workers, on_result)
     except InvalidPointCloud as exc:
         raise InvalidPointCloud(f"{name}: {exc}") from None
     result.aerial.sort(key=lambda e: (e.northing, e.easting))
@@ -316,67 +397,38 @@ def build_dataset(
     city_dirs_train: Sequence[str | Path],
     city_dirs_test: Sequence[str | Path],
     out_dir: str | Path,
-    *,
-    test_trajectories: Sequence[str] | None = None,
-    test_fraction: float = 0.2,
-    positive_radius: float = POSITIVE_RADIUS_M,
-    negative_radius: float | None = None,
-    stride: float = STRIDE_M,
-    tile_size: float = TILE_SIZE_M,
-    ground_half_size: float | None = None,
-    min_points: int = MIN_POINTS,
-    n_points: int = N_POINTS,
-    edge_policy: str = "center",
-    als_ground_method: str = "classification",
-    ground_method: str = "fast",
-    rotate_to_enu: bool = True,
-    write_negatives: bool = True,
-    scan_step: int = 1,
-    workers: int = 2,
+    config: DatasetConfig | None = None,
 ) -> dict:
     """Build a CS-Campus3D-layout data set in ``out_dir``; returns the ``build.json`` summary.
 
-    city_dirs_train: cities whose aerial submaps and training trajectories form the training set
-    and whose test trajectories (``test_trajectories`` names, ``city:name`` to target one city; by
-    default the last ``test_fraction`` of each city's sorted trajectories) form within-city
-    evaluation sets. city_dirs_test: held-out cities (other seeds), each a whole evaluation set.
-    positive_radius / negative_radius (m; default ``2 * positive_radius``): centre distances for
-    positives (``<``) and negatives (``>=``). ground_half_size (m): half edge of the square kept
-    around the sensor for ground submaps (default ``tile_size / 2``). scan_step: keep every k-th scan.
-    workers: preprocessing processes (1 = inline).
+    city_dirs_train: cities whose aerial submaps and training trajectories form the training set and whose
+    test trajectories (``config.test_trajectories``, by default the last ``config.test_fraction`` of each
+    city's sorted trajectories) form within-city evaluation sets. city_dirs_test: held-out cities (other
+    seeds), each a whole evaluation set. ``config``: the :class:`DatasetConfig` (None: the defaults), recorded
+    in ``build.json``. The city folders are checked before ``out_dir`` is created.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    neg_r = 2.0 * positive_radius if negative_radius is None else float(negative_radius)
-    p = {
-        "stride": float(stride), "tile_size": float(tile_size), "min_points": int(min_points),
-        "n_points": int(n_points), "edge_policy": edge_policy, "als_ground_method": als_ground_method,
-        "ground_method": ground_method, "rotate_to_enu": bool(rotate_to_enu), "scan_step": max(1, int(scan_step)),
-        "workers": int(workers),
-        "ground_half_size": float(tile_size / 2.0 if ground_half_size is None else ground_half_size),
-    }
+    cfg = DatasetConfig() if config is None else config
     train_dirs = [Path(d) for d in city_dirs_train]
     test_dirs = [Path(d) for d in city_dirs_test]
     _check_city_dirs(train_dirs + test_dirs)
-    train_results, test_results, splits = _process_cities(train_dirs, test_dirs, out, p, test_trajectories,
-                                                          test_fraction)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    train_results, test_results, splits = _process_cities(train_dirs, test_dirs, out, cfg)
 
     # Training catalogue: all aerial submaps of the train cities, then their training ground submaps.
     train_aerial = [e for r in train_results for e in r.aerial]
     train_ground = [e for r in train_results for e in r.ground if e.trajectory in splits[r.name]["train"]]
     train_entries = train_aerial + train_ground
-    _dump(training_catalog(train_entries, positive_radius, neg_r, write_negatives=write_negatives),
-          out / TRAIN_PICKLE)
+    _dump(training_catalog(train_entries, cfg.positive_radius, cfg.effective_negative_radius,
+                           write_negatives=cfg.write_negatives), out / TRAIN_PICKLE)
     eval_sets = _evaluation_sets(train_results, test_results, splits)
-    databases, queries = evaluation_catalogs([(db, qs) for _, db, qs in eval_sets], positive_radius)
+    databases, queries = evaluation_catalogs([(db, qs) for _, db, qs in eval_sets], cfg.positive_radius)
     _dump(databases, out / EVAL_DATABASE_PICKLE)
     _dump(queries, out / EVAL_QUERY_PICKLE)
     _write_sequence_csvs(out, [e for r in train_results + test_results for e in r.aerial + r.ground])
 
-    params = {**p, "positive_radius": positive_radius, "negative_radius": neg_r,
-              "test_fraction": test_fraction, "write_negatives": write_negatives}
     training = {"aerial": len(train_aerial), "ground": len(train_ground), "total": len(train_entries)}
-    return _write_summary(out, params, train_results, test_results, splits, training, eval_sets, queries)
+    return _write_summary(out, cfg.params(), train_results, test_results, splits, training, eval_sets, queries)
 
 
 def _write_summary(
@@ -421,8 +473,7 @@ def _explicit_test_trajectories(city: str, test_trajectories: Sequence[str] | No
 
 
 def _process_cities(
-    train_dirs: list[Path], test_dirs: list[Path], out: Path, p: dict,
-    test_trajectories: Sequence[str] | None, test_fraction: float,
+    train_dirs: list[Path], test_dirs: list[Path], out: Path, cfg: DatasetConfig
 ) -> tuple[list[CityResult], list[CityResult], dict[str, dict[str, list[str]]]]:
     """Preprocess the train cities (trajectories split train/test) then the held-out cities (all test);
     returns (train results, test results, ``{city: {"train": [...], "test": [...]}}``)."""
@@ -430,14 +481,15 @@ def _process_cities(
     splits: dict[str, dict[str, list[str]]] = {}
     for d in train_dirs:
         trajs = [r["trajectory"] for r in read_poses(d)]
-        tr, te = split_trajectories(trajs, _explicit_test_trajectories(d.name, test_trajectories), test_fraction)
+        tr, te = split_trajectories(trajs, _explicit_test_trajectories(d.name, cfg.test_trajectories),
+                                    cfg.test_fraction)
         splits[d.name] = {"train": tr, "test": te}
-        train_results.append(_process_city(d, out, p, set(tr) | set(te)))
+        train_results.append(_process_city(d, out, cfg, set(tr) | set(te)))
     test_results = []
     for d in test_dirs:
         trajs = sorted({r["trajectory"] for r in read_poses(d)})
         splits[d.name] = {"train": [], "test": trajs}
-        test_results.append(_process_city(d, out, p, set(trajs)))
+        test_results.append(_process_city(d, out, cfg, set(trajs)))
     return train_results, test_results, splits
 
 

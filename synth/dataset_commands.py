@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from typing import TYPE_CHECKING
 
 from model.contract import MIN_POINTS, POSITIVE_RADIUS_M, STRIDE_M, TILE_SIZE_M
+
+if TYPE_CHECKING:
+    from synth.dataset import DatasetConfig
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -19,7 +24,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "default: the last --test-fraction of each city's trajectories")
     parser.add_argument("--test-fraction", type=float, default=0.2, help="default test share of trajectories")
     parser.add_argument("--positive-radius", type=float, default=POSITIVE_RADIUS_M, help="metres (default %(default)s)")
-    parser.add_argument("--negative-radius", type=float, default=None, help="metres (default 2 x positive radius)")
+    parser.add_argument("--negative-radius", type=float, default=None,
+                        help="metres (default 2 x positive radius; at least the positive radius)")
     parser.add_argument("--stride", type=float, default=STRIDE_M, help="ALS grid stride, metres")
     parser.add_argument("--tile-size", type=float, default=TILE_SIZE_M, help="submap edge, metres")
     parser.add_argument("--ground-half-size", type=float, default=None,
@@ -31,21 +37,43 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-rotate", action="store_true", help="keep ground scans in the sensor heading frame")
     parser.add_argument("--no-negatives", action="store_true",
                         help="omit the O(N^2) 'negatives' lists from the training pickle")
-    parser.add_argument("--workers", type=int, default=2, help="preprocessing processes (default 2)")
+    parser.add_argument("--workers", type=int, default=2, help="preprocessing processes (default 2; 1 = inline)")
+
+
+# DatasetConfig field -> the ``agloc dataset`` option that sets it (the others are ``--<field with dashes>``)
+_DATASET_OPTION = {"rotate_to_enu": "--no-rotate", "write_negatives": "--no-negatives"}
+
+
+def dataset_config_from_args(args: argparse.Namespace) -> DatasetConfig:
+    """The :class:`synth.dataset.DatasetConfig` of parsed ``agloc dataset`` options (pydantic's
+    ``ValidationError`` on invalid values; ``n_points`` and the ground methods, which have no option, keep their
+    defaults)."""
+    from synth.dataset import DatasetConfig
+
+    return DatasetConfig(
+        test_trajectories=args.test_trajectories, test_fraction=args.test_fraction,
+        positive_radius=args.positive_radius, negative_radius=args.negative_radius, stride=args.stride,
+        tile_size=args.tile_size, ground_half_size=args.ground_half_size, min_points=args.min_points,
+        edge_policy=args.edge_policy, rotate_to_enu=not args.no_rotate, write_negatives=not args.no_negatives,
+        scan_step=args.scan_step, workers=args.workers,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    """Build the data set and print a short summary."""
+    """Build the data set and print a short summary. Invalid options: a message naming the option, exit code 2,
+    nothing written."""
+    from pydantic import ValidationError
+
     from synth.dataset import build_dataset
 
-    summary = build_dataset(
-        args.train, args.test, args.out,
-        test_trajectories=args.test_trajectories, test_fraction=args.test_fraction,
-        positive_radius=args.positive_radius, negative_radius=args.negative_radius,
-        stride=args.stride, tile_size=args.tile_size, ground_half_size=args.ground_half_size,
-        min_points=args.min_points, edge_policy=args.edge_policy, rotate_to_enu=not args.no_rotate,
-        write_negatives=not args.no_negatives, scan_step=args.scan_step, workers=args.workers,
-    )
+    try:
+        config = dataset_config_from_args(args)
+    except ValidationError as exc:
+        bad = "; ".join(f"{_DATASET_OPTION.get(str(e['loc'][0]), '--' + str(e['loc'][0]).replace('_', '-'))}: "
+                        f"{e['msg']}" for e in exc.errors())
+        print(f"agloc dataset: error: {bad}", file=sys.stderr)
+        return 2
+    summary = build_dataset(args.train, args.test, args.out, config)
     t = summary["training"]
     print(f"training: {t['aerial']} aerial + {t['ground']} ground submaps")
     for s in summary["evaluation_sets"]:

@@ -75,9 +75,10 @@ def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     ])
     b = _make_city(root, "cityB", 2, [("traj0", E0 + 80, N0 + 80, 0.5)])
     out = root / "ds"
-    from synth.dataset import build_dataset
+    from synth.dataset import DatasetConfig, build_dataset
 
-    summary = build_dataset([a], [b], out, test_trajectories=["traj2"], stride=38.0, min_points=200, workers=1)
+    config = DatasetConfig(test_trajectories=["traj2"], stride=38.0, min_points=200, workers=1)
+    summary = build_dataset([a], [b], out, config)
     return out, summary
 
 
@@ -176,3 +177,81 @@ def test_cli_builds(tmp_path: Path, built: tuple[Path, dict]) -> None:
     with (tmp_path / "o" / "training_queries_umd_4096.pickle").open("rb") as f:
         train = pickle.load(f)
     assert train and "negatives" not in train[0]
+
+
+def _dataset_args(*argv: str) -> object:
+    import argparse
+
+    from synth import dataset_commands
+
+    parser = argparse.ArgumentParser(prog="agloc dataset")
+    dataset_commands.configure(parser)
+    return parser.parse_args(list(argv))
+
+
+def test_cli_defaults_are_the_config_defaults() -> None:
+    from synth.dataset import DatasetConfig
+    from synth.dataset_commands import dataset_config_from_args
+
+    assert dataset_config_from_args(_dataset_args("--train", "a", "--out", "o")) == DatasetConfig()  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(("argv", "option"), [
+    (["--stride", "0"], "--stride"),
+    (["--stride", "nan"], "--stride"),
+    (["--tile-size", "-100"], "--tile-size"),
+    (["--positive-radius", "0"], "--positive-radius"),
+    (["--negative-radius", "50"], "--negative-radius"),  # inside the positive radius (100 m)
+    (["--positive-radius", "60", "--negative-radius", "59.9"], "--negative-radius"),
+    (["--test-fraction", "1.5"], "--test-fraction"),
+    (["--ground-half-size", "0"], "--ground-half-size"),
+    (["--min-points", "0"], "--min-points"),
+    (["--scan-step", "0"], "--scan-step"),
+    (["--workers", "0"], "--workers"),
+    (["--test-trajectories", "traj1", ":traj2"], "--test-trajectories"),
+])
+def test_cli_refuses_invalid_options_before_writing(tmp_path: Path, built: tuple[Path, dict],
+                                                    capsys: pytest.CaptureFixture[str], argv: list[str],
+                                                    option: str) -> None:
+    from synth import dataset_commands
+
+    city = built[0].parent / "cityB"
+    args = _dataset_args("--train", str(city), "--out", str(tmp_path / "o"), *argv)
+    assert dataset_commands.run(args) == 2  # type: ignore[arg-type]
+    err = capsys.readouterr().err
+    assert err.startswith(f"agloc dataset: error: {option}: ") and err.count(":") >= 3, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_main_exit_code_and_missing_city(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from service.cli import main
+
+    assert main(["dataset", "--train", str(tmp_path), "--out", str(tmp_path / "o"), "--scan-step", "-1"]) == 2
+    assert "--scan-step: Input should be greater than or equal to 1" in capsys.readouterr().err
+    assert main(["dataset", "--train", str(tmp_path / "nocity"), "--out", str(tmp_path / "o")]) == 2
+    assert "not a synthetic city" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # the city folders are checked before the output folder is made
+
+
+def test_config_is_frozen_strict_and_recorded(built: tuple[Path, dict]) -> None:
+    from pydantic import ValidationError
+
+    from synth.dataset import DatasetConfig
+
+    with pytest.raises(ValidationError, match="extra"):
+        DatasetConfig(negative_radiuss=200.0)  # type: ignore[call-arg]
+    cfg = DatasetConfig(positive_radius=60.0, tile_size=90.0)
+    with pytest.raises(ValidationError):
+        cfg.stride = 20.0  # type: ignore[misc]
+    assert cfg.effective_negative_radius == 120.0 and cfg.effective_ground_half_size == 45.0
+    with pytest.raises(ValidationError, match="edge_policy"):
+        DatasetConfig(edge_policy="inside")  # type: ignore[arg-type]
+    # build.json records the resolved config; it reads back to the same params (what model.train reads included)
+    out, summary = built
+    params = json.loads((out / "build.json").read_text())["params"]
+    want = DatasetConfig(test_trajectories=["traj2"], stride=38.0, min_points=200, workers=1)
+    assert params == summary["params"] == want.params()
+    assert params["negative_radius"] == 200.0 and params["positive_radius"] == 100.0 and params["ground_half_size"] == 50.0
+    again = DatasetConfig.from_params(params, test_trajectories=["traj2"])
+    assert again == want.model_copy(update={"negative_radius": 200.0, "ground_half_size": 50.0})
+    assert again.params() == params
