@@ -202,13 +202,22 @@ def map_band(ndsm: np.ndarray, res: float, cfg: RegistrationConfig = DEFAULT_REG
     k_in = int(round(cfg.inward_band_m / res))
     if k_in > 0:
         edge |= tall & ~ndimage.binary_erosion(tall, iterations=k_in, border_value=1)
+    return edge.astype(np.float32), _known(nan, cfg.unknown_m / res).astype(np.float32)
+
+
+def _known(nan: np.ndarray, radius_cells: float) -> np.ndarray:
+    """(H, W) bool: cells within ``radius_cells`` (Euclidean, cell centres) of a cell with data (``~nan``).
+    When every cell has data within the square inscribed in that circle — the usual case away from the
+    survey's edge, where the holes are roof gaps and wall shadows — the answer is all True without the
+    distance transform."""
     if not nan.any():
-        known = np.ones(a.shape, bool)
-    elif nan.all():
-        known = np.zeros(a.shape, bool)
-    else:
-        known = ndimage.distance_transform_edt(nan) * res <= cfg.unknown_m
-    return edge.astype(np.float32), known.astype(np.float32)
+        return np.ones(nan.shape, bool)
+    if nan.all():
+        return np.zeros(nan.shape, bool)
+    half = int(math.floor(radius_cells / math.sqrt(2.0)))
+    if half >= 1 and ndimage.maximum_filter(~nan, size=2 * half + 1, mode="constant", cval=False).all():
+        return np.ones(nan.shape, bool)
+    return ndimage.distance_transform_edt(nan) <= radius_cells
 
 
 def _close_roof_holes(tall: np.ndarray, nan: np.ndarray, neighbours: int, passes: int = 2) -> np.ndarray:
