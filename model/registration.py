@@ -30,7 +30,8 @@ the **edges** of everything that stands above the ground. Registration aligns th
    ``±fine_yaw_span_deg`` in ``fine_yaw_step_deg`` steps and ``±fine_shift_m``, then refined to
    sub-cell precision by a parabola through its neighbours in x, y and yaw. When the coarse search is
    ambiguous (the best place under ``rescore_below_ratio`` times the next), the first ``rescore_top``
-   coarse places are all refined and the best fine ZNCC chooses among them (see :meth:`Registrar.best`).
+   coarse places are each searched the same way on a ``rescore_res_m`` grid in ``rescore_yaw_step_deg``
+   steps, and the best of those ZNCCs chooses the place that is refined (see :meth:`Registrar.best`).
 
 Scores (:class:`Registration`): ``score`` is the coarse ZNCC of the chosen place; ``peak_ratio`` is
 that over the coarse ZNCC of the best other place at least ``exclusion_m`` away (any yaw) within the
@@ -117,6 +118,8 @@ class RegistrationConfig:
     exclusion_m: float = 10.0
     rescore_top: int = 6
     rescore_below_ratio: float = 1.1
+    rescore_res_m: float = 1.0
+    rescore_yaw_step_deg: float = 2.0
 
 
 DEFAULT_REGISTRATION = RegistrationConfig()
@@ -429,9 +432,9 @@ class EdgeMap:
         self._cache: OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._lock = threading.Lock()
 
-    def fine_band(self, bounds: Bounds) -> BandWindow:
-        """The map side covering ``bounds`` at ``fine_res_m``."""
-        return _band_window(self.read_window, bounds, self.cfg.fine_res_m, self.cfg)
+    def band(self, bounds: Bounds, res: float) -> BandWindow:
+        """The map side covering ``bounds`` on the ``res`` grid (a multiple of ``fine_res_m``)."""
+        return _band_window(self.read_window, bounds, res, self.cfg)
 
     def coarse_block(self, bi: int, bj: int) -> CoarseBlock:
         """Block (bi, bj) of the coarse grid (row 0 north). Block (bi, bj) holds the sensor cells u in
@@ -555,54 +558,69 @@ class Registrar:
         return [Peak(float(xs[q]), float(ys[p]), float(self.yaws[yarg[p, q]]), float(zmax[p, q])) for p, q in peaks]
 
     # -- fine -----------------------------------------------------------------------------------
-    def refine(self, peak: Peak) -> tuple[float, float, float, float]:
-        """Fine search around a coarse peak; returns (easting, northing, yaw radians, fine ZNCC)."""
+    def _search(self, peak: Peak, res: float, yaw_step_deg: float) -> tuple[CorrelationMap, int, int]:
+        """ZNCC around a coarse peak on the ``res`` grid, ``±fine_yaw_span_deg`` in ``yaw_step_deg`` steps
+        and ``±fine_shift_m``: the correlation map and its best cell (p, q) within the shift."""
         cfg = self.cfg
-        half = int(math.ceil(cfg.scan_radius_m / cfg.fine_res_m))
-        m = cfg.fine_shift_m + cfg.scan_radius_m + cfg.fine_res_m
-        snap = lambda v: round(v / cfg.fine_res_m) * cfg.fine_res_m  # noqa: E731
-        e0, n0 = snap(peak.easting), snap(peak.northing)
-        band = self.edges.fine_band((e0 - m, n0 - m, e0 + m, n0 + m))
-        span = np.arange(-cfg.fine_yaw_span_deg, cfg.fine_yaw_span_deg + 1e-9, cfg.fine_yaw_step_deg)
+        half = int(math.ceil(cfg.scan_radius_m / res))
+        m = cfg.fine_shift_m + cfg.scan_radius_m + res
+        e0, n0 = round(peak.easting / res) * res, round(peak.northing / res) * res
+        band = self.edges.band((e0 - m, n0 - m, e0 + m, n0 + m), res)
+        span = np.arange(-cfg.fine_yaw_span_deg, cfg.fine_yaw_span_deg + 1e-9, yaw_step_deg)
         yaws = peak.yaw + np.radians(span)
-        cmap = correlate(band, _template_stack(self.structure.xy, yaws, cfg.fine_res_m, half), yaws, cfg.min_coverage)
-        zmax, yarg = cmap.zncc.max(axis=0), cmap.zncc.argmax(axis=0)
+        cmap = correlate(band, _template_stack(self.structure.xy, yaws, res, half), yaws, cfg.min_coverage)
+        zmax = cmap.zncc.max(axis=0)
         p0, q0 = cmap.offset(e0, n0)
-        r = cfg.fine_shift_m / cfg.fine_res_m
+        r = cfg.fine_shift_m / res
         pp, qq = np.ogrid[0 : zmax.shape[0], 0 : zmax.shape[1]]
         allowed = (np.abs(pp - p0) <= r + 1e-6) & (np.abs(qq - q0) <= r + 1e-6)
         (p, q), = _peaks(zmax, allowed, 1, 0.0)
-        yi = int(yarg[p, q])
+        return cmap, p, q
+
+    def rescore(self, peak: Peak) -> float:
+        """The best ZNCC near a coarse peak on the ``rescore_res_m`` grid (see :meth:`best`)."""
+        cmap, p, q = self._search(peak, self.cfg.rescore_res_m, self.cfg.rescore_yaw_step_deg)
+        return float(cmap.zncc[:, p, q].max())
+
+    def refine(self, peak: Peak) -> tuple[float, float, float, float]:
+        """Fine search around a coarse peak; returns (easting, northing, yaw radians, fine ZNCC)."""
+        cfg = self.cfg
+        cmap, p, q = self._search(peak, cfg.fine_res_m, cfg.fine_yaw_step_deg)
+        yaws = cmap.yaws
+        yi = int(cmap.zncc[:, p, q].argmax())
         ps, qs = _subcell(cmap.zncc[yi], p, q)
         e, n = cmap.position(ps, qs)
         yaw = float(yaws[yi])
         if 0 < yi < len(yaws) - 1:
             a, b, c = (float(cmap.zncc[j, p, q]) for j in (yi - 1, yi, yi + 1))
             yaw += _vertex(a, b, c) * math.radians(cfg.fine_yaw_step_deg)
-        return e, n, float(np.angle(np.exp(1j * yaw))), float(zmax[p, q])
+        return e, n, float(np.angle(np.exp(1j * yaw))), float(cmap.zncc[yi, p, q])
 
     def best(self, peaks: list[Peak]) -> Registration | None:
         """The best place among ``peaks`` (best coarse ZNCC first, distinct places), refined by the fine
         search. ``score``: the chosen place's coarse ZNCC; ``peak_ratio``: that over the best other
         peak's (1.0 when there is none: nothing shows the place is distinct).
 
-        The coarse best is chosen unless it is ambiguous (ratio under ``rescore_below_ratio``); then the
-        first ``rescore_top`` places are refined and the highest fine ZNCC wins, its ratio below 1 when
-        it is not the coarse best. On the hard synthetic city (seed 77, 200 scans) the coarse best was the
-        truth for 181 scans, and the truth was among the first six places of 12 of the other 19; the fine
-        ZNCC chose the truth in all 193 (0.19–0.22 at the truth, at most 0.16 elsewhere)."""
+        The coarse best is chosen unless it is ambiguous (ratio under ``rescore_below_ratio``, so never a
+        place that could be verified); then the first ``rescore_top`` places are searched on the
+        ``rescore_res_m`` grid (:meth:`rescore`) and the highest ZNCC wins, its ratio below 1 when it is
+        not the coarse best. On the hard synthetic city (seed 77, 200 scans) the coarse best was the truth
+        for 181 scans, and the truth was among the first six places of 12 of the other 19; the 0.5 m fit
+        chose the truth in all 193 (0.19–0.22 at the truth, at most 0.16 elsewhere), and the 1 m fit made
+        the same choice in 49 of 50 of them (the other had no true place among the six)."""
         if not peaks:
             return None
         cfg = self.cfg
         second = peaks[1].zncc if len(peaks) > 1 else 0.0
         ratio = peaks[0].zncc / second if second > 1e-6 else (math.inf if len(peaks) > 1 else 1.0)
-        shortlist = peaks[: cfg.rescore_top] if ratio < cfg.rescore_below_ratio else peaks[:1]
-        fits = [self.refine(p) for p in shortlist]
-        i = max(range(len(fits)), key=lambda j: (fits[j][3], -j))
+        i = 0
+        if ratio < cfg.rescore_below_ratio and len(peaks) > 1:
+            scores = [self.rescore(p) for p in peaks[: cfg.rescore_top]]
+            i = max(range(len(scores)), key=lambda j: (scores[j], -j))
         if i > 0:
-            ratio = shortlist[i].zncc / peaks[0].zncc
-        e, n, yaw, fine = fits[i]
-        return Registration(e, n, yaw, shortlist[i].zncc, float(ratio), fine, len(self.structure))
+            ratio = peaks[i].zncc / peaks[0].zncc
+        e, n, yaw, fine = self.refine(peaks[i])
+        return Registration(e, n, yaw, peaks[i].zncc, float(ratio), fine, len(self.structure))
 
 
 def correlate(window: BandWindow, templates: np.ndarray, yaws: np.ndarray, min_coverage: float = 0.5
