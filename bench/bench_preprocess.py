@@ -8,7 +8,7 @@ falloff of density, walls, trees, cars) and ALS-like 100 m tiles (uniform densit
     .venv/bin/python bench/bench_preprocess.py [--scans 5] [--points 100000] [--city CITY]
 
 With ``--city`` (an ``agloc synth`` output folder) the ground scans are that city's PLY scans and
-the ALS tiles its first submaps on the 19 m grid (the synthetic ALS is classified, so quality is
+the ALS tiles the first tiles of its ALS files on the 19 m grid (the synthetic ALS is classified, so quality is
 measured against class 2; for ground scans, without labels, only times and non-ground counts).
 
 Timings are wall-clock on whatever CPU runs it; on a shared machine they are noisy.
@@ -83,12 +83,12 @@ def als_tile(seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def city_scans(city: str, n: int) -> tuple[list, list]:
-    """Up to ``n`` ground scans (sensor frame, no labels) and ``n`` ALS submaps (UTM, classified) of a city."""
+    """Up to ``n`` ground scans (sensor frame, no labels) and ``n`` ALS tiles (UTM, classified) of a city."""
     import csv
     from pathlib import Path
 
     from indexer.io import read_point_cloud
-    from indexer.tiling import iter_submaps
+    from indexer.tiling import iter_tiles
 
     root = Path(city)
     with (root / "ground" / "poses.csv").open() as f:
@@ -100,7 +100,7 @@ def city_scans(city: str, n: int) -> tuple[list, list]:
         ground.append((read_point_cloud(p).xyz, None, (0.0, 0.0)))
     als = []
     files = sorted((root / "als").glob("*.la[sz]"))
-    for k, sm in enumerate(iter_submaps(files, utm_epsg=32611)):
+    for k, sm in enumerate(iter_tiles(files, utm_epsg=32611)):
         if k % 7 == 0:
             als.append((sm.points, sm.classification, tuple(sm.center)))
         if len(als) >= n:

@@ -1,4 +1,4 @@
-# Index a city once, then serve it. ALS tiles go in ./als (LAS/LAZ/COPC, any CRS).
+# Index a city once, then serve it. ALS files go in ./als (LAS/LAZ/COPC, any CRS).
 #   docker compose -f docker/compose.yaml run --rm indexer     # one-shot: ./als -> volume:/data/store
 #   docker compose -f docker/compose.yaml up -d api            # serve it on http://127.0.0.1:8000
 services:

@@ -64,7 +64,7 @@ from typing import Any
 import numpy as np
 
 from indexer.manifest import StoreManifest
-from indexer.store import MANIFEST, Store, StoreError, Tile, TileRecord, build_store, read_manifest
+from indexer.store import MANIFEST, Store, StoreError, TileRecord, build_store, read_manifest
 from model.files import sha256_file
 
 COLLECTION = "collection.json"
@@ -299,12 +299,6 @@ def _check_unique_ids(infos: Sequence[ShardInfo]) -> None:
                                    " index disjoint blocks)")
 
 
-def _tile_record(t: Tile) -> TileRecord:
-    """The write-side record of a tile read back from a store."""
-    return TileRecord(t.tile_id, t.faiss_id, t.easting, t.northing, t.footprint_utm, t.n_points, t.n_nonground,
-                      list(t.source_files), t.acquisition_date, t.date_source)
-
-
 def block_of(easting: np.ndarray, northing: np.ndarray, block_m: float,
              origin: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
     """``(N, 2)`` int64 block indices of centres (metres UTM) in blocks of ``block_m`` anchored at ``origin``."""
@@ -371,8 +365,8 @@ def split_store(store_dir: str | os.PathLike[str], out_dir: str | os.PathLike[st
                 ext = (float(fp[:, 0].min() - raster_margin_m), float(fp[:, 1].min() - raster_margin_m),
                        float(fp[:, 2].max() + raster_margin_m), float(fp[:, 3].max() + raster_margin_m))
                 raster_dir = _crop_rasters(st, ext, out / f".rasters-b{bx}_{by}")
-            try:
-                build_store(shard, descriptors=np.asarray(st.descriptors[rows]), tiles=[_tile_record(t) for t in sub],
+            try:  # the records as read (build_store derives their rows and WGS84 fields anew)
+                build_store(shard, descriptors=np.asarray(st.descriptors[rows]), tiles=sub,
                             model=model, city=st.city, utm_epsg=st.utm_epsg, tile_size=st.tile_size,
                             stride=st.stride, min_points=m.min_points, sources=sources, index=m.index.type,
                             k_max=m.graph.k_max if m.graph else 64,
@@ -581,17 +575,17 @@ class Catalog:
             out.append((int(s), pos, rows[pos] - self.offsets[s]))
         return out
 
-    def _with_row(self, t: Tile, s: int) -> Tile:
+    def _with_row(self, t: TileRecord, s: int) -> TileRecord:
         return replace(t, row=int(t.row + self.offsets[s]))
 
     # -- search -------------------------------------------------------------------------------------
-    def search(self, query: np.ndarray, k: int, *, rows_allowed: np.ndarray | None = None
+    def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
         """First-stage retrieval over the shards (:meth:`indexer.store.Store.search` in each, merged by cosine
         distance, ties by global row). ``rows_allowed`` (global rows): only the shards holding them are searched.
-        Returns ``(distances, rows)``, both ``(Q, k)``, padded with +inf / -1."""
+        Returns ``(distances, rows)``, both ``(Q, n)``, padded with +inf / -1."""
         q = np.atleast_2d(np.asarray(query, dtype=np.float32))
-        k = max(int(k), 0)
+        n = max(int(n), 0)
         if rows_allowed is None:
             parts = [(s, None) for s in range(len(self.stores))]
         else:
@@ -600,17 +594,17 @@ class Catalog:
             parts = [(s, loc) for s, _, loc in self._split_rows(allowed)]
         dists, rows = [], []
         for s, loc in parts:
-            d, r = self.stores[s].search(q, k, rows_allowed=loc)
+            d, r = self.stores[s].search(q, n, rows_allowed=loc)
             dists.append(d)
             rows.append(np.where(r >= 0, r + self.offsets[s], -1))
-        out_d = np.full((len(q), k), np.inf, np.float32)
-        out_r = np.full((len(q), k), -1, np.int64)
-        if not parts or k == 0:
+        out_d = np.full((len(q), n), np.inf, np.float32)
+        out_r = np.full((len(q), n), -1, np.int64)
+        if not parts or n == 0:
             return out_d, out_r
         d_all, r_all = np.concatenate(dists, axis=1), np.concatenate(rows, axis=1)
         for i in range(len(q)):
             key_r = np.where(r_all[i] >= 0, r_all[i], np.iinfo(np.int64).max)
-            order = np.lexsort((key_r, d_all[i]))[:k]
+            order = np.lexsort((key_r, d_all[i]))[:n]
             out_d[i, :len(order)] = d_all[i, order]
             out_r[i, :len(order)] = r_all[i, order]
         return out_d, out_r
@@ -634,7 +628,7 @@ class Catalog:
                  for s in self.shards_near(lon, lat, radius_m)]
         return np.sort(np.concatenate(parts)).astype(np.int64) if parts else np.zeros(0, np.int64)
 
-    def tile(self, tile_id: str) -> Tile | None:
+    def tile(self, tile_id: str) -> TileRecord | None:
         """The tile with this id (global row), or None: asked of the shards whose UTM bbox holds the centre the
         id names (``…-<E>-<N>``), else of every shard."""
         m = re.search(r"-(\d+)-(\d+)$", tile_id)
@@ -650,21 +644,21 @@ class Catalog:
                 return self._with_row(t, s)
         return None
 
-    def tiles_by_rows(self, rows: Iterable[int]) -> list[Tile]:
+    def tiles_by_rows(self, rows: Iterable[int]) -> list[TileRecord]:
         """Tiles for these global rows, in the given order (``IndexError`` for a row outside the catalog)."""
         rl = np.array([int(r) for r in rows], dtype=np.int64)
         if len(rl) and (rl.min() < 0 or rl.max() >= len(self)):
             raise IndexError(f"row outside the catalog (0..{len(self) - 1})")
-        out: list[Tile | None] = [None] * len(rl)
+        out: list[TileRecord | None] = [None] * len(rl)
         for s, pos, loc in self._split_rows(rl):
             for p, t in zip(pos.tolist(), self.stores[s].tiles_by_rows(loc.tolist()), strict=True):
                 out[p] = self._with_row(t, s)
         return out  # type: ignore[return-value]
 
     def tiles_in_bbox(self, west: float, south: float, east: float, north: float, *, limit: int = 100,
-                      offset: int = 0) -> tuple[list[Tile], int]:
+                      offset: int = 0) -> tuple[list[TileRecord], int]:
         """Tiles whose WGS84 footprint meets the box (degrees), ordered by global row; ``(page, total)``."""
-        page: list[Tile] = []
+        page: list[TileRecord] = []
         total = 0
         skip, want = int(offset), int(limit)
         for s, (info, st) in enumerate(zip(self.shards, self.stores, strict=True)):

@@ -12,28 +12,28 @@ import sys
 
 
 def configure_index(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``agloc index TILES... --out STORE ...``."""
+    """Arguments of ``agloc index ALS_FILE... --out STORE ...``."""
     from model.contract import MIN_POINTS, STRIDE_M, TILE_SIZE_M
 
-    parser.add_argument("tiles", nargs="+", metavar="TILES",
-                        help="LAS/LAZ/COPC files, globs or directories (any CRS, feet or metres)")
+    parser.add_argument("als_files", nargs="+", metavar="ALS_FILE",
+                        help="ALS files (LAS/LAZ/COPC; any CRS, feet or metres), globs or directories of them")
     parser.add_argument("--out", required=True, metavar="STORE", help="store directory to write")
     parser.add_argument("--city", default="city", help="city name, the first part of each tile id (default: city)")
     parser.add_argument("--crs", default=None, help="CRS for files whose header has none, e.g. EPSG:2154")
     parser.add_argument("--utm-zone", default=None, help="UTM zone, e.g. 11N or EPSG:32611 (default: from the data)")
-    parser.add_argument("--tile-size", type=float, default=TILE_SIZE_M, help=f"submap edge, m (default {TILE_SIZE_M:g})")
+    parser.add_argument("--tile-size", type=float, default=TILE_SIZE_M, help=f"tile edge, m (default {TILE_SIZE_M:g})")
     parser.add_argument("--stride", type=float, default=STRIDE_M, help=f"grid stride, m (default {STRIDE_M:g})")
     parser.add_argument("--min-points", type=int, default=MIN_POINTS,
-                        help=f"minimum points per submap, before and after ground removal (default {MIN_POINTS})")
+                        help=f"minimum points per tile, before and after ground removal (default {MIN_POINTS})")
     parser.add_argument("--model", default="small", help="shipped model name or weights path (default: small)")
-    parser.add_argument("--batch-size", type=int, default=32, help="submaps per embedding batch and checkpoint")
+    parser.add_argument("--batch-size", type=int, default=32, help="tiles per embedding batch and checkpoint")
     parser.add_argument("--workers", type=int, default=1, help="processes for ground removal/preprocessing")
     parser.add_argument("--ground", default="auto", choices=("auto", "classification", "csf", "fast"),
-                        help="ground removal: auto = ASPRS class 2 when the submap has it, else CSF")
+                        help="ground removal: auto = ASPRS class 2 when the tile has it, else CSF")
     parser.add_argument("--index", default="auto", choices=("auto", "flat", "ivfpq"),
                         help="first-stage FAISS index: exact flat, IVF-PQ, or auto (IVF-PQ from 200k tiles)")
     parser.add_argument("--edge-policy", default="center", choices=("center", "contained", "intersects"),
-                        help="which grid centres near the data's edge get a submap (see indexer.tiling)")
+                        help="which grid centres near the data's edge get a tile (see indexer.tiling)")
     parser.add_argument("--strip-width", type=float, default=1000.0,
                         help="tile the city in strips of this width, m, to bound memory (0 = one strip; default 1000)")
     parser.add_argument("--raster-res", type=float, default=0.5,
@@ -47,7 +47,7 @@ def configure_index(parser: argparse.ArgumentParser) -> None:
                         help="Ray cluster address for --engine ray, e.g. ray://head:10001 or auto (default: start a"
                              " local cluster)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run (STORE.partial/)")
-    parser.add_argument("--append", action="store_true", help="add new files to an existing store")
+    parser.add_argument("--append", action="store_true", help="add new ALS files to an existing store")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -63,7 +63,7 @@ def run_index(args: argparse.Namespace) -> int:
 
     try:
         cfg = IndexConfig(
-            inputs=list(args.tiles), out=Path(args.out), city=args.city, crs=args.crs, utm_zone=args.utm_zone,
+            inputs=list(args.als_files), out=Path(args.out), city=args.city, crs=args.crs, utm_zone=args.utm_zone,
             tile_size=args.tile_size, stride=args.stride, min_points=args.min_points, model=args.model,
             batch_size=max(1, args.batch_size), workers=max(1, args.workers), resume=args.resume,
             append=args.append, ground=args.ground, index=args.index, policy=args.edge_policy,

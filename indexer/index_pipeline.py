@@ -1,9 +1,9 @@
-"""The indexing job behind ``agloc index``, as stages: plan → submaps → preprocessing → shards → merge → build and swap.
+"""The indexing job behind ``agloc index``, as stages: plan → tiles → preprocessing → shards → merge → build and swap.
 
 1. **Plan** (``indexer.index_plan.plan_job``): inputs expanded and probed, headers, checksums, CRS, the UTM zone,
    append checks, the grid cells to compute. Nothing is written.
-2–3. **Submaps and preprocessing** (``indexer.index_stream.TileStream``): strip by strip, each strip in a fresh
-   worker process, tiled across file borders, dated and preprocessed; only the (4096, 3) result of each submap
+2–3. **Tiles and preprocessing** (``indexer.index_stream.TileStream``): strip by strip, each strip in a fresh
+   worker process, tiled across file borders, dated and preprocessed; only the (4096, 3) result of each tile
    reaches this process. ``engine="ray"`` runs stages 2–4 on Ray instead (``indexer.ray_engine``).
 4. **Shards** (:func:`write_shards`): batches embedded and written to checkpoint shards in ``STORE.partial/``.
 5. **Rasters** (:func:`raster_stage`): one more streaming pass over the files in a worker process writes the
@@ -18,10 +18,10 @@ this process holds the model, a few batches and, for the final build, the descri
 peak is set by the strip width and the files' size, not the city's area.
 
 Crash safety. After each batch a shard ``shards/NNNNNN.npz`` (descriptors, FAISS ids) + ``NNNNNN.json`` (tile
-records, skipped submaps, the number of tiler submaps consumed so far) is written atomically (tmp + rename).
-``job.json`` holds the job's fingerprint: ``resume=True`` checks it, skips the submaps the shards cover and
+records, skipped tiles, the number of tiles the tiler yielded so far) is written atomically (tmp + rename).
+``job.json`` holds the job's fingerprint: ``resume=True`` checks it, skips the tiles the shards cover and
 continues with the same batch boundaries, so the result is the same as an uninterrupted run (byte for byte,
-``created_utc`` aside, for an embedder whose output per submap does not depend on its batch). An append swaps
+``created_utc`` aside, for an embedder whose output per tile does not depend on its batch). An append swaps
 with two renames; ``--append --resume`` finishes a swap interrupted between them. A running service keeps its
 open store until it reloads; ``STORE.prev`` may be deleted at any time.
 
@@ -102,7 +102,7 @@ class IndexSummary:
     seconds: dict[str, float] = field(default_factory=dict)
     total_s: float = 0.0
     peak_rss_mib: float = 0.0
-    resumed_submaps: int = 0
+    resumed_tiles: int = 0
     peak_rss_stream_mib: float = 0.0
     peak_rss_raster_mib: float = 0.0
     peak_rss_workers_mib: float = 0.0
@@ -113,7 +113,7 @@ class IndexSummary:
     def text(self) -> str:
         """A human-readable summary (the CLI prints it)."""
         lines = [f"store: {self.store}", f"tiles written: {self.tiles} (embedded {self.embedded}, kept {self.kept}"
-                 + (f", resumed past {self.resumed_submaps} submaps" if self.resumed_submaps else "") + ")"]
+                 + (f", resumed past {self.resumed_tiles} tiles" if self.resumed_tiles else "") + ")"]
         if self.skipped:
             lines.append("skipped: " + ", ".join(f"{n} {why}" for why, n in sorted(self.skipped.items())))
         else:
@@ -167,8 +167,8 @@ def atomic_bytes(path: Path, data: bytes) -> None:
 
 @dataclass
 class Shards:
-    """The checkpoint shards of a job in ``dir``: ``count`` complete, covering the first ``consumed`` tiler
-    submaps and ``embedded`` tiles; ``on_shard`` is called after each new one."""
+    """The checkpoint shards of a job in ``dir``: ``count`` complete, covering the first ``consumed`` tiles
+    the tiler yielded and ``embedded`` tiles; ``on_shard`` is called after each new one."""
 
     dir: Path
     count: int = 0
@@ -211,7 +211,7 @@ class Shards:
 
     def read(self) -> tuple[np.ndarray, list[Any], Counter[str]]:
         """All complete shards: descriptors (M, C) float32 (``(0, 0)`` when none), tile records (M), skipped
-        submaps (reason → count)."""
+        tiles (reason → count)."""
         from indexer.store import TileRecord
 
         descs: list[np.ndarray] = []
@@ -277,7 +277,7 @@ def embed_batch(batch: list[PreparedTile], embedder: EmbedderLike, half: float, 
 def write_shards(tiles: Iterable[PreparedTile], consumed: Callable[[], int], embedder: EmbedderLike, plan: IndexPlan,
                  shards: Shards, secs: dict[str, float]) -> None:
     """Stage 4: embed the tiles in batches of ``batch_size`` (skipped ones count) and write one shard per batch,
-    recording the tiler submaps consumed up to its last tile (``consumed()`` after the stream for the last)."""
+    recording the tiles the tiler yielded up to its last one (``consumed()`` after the stream for the last)."""
     batch: list[PreparedTile] = []
     bar = progress_bar(None, "embedding", plan.cfg.progress, "tile")
     bar.update(shards.embedded)
@@ -308,7 +308,7 @@ def stream_local(plan: IndexPlan, embedder: EmbedderLike, shards: Shards, secs: 
     """Stages 2–4 on the local engine; returns the sparse cells the tiler skipped and the workers' peak RSS."""
     from indexer.index_stream import grid_candidates
 
-    bar = progress_bar(len(grid_candidates(plan)), "tiling", plan.cfg.progress, "submap")
+    bar = progress_bar(len(grid_candidates(plan)), "tiling", plan.cfg.progress, "tile")
     stream = TileStream(plan, done_through=shards.consumed, depth=2 * plan.cfg.batch_size, progress=bar.update)
     try:
         write_shards(stream, lambda: stream.consumed, embedder, plan, shards, secs)
@@ -382,7 +382,7 @@ def raster_stage(plan: IndexPlan) -> Path | None:
 
 def merge_tiles(plan: IndexPlan, shards: Shards) -> tuple[np.ndarray, list[Any], Counter[str], int]:
     """Stage 6: the shards' descriptors and records, then (append) the old store's tiles outside the cells
-    computed; returns (descriptors (M, C) float32, records (M), skipped submaps, kept tiles)."""
+    computed; returns (descriptors (M, C) float32, records (M), skipped tiles, kept tiles)."""
     from indexer.store import TileRecord
     from indexer.tiling import faiss_id_to_grid
 
@@ -483,11 +483,11 @@ def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None, *, on_shar
     skipped.update(sparse)
     if not recs:
         why = ", ".join(f"{n} {r}" for r, n in sorted(skipped.items())) or "no grid centre in the data"
-        raise IndexJobError(f"no tiles to write (skipped: {why}); a sparse file needs a lower --min-points")
+        raise IndexJobError(f"no tiles to write (skipped: {why}); a sparse ALS file needs a lower --min-points")
     build_and_swap(plan, desc, recs, raster_dir, secs)
     return IndexSummary(store=out, tiles=len(recs), embedded=shards.embedded, kept=kept, skipped=dict(skipped),
                         seconds={k: round(v, 3) for k, v in secs.items()}, total_s=time.perf_counter() - t_start,
-                        peak_rss_mib=peak_rss_mib(), resumed_submaps=resumed, peak_rss_stream_mib=rss_stream,
+                        peak_rss_mib=peak_rss_mib(), resumed_tiles=resumed, peak_rss_stream_mib=rss_stream,
                         peak_rss_raster_mib=rss_raster, peak_rss_workers_mib=rss_workers, stream_s=stream_s,
                         raster_bytes=sum(f.stat().st_size for f in (out / "rasters").glob("*.tif")),
                         skipped_files=[f"{b['name']}: {b['reason']}" for b in plan.bad_files])

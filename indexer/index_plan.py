@@ -33,7 +33,7 @@ if TYPE_CHECKING:
     from indexer.manifest import SourceRecord
 
 JOB_FORMAT = 2
-"""Part of ``job.json``: bumped when the submap stream's order or the shards' content changes, so ``--resume``
+"""Part of ``job.json``: bumped when the tile stream's order or the shards' content changes, so ``--resume``
 refuses a partial directory written by older code (2: equal-width strips, per-tile GPS dates)."""
 LAS_SUFFIXES = (".las", ".laz")
 GROUND_CHOICES = ("auto", "classification", "csf", "fast")
@@ -46,12 +46,13 @@ class IndexJobError(Exception):
 
 
 class IndexConfig(BaseModel):
-    """Parameters of one indexing job (the ``agloc index`` options). Lengths in metres; ``raster_res`` is the
-    cell of the raster layer (``indexer.raster``; 0 = no rasters). Each new input is first decoded in a sandboxed
-    child (``indexer.sandbox``) with ``probe_memory_mb`` of address space and ``probe_timeout_s`` s plus 1 s per
-    MB of file; a file that fails stops the job (``skip_bad_files`` false) or is skipped and listed in the
-    manifest's ``skipped_sources``. ``engine`` ``"ray"`` runs the tiling, preprocessing and embedding on a Ray
-    cluster (``address``; None starts a local one) instead of local worker processes, with the same store."""
+    """Parameters of one indexing job (the ``agloc index`` options; ``inputs``: ALS files, globs or directories of
+    them). Lengths in metres; ``raster_res`` is the cell of the raster layer (``indexer.raster``; 0 = no rasters).
+    Each new input is first decoded in a sandboxed child (``indexer.sandbox``) with ``probe_memory_mb`` of address
+    space and ``probe_timeout_s`` s plus 1 s per MB of file; a file that fails stops the job (``skip_bad_files``
+    false) or is skipped and listed in the manifest's ``skipped_sources``. ``engine`` ``"ray"`` runs the tiling,
+    preprocessing and embedding on a Ray cluster (``address``; None starts a local one) instead of local worker
+    processes, with the same store."""
 
     model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=False)
 
@@ -90,7 +91,7 @@ class IndexConfig(BaseModel):
 
 @dataclass
 class SourceFile:
-    """One input file: absolute path, header summary, UTM bounds (xmin, ymin, xmax, ymax; metres), dates."""
+    """One input ALS file: absolute path, header summary, UTM bounds (xmin, ymin, xmax, ymax; metres), dates."""
 
     path: Path
     size_bytes: int
@@ -188,7 +189,7 @@ def expand_inputs(inputs: Sequence[str]) -> list[Path]:
                 elif h.is_file():
                     out.add(h.resolve())
     if not out:
-        raise IndexJobError("no LAS/LAZ/COPC files in the inputs")
+        raise IndexJobError("no ALS files (LAS/LAZ/COPC) in the inputs")
     return sorted(out)
 
 
@@ -331,9 +332,9 @@ def check_target(cfg: IndexConfig) -> tuple[Path, Path, Path]:
     """``(STORE, STORE.partial, STORE.prev)`` as absolute paths; raises when the options do not fit what exists."""
     out = Path(cfg.out).resolve()
     if out.exists() and not cfg.append and not cfg.resume:
-        raise IndexJobError(f"{out} exists; pass --append to add files to it, or choose another --out")
+        raise IndexJobError(f"{out} exists; pass --append to add ALS files to it, or choose another --out")
     if out.exists() and cfg.resume and not cfg.append:
-        raise IndexJobError(f"{out} exists and is complete; nothing to resume (use --append to add files)")
+        raise IndexJobError(f"{out} exists and is complete; nothing to resume (use --append to add ALS files)")
     return out, out.with_name(out.name + ".partial"), out.with_name(out.name + ".prev")
 
 
@@ -350,10 +351,10 @@ def open_append_base(out: Path) -> Any:
     for s in old.info.sources:
         p = Path(s.path)
         if not p.is_file():
-            raise IndexJobError(f"--append: source file {p} of {out} is missing (tiles touched by new files are "
+            raise IndexJobError(f"--append: ALS file {p} of {out} is missing (tiles touched by new files are "
                                 "re-tiled from all files)")
         if p.stat().st_size != s.size_bytes or sha256_file(p) != s.sha256:
-            raise IndexJobError(f"--append: source file {p} changed since {out} was built (checksum differs)")
+            raise IndexJobError(f"--append: ALS file {p} changed since {out} was built (checksum differs)")
     return old
 
 
@@ -386,10 +387,10 @@ def select_inputs(cfg: IndexConfig, old: Any) -> tuple[list[Path], list[dict[str
         known = {str(Path(s.path).resolve()) for s in old.info.sources}
         new_paths = [p for p in new_paths if str(p) not in known]
         if not new_paths:
-            raise IndexJobError("--append: all given files are already in the store")
+            raise IndexJobError("--append: all given ALS files are already in the store")
     new_paths, bad_files = probe_inputs(new_paths, cfg)
     if not new_paths:
-        raise IndexJobError("no readable input files (skipped: " + ", ".join(b["name"] for b in bad_files) + ")")
+        raise IndexJobError("no readable ALS files (skipped: " + ", ".join(b["name"] for b in bad_files) + ")")
     prior = [b.to_json() for b in old.info.skipped_sources if Path(b.path) not in new_paths] if old is not None else []
     skipped = sorted({b["path"]: b for b in prior + bad_files}.values(), key=lambda b: b["path"])
     return new_paths, bad_files, skipped
@@ -401,16 +402,16 @@ def cells_to_compute(cfg: IndexConfig, old_bounds: Sequence[Bounds], new_sources
     not empty) the grid cells to (re)compute — those whose footprint touches a new file's bounds, plus the cells of
     the grown extent that were not grid candidates before — and the extent of their centres; for a fresh build
     the whole extent and None."""
-    from indexer.tiling import grid_index, submap_centers
+    from indexer.tiling import grid_index, tile_centers
 
     extent = union([*old_bounds, *(s.utm_bounds for s in new_sources)])
     if not old_bounds:
         return extent, extent, None
     h = cfg.tile_size / 2.0
     grid = {"stride": cfg.stride, "tile_size": cfg.tile_size, "policy": cfg.policy}
-    cand_old = {grid_index(c, cfg.stride) for c in submap_centers(*union(old_bounds), **grid)}
+    cand_old = {grid_index(c, cfg.stride) for c in tile_centers(*union(old_bounds), **grid)}
     restrict = set()
-    for c in submap_centers(*extent, **grid):
+    for c in tile_centers(*extent, **grid):
         g = grid_index(c, cfg.stride)
         fp = (c[0] - h, c[1] - h, c[0] + h, c[1] + h)
         if g not in cand_old or any(touches(fp, s.utm_bounds) for s in new_sources):

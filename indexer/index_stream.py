@@ -1,10 +1,10 @@
-"""Stages 2–3 of ``agloc index``: the submap stream and the preprocessing stream, strip by strip in worker processes.
+"""Stages 2–3 of ``agloc index``: the tile stream and the preprocessing stream, strip by strip in worker processes.
 
 The grid cells of the plan are cut into equal strips of grid columns at most ``strip_width`` m wide
-(:func:`plan_strips`; 0 = one strip). Each strip is tiled by ``indexer.tiling.iter_submaps`` from the files that
-reach it only (files on a strip border are read once per strip), swept row by row, south to north; each submap is
+(:func:`plan_strips`; 0 = one strip). Each strip is tiled by ``indexer.tiling.iter_tiles`` from the files that
+reach it only (files on a strip border are read once per strip), swept row by row, south to north; each tile is
 dated (:func:`tile_dates`) and preprocessed by ``model.preprocess.preprocess_submap`` as it arrives (ground method
-``classification`` when the submap has ASPRS class-2 points, else ``csf``, unless ``ground`` says otherwise),
+``classification`` when the tile has ASPRS class-2 points, else ``csf``, unless ``ground`` says otherwise),
 keeping only the (4096, 3) result: :func:`prepare_strip`, inline or, with ``workers > 1``, on a pool of that many
 processes in the tiler's order (:func:`ordered_map`). :class:`TileStream` runs each strip in a fresh worker
 process (:func:`stream_from_child`) and hands its :class:`PreparedTile` s to the embedding stage in the tiler's
@@ -44,7 +44,7 @@ class Strip:
 
 
 @dataclass(frozen=True)
-class TileJob:
+class StripJob:
     """What a strip worker needs of the plan (picklable): grid, thresholds, ids, sources, the cells to compute."""
 
     utm_epsg: int
@@ -62,7 +62,7 @@ class TileJob:
     restrict: frozenset[tuple[int, int]] | None
 
     @classmethod
-    def from_plan(cls, plan: IndexPlan) -> TileJob:
+    def from_plan(cls, plan: IndexPlan) -> StripJob:
         """The job of a plan."""
         c = plan.cfg
         return cls(utm_epsg=plan.utm_epsg, crs=c.crs, stride=c.stride, tile_size=c.tile_size, min_points=c.min_points,
@@ -72,7 +72,7 @@ class TileJob:
 
 @dataclass
 class PreparedTile:
-    """One submap after preprocessing: ``idx`` its 1-based place in the tiler's stream (across strips), id, FAISS
+    """One tile after preprocessing: ``idx`` its 1-based place in the tiler's stream (across strips), id, FAISS
     id, centre (metres UTM), source file names, date; ``points`` (N_POINTS, 3) float32 in [-1, 1] with
     ``n_input`` / ``n_nonground`` counts, or ``skip`` the reason it was dropped (too few non-ground points);
     ``descriptor`` (C,) float32 when an engine embedded it already (``indexer.ray_engine``)."""
@@ -93,10 +93,10 @@ class PreparedTile:
 
 @dataclass
 class StripReport:
-    """The end of a strip: submaps the tiler yielded, sparse cells it skipped (within the cells to compute),
+    """The end of a strip: tiles the tiler yielded, sparse cells it skipped (within the cells to compute),
     seconds (``read+tile``, ``ground+preprocess``) and the worker's peak RSS (MiB)."""
 
-    submaps: int
+    tiles: int
     sparse: int
     seconds: dict[str, float]
     peak_rss_mib: float
@@ -107,10 +107,10 @@ class StripReport:
 
 def grid_candidates(plan: IndexPlan) -> np.ndarray:
     """(K, 2) grid centres (metres UTM) of the plan's tiling extent."""
-    from indexer.tiling import submap_centers
+    from indexer.tiling import tile_centers
 
     c = plan.cfg
-    return submap_centers(*plan.tile_extent, stride=c.stride, tile_size=c.tile_size, policy=c.policy)
+    return tile_centers(*plan.tile_extent, stride=c.stride, tile_size=c.tile_size, policy=c.policy)
 
 
 def plan_strips(plan: IndexPlan) -> list[Strip]:
@@ -153,7 +153,7 @@ def tile_dates(gps_time: np.ndarray | None, srcs: Sequence[SourceFile]) -> tuple
 
 def preprocess_one(args: tuple[Any, ...]) -> tuple[str, Any]:
     """``(center, points, classification, tile_id, ground, min_points, half)`` → ("ok", ``model.preprocess.Submap``)
-    | ("skip", reason). Ground ``auto``: ASPRS class 2 when the submap has such points, else CSF."""
+    | ("skip", reason). Ground ``auto``: ASPRS class 2 when the tile has such points, else CSF."""
     from model.errors import TooSparse
     from model.preprocess import preprocess_submap
 
@@ -191,12 +191,12 @@ def ordered_map(fn: Callable[[Any], T], items: Iterable[tuple[M, Any]], workers:
             yield m, fut.result()
 
 
-def _tiled(job: TileJob, strip: Strip, report: Any, secs: dict[str, float]) -> Iterator[Any]:
-    """The strip's submaps (``indexer.tiling.TiledSubmap``), the time spent reading and tiling added to
+def _tiled(job: StripJob, strip: Strip, report: Any, secs: dict[str, float]) -> Iterator[Any]:
+    """The strip's tiles (``indexer.tiling.TilePoints``), the time spent reading and tiling added to
     ``secs["read+tile"]``."""
-    from indexer.tiling import iter_submaps
+    from indexer.tiling import iter_tiles
 
-    it = iter_submaps(list(strip.files), utm_epsg=job.utm_epsg, crs=job.crs, stride=job.stride,
+    it = iter_tiles(list(strip.files), utm_epsg=job.utm_epsg, crs=job.crs, stride=job.stride,
                       tile_size=job.tile_size, min_points=job.min_points, policy=job.policy, extent=strip.extent,
                       chunk_size=job.chunk_size, report=report, adjusted_gps_time=True)
     while True:
@@ -208,9 +208,9 @@ def _tiled(job: TileJob, strip: Strip, report: Any, secs: dict[str, float]) -> I
         yield sub
 
 
-def _accepted(job: TileJob, subs: Iterable[Any], first_idx: int, done_through: int
+def _accepted(job: StripJob, subs: Iterable[Any], first_idx: int, done_through: int
               ) -> Iterator[tuple[PreparedTile, tuple[Any, ...]]]:
-    """The submaps to preprocess — numbered from ``first_idx + 1``, past ``done_through`` (covered by shards of an
+    """The tiles to preprocess — numbered from ``first_idx + 1``, past ``done_through`` (covered by shards of an
     interrupted run) and in the cells to compute — as (their :class:`PreparedTile` less the points, the
     :func:`preprocess_one` arguments)."""
     from indexer.tiling import faiss_id, grid_index, tile_id
@@ -233,9 +233,9 @@ def _accepted(job: TileJob, subs: Iterable[Any], first_idx: int, done_through: i
         yield meta, (sub.center, sub.points, sub.classification, tid, job.ground, job.min_points, h)
 
 
-def prepare_strip(job: TileJob, strip: Strip, first_idx: int, done_through: int
+def prepare_strip(job: StripJob, strip: Strip, first_idx: int, done_through: int
                   ) -> Iterator[PreparedTile | StripReport]:
-    """Stages 2–3 for one strip: tile, date and preprocess its submaps (see :func:`_accepted`), yielding each
+    """Stages 2–3 for one strip: tile, date and preprocess its tiles (see :func:`_accepted`), yielding each
     :class:`PreparedTile` in the tiler's order, then one :class:`StripReport`."""
     from indexer.tiling import TilingReport, grid_index
 
@@ -253,7 +253,7 @@ def prepare_strip(job: TileJob, strip: Strip, first_idx: int, done_through: int
         t = time.perf_counter()
     secs["ground+preprocess"] += time.perf_counter() - t - secs["read+tile"]
     sparse = sum(1 for sk in rep.skipped if job.restrict is None or grid_index(sk.center, job.stride) in job.restrict)
-    yield StripReport(submaps=rep.n_yielded, sparse=sparse, seconds=secs, peak_rss_mib=peak_rss_mib())
+    yield StripReport(tiles=rep.n_yielded, sparse=sparse, seconds=secs, peak_rss_mib=peak_rss_mib())
 
 
 # ------------------------------------------------------------------------------------------------ processes
@@ -418,9 +418,9 @@ def _as_stream(fn: Callable[..., T], args: tuple[Any, ...]) -> Iterator[T]:
 @dataclass
 class TileStream:
     """The plan's :class:`PreparedTile` s in the tiler's order, strip by strip, each strip in a fresh worker
-    process (:func:`prepare_strip` through :func:`stream_from_child`, at most ``depth`` tiles ahead). Submaps
+    process (:func:`prepare_strip` through :func:`stream_from_child`, at most ``depth`` tiles ahead). Tiles
     numbered up to ``done_through`` (covered by the shards of an interrupted run) are counted, not prepared. After
-    the iteration: ``consumed`` (the submaps the tiler yielded, in all), ``sparse`` (reason → cells skipped by the
+    the iteration: ``consumed`` (the tiles the tiler yielded, in all), ``sparse`` (reason → cells skipped by the
     tiler), ``seconds`` and ``peak_rss_worker_mib`` (the largest worker's peak)."""
 
     plan: IndexPlan
@@ -433,7 +433,7 @@ class TileStream:
     peak_rss_worker_mib: float = 0.0
 
     def __iter__(self) -> Iterator[PreparedTile]:
-        job = TileJob.from_plan(self.plan)
+        job = StripJob.from_plan(self.plan)
         for strip in plan_strips(self.plan):
             seen = self.consumed
             for item in stream_from_child(prepare_strip, job, strip, self.consumed, self.done_through,
@@ -447,7 +447,7 @@ class TileStream:
             self._tick(self.consumed - seen)
 
     def _strip_done(self, rep: StripReport) -> None:
-        self.consumed += rep.submaps
+        self.consumed += rep.tiles
         if rep.sparse:
             self.sparse[f"fewer than --min-points {self.plan.cfg.min_points} points in the square"] += rep.sparse
         for k, v in rep.seconds.items():

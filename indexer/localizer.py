@@ -72,10 +72,10 @@ class StoreDatabase:
         """``(M, C)`` float32 L2-normalised descriptors."""
         return self._fd
 
-    def search(self, query: np.ndarray, k: int, *, rows_allowed: np.ndarray | None = None
+    def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`indexer.store.Store.search`."""
-        return self.store.search(np.asarray(query, np.float32), k, rows_allowed=rows_allowed)
+        return self.store.search(np.asarray(query, np.float32), n, rows_allowed=rows_allowed)
 
     def rows_within(self, lon: float, lat: float, radius_m: float) -> np.ndarray:
         """:meth:`indexer.store.Store.rows_within`."""
@@ -89,7 +89,7 @@ class StoreDatabase:
         return float(np.asarray(e).reshape(-1)[0]), float(np.asarray(n).reshape(-1)[0])
 
     def tiles_by_rows(self, rows: Sequence[int]) -> list[Any]:
-        """:meth:`indexer.store.Store.tiles_by_rows` (:class:`indexer.store.Tile` records)."""
+        """:meth:`indexer.store.Store.tiles_by_rows` (:class:`indexer.store.TileRecord` s)."""
         return self.store.tiles_by_rows(rows)
 
     def raster_window(self, bounds: tuple[float, float, float, float], res: float, band: str) -> MapWindow | None:
@@ -129,7 +129,7 @@ class LocalizationResult:
     query: QueryStats
     timing_ms: dict[str, float] = field(default_factory=dict)
     rerank: str = RERANK_ER
-    k: int | None = None
+    er_k: int | None = None
     epsg: int = 0
     estimate_lonlat: tuple[float, float] | None = None
     pose: Pose | None = None
@@ -144,7 +144,7 @@ class LocalizationResult:
                    "lat": self.estimate_lonlat[1], "lon": self.estimate_lonlat[0], "radius_m": float(e.radius_m or 0.0),
                    "confidence": round(float(e.confidence), 4), "note": e.note}
         return {"matches": [asdict(m) for m in self.matches], "estimate": est, "pose": self._pose_dict(),
-                "query": asdict(self.query), "timing_ms": dict(self.timing_ms), "rerank": self.rerank, "k": self.k}
+                "query": asdict(self.query), "timing_ms": dict(self.timing_ms), "rerank": self.rerank, "k": self.er_k}
 
     def _pose_dict(self) -> dict[str, Any] | None:
         p = self.pose
@@ -179,17 +179,18 @@ class Localizer:
         """Names accepted by ``rerank=`` for this store (ER needs the store's database graph)."""
         return self.pipeline.available_rerankers()
 
-    def check_params(self, top_k: int, rerank: str, k: int | None) -> int:
-        """Validate parameters; return the ER neighbourhood k to use. Raises LocalizeParameterError."""
-        return int(self._config(top_k, rerank, k).er_k or 1)
+    def check_params(self, top_k: int, rerank: str, er_k: int | None) -> int:
+        """Validate parameters; return ER's k to use (``er_k`` None: the store's default). Raises
+        LocalizeParameterError."""
+        return int(self._config(top_k, rerank, er_k).er_k or 1)
 
-    def _config(self, top_k: int, rerank: str, k: int | None, verify: bool = QueryConfig.verify,
+    def _config(self, top_k: int, rerank: str, er_k: int | None, verify: bool = QueryConfig.verify,
                 verify_top: int = QueryConfig.verify_top, yaw_tta: int = QueryConfig.yaw_tta) -> QueryConfig:
-        return self.pipeline.resolve(top_k=int(top_k), rerank=rerank, er_k=k, verify=bool(verify),
+        return self.pipeline.resolve(top_k=int(top_k), rerank=rerank, er_k=er_k, verify=bool(verify),
                                      verify_top=int(verify_top), yaw_tta=int(yaw_tta))
 
     def localize(self, cloud: Any, *, top_k: int = QueryConfig.top_k, rerank: str = QueryConfig.rerank,
-                 k: int | None = None, prior: GeoPrior | None = None, name: str = "query",
+                 er_k: int | None = None, prior: GeoPrior | None = None, name: str = "query",
                  verify: bool = QueryConfig.verify, verify_top: int = QueryConfig.verify_top,
                  yaw_tta: int = QueryConfig.yaw_tta) -> LocalizationResult:
         """Localise one scan (a :class:`indexer.io.PointCloud` in the sensor frame, ``cloud.xyz (N, 3)`` m).
@@ -198,19 +199,19 @@ class Localizer:
         ValueError for bad parameters. ``timing_ms`` holds preprocess, embed, search, rerank, estimate
         and total (ms). ``yaw_tta``: heading test-time augmentation (:func:`model.pipeline.embed_query`).
         """
-        cfg = self._config(top_k, rerank, k, verify, verify_top, yaw_tta)
+        cfg = self._config(top_k, rerank, er_k, verify, verify_top, yaw_tta)
         res = self.pipeline.run(Query(xyz=cloud.xyz, name=name), cfg, prior)
         return self._result(res, add_to_total=True)
 
     def localize_batch(self, clouds: Sequence[Any], *, top_k: int = QueryConfig.top_k,
-                       rerank: str = QueryConfig.rerank, k: int | None = None, prior: GeoPrior | None = None,
+                       rerank: str = QueryConfig.rerank, er_k: int | None = None, prior: GeoPrior | None = None,
                        names: Sequence[str] | None = None, verify: bool = QueryConfig.verify,
                        verify_top: int = QueryConfig.verify_top,
                        yaw_tta: int = QueryConfig.yaw_tta) -> list[LocalizationResult]:
         """Localise several scans; ER re-ranks them jointly (S = all queries ∪ database) over each scan's
         shortlist from the store's search. Each result's timing_ms holds its own preprocess time and an
         equal share of the batch's other stages. A bad scan raises InvalidPointCloud naming it."""
-        cfg = self._config(top_k, rerank, k, verify, verify_top, yaw_tta)
+        cfg = self._config(top_k, rerank, er_k, verify, verify_top, yaw_tta)
         names = list(names) if names is not None else [f"query {i}" for i in range(len(clouds))]
         queries = [Query(xyz=c.xyz, name=n) for c, n in zip(clouds, names, strict=True)]
         return [self._result(r, add_to_total=False) for r in self.pipeline.run_batch(queries, cfg, prior)]

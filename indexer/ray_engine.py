@@ -8,13 +8,13 @@ numbered across strips and written to the job's checkpoint shards by the local e
 ``indexer.index_pipeline.write_shards`` — same batches, same shard files, same resume semantics, same store. The
 rasters and the final build stay with the job's process (``indexer.index_pipeline``).
 
-Resume. A strip's tiles are numbered from the submaps of the strips before it, known only once those strips are
+Resume. A strip's tiles are numbered from the tiles of the strips before it, known only once those strips are
 tiled: the counts are kept in ``STORE.partial/strips.json`` as strips finish, so a resumed job tells each strip
-task where its numbering starts and the tasks skip the submaps the shards already hold. Strips whose start is not
+task where its numbering starts and the tasks skip the tiles the shards already hold. Strips whose start is not
 known (a job begun by the local engine) are prepared in full and the covered tiles dropped here.
 
 Equality with the local engine: the same code prepares each tile, so ids, records and SQLite rows are equal; the
-descriptors are equal byte for byte for an embedder whose output per submap does not depend on its batch (the
+descriptors are equal byte for byte for an embedder whose output per tile does not depend on its batch (the
 test's stand-in); ``model.embed.Embedder`` on CPU may differ in the last float bits with another batch split.
 
 ``ray`` is imported here only (``pip install 'agloc[ray]'``). ``address`` None starts a local cluster (its CPUs:
@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from indexer.index_plan import IndexJobError, IndexPlan
-from indexer.index_stream import PreparedTile, Strip, StripReport, TileJob, plan_strips, prepare_strip
+from indexer.index_stream import PreparedTile, Strip, StripJob, StripReport, plan_strips, prepare_strip
 
 TILE, SKIP, REPORT = 0, 1, 2
 """Row kinds of the pipeline."""
@@ -50,18 +50,18 @@ def _import_ray() -> Any:
     return ray
 
 
-def strip_rows(row: dict[str, Any], job: TileJob, strips: list[Strip], starts: list[int | None], done_through: int,
+def strip_rows(row: dict[str, Any], job: StripJob, strips: list[Strip], starts: list[int | None], done_through: int,
                n_points: int) -> Iterator[dict[str, Any]]:
     """Ray task: the rows of one strip (``row["strip"]``) — one per prepared tile (``points`` (n_points, 3)
     float32; zeros for a skipped one) and a last one with its :class:`StripReport` — numbered ``local`` from 1
-    within the strip. With its start known, the strip skips the submaps numbered up to ``done_through``."""
+    within the strip. With its start known, the strip skips the tiles numbered up to ``done_through``."""
     k = int(row["strip"])
     first = starts[k] if starts[k] is not None else 0
     skip_to = done_through if starts[k] is not None else 0
     empty = np.zeros((n_points, 3), np.float32)
     for item in prepare_strip(job, strips[k], first, skip_to):
         if isinstance(item, StripReport):
-            meta = {"submaps": item.submaps, "sparse": item.sparse, "seconds": item.seconds,
+            meta = {"tiles": item.tiles, "sparse": item.sparse, "seconds": item.seconds,
                     "peak_rss_mib": item.peak_rss_mib}
             yield {"strip": k, "kind": REPORT, "local": 0, "meta": json.dumps(meta), "points": empty}
             continue
@@ -102,7 +102,7 @@ class EmbedActor:
 
 class _Strips:
     """This process's view of the strips as their rows arrive in order: where each starts (``strips.json``),
-    the submaps consumed, the sparse cells, the largest task's peak RSS."""
+    the tiles consumed, the sparse cells, the largest task's peak RSS."""
 
     def __init__(self, partial: Path, n: int, min_points: int) -> None:
         self.path = partial / "strips.json"
@@ -125,9 +125,9 @@ class _Strips:
         """Strip ``k`` done: its count recorded (atomically) for a later resume."""
         from indexer.index_pipeline import atomic_bytes
 
-        self.consumed += int(meta["submaps"])
+        self.consumed += int(meta["tiles"])
         if k >= len(self.counts):
-            self.counts.append(int(meta["submaps"]))
+            self.counts.append(int(meta["tiles"]))
             atomic_bytes(self.path, json.dumps({"counts": self.counts}).encode())
         if meta["sparse"]:
             self.sparse[f"fewer than --min-points {self.min_points} points in the square"] += int(meta["sparse"])
@@ -190,7 +190,7 @@ def stream_ray(plan: IndexPlan, embedder: Any, shards: Any, secs: dict[str, floa
         gpus = int(ray.cluster_resources().get("GPU", 0))
         actors = gpus or max(1, int(ray.cluster_resources().get("CPU", 1)) // 4)
         ds = ray.data.from_items([{"strip": k} for k in range(max(1, len(strips)))], override_num_blocks=max(1, len(strips)))
-        ds = ds.flat_map(strip_rows, fn_kwargs={"job": TileJob.from_plan(plan), "strips": strips,
+        ds = ds.flat_map(strip_rows, fn_kwargs={"job": StripJob.from_plan(plan), "strips": strips,
                                                 "starts": state.starts, "done_through": shards.consumed,
                                                 "n_points": N_POINTS}, num_cpus=1)
         ds = ds.map_batches(EmbedActor, fn_constructor_args=(embedder, int(plan.model.dim or 1), gpus > 0),

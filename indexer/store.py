@@ -100,36 +100,16 @@ class StoreError(Exception):
 
 
 @dataclass
-class Tile:
-    """One indexed submap, as read back from a store.
+class TileRecord:
+    """One tile's record: the store's row of metadata for one 100 m square (its points and descriptor live
+    elsewhere). The indexer writes it with the UTM fields; :func:`build_store` fills in ``row`` and the WGS84
+    fields, and every record read back from a store has them.
 
     ``easting``/``northing``: centre in metres (the store's UTM zone); ``footprint_utm``: (xmin, ymin, xmax, ymax)
-    metres; ``lon``/``lat``: WGS84 centre, degrees; ``polygon_wgs84``: the footprint's corners, closed ring of
-    (lon, lat); ``n_points``/``n_nonground``: points in the square before/after ground removal;
-    ``acquisition_date``: ISO date; ``date_source``: "gps_time" | "header_creation_date" | None.
-    """
-
-    tile_id: str
-    faiss_id: int
-    row: int
-    easting: float
-    northing: float
-    footprint_utm: tuple[float, float, float, float]
-    lon: float
-    lat: float
-    polygon_wgs84: list[tuple[float, float]]
-    n_points: int
-    n_nonground: int
-    source_files: list[str]
-    acquisition_date: str | None
-    date_source: str | None
-
-
-@dataclass
-class TileRecord:
-    """Write-side description of one tile (the WGS84 fields and the row are filled in by :func:`build_store`).
-
-    ``easting``/``northing``: centre, metres UTM; ``footprint_utm``: (xmin, ymin, xmax, ymax), metres.
+    metres; ``n_points``/``n_nonground``: points in the square before/after ground removal; ``source_files``: the
+    ALS files it was cut from; ``acquisition_date``: ISO date; ``date_source``: "gps_time" |
+    "header_creation_date" | None. Filled in by the store: ``row`` (descriptor row, -1 before); ``lon``/``lat``:
+    WGS84 centre, degrees; ``polygon_wgs84``: the footprint's corners, closed ring of (lon, lat).
     """
 
     tile_id: str
@@ -142,9 +122,13 @@ class TileRecord:
     source_files: list[str] = field(default_factory=list)
     acquisition_date: str | None = None
     date_source: str | None = None
+    row: int = -1
+    lon: float | None = None
+    lat: float | None = None
+    polygon_wgs84: list[tuple[float, float]] | None = None
 
     def to_json(self) -> dict[str, Any]:
-        """A JSON-safe dict (used by the indexing job's checkpoint shards)."""
+        """A JSON-safe dict of the indexer's fields (used by the indexing job's checkpoint shards)."""
         return {
             "tile_id": self.tile_id,
             "faiss_id": int(self.faiss_id),
@@ -160,7 +144,7 @@ class TileRecord:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> TileRecord:
-        """Inverse of :meth:`to_json`."""
+        """Inverse of :meth:`to_json` (``row`` and the WGS84 fields unset)."""
         return cls(
             tile_id=str(d["tile_id"]),
             faiss_id=int(d["faiss_id"]),
@@ -290,7 +274,7 @@ def _build_faiss(normed: np.ndarray, ids: np.ndarray, kind: str) -> tuple[Any, d
     return index, {"type": "flat", "metric": "inner_product"}
 
 
-def _write_sqlite(path: Path, tiles: Sequence[Tile]) -> None:
+def _write_sqlite(path: Path, tiles: Sequence[TileRecord]) -> None:
     from indexer.tiling import faiss_id_to_grid
 
     con = sqlite3.connect(str(path))
@@ -416,8 +400,8 @@ def _sorted_by_faiss_id(descriptors: np.ndarray, tiles: Sequence[TileRecord],
     return desc, ids, recs
 
 
-def _tiles_with_wgs84(recs: Sequence[TileRecord], utm_epsg: int) -> list[Tile]:
-    """The store's :class:`Tile` of each record (``row`` = position in ``recs``), with the WGS84 centre (degrees)
+def _tiles_with_wgs84(recs: Sequence[TileRecord], utm_epsg: int) -> list[TileRecord]:
+    """Each record as the store holds it (``row`` = position in ``recs``), with the WGS84 centre (degrees)
     and footprint ring (4 corners + the first again) from one vectorised transform of the UTM metres."""
     m = len(recs)
     e = np.array([t.easting for t in recs], dtype=np.float64)
@@ -432,13 +416,14 @@ def _tiles_with_wgs84(recs: Sequence[TileRecord], utm_epsg: int) -> list[Tile]:
     else:
         lon = lat = np.zeros(0)
         clon = clat = np.zeros((0, 4))
-    full: list[Tile] = []
+    full: list[TileRecord] = []
     for r, t in enumerate(recs):
         ring = [(float(clon[r, q]), float(clat[r, q])) for q in range(4)]
         ring.append(ring[0])
-        full.append(Tile(t.tile_id, int(t.faiss_id), r, float(t.easting), float(t.northing),
-                         tuple(float(v) for v in t.footprint_utm), float(lon[r]), float(lat[r]), ring,  # type: ignore[arg-type]
-                         int(t.n_points), int(t.n_nonground), list(t.source_files), t.acquisition_date, t.date_source))
+        full.append(TileRecord(t.tile_id, int(t.faiss_id), float(t.easting), float(t.northing),
+                               tuple(float(v) for v in t.footprint_utm), int(t.n_points),  # type: ignore[arg-type]
+                               int(t.n_nonground), list(t.source_files), t.acquisition_date, t.date_source,
+                               row=r, lon=float(lon[r]), lat=float(lat[r]), polygon_wgs84=ring))
     return full
 
 
@@ -690,11 +675,11 @@ def _open_faiss(root: Path, info: StoreManifest) -> Any:
     return index
 
 
-def _tile_from_row(r: sqlite3.Row | tuple[Any, ...]) -> Tile:
+def _tile_from_row(r: sqlite3.Row | tuple[Any, ...]) -> TileRecord:
     (row, fid, tid, _gi, _gj, e, n, x0, y0, x1, y1, lon, lat, poly, npts, nng, src, date, dsrc) = tuple(r)
-    return Tile(tid, int(fid), int(row), float(e), float(n), (float(x0), float(y0), float(x1), float(y1)),
-                float(lon), float(lat), [(float(a), float(b)) for a, b in json.loads(poly)], int(npts), int(nng),
-                list(json.loads(src)), date, dsrc)
+    return TileRecord(tid, int(fid), float(e), float(n), (float(x0), float(y0), float(x1), float(y1)), int(npts),
+                      int(nng), list(json.loads(src)), date, dsrc, row=int(row), lon=float(lon), lat=float(lat),
+                      polygon_wgs84=[(float(a), float(b)) for a, b in json.loads(poly)])
 
 
 _TILE_COLS = ("row, faiss_id, tile_id, grid_i, grid_j, easting, northing, xmin, ymin, xmax, ymax, lon, lat, "
@@ -814,12 +799,12 @@ class Store:
         return np.where(ok, pos_c, -1).astype(np.int64)
 
     # -- search -------------------------------------------------------------------------------------
-    def search(self, query: np.ndarray, k: int, *, rows_allowed: np.ndarray | None = None
+    def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
         """First-stage retrieval.
 
-        ``query``: (Q, C) or (C,) float32 (L2-normalised here). Returns ``(distances, rows)``, both (Q, k):
-        cosine distance ``1 - cos`` (float32, ascending) and descriptor rows (int64); when fewer than ``k``
+        ``query``: (Q, C) or (C,) float32 (L2-normalised here). Returns ``(distances, rows)``, both (Q, n):
+        cosine distance ``1 - cos`` (float32, ascending) and descriptor rows (int64); when fewer than ``n``
         candidates exist, rows are padded with -1 and distances with +inf. ``rows_allowed`` restricts the search
         to those rows (a geo filter, see :meth:`rows_within`): at most :data:`EXACT_FILTER_MAX_ROWS` rows are
         scored exactly with numpy over ``descriptors.npy``, more through FAISS with an ``IDSelectorBatch``.
@@ -832,10 +817,10 @@ class Store:
             raise ValueError(f"query has {q.shape[1]} dims, the store {self.dim}")
         q = np.ascontiguousarray(q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12), dtype=np.float32)
         nq = q.shape[0]
-        k = int(k)
-        dist = np.full((nq, max(k, 0)), np.inf, dtype=np.float32)
-        rows = np.full((nq, max(k, 0)), -1, dtype=np.int64)
-        if k <= 0 or len(self) == 0:
+        n = int(n)
+        dist = np.full((nq, max(n, 0)), np.inf, dtype=np.float32)
+        rows = np.full((nq, max(n, 0)), -1, dtype=np.int64)
+        if n <= 0 or len(self) == 0:
             return dist, rows
         if rows_allowed is not None:
             allowed = np.unique(np.asarray(rows_allowed, dtype=np.int64).ravel())
@@ -846,7 +831,7 @@ class Store:
                 sub = np.asarray(self.descriptors[allowed], dtype=np.float32)
                 sub = sub / np.maximum(np.linalg.norm(sub, axis=1, keepdims=True), 1e-12)
                 sims = q @ sub.T  # (Q, R)
-                kk = min(k, allowed.size)
+                kk = min(n, allowed.size)
                 order = np.argsort(-sims, axis=1, kind="stable")[:, :kk]
                 dist[:, :kk] = 1.0 - np.take_along_axis(sims, order, axis=1)
                 rows[:, :kk] = allowed[order]
@@ -856,18 +841,18 @@ class Store:
                 params: Any = faiss.SearchParametersIVF(sel=sel, nprobe=self.info.index.nprobe or DEFAULT_NPROBE)
             else:
                 params = faiss.SearchParameters(sel=sel)
-            sims, ids = self.index.search(q, k, params=params)
+            sims, ids = self.index.search(q, n, params=params)
         else:
-            sims, ids = self.index.search(q, k)
+            sims, ids = self.index.search(q, n)
         r = self.rows_for_faiss_ids(ids)
         valid = r >= 0
         dist = np.where(valid, 1.0 - sims, np.inf).astype(np.float32)
         return dist, r
 
-    def search_within(self, query: np.ndarray, k: int, lon: float, lat: float, radius_m: float
+    def search_within(self, query: np.ndarray, n: int, lon: float, lat: float, radius_m: float
                       ) -> tuple[np.ndarray, np.ndarray]:
         """Geo-filtered search: :meth:`search` restricted to :meth:`rows_within` ``(lon, lat, radius_m)``."""
-        return self.search(query, k, rows_allowed=self.rows_within(lon, lat, radius_m))
+        return self.search(query, n, rows_allowed=self.rows_within(lon, lat, radius_m))
 
     # -- geography ----------------------------------------------------------------------------------
     def _query(self, sql: str, params: Iterable[Any] = ()) -> list[tuple[Any, ...]]:
@@ -892,18 +877,18 @@ class Store:
         keep = (arr[:, 1] - e0) ** 2 + (arr[:, 2] - n0) ** 2 <= r * r
         return np.sort(arr[keep, 0].astype(np.int64))
 
-    def tile(self, tile_id: str) -> Tile | None:
+    def tile(self, tile_id: str) -> TileRecord | None:
         """The tile with this readable id, or None."""
         res = self._query(f"SELECT {_TILE_COLS} FROM tiles WHERE tile_id = ?", (tile_id,))
         return _tile_from_row(res[0]) if res else None
 
-    def tiles_by_rows(self, rows: Iterable[int]) -> list[Tile]:
+    def tiles_by_rows(self, rows: Iterable[int]) -> list[TileRecord]:
         """Tiles for these rows, in the given order (``IndexError`` for a row outside the store; -1 not allowed)."""
         rl = [int(r) for r in rows]
         for r in rl:
             if not 0 <= r < len(self):
                 raise IndexError(f"row {r} outside the store (0..{len(self) - 1})")
-        found: dict[int, Tile] = {}
+        found: dict[int, TileRecord] = {}
         uniq = sorted(set(rl))
         for s in range(0, len(uniq), 500):
             part = uniq[s:s + 500]
@@ -914,7 +899,7 @@ class Store:
         return [found[r] for r in rl]
 
     def tiles_in_bbox(self, west: float, south: float, east: float, north: float, *, limit: int = 100,
-                      offset: int = 0) -> tuple[list[Tile], int]:
+                      offset: int = 0) -> tuple[list[TileRecord], int]:
         """Tiles whose WGS84 footprint intersects the box (degrees), ordered by row; ``(page, total)``."""
         where = (" FROM tiles_wgs84_rtree AS q JOIN tiles AS t ON t.row = q.id"
                  " WHERE q.max_lon >= ? AND q.min_lon <= ? AND q.max_lat >= ? AND q.min_lat <= ?")

@@ -1,15 +1,15 @@
-"""ALS tiling: the UTM-anchored submap grid and a streaming tiler across LAS/LAZ files.
+"""ALS tiling: the UTM-anchored tile grid and a streaming tiler across ALS files (LAS/LAZ).
 
-Grid. Submap centres lie at integer multiples of the stride (19 m) in UTM easting and northing —
-anchored in UTM, not in the data's extent, so files added later land on the same grid. A submap is
+Grid. Tile centres lie at integer multiples of the stride (19 m) in UTM easting and northing —
+anchored in UTM, not in the data's extent, so files added later land on the same grid. A tile is
 the axis-aligned square of edge ``tile_size`` (100 m) around its centre (closed on all sides, so a
-point on a shared edge belongs to both submaps).
+point on a shared edge belongs to both tiles).
 
-Edge policy (:func:`submap_centers`), ``policy=``:
+Edge policy (:func:`tile_centers`), ``policy=``:
 
 * ``"center"`` (default): every grid centre inside the data extent (inclusive). The square then
   covers at least a quarter of data at a corner, half along an edge. For a 1 km × 1 km extent
-  aligned on the grid this gives 53 × 53 = 2,809 submaps; ``(1000/19)² ≈ 2,770`` on average over
+  aligned on the grid this gives 53 × 53 = 2,809 tiles; ``(1000/19)² ≈ 2,770`` on average over
   unaligned extents (52 or 53 centres per axis).
 * ``"contained"``: only squares fully inside the extent: 48 × 48 = 2,304 for 1 km² aligned
   (``≈ (900/19)² ≈ 2,244`` on average).
@@ -20,14 +20,14 @@ Identifiers. ``grid_index(center) -> (i, j)`` with ``i = round(e / stride)``, ``
 ``(utm_epsg, i, j)`` into a non-negative int64 (bit layout in its docstring, reversible by
 :func:`faiss_id_to_grid`).
 
-Streaming (:func:`iter_submaps`). Files are sorted by their header bounds (``indexer.io.las_info``)
-and read in chunks (``indexer.io.iter_las_chunks``) only when the sweep line (rows of submaps in
-increasing northing) reaches them; points outside every submap square of the extent (west, east or
+Streaming (:func:`iter_tiles`). Files are sorted by their header bounds (``indexer.io.las_info``)
+and read in chunks (``indexer.io.iter_las_chunks``) only when the sweep line (rows of tiles in
+increasing northing) reaches them; points outside every tile square of the extent (west, east or
 north of it, or south of the current band) are dropped as they are read. In memory at any time: the
 points of the files that intersect the current band of ``tile_size`` metres, trimmed to the extent's
 width (plus ``tile_size``) and to the band and north of it — bounded by one row of input files times
-the extent's width, whatever the number of rows. A submap straddling several files gets points from
-all of them. With ``adjusted_gps_time=True`` each submap also carries its points' GPS time.
+the extent's width, whatever the number of rows. A tile straddling several files gets points from
+all of them. With ``adjusted_gps_time=True`` each tile also carries its points' GPS time.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ _I_BITS = 24
 _ZONE_SHIFT = _J_BITS + _I_BITS
 
 
-def submap_centers(
+def tile_centers(
     xmin: float,
     ymin: float,
     xmax: float,
@@ -60,7 +60,7 @@ def submap_centers(
     *,
     policy: str = "center",
 ) -> np.ndarray:
-    """(K, 2) float64 submap centres (easting, northing; metres, UTM) on the stride grid for an extent.
+    """(K, 2) float64 tile centres (easting, northing; metres, UTM) on the stride grid for an extent.
 
     Ordered by northing, then easting (row-major, south to north). ``policy`` picks the edge policy
     (see the module docstring).
@@ -108,7 +108,7 @@ def grid_center(i: int, j: int, stride: float = STRIDE_M) -> tuple[float, float]
 
 
 def tile_id(city: str, zone_label: str, e: float, n: float) -> str:
-    """Human-readable submap id, e.g. ``tile_id("calgary", "11N", 702150, 5662311)`` →
+    """Human-readable tile id, e.g. ``tile_id("calgary", "11N", 702150, 5662311)`` →
     ``"calgary-11N-702150-5662311"`` (easting/northing of the centre rounded to whole metres)."""
     return f"{city}-{zone_label}-{int(round(e))}-{int(round(n))}"
 
@@ -155,8 +155,9 @@ def faiss_id_to_grid(fid: int) -> tuple[int | None, int, int]:
 # ------------------------------------------------------------------------------------------ streaming
 
 
-class TiledSubmap(NamedTuple):
-    """One tiled submap: center (2,) float64 metres UTM; points (N, 3) float64 metres UTM;
+class TilePoints(NamedTuple):
+    """One tile's points as the tiler cuts them (before preprocessing; its stored metadata is
+    ``indexer.store.TileRecord``): center (2,) float64 metres UTM; points (N, 3) float64 metres UTM;
     classification (N,) uint8 or None; gps_time (N,) float64 seconds (NaN where a point's source has
     none) or None when no source gives GPS time."""
 
@@ -167,7 +168,7 @@ class TiledSubmap(NamedTuple):
 
 
 @dataclass
-class SkippedSubmap:
+class SkippedTile:
     """A grid centre not yielded: center (e, n) metres; n_points in its square; reason."""
 
     center: tuple[float, float]
@@ -177,11 +178,11 @@ class SkippedSubmap:
 
 @dataclass
 class TilingReport:
-    """What a tiling run did: counts, skipped submaps with reasons, peak buffered points."""
+    """What a tiling run did: counts, skipped tiles with reasons, peak buffered points."""
 
     n_centers: int = 0
     n_yielded: int = 0
-    skipped: list[SkippedSubmap] = field(default_factory=list)
+    skipped: list[SkippedTile] = field(default_factory=list)
     peak_buffer_points: int = 0
     n_files: int = 0
 
@@ -221,7 +222,7 @@ class _Points(NamedTuple):
         return _Points(np.concatenate([p.xyz for p in parts]), cls, gps)
 
 
-def sweep_submaps(
+def sweep_tiles(
     sources: Sequence[ChunkSource],
     *,
     stride: float = STRIDE_M,
@@ -230,13 +231,13 @@ def sweep_submaps(
     policy: str = "center",
     extent: tuple[float, float, float, float] | None = None,
     report: TilingReport | None = None,
-) -> Iterator[TiledSubmap]:
-    """Sweep-line tiler over generic chunk sources (the core of :func:`iter_submaps`).
+) -> Iterator[TilePoints]:
+    """Sweep-line tiler over generic chunk sources (the core of :func:`iter_tiles`).
 
-    Yields submaps row by row (increasing northing, then easting). ``extent`` (xmin, ymin, xmax,
-    ymax; metres) defaults to the union of the sources' bounds; points outside every submap square of
+    Yields tiles row by row (increasing northing, then easting). ``extent`` (xmin, ymin, xmax,
+    ymax; metres) defaults to the union of the sources' bounds; points outside every tile square of
     the extent are dropped as they are read, so the buffer is bounded by the extent's width (not the
-    files'). Submaps with fewer than ``min_points`` points (all classes) are skipped and recorded in
+    files'). Tiles with fewer than ``min_points`` points (all classes) are skipped and recorded in
     ``report``; the finer non-ground threshold is applied by preprocessing (``TooSparse``).
     """
     report = report if report is not None else TilingReport()
@@ -246,7 +247,7 @@ def sweep_submaps(
     if extent is None:
         b = np.array([s.bounds for s in sources], dtype=np.float64)
         extent = (b[:, 0].min(), b[:, 1].min(), b[:, 2].max(), b[:, 3].max())
-    centers = submap_centers(*extent, stride=stride, tile_size=tile_size, policy=policy)
+    centers = tile_centers(*extent, stride=stride, tile_size=tile_size, policy=policy)
     report.n_centers = len(centers)
     if len(centers) == 0:
         return
@@ -289,22 +290,22 @@ def sweep_submaps(
             n = int(z - a)
             if n < min_points:
                 report.skipped.append(
-                    SkippedSubmap((float(c[0]), float(c[1])), n, f"{n} points < min_points {min_points}")
+                    SkippedTile((float(c[0]), float(c[1])), n, f"{n} points < min_points {min_points}")
                 )
                 continue
             report.n_yielded += 1
-            yield TiledSubmap(c.copy(), bxyz[a:z].copy(), None if bcls is None else bcls[a:z].copy(),
+            yield TilePoints(c.copy(), bxyz[a:z].copy(), None if bcls is None else bcls[a:z].copy(),
                               None if bgps is None else bgps[a:z].copy())
 
 
-def submaps_in_memory(
+def tiles_in_memory(
     xyz: np.ndarray,
     classification: np.ndarray | None,
     centers: np.ndarray,
     tile_size: float = TILE_SIZE_M,
 ) -> list[tuple[np.ndarray, np.ndarray | None]]:
     """Reference (non-streaming) cut: for each centre, the points in its closed square (same order
-    as :func:`sweep_submaps` would give after sorting by x). Meant for tests and small data."""
+    as :func:`sweep_tiles` would give after sorting by x). Meant for tests and small data."""
     h = tile_size / 2.0
     out = []
     for c in centers:
@@ -313,7 +314,7 @@ def submaps_in_memory(
     return out
 
 
-def iter_submaps(
+def iter_tiles(
     files: Iterable[str | Path],
     *,
     utm_epsg: int,
@@ -327,13 +328,13 @@ def iter_submaps(
     drop_classes: Iterable[int] = NOISE_CLASSES,
     report: TilingReport | None = None,
     adjusted_gps_time: bool = False,
-) -> Iterator[TiledSubmap]:
-    """Stream 100 m submaps on the UTM grid out of LAS/LAZ ``files`` (any CRS; reprojected to
+) -> Iterator[TilePoints]:
+    """Stream 100 m tiles on the UTM grid out of ALS ``files`` (LAS/LAZ, any CRS; reprojected to
     ``utm_epsg``). ``crs`` is used for files whose header carries none (``MissingCRS`` otherwise).
 
-    Yields :class:`TiledSubmap` ``(center, points, classification, gps_time)`` in metres UTM; skipped
+    Yields :class:`TilePoints` ``(center, points, classification, gps_time)`` in metres UTM; skipped
     centres (too few points) are recorded in ``report``. ``extent`` (UTM metres) restricts the grid.
-    With ``adjusted_gps_time`` each submap carries its points' adjusted standard GPS time (GPS seconds
+    With ``adjusted_gps_time`` each tile carries its points' adjusted standard GPS time (GPS seconds
     − 1e9; NaN for points of files whose header says GPS week time, or without GPS time), else None.
     """
     from indexer.crs import resolve_crs, to_utm
@@ -368,7 +369,7 @@ def iter_submaps(
     if extent is None and data_bounds:
         b = np.array(data_bounds)
         extent = (float(b[:, 0].min()), float(b[:, 1].min()), float(b[:, 2].max()), float(b[:, 3].max()))
-    yield from sweep_submaps(
+    yield from sweep_tiles(
         sources,
         stride=stride,
         tile_size=tile_size,

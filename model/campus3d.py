@@ -11,6 +11,12 @@ file names below from this module. Layout (PointNetVLAD-style, as read by CrossL
     root/umd_evaluation_query.pickle       [ {i: {"query", "northing", "easting", m: [idx in database m]}}, ... ]
     root/<rel_path>                        float64 (4096, 3) raw ``.bin``, C order, coordinates in [-1, 1]
 
+*Submap* is the data set's (and the paper's) word for one sample: an aerial submap is a preprocessed ALS tile, a
+ground submap a preprocessed ground scan, each 4096 points in [-1, 1]. The word stays here, in the writer
+(:mod:`synth.dataset`) and in the network's input contract (:mod:`model.preprocess`) because it is the data set's
+own term and names both kinds; the indexer, the store and the service call the 100 m square a *tile*
+(``DEVELOPERS.md``, Vocabulary).
+
 Northing / easting are metres (UTM). ``agloc dataset`` puts each submap at
 ``rel_path = umd/<seq>/umd_aerial_cloud_20m_100coverage_4096/<name>.bin`` (:data:`SUBMAP_DIR`, the
 CS-Campus3D name, for ground sequences too) and also writes, for people and tools rather than this
@@ -58,8 +64,9 @@ BUILD_JSON = "build.json"
 
 @dataclass
 class SubmapRecord:
-    """One submap: path (absolute), northing / easting (m, UTM), and, for evaluation queries, the
-    stored positives per database index (``{m: [db indices]}``)."""
+    """The reader's record of one data-set submap (the writer's is :class:`synth.dataset.WrittenSubmap`): path
+    (absolute), northing / easting (m, UTM), and, for evaluation queries, the stored positives per database index
+    (``{m: [db indices]}``)."""
 
     path: Path
     northing: float

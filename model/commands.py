@@ -13,6 +13,7 @@ import os
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from model.evaluate import EvalConfig
     from model.train import TrainConfig
 
 
@@ -111,55 +112,82 @@ def run_train(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------------------- eval
 
 
-def _yaw_tta(text: str) -> int:
-    """``--yaw-tta``: an int in 1..:data:`model.pipeline.MAX_YAW_TTA`."""
-    from model.pipeline import MAX_YAW_TTA
-
-    try:
-        r = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if not 1 <= r <= MAX_YAW_TTA:
-        raise argparse.ArgumentTypeError(f"must be between 1 and {MAX_YAW_TTA}, got {r}")
-    return r
-
-
 def configure_eval(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``agloc eval``."""
+    """Arguments of ``agloc eval``: :class:`model.evaluate.EvalConfig`'s fields (validated by it in
+    :func:`run_eval`) and the run controls ``--threads`` and ``--device``."""
     parser.add_argument("model", help="shipped model name, .safetensors path, or 'scancontext' (hand-crafted)")
     parser.add_argument("--data", required=True, help="CS-Campus3D-layout data set root")
+    parser.add_argument("--out", required=True, help="folder for results.json and the PNG figures")
     parser.add_argument("--eval-set", default="heldout",
                         help="'heldout' (default), 'within' (first within-city set) or an index")
-    parser.add_argument("--k", default="auto",
-                        help="ER neighbourhood size, or 'auto': chosen on the within-city set (never the held-out)")
-    parser.add_argument("--k-grid", default="5,10,20,30", help="candidates for --k auto")
+    parser.add_argument("--er-k", "--k", dest="er_k", default="auto",
+                        help="ER's k (neighbourhood size), or 'auto': chosen on the within-city set (never the "
+                             "held-out); --k is the older spelling")
+    parser.add_argument("--er-k-grid", "--k-grid", dest="er_k_grid", default="5,10,20,30",
+                        help="comma-separated candidates for --er-k auto")
     parser.add_argument("--aligned", action="store_true",
                         help="queries in the east/north frame of the data set (default: random seeded yaw)")
     parser.add_argument("--both", action="store_true", help="report unknown-heading and aligned queries")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the query yaws")
-    parser.add_argument("--yaw-tta", type=_yaw_tta, default=1, metavar="R",
+    parser.add_argument("--seed", type=int, default=0, help="seed of the query yaws (>= 0)")
+    parser.add_argument("--yaw-tta", type=int, default=1, metavar="R",
                         help="heading test-time augmentation: embed every query under R rotations about z and keep"
                         " the best-matching one, as /localize?yaw_tta=R does (1 = off, at most 16)")
     parser.add_argument("--no-baselines", action="store_true", help="skip KR / alpha-QE / SuperGlobal / ECN")
     parser.add_argument("--no-handcrafted", action="store_true", help="skip the hand-crafted baseline embedder")
     parser.add_argument("--also-within", action="store_true", help="also evaluate the within-city set(s)")
-    parser.add_argument("--out", required=True, help="folder for results.json and the PNG figures")
+    parser.add_argument("--outside-margin", type=float, default=None, metavar="M",
+                        help="out-of-area split: scans farther than M metres from every indexed submap centre "
+                        "are outside (default 150)")
     parser.add_argument("--write-card", action="store_true",
                         help="write metrics and the radius calibration into the model's JSON card")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--threads", type=_positive_int, default=None,
+                        help="torch (and FAISS) CPU threads for the run, restored after it (default: unchanged)")
     parser.add_argument("--device", default=None, help="embedding device (default: CUDA when available)")
 
 
-def run_eval(args: argparse.Namespace) -> int:
-    """Evaluate and print the table (see :func:`model.evaluate.run_full_eval`)."""
-    _passive_omp()
-    from model.evaluate import run_full_eval
+# EvalConfig field -> the ``agloc eval`` option that sets it (the others are ``--<field with dashes>``)
+_EVAL_OPTION = {"er_k": "--er-k", "er_k_grid": "--er-k-grid", "rotate": "--aligned", "baselines": "--no-baselines",
+                "handcrafted": "--no-handcrafted", "outside_margin_m": "--outside-margin"}
 
-    run_full_eval(args.model, args.data, out_dir=args.out, eval_set=args.eval_set, k=args.k,
-                  k_grid=[int(x) for x in str(args.k_grid).split(",") if x], rotate=not args.aligned,
-                  both=args.both, seed=args.seed, baselines=not args.no_baselines,
-                  handcrafted=not args.no_handcrafted, also_within=args.also_within, write_card=args.write_card,
-                  threads=args.threads, device=args.device, yaw_tta=args.yaw_tta)
+
+def _eval_option(field: object) -> str:
+    return _EVAL_OPTION.get(str(field), "--" + str(field).replace("_", "-"))
+
+
+def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
+    """The :class:`model.evaluate.EvalConfig` of parsed ``agloc eval`` options (pydantic's ``ValidationError``
+    on invalid values; ``--outside-margin`` left out keeps the config's default)."""
+    from model.evaluate import EvalConfig
+
+    margin = {} if args.outside_margin is None else {"outside_margin_m": args.outside_margin}
+    return EvalConfig(eval_set=args.eval_set, er_k=args.er_k, er_k_grid=args.er_k_grid, rotate=not args.aligned,
+                      both=args.both, seed=args.seed, yaw_tta=args.yaw_tta, baselines=not args.no_baselines,
+                      handcrafted=not args.no_handcrafted, also_within=args.also_within,
+                      write_card=args.write_card, **margin)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """Evaluate and print the table (see :func:`model.evaluate.run_full_eval`). Invalid options, or options
+    that do not fit the data set (``--eval-set``, ``--er-k auto``): a message naming the option, exit code 2,
+    nothing written."""
+    import sys
+
+    _passive_omp()
+    from pydantic import ValidationError
+
+    from model.evaluate import ConfigDataError, run_full_eval
+
+    try:
+        config = eval_config_from_args(args)
+    except ValidationError as exc:
+        bad = "; ".join(f"{_eval_option(e['loc'][0] if e['loc'] else '?')}: {e['msg']}" for e in exc.errors())
+        print(f"agloc eval: error: {bad}", file=sys.stderr)
+        return 2
+    try:
+        run_full_eval(args.model, args.data, args.out, config, threads=args.threads, device=args.device)
+    except ConfigDataError as exc:
+        print(f"agloc eval: error: {_eval_option(exc.field)}: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -26,7 +26,8 @@ city's aerial submaps) and one embedder (a trained model or the hand-crafted bas
 * figures: the AR@N curves of every ranking, and recall maps (query positions coloured by the rank of
   their first true match: 1, ≤5, ≤10, ≤15, ≤20, ≤25, >25) for initial vs ER, as the paper's figures.
 
-:func:`run_full_eval` is the CLI: k chosen on the within-city set (never the held-out city), the
+:func:`run_full_eval` is the CLI (what it measures: an :class:`EvalConfig`, recorded in results.json; threads
+and device are run controls): k chosen on the within-city set (never the held-out city), the
 held-out city as the headline (unknown heading, and aligned with ``both``), the hand-crafted embedder
 on the same queries, the within-city set(s), the out-of-area tests (:func:`out_of_area_split`: the
 held-out city with half of its database indexed, scans from the other half; and, with the within-city
@@ -44,9 +45,19 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    ValidatorFunctionWrapHandler,
+    field_validator,
+)
+from pydantic_core import PydanticCustomError
 
 from model.campus3d import Campus3D
 from model.contract import POSITIVE_RADIUS_M
@@ -65,8 +76,17 @@ from model.estimate import (
     fuse_position,
 )
 from model.metrics import mean_average_precision, positives_within, ranking_from_distances, recall_at_n
-from model.pipeline import Candidates, InMemoryDatabase, Pipeline, QueryConfig, embed_rotations, pick_rotation
+from model.pipeline import (
+    MAX_YAW_TTA,
+    Candidates,
+    InMemoryDatabase,
+    Pipeline,
+    QueryConfig,
+    embed_rotations,
+    pick_rotation,
+)
 from model.rerank.er import DEFAULT_K_MAX
+from model.runtime import threads as thread_scope
 
 SHORTLIST: int = QueryConfig.shortlist
 """Rows re-ranked by single-query ER (the pipeline's :attr:`model.pipeline.QueryConfig.shortlist`)."""
@@ -93,6 +113,88 @@ RANK_BINS: tuple[int, ...] = (1, 5, 10, 15, 20, 25)
 OUTSIDE_MARGIN_M: float = 150.0
 """In :func:`out_of_area_split`, a scan lies outside the indexed half when every indexed tile centre is
 farther than this (m); scans with a true match (< 100 m) are in area, those in between are left out."""
+
+EVAL_CONFIG_FORMAT: str = "agloc-eval-config-v1"
+"""``results.json``'s ``config`` block is ``{"format": EVAL_CONFIG_FORMAT, **EvalConfig}``; the version is bumped
+when a field changes meaning."""
+
+EVAL_SET_ALIASES: dict[str, str] = {"held-out": "heldout", "test": "heldout"}
+"""Other spellings :func:`resolve_eval_set` accepts for ``heldout``."""
+
+
+class EvalConfig(BaseModel):
+    """What one ``agloc eval`` measures (its options; :func:`run_full_eval`): the held-out set, ER's ``k``, the
+    query headings, the compared embedders and rankings, the out-of-area geometry, and whether the model card
+    is written. How a call runs is not part of it: ``threads`` (CPU threads) and ``device`` (the embedding
+    device) are :func:`run_full_eval`'s keyword arguments, as for :func:`model.train.train`; neither changes
+    the rankings (issue 13: bit-identical across thread counts), and ``results.json`` records both beside the
+    config (``run``). Checks that need the data set (that an index names a set, that ``er_k="auto"`` finds
+    a within-city set) are :func:`run_full_eval`'s, before it writes anything."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    eval_set: Literal["heldout", "within"] | Annotated[int, Field(ge=0)] = Field(
+        "heldout", description="the headline set: 'heldout' (the first set named held-out, else the last), "
+        "'within' (the first within-city set) or a set index (a digit string is read as one)")
+    er_k: Literal["auto"] | Annotated[int, Field(ge=1)] = Field(
+        "auto", description="ER neighbourhood size k (database submaps), or 'auto': the best of er_k_grid on the "
+        "first within-city set (never the held-out city)")
+    er_k_grid: tuple[Annotated[int, Field(ge=1)], ...] = Field(
+        (5, 10, 20, 30), min_length=1, description="candidate k for er_k='auto' (database submaps; a "
+        "comma-separated string is accepted)")
+    rotate: bool = Field(True, description="queries rotated about z by seeded random yaws (unknown heading); "
+                         "False: left in the data set's east/north frame (aligned)")
+    both: bool = Field(False, description="the held-out set with unknown heading and aligned (the k choice and "
+                       "the within-city runs keep `rotate`)")
+    seed: int = Field(0, ge=0, description="seed of the query yaws")
+    yaw_tta: int = Field(1, ge=1, le=MAX_YAW_TTA, description="heading test-time augmentation: each query embedded "
+                         "under this many rotations about z, the best-matching kept (1 = off; /localize?yaw_tta)")
+    baselines: bool = Field(True, description="also rank with k-reciprocal, alpha-QE, SuperGlobal and ECN")
+    handcrafted: bool = Field(True, description="also evaluate the hand-crafted embedder on the held-out queries")
+    also_within: bool = Field(False, description="also evaluate the within-city set(s), and the out-of-area test "
+                              "of held-out scans against the first one's database")
+    outside_margin_m: float = Field(OUTSIDE_MARGIN_M, gt=0, description="out-of-area split (m): a scan is outside "
+                                    "the indexed half when every indexed submap centre is farther than this")
+    write_card: bool = Field(False, description="write the metrics and the calibration into the model's JSON card")
+
+    @field_validator("eval_set", mode="before")
+    @classmethod
+    def _eval_set_spelling(cls, v: Any) -> Any:
+        """The other spellings of ``heldout``; a digit string as an index."""
+        if isinstance(v, str):
+            v = EVAL_SET_ALIASES.get(v, v)
+            return int(v) if v.isdigit() else v
+        return v
+
+    @field_validator("eval_set", "er_k", mode="wrap")
+    @classmethod
+    def _one_message(cls, v: Any, handler: ValidatorFunctionWrapHandler, info: ValidationInfo) -> Any:
+        """One error per field for the word-or-number fields (not one per member of the union)."""
+        try:
+            return handler(v)
+        except ValidationError:
+            want = "'heldout', 'within' or a set index >= 0" if info.field_name == "eval_set" else \
+                "'auto' or an integer >= 1"
+            raise PydanticCustomError("word_or_number", "must be {want}, got {got}",
+                                      {"want": want, "got": repr(v)}) from None
+
+    @field_validator("er_k_grid", mode="before")
+    @classmethod
+    def _grid_from_text(cls, v: Any) -> Any:
+        """Accept ``"5,10,20"`` (the CLI's spelling) as well as a sequence."""
+        return [x.strip() for x in v.split(",") if x.strip()] if isinstance(v, str) else v
+
+    def recorded(self) -> dict[str, Any]:
+        """The ``config`` block of ``results.json``: ``{"format": EVAL_CONFIG_FORMAT, **fields}`` (JSON types)."""
+        return {"format": EVAL_CONFIG_FORMAT, **self.model_dump(mode="json")}
+
+    @classmethod
+    def from_recorded(cls, block: dict[str, Any]) -> EvalConfig:
+        """The config of a ``results.json`` ``config`` block (``ValueError`` on another format version)."""
+        d = dict(block)
+        if d.pop("format", None) != EVAL_CONFIG_FORMAT:
+            raise ValueError(f"not an {EVAL_CONFIG_FORMAT} block")
+        return cls.model_validate(d)
 
 
 # ------------------------------------------------------------------------------------ data sets
@@ -637,9 +739,10 @@ def _ratio_scores(ratios: np.ndarray) -> np.ndarray:
 
 def out_of_area_figures(embedder: Any, data_root: str | Path, test_idx: int, head: dict[str, Any],
                         max_ratio: float | None, *, k: int, seed: int = 0, cache: dict[Any, Any] | None = None,
-                        other_city: int | None = None, yaw_tta: int = 1) -> dict[str, Any]:
+                        other_city: int | None = None, yaw_tta: int = 1,
+                        margin_m: float = OUTSIDE_MARGIN_M) -> dict[str, Any]:
     """The out-of-area test's figures under the calibrated ``max_ratio``: on :func:`out_of_area_split` of
-    the held-out set (``split``) and, with ``other_city``, held-out scans against that city's database
+    the held-out set (``split``, outside = farther than ``margin_m`` m) and, with ``other_city``, held-out scans against that city's database
     (``other_city``: in-area = the held-out run ``head``); each with the fusion confidence alone for
     comparison (``*_fusion_only``)."""
     out: dict[str, Any] = {"statistic": "density_ratio (model.estimate): query's k-th cosine distance / median "
@@ -647,7 +750,8 @@ def out_of_area_figures(embedder: Any, data_root: str | Path, test_idx: int, hea
                            "k": DEFAULT_DENSITY_K, "max_density_ratio": max_ratio, "keep": AREA_TEST_KEEP,
                            "calibrated_on": f"{head['eval_set_name']}, {head['heading']}: rank-1 correct queries",
                            "n_rank1_correct": int(np.sum(head["per_query"]["rank1_correct"]))}
-    sp = out_of_area_split(embedder, data_root, test_idx, k=k, seed=seed, cache=cache, yaw_tta=yaw_tta)
+    sp = out_of_area_split(embedder, data_root, test_idx, k=k, seed=seed, margin_m=margin_m, cache=cache,
+                           yaw_tta=yaw_tta)
     ins, outs = sp["inside"], sp["outside"]
     c_in = capped_confidences(ins["confidence"], ins["density_ratio"], max_ratio)
     c_out = capped_confidences(outs["confidence"], outs["density_ratio"], max_ratio)
@@ -831,79 +935,93 @@ def _compact(result: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def run_full_eval(
-    model: str,
-    data_root: str | Path,
-    *,
-    out_dir: str | Path,
-    eval_set: str | int = "heldout",
-    k: str | int = "auto",
-    k_grid: list[int] | None = None,
-    rotate: bool = True,
-    both: bool = False,
-    seed: int = 0,
-    baselines: bool = True,
-    handcrafted: bool = True,
-    also_within: bool = False,
-    write_card: bool = False,
-    threads: int | None = None,
-    device: str | None = None,
-    yaw_tta: int = 1,
-) -> dict[str, Any]:
-    """The ``agloc eval`` pipeline (module docstring); prints the tables, writes ``results.json``.
-    ``yaw_tta``: heading test-time augmentation of every query (1 = off; validated as the service does)."""
-    from model.pipeline import MAX_YAW_TTA, LocalizeParameterError
+def run_full_eval(model: str, data_root: str | Path, out_dir: str | Path, config: EvalConfig, *,
+                  threads: int | None = None, device: str | None = None) -> dict[str, Any]:
+    """The ``agloc eval`` pipeline (module docstring) that ``config`` describes: prints the tables, writes
+    ``results.json`` (with ``config``, :meth:`EvalConfig.recorded`, and ``run``: the threads and device the
+    call ran with), ``table.txt``, the per-run JSON and figures into ``out_dir``, and with
+    ``config.write_card`` the model card. Run controls, not part of the config: ``threads``, torch (and
+    FAISS) CPU threads for the call (:func:`model.runtime.threads`: restored on return, even on an error;
+    None: unchanged); ``device``, the embedding device (None: CUDA when available). A config that does not
+    fit the data set (a set index beyond its sets, ``er_k="auto"`` without a within-city set) raises
+    :class:`ConfigDataError` (a ``ValueError``) before anything is written."""
+    if not isinstance(config, EvalConfig):
+        raise TypeError(f"config must be an EvalConfig, got {type(config).__name__}")
+    with thread_scope(threads) as counts:
+        return _full_eval(model, data_root, Path(out_dir), config, counts.torch, device)
 
-    if not 1 <= int(yaw_tta) <= MAX_YAW_TTA:
-        raise LocalizeParameterError(f"yaw_tta must be between 1 and {MAX_YAW_TTA}, got {yaw_tta}")
-    import torch
 
-    from model.embed import Embedder, load_any
+class ConfigDataError(ValueError):
+    """An :class:`EvalConfig` field that does not fit the data set; ``field`` names it."""
 
-    if threads:
-        torch.set_num_threads(int(threads))
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    emb = load_any(model, device=device)
-    cache: dict[Any, Any] = {}
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+def resolve_sets(data_root: str | Path, config: EvalConfig) -> tuple[Campus3D, int, list[str], list[int]]:
+    """``(data set, held-out set index, set names, within-city set indices other than it)`` of ``config`` on
+    ``data_root``; :class:`ConfigDataError` when ``eval_set`` names no set or ``er_k="auto"`` has no
+    within-city set to choose on."""
     ds = Campus3D(data_root)
-    cache[("ds", str(data_root))] = ds
     n = len(ds.eval_sets)
-    test_idx = resolve_eval_set(data_root, eval_set, n)
+    try:
+        test_idx = resolve_eval_set(data_root, config.eval_set, n)
+    except ValueError as exc:
+        raise ConfigDataError("eval_set", str(exc)) from None
     names = set_names(data_root, n)
     within = [i for i, nm in enumerate(names) if "within-city" in nm and i != test_idx]
+    if config.er_k == "auto" and not within:
+        raise ConfigDataError("er_k", "'auto' needs a within-city evaluation set besides the held-out one "
+                              "(give k)")
+    return ds, test_idx, names, within
+
+
+def _full_eval(model: str, data_root: str | Path, out: Path, config: EvalConfig, n_threads: int,
+               device: str | None) -> dict[str, Any]:
+    """:func:`run_full_eval` inside its thread setting (``n_threads`` torch threads in effect)."""
+    from model.embed import Embedder, load_any
+
+    c = config
+    ds, test_idx, names, within = resolve_sets(data_root, c)
+    cache: dict[Any, Any] = {("ds", str(data_root)): ds}
+    emb = load_any(model, device=device)
+    out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {"model": str(model), "embedder": emb.name, "model_hash": emb.model_hash,
-                               "data_root": str(data_root), "test_set": names[test_idx], "seed": seed,
-                               "yaw_tta": int(yaw_tta)}
+                               "data_root": str(data_root), "test_set": names[test_idx], "seed": c.seed,
+                               "yaw_tta": c.yaw_tta}
     t_all = time.time()
-    if str(k) == "auto":
-        summary["k_selection"] = _select_k_on_within(emb, data_root, names, within, k_grid, rotate, seed, cache,
-                                                     yaw_tta)
+    if c.er_k == "auto":
+        summary["k_selection"] = _select_k_on_within(emb, data_root, names, within, list(c.er_k_grid), c.rotate,
+                                                     c.seed, cache, c.yaw_tta)
         k_val = summary["k_selection"]["k"]
     else:
-        k_val = int(k)
+        k_val = int(c.er_k)
     summary["k"] = k_val
-    variants = [rotate] if not both else [True, False]
-    runs, tables = _heldout_runs(emb, data_root, names[test_idx], test_idx, k_val, variants, seed=seed, out=out,
-                                 baselines=baselines, handcrafted=handcrafted, cache=cache, yaw_tta=yaw_tta)
-    if also_within:
+    variants = [c.rotate] if not c.both else [True, False]
+    runs, tables = _heldout_runs(emb, data_root, names[test_idx], test_idx, k_val, variants, seed=c.seed, out=out,
+                                 baselines=c.baselines, handcrafted=c.handcrafted, cache=cache, yaw_tta=c.yaw_tta)
+    if c.also_within:
         for i in within:
-            r = evaluate(emb, data_root, eval_set=i, k=k_val, rotate_queries=rotate, seed=seed, out_dir=out,
-                         baselines=baselines, cache=cache, tag=f"within{i}_{'unknown_heading' if rotate else 'aligned'}",
-                         yaw_tta=yaw_tta)
+            r = evaluate(emb, data_root, eval_set=i, k=k_val, rotate_queries=c.rotate, seed=c.seed, out_dir=out,
+                         baselines=c.baselines, cache=cache,
+                         tag=f"within{i}_{'unknown_heading' if c.rotate else 'aligned'}", yaw_tta=c.yaw_tta)
             runs[f"within{i}"] = r
             tables.append(_run_table(names[i], r, k_val, result_rows(r)))
     head = runs[f"heldout_{'unknown_heading' if variants[0] else 'aligned'}"]
     summary["out_of_area"], summary["calibration"] = _calibrate(
-        emb, data_root, test_idx, runs, head, k=k_val, seed=seed, cache=cache, out=out,
-        other_city=within[0] if also_within and within else None, yaw_tta=yaw_tta)
+        emb, data_root, test_idx, runs, head, k=k_val, seed=c.seed, cache=cache, out=out,
+        other_city=within[0] if c.also_within and within else None, yaw_tta=c.yaw_tta,
+        margin_m=c.outside_margin_m)
     summary["runs"] = {name: _compact(r) for name, r in runs.items()}
+    summary["config"] = c.recorded()
+    summary["run"] = {"threads": n_threads, "device": str(getattr(emb, "device", "cpu"))}
     summary["seconds"] = round(time.time() - t_all, 1)
     (out / "results.json").write_text(json.dumps(summary, indent=1) + "\n")
     text = _report_text(tables, head["estimate"], summary["calibration"], summary["out_of_area"])
     (out / "table.txt").write_text(text + "\n")
     print(text)
-    if write_card and isinstance(emb, Embedder):
+    if c.write_card and isinstance(emb, Embedder):
         _write_card_metrics(model, runs, summary)
     return summary
 
@@ -911,10 +1029,10 @@ def run_full_eval(
 def _select_k_on_within(emb: Any, data_root: str | Path, names: list[str], within: list[int],
                         k_grid: list[int] | None, rotate: bool, seed: int, cache: dict[Any, Any],
                         yaw_tta: int = 1) -> dict[str, Any]:
-    """``--k auto``: the ER ``k`` chosen on the first within-city set (never the held-out city); prints
+    """``--er-k auto``: the ER ``k`` chosen on the first within-city set (never the held-out city); prints
     the grid and returns the summary's ``k_selection`` (set, criterion, ``k``, table)."""
     if not within:
-        raise ValueError("--k auto needs a within-city evaluation set (pass --k)")
+        raise ValueError("--er-k auto needs a within-city evaluation set (pass --er-k)")
     k_val, k_table = select_k(emb, data_root, k_grid or [5, 10, 20, 30], eval_set=within[0],
                               rotate_queries=rotate, seed=seed, cache=cache, yaw_tta=yaw_tta)
     print(f"k chosen on {names[within[0]]}: {k_val}")
@@ -958,17 +1076,18 @@ def _run_table(set_name: str, r: dict[str, Any], k_val: int, rows: list[tuple[st
 
 def _calibrate(emb: Any, data_root: str | Path, test_idx: int, runs: dict[str, Any], head: dict[str, Any], *,
                k: int, seed: int, cache: dict[Any, Any], out: Path,
-               other_city: int | None, yaw_tta: int = 1) -> tuple[dict[str, Any], dict[str, Any]]:
+               other_city: int | None, yaw_tta: int = 1,
+               margin_m: float = OUTSIDE_MARGIN_M) -> tuple[dict[str, Any], dict[str, Any]]:
     """Area test calibrated on ``head`` (the first held-out run) and applied to the embedder's runs (their
-    ``<tag>.json`` rewritten), the out-of-area figures and the radius calibration (with a within-city
-    cross-check when a within run exists); returns ``(out_of_area, calibration)``."""
+    ``<tag>.json`` rewritten), the out-of-area figures (split margin ``margin_m``, m) and the radius
+    calibration (with a within-city cross-check when a within run exists); returns ``(out_of_area, calibration)``."""
     est = head["estimate"]
     max_ratio = calibrate_area_test(_per_query_ratios(head), np.asarray(head["per_query"]["rank1_correct"], bool))
     for name, r in runs.items():
         if not name.endswith("handcrafted"):  # the threshold belongs to the evaluated embedder
             apply_area_test(r, max_ratio, out)
     area = out_of_area_figures(emb, data_root, test_idx, head, max_ratio, k=k, seed=seed, cache=cache,
-                               other_city=other_city, yaw_tta=yaw_tta)
+                               other_city=other_city, yaw_tta=yaw_tta, margin_m=margin_m)
     calibration: dict[str, Any] = {
         "radius_m_90": round(float(est["radius_m_90"]), 2), "coverage": est["coverage_at_radius"],
         "n_queries": head["n_queries"], "eval_set": head["eval_set_name"], "heading": head["heading"],
@@ -1007,7 +1126,7 @@ def _report_text(tables: list[str], est: dict[str, Any], c: dict[str, Any], area
 
 
 def _write_card_metrics(model: str, runs: dict[str, Any], summary: dict[str, Any]) -> None:
-    """Write the runs' metrics, the calibration and (``--k auto``) the chosen ER ``k`` into the model
+    """Write the runs' metrics, the calibration and (``--er-k auto``) the chosen ER ``k`` into the model
     card beside the weights ``model`` resolves to."""
     from model.embed import resolve_weights
 

@@ -46,6 +46,7 @@ Defaults live in :class:`QueryConfig` (one place); calibration in :class:`model.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -180,9 +181,9 @@ class QueryDatabase(Protocol):
         """``(M, C)`` float32 L2-normalised descriptors (computed once)."""
         ...
 
-    def search(self, query: np.ndarray, k: int, *, rows_allowed: np.ndarray | None = None
+    def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
-        """``query (Q, C)`` -> ``(distances, rows)``, both ``(Q, k)``: cosine distance ascending, rows
+        """``query (Q, C)`` -> ``(distances, rows)``, both ``(Q, n)``: cosine distance ascending, rows
         int64, padded with +inf / -1."""
         ...
 
@@ -195,7 +196,7 @@ class QueryDatabase(Protocol):
         ...
 
     def tiles_by_rows(self, rows: Sequence[int]) -> list[Any]:
-        """Tile records (with ``row``, ``easting``, ``northing``) in the given order."""
+        """Tile records (with ``row``, ``easting``, ``northing``: :class:`TileRef` or more) in the given order."""
         ...
 
     def raster_window(self, bounds: tuple[float, float, float, float], res: float, band: str) -> MapWindow | None:
@@ -215,7 +216,9 @@ class DenseDatabase(Protocol):
 
 @dataclass(frozen=True)
 class TileRef:
-    """A tile of an :class:`InMemoryDatabase`: its row and centre (metres)."""
+    """A tile as the pipeline reads it from :meth:`QueryDatabase.tiles_by_rows`: its row and centre (metres). An
+    :class:`InMemoryDatabase` answers with these; a store answers with its full ``indexer.store.TileRecord``
+    (which has the same fields; ``model`` cannot import it)."""
 
     row: int
     easting: float
@@ -261,9 +264,9 @@ class InMemoryDatabase:
     def similarities(self, query: np.ndarray) -> np.ndarray:
         return np.asarray(query, np.float32) @ self.descriptors.T
 
-    def search(self, query: np.ndarray, k: int, *, rows_allowed: np.ndarray | None = None
+    def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
-        return dense_search(self.similarities(np.atleast_2d(query)), k, rows_allowed)
+        return dense_search(self.similarities(np.atleast_2d(query)), n, rows_allowed)
 
     def to_xy(self, lon: float, lat: float) -> tuple[float, float]:
         if self._to_xy is None:
@@ -282,20 +285,20 @@ class InMemoryDatabase:
         return self._ndsm(bounds, res) if self._ndsm is not None and band == "ndsm" else None
 
 
-def dense_search(sims: np.ndarray, k: int, rows_allowed: np.ndarray | None = None
+def dense_search(sims: np.ndarray, n: int, rows_allowed: np.ndarray | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Top-``k`` of ``sims (Q, M)`` (ties by row) as ``(cosine distances, rows)``, both ``(Q, k)``,
+    """Top-``n`` of ``sims (Q, M)`` (ties by row) as ``(cosine distances, rows)``, both ``(Q, n)``,
     padded with +inf / -1; ``rows_allowed``: only those rows compete."""
     q, m = sims.shape
-    k = max(int(k), 0)
+    n = max(int(n), 0)
     s = np.asarray(sims, np.float64)
     if rows_allowed is not None:
         mask = np.zeros(m, bool)
         mask[np.asarray(rows_allowed, np.int64)] = True
         s = np.where(mask[None], s, -np.inf)
-    order = np.argsort(-s, axis=1, kind="stable")[:, :k]
-    dist = np.full((q, k), np.inf, np.float32)
-    rows = np.full((q, k), -1, np.int64)
+    order = np.argsort(-s, axis=1, kind="stable")[:, :n]
+    dist = np.full((q, n), np.inf, np.float32)
+    rows = np.full((q, n), -1, np.int64)
     kk = order.shape[1]
     picked = np.take_along_axis(s, order, axis=1)
     ok = np.isfinite(picked)
@@ -402,6 +405,18 @@ class QueryResult:
 Verifier = Callable[["QueryDatabase", Query, Candidates, QueryConfig, "GeoPrior | None"], Candidates]
 """The verification stage: ``(database, query with its full-resolution xyz, re-ranked shortlist, resolved
 config, prior) ->`` the shortlist with ``verification`` set (which re-orders it); the estimate follows."""
+
+
+def map_threads(fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
+    """``[fn(x) for x in items]`` on up to ``os.cpu_count()`` threads (the per-scan stages of a batch:
+    numpy, SciPy's FFT and the registration release the GIL); results and the first exception in input
+    order, as the loop would give them."""
+    if len(items) < 2:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=min(len(items), os.cpu_count() or 1)) as pool:
+        return list(pool.map(fn, items))
 
 
 def _ms(t0: float) -> float:
@@ -747,8 +762,9 @@ class Pipeline:
         timing["estimate"] = _ms(t0)
         if self.verify is not None and config.verify and queries is not None:
             t0 = time.perf_counter()
-            cands = [self.verify(self.db, q, c, config, prior) if len(c.rows) else c
-                     for q, c in zip(queries, cands, strict=True)]
+            verify = self.verify
+            cands = map_threads(lambda qc: verify(self.db, qc[0], qc[1], config, prior) if len(qc[1].rows) else qc[1],
+                                list(zip(queries, cands, strict=True)))
             timing["verify"] = _ms(t0)
         return list(zip(cands, ests, strict=True))
 
@@ -776,8 +792,7 @@ class Pipeline:
         their sum, ``batch_total`` the whole call."""
         t_total = time.perf_counter()
         cfg = self.resolve(config)
-        for q in queries:
-            preprocess(q)
+        map_threads(preprocess, queries)
         if not queries:
             return []
         shared: dict[str, float] = {}

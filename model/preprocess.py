@@ -88,7 +88,8 @@ class CSFParams:
 
 @dataclass
 class Submap:
-    """One preprocessed submap.
+    """One preprocessed submap: the network's input made from an ALS tile or a ground scan (*submap* is the
+    paper's word for either; the indexer and the store call the 100 m square a *tile*, ``DEVELOPERS.md``).
 
     points: (n_points, 3) float32 in [-1, 1], normalised (see module docstring); rows beyond
     ``n_real`` repeat real points. n_input: points given. n_nonground: usable non-ground points in

@@ -32,7 +32,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str, str, str]] = [
     (("model", "info"), "model.commands", "configure_info", "run_info",
      "print a network configuration and its parameter count"),
     (("index",), "indexer.index_commands", "configure_index", "run_index",
-     "index ALS tiles (LAS/LAZ/COPC) into a geo-tagged store"),
+     "cut ALS files (LAS/LAZ/COPC) into tiles and index them into a geo-tagged store"),
     (("verify",), "indexer.index_commands", "configure_verify", "run_verify",
      "check a store's files against its manifest"),
     (("catalog", "build"), "indexer.catalog_commands", "configure_build", "run_build",

@@ -75,7 +75,8 @@ def configure_localize(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--url", help=f"service URL (default: AGLOC_URL, else {DEFAULT_URL})")
     parser.add_argument("--top-k", type=int, default=5)
     parser.add_argument("--rerank", default="er", help="er (default), none, alpha_qe, superglobal")
-    parser.add_argument("--k", type=int, help="ER neighbourhood (default: the store's)")
+    parser.add_argument("--er-k", type=int, help="ER's k, the Expanded Reciprocal neighbourhood size (the API's k;"
+                        " default: the store's)")
     parser.add_argument("--prior", nargs=3, type=float, metavar=("LAT", "LON", "RADIUS_M"), help="search only near here")
     parser.add_argument("--batch", action="store_true", help="send all scans in one /localize/batch (re-ranked jointly)")
     parser.add_argument("--no-verify", action="store_true", help="retrieval only: no registration, no pose")
@@ -127,8 +128,8 @@ def run_localize(args: argparse.Namespace) -> int:
         print(f"agloc localize: error: invalid settings: {exc}", file=sys.stderr)
         return 2
     params: dict[str, Any] = {"top_k": args.top_k, "rerank": args.rerank, "verify": not args.no_verify}
-    if args.k is not None:
-        params["k"] = args.k
+    if args.er_k is not None:
+        params["k"] = args.er_k  # the HTTP name of ER's k
     if args.prior:
         params.update(prior_lat=args.prior[0], prior_lon=args.prior[1], prior_radius_m=args.prior[2])
     headers = {"X-API-Key": client_settings.api_key} if client_settings.api_key else {}

@@ -107,7 +107,8 @@ def localize_params(
     request: Request,
     top_k: int = Query(10, ge=1, le=100, description="matches returned"),
     rerank: RerankMethod = Query(RerankMethod.er, description="re-ranking method"),
-    k: int | None = Query(None, ge=1, le=10000, description="ER neighbourhood (default: the store's; at most its K_max)"),
+    k: int | None = Query(None, ge=1, le=10000, description="ER's k, the Expanded Reciprocal neighbourhood size (er_k;"
+                          " not top_k; default: the store's; at most its graph's K_max)"),
     prior_lat: float | None = Query(None, ge=-90, le=90, description="prior latitude, WGS84 degrees"),
     prior_lon: float | None = Query(None, ge=-180, le=180, description="prior longitude, WGS84 degrees"),
     prior_radius_m: float | None = Query(None, gt=0, le=1e6, description="prior radius, metres; up to"
@@ -122,10 +123,10 @@ def localize_params(
 ) -> dict[str, Any]:
     """The query parameters /localize and /localize/batch share, checked against the loaded store."""
     prior = _prior(prior_lat, prior_lon, prior_radius_m)
-    res.localizer.check_params(top_k, rerank.value, k)
+    res.localizer.check_params(top_k, rerank.value, k)  # the HTTP name k is ER's k, er_k in Python
     tta = int(request.app.state.settings.yaw_tta if yaw_tta is None else yaw_tta)
-    return {"top_k": top_k, "rerank": rerank.value, "k": k, "prior": prior, "verify": verify, "verify_top": verify_top,
-            "yaw_tta": tta}
+    return {"top_k": top_k, "rerank": rerank.value, "er_k": k, "prior": prior, "verify": verify,
+            "verify_top": verify_top, "yaw_tta": tta}
 
 
 SCAN_POINTS_QUERY = Query(0, ge=0, le=MAX_SCAN_POINTS, description="with a pose: also answer up to this many of the"

@@ -127,7 +127,7 @@ class LocalizeResponse(BaseModel):
         " and batch_total is the whole batch's time",
     )
     rerank: str
-    k: int | None = Field(None, description="ER neighbourhood used")
+    k: int | None = Field(None, description="ER's k used, the Expanded Reciprocal neighbourhood size (er_k)")
     pose_points: list[list[float]] | None = Field(
         None, description="only with scan_points > 0 and a pose: up to scan_points of the scan's structure points"
         " (the cells the registration aligns: 1.5-40 m above the scan's ground, within 60 m) placed at the pose,"

@@ -22,7 +22,7 @@ def _datetime(date: str | None) -> str | None:
 
 
 def tile_item(tile: Any, *, epsg: int, utm_zone: str, city: str, base_url: str) -> dict[str, Any]:
-    """One :class:`indexer.store.Tile` as a STAC Item dict. base_url: the service root (for links)."""
+    """One :class:`indexer.store.TileRecord` as a STAC Item dict. base_url: the service root (for links)."""
     ring = [[float(lon), float(lat)] for lon, lat in tile.polygon_wgs84]
     lons = [p[0] for p in ring]
     lats = [p[1] for p in ring]

@@ -1,7 +1,7 @@
 """Synthetic paired aerial–ground data: the project's tools that make what real data cannot give here.
 
 - :mod:`synth.city` — the procedural city simulator (``agloc synth``): plan → meshes → ray-cast ALS
-  LAZ tiles + ground LiDAR scans with true poses.
+  files (LAZ) + ground LiDAR scans with true poses.
 - :mod:`synth.dataset` — the data-set writer (``agloc dataset``): synthetic cities → the
   CS-Campus3D-layout training / evaluation set that :mod:`model.campus3d` reads.
 

@@ -4,7 +4,7 @@ Input: synthetic-city directories (``agloc synth`` output, laid out as :mod:`syn
 read: ``city.json``, ``als/*.laz``, ``ground/poses.csv`` and the ground scans ``ground/<traj>/<scan>.ply``.
 
 Preprocessing is :func:`model.preprocess.preprocess_submap`, exactly as the indexer and the service
-use it: ALS database submaps on the UTM grid (:func:`indexer.tiling.iter_submaps`) with the
+use it: ALS database submaps on the UTM grid (:func:`indexer.tiling.iter_tiles`) with the
 ``classification`` ground method (synthetic ALS is classified); ground submaps with ``fast`` (the
 service's query method), centred on the sensor, cropped to the same 100 m square. Ground scans are
 rotated by their pose yaw into the east/north frame (``rotate_to_enu``), like CS-Campus3D, whose
@@ -119,8 +119,9 @@ class DatasetConfig(BaseModel):
 
 
 @dataclass
-class SubmapEntry:
-    """One written submap: rel_path (from out_dir), northing/easting (m, UTM), city, kind
+class WrittenSubmap:
+    """The writer's record of one data-set submap it wrote (the reader's is
+    :class:`model.campus3d.SubmapRecord`): rel_path (from out_dir), northing/easting (m, UTM), city, kind
     (``"aerial"`` | ``"ground"``), trajectory (ground only), n_real, n_nonground, ground_z (m)."""
 
     rel_path: str
@@ -140,8 +141,8 @@ class CityResult:
 
     name: str
     seed: int | None
-    aerial: list[SubmapEntry] = field(default_factory=list)
-    ground: list[SubmapEntry] = field(default_factory=list)
+    aerial: list[WrittenSubmap] = field(default_factory=list)
+    ground: list[WrittenSubmap] = field(default_factory=list)
     skipped_aerial: list[dict] = field(default_factory=list)
     skipped_ground: list[dict] = field(default_factory=list)
 
@@ -230,7 +231,7 @@ def _rel(seq: str, name: str) -> str:
 def _aerial_jobs(city_dir: Path, name: str, out_dir: Path, cfg: DatasetConfig, result: CityResult
                  ) -> Iterator[dict]:
     from indexer.crs import utm_zone_label
-    from indexer.tiling import TilingReport, iter_submaps, tile_id
+    from indexer.tiling import TilingReport, iter_tiles, tile_id
 
     info = read_city_json(city_dir)
     epsg = int(info.get("utm_epsg") or info.get("epsg") or 32611)  # the UTM zone the tiles are cut in
@@ -238,7 +239,7 @@ def _aerial_jobs(city_dir: Path, name: str, out_dir: Path, cfg: DatasetConfig, r
     report = TilingReport()
     zone = utm_zone_label(epsg)
     seq = f"{name}_aerial"
-    for sm in iter_submaps(
+    for sm in iter_tiles(
         files, utm_epsg=epsg, stride=cfg.stride, tile_size=cfg.tile_size, min_points=cfg.min_points,
         policy=cfg.edge_policy, report=report,
     ):
@@ -292,7 +293,7 @@ def _process_city(
             lst = result.skipped_aerial if job["kind"] == "aerial" else result.skipped_ground
             lst.append({"id": job["id"], "reason": res["skipped"]})
             return
-        entry = SubmapEntry(
+        entry = WrittenSubmap(
             rel_path=job["rel_path"], northing=job["northing"], easting=job["easting"], city=name,
             kind=job["kind"], trajectory=job.get("trajectory", ""), n_real=res["n_real"],
             n_nonground=res["n_nonground"], ground_z=res["ground_z"],
@@ -310,8 +311,8 @@ def _process_city(
     return result
 
 
-def _write_sequence_csvs(out_dir: Path, entries: list[SubmapEntry]) -> None:
-    by_seq: dict[str, list[SubmapEntry]] = {}
+def _write_sequence_csvs(out_dir: Path, entries: list[WrittenSubmap]) -> None:
+    by_seq: dict[str, list[WrittenSubmap]] = {}
     for e in entries:
         by_seq.setdefault(e.rel_path.split("/")[1], []).append(e)
     for seq, es in by_seq.items():
@@ -334,7 +335,7 @@ def _write_sequence_csvs(out_dir: Path, entries: list[SubmapEntry]) -> None:
 
 
 def training_catalog(
-    entries: list[SubmapEntry], positive_radius: float, negative_radius: float, *, write_negatives: bool = True
+    entries: list[WrittenSubmap], positive_radius: float, negative_radius: float, *, write_negatives: bool = True
 ) -> dict[int, dict]:
     """PointNetVLAD/CS-Campus3D training catalogue over ``entries`` (aerial first, then ground)."""
     xy = np.array([[e.northing, e.easting] for e in entries], dtype=np.float64).reshape(-1, 2)
@@ -360,7 +361,7 @@ def training_catalog(
 
 
 def evaluation_catalogs(
-    sets: list[tuple[list[SubmapEntry], list[SubmapEntry]]], positive_radius: float
+    sets: list[tuple[list[WrittenSubmap], list[WrittenSubmap]]], positive_radius: float
 ) -> tuple[list[dict[int, dict]], list[dict[int, dict]]]:
     """(databases, query sets) for evaluation sets ``[(aerial database, ground queries), ...]``."""
     databases: list[dict[int, dict]] = []
@@ -434,7 +435,7 @@ def build_dataset(
 def _write_summary(
     out: Path, params: dict, train_results: list[CityResult], test_results: list[CityResult],
     splits: dict[str, dict[str, list[str]]], training: dict[str, int],
-    eval_sets: list[tuple[str, list[SubmapEntry], list[SubmapEntry]]], queries: list[dict[int, dict]],
+    eval_sets: list[tuple[str, list[WrittenSubmap], list[WrittenSubmap]]], queries: list[dict[int, dict]],
 ) -> dict:
     """Write ``out/build.json`` (parameters, per-city counts, training counts, evaluation sets); returns it."""
     summary = {
@@ -495,9 +496,9 @@ def _process_cities(
 
 def _evaluation_sets(
     train_results: list[CityResult], test_results: list[CityResult], splits: dict[str, dict[str, list[str]]]
-) -> list[tuple[str, list[SubmapEntry], list[SubmapEntry]]]:
+) -> list[tuple[str, list[WrittenSubmap], list[WrittenSubmap]]]:
     """``[(name, aerial database, ground queries), ...]``: within-city test trajectories, then held-out cities."""
-    eval_sets: list[tuple[str, list[SubmapEntry], list[SubmapEntry]]] = []
+    eval_sets: list[tuple[str, list[WrittenSubmap], list[WrittenSubmap]]] = []
     for r in train_results:
         qs = [e for e in r.ground if e.trajectory in splits[r.name]["test"]]
         if qs:
@@ -519,6 +520,6 @@ def _city_summary(r: CityResult, role: str, splits: dict[str, dict[str, list[str
 def _json_default(o: object) -> object:
     if isinstance(o, np.generic):
         return o.item()
-    if isinstance(o, SubmapEntry):
+    if isinstance(o, WrittenSubmap):
         return asdict(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -3,9 +3,9 @@ deterministic :class:`model.handcrafted.HandcraftedEmbedder`) and an in-process 
 a free loopback port. Also used by ``bench/bench_service.py``.
 
 The world (:func:`make_world`) is a flat ground with random box buildings, sampled as points with
-ASPRS classes (2 ground, 6 building). ALS tiles are 100 m squares on the 19 m grid; a ground scan at
-(e, n) is the world's points around it, shifted to the sensor frame (origin at the sensor, 2 m above
-ground, z up, x east unless a yaw is given).
+ASPRS classes (2 ground, 6 building). Tiles are 100 m squares of its ALS points on the 19 m grid; a
+ground scan at (e, n) is the world's points around it, shifted to the sensor frame (origin at the
+sensor, 2 m above ground, z up, x east unless a yaw is given).
 """
 
 from __future__ import annotations

@@ -220,15 +220,22 @@ def test_eval_estimates_are_the_pipeline_order() -> None:
 
 def test_run_full_eval_writes_card(tiny_root: Path, tmp_path: Path) -> None:
     from model.embed import save_model
-    from model.evaluate import run_full_eval
+    from model.evaluate import EvalConfig, run_full_eval
     from model.network.config import get_config
     from model.network.model import RetrievalModel
 
     torch.manual_seed(0)
     cfg = get_config("tiny")
     save_model(RetrievalModel(cfg), cfg, tmp_path / "m.safetensors", {"metrics": {}})
-    s = run_full_eval(str(tmp_path / "m.safetensors"), tiny_root, out_dir=tmp_path / "ev", k="auto", k_grid=[3, 5],
-                      baselines=False, also_within=True, write_card=True, device="cpu")
+    config = EvalConfig(er_k="auto", er_k_grid=(3, 5), baselines=False, also_within=True, write_card=True)
+    before = torch.get_num_threads()
+    inside = 1 if before != 1 else 2
+    s = run_full_eval(str(tmp_path / "m.safetensors"), tiny_root, tmp_path / "ev", config, threads=inside,
+                      device="cpu")
+    assert torch.get_num_threads() == before  # the thread setting is the call's, restored after it
+    saved = json.loads((tmp_path / "ev" / "results.json").read_text())
+    assert saved["run"] == s["run"] == {"threads": inside, "device": "cpu"}
+    assert EvalConfig.from_recorded(saved["config"]) == config  # the config is recorded, and reads back
     assert s["k"] in (3, 5) and s["k_selection"]["set"].startswith("tiny")
     assert {"heldout_unknown_heading", "heldout_unknown_heading_handcrafted", "within0"} <= set(s["runs"])
     card = json.loads((tmp_path / "m.json").read_text())
@@ -244,3 +251,104 @@ def test_run_full_eval_writes_card(tiny_root: Path, tmp_path: Path) -> None:
     assert head["max_density_ratio"] == cal["max_density_ratio"]
     assert "out-of-area test" in (tmp_path / "ev" / "table.txt").read_text()
     assert (tmp_path / "ev" / "results.json").is_file() and (tmp_path / "ev" / "table.txt").is_file()
+
+
+# -- EvalConfig and the agloc eval options ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("eval_set", -1, "must be 'heldout', 'within' or a set index >= 0, got -1"),
+    ("eval_set", "elsewhere", "must be 'heldout', 'within' or a set index >= 0, got 'elsewhere'"),
+    ("er_k", 0, "must be 'auto' or an integer >= 1, got 0"),
+    ("er_k", "best", "must be 'auto' or an integer >= 1, got 'best'"),
+    ("er_k", 2.5, "must be 'auto' or an integer >= 1, got 2.5"),
+    ("er_k_grid", (), "at least 1 item"),
+    ("er_k_grid", (5, 0), "greater than or equal to 1"),
+    ("er_k_grid", "5,x", "valid integer"),
+    ("seed", -1, "greater than or equal to 0"),
+    ("yaw_tta", 0, "greater than or equal to 1"),
+    ("yaw_tta", 17, "less than or equal to 16"),
+    ("outside_margin_m", 0.0, "greater than 0"),
+    ("outside_margin_m", float("nan"), "finite number"),
+    ("threads", 2, "Extra inputs are not permitted"),  # a run control, not part of the config
+])
+def test_eval_config_rejects(field: str, value: object, message: str) -> None:
+    from pydantic import ValidationError
+
+    from model.evaluate import EvalConfig
+
+    with pytest.raises(ValidationError) as err:
+        EvalConfig(**{field: value})
+    assert [e["loc"][0] for e in err.value.errors()] == [field]  # one error, naming the field
+    assert message in str(err.value)
+
+
+def test_eval_config_spellings_and_record() -> None:
+    from pydantic import ValidationError
+
+    from model.evaluate import EVAL_CONFIG_FORMAT, EvalConfig
+
+    c = EvalConfig()
+    assert (c.eval_set, c.er_k, c.er_k_grid, c.rotate, c.yaw_tta, c.outside_margin_m) == (
+        "heldout", "auto", (5, 10, 20, 30), True, 1, 150.0)
+    assert EvalConfig(eval_set="held-out") == EvalConfig(eval_set="test") == c
+    assert EvalConfig(eval_set="2", er_k="10", er_k_grid="3, 5,") == EvalConfig(eval_set=2, er_k=10, er_k_grid=[3, 5])
+    with pytest.raises(ValidationError):
+        c.seed = 3  # type: ignore[misc]  # frozen
+    rec = EvalConfig(er_k=7, both=True).recorded()
+    assert rec["format"] == EVAL_CONFIG_FORMAT and rec["er_k_grid"] == [5, 10, 20, 30]
+    assert EvalConfig.from_recorded(json.loads(json.dumps(rec))) == EvalConfig(er_k=7, both=True)
+    with pytest.raises(ValueError, match="not an agloc-eval-config"):
+        EvalConfig.from_recorded({**rec, "format": "agloc-eval-config-v0"})
+
+
+def _eval_args(*argv: str) -> object:
+    import argparse
+
+    from model.commands import configure_eval
+
+    p = argparse.ArgumentParser()
+    configure_eval(p)
+    return p.parse_args(["small", "--data", "DATA", "--out", "OUT", *argv])
+
+
+def test_eval_cli_builds_the_api_config() -> None:
+    from model.commands import eval_config_from_args
+    from model.evaluate import EvalConfig
+
+    assert eval_config_from_args(_eval_args()) == EvalConfig()  # the CLI's defaults are the config's
+    args = _eval_args("--eval-set", "2", "--k", "10", "--k-grid", "3,7", "--aligned", "--both", "--seed", "4",
+                      "--yaw-tta", "8", "--no-baselines", "--no-handcrafted", "--also-within",
+                      "--outside-margin", "120", "--write-card")
+    want = EvalConfig(eval_set=2, er_k=10, er_k_grid=(3, 7), rotate=False, both=True, seed=4, yaw_tta=8,
+                      baselines=False, handcrafted=False, also_within=True, outside_margin_m=120.0, write_card=True)
+    assert eval_config_from_args(args) == want
+    for bad in (["--threads", "0"], ["--seed", "x"], ["--yaw-tta", "two"]):  # argparse rejects these itself
+        with pytest.raises(SystemExit):
+            _eval_args(*bad)
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--er-k", "0"], "--er-k: must be 'auto' or an integer >= 1, got '0'"),
+    (["--k-grid", "5,x"], "--er-k-grid: Input should be a valid integer"),
+    (["--eval-set", "x"], "--eval-set: must be 'heldout', 'within' or a set index >= 0, got 'x'"),
+    (["--yaw-tta", "0"], "--yaw-tta: Input should be greater than or equal to 1"),
+    (["--yaw-tta", "17"], "--yaw-tta: Input should be less than or equal to 16"),
+    (["--seed=-1"], "--seed: Input should be greater than or equal to 0"),
+    (["--outside-margin", "0"], "--outside-margin: Input should be greater than 0"),
+    # these fit the config but not the data set: run_full_eval refuses them before writing anything
+    (["--eval-set", "9"], "--eval-set: evaluation set 9 does not exist (2 sets)"),
+    (["--eval-set", "within", "--k", "auto"], "--er-k: 'auto' needs a within-city evaluation set"),
+])
+def test_eval_cli_rejects_invalid_options(argv: list[str], message: str, tiny_root: Path, tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    from model.commands import run_eval
+
+    args = _eval_args(*argv)
+    args.data, args.out = str(tiny_root), str(tmp_path / "ev")
+    before = torch.get_num_threads()
+    args.threads = 1 if before != 1 else 2
+    assert run_eval(args) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "ev").exists()  # nothing written
+    assert torch.get_num_threads() == before  # restored on the way out of the error too

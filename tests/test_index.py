@@ -27,7 +27,7 @@ TESTS = Path(__file__).resolve().parent
 
 class ToyEmbedder:
     """Deterministic stand-in: a 4×4×4 occupancy histogram, seeded random projection to 16 dims, L2-normalised.
-    Each submap is embedded on its own, so the output does not depend on the batch."""
+    Each tile is embedded on its own, so the output does not depend on the batch."""
 
     name = "toy-histogram"
     model_hash = "0" * 63 + "1"
@@ -145,7 +145,7 @@ def test_resume_after_kill(tmp_path: Path, city: Path) -> None:
     with pytest.raises(IndexJobError, match="different job"):
         run_index(_cfg(inputs, out, min_points=301, resume=True), embedder=ToyEmbedder())
     summary = run_index(_cfg(inputs, out, resume=True), embedder=ToyEmbedder())
-    assert summary.resumed_submaps == 48 and not partial.exists()
+    assert summary.resumed_tiles == 48 and not partial.exists()
     _same_store(ref, out)
 
 
@@ -191,7 +191,7 @@ def test_append_resume_after_kill(tmp_path: Path, city: Path) -> None:
     assert proc.returncode == 137, proc.stderr
     assert (tmp_path / "store.partial" / "job.json").is_file() and not (tmp_path / "store.prev").exists()
     summary = run_index(_cfg([str(city)], out, append=True, resume=True), embedder=ToyEmbedder())
-    assert summary.resumed_submaps > 0 and summary.tiles == 176 and summary.kept == 64
+    assert summary.resumed_tiles > 0 and summary.tiles == 176 and summary.kept == 64
     assert (tmp_path / "store.prev").is_dir() and not (tmp_path / "store.partial").exists()
     scratch = tmp_path / "scratch"
     run_index(_cfg([str(city)], scratch), embedder=ToyEmbedder())
@@ -389,16 +389,16 @@ def test_plan_stage_writes_nothing_and_picks_the_cells(tmp_path: Path, city: Pat
 
 def test_strip_stage_in_process_equals_any_strip_width(tmp_path: Path, city: Path) -> None:
     """Stages 2–3 for each strip run in this process (no worker): the prepared tiles of narrow strips are those
-    of one wide strip, numbered the same way, and resuming past submap 20 prepares only the later ones."""
-    from indexer.index_stream import PreparedTile, StripReport, TileJob, plan_strips, prepare_strip
+    of one wide strip, numbered the same way, and resuming past tile 20 prepares only the later ones."""
+    from indexer.index_stream import PreparedTile, StripJob, StripReport, plan_strips, prepare_strip
 
     def prepared(width: float, done_through: int = 0) -> tuple[dict[str, PreparedTile], int]:
         plan = _plan([str(city / "a.laz"), str(city / "b.laz")], tmp_path / "s", strip_width=width)
-        job, tiles, consumed = TileJob.from_plan(plan), {}, 0  # type: ignore[arg-type]
+        job, tiles, consumed = StripJob.from_plan(plan), {}, 0  # type: ignore[arg-type]
         for strip in plan_strips(plan):  # type: ignore[arg-type]
             for item in prepare_strip(job, strip, consumed, done_through):
                 if isinstance(item, StripReport):
-                    consumed += item.submaps
+                    consumed += item.tiles
                 else:
                     tiles[item.tile_id] = item
         return tiles, consumed
@@ -416,12 +416,12 @@ def test_strip_stage_in_process_equals_any_strip_width(tmp_path: Path, city: Pat
 
 def test_worker_stream_order_and_errors(tmp_path: Path) -> None:
     """A pool keeps the order of its inputs; an error in a worker process reaches the caller as itself."""
-    from indexer.index_stream import Strip, TileJob, ordered_map, prepare_strip, stream_from_child
+    from indexer.index_stream import Strip, StripJob, ordered_map, prepare_strip, stream_from_child
     from model.errors import InvalidPointCloud
 
     got = list(ordered_map(abs, [(i, -i) for i in range(30)], workers=2, window=2))
     assert got == [(i, i) for i in range(30)]
-    job = TileJob(utm_epsg=32611, crs=None, stride=19.0, tile_size=100.0, min_points=300, policy="center",
+    job = StripJob(utm_epsg=32611, crs=None, stride=19.0, tile_size=100.0, min_points=300, policy="center",
                   chunk_size=1000, ground="auto", city="toy", zone="11N", workers=1, sources=(), restrict=None)
     bad = tmp_path / "bad.laz"
     bad.write_bytes(b"LASF" + bytes(400))
@@ -485,5 +485,5 @@ def test_ray_engine_equals_local_and_resumes(tmp_path: Path, city: Path, ray_clu
     counts = json.loads((tmp_path / "resumed.partial" / "strips.json").read_text())["counts"]
     assert counts and all(c > 0 for c in counts)
     summary = run_index(_cfg(inputs, out, strip_width=95, engine="ray", resume=True), embedder=ToyEmbedder())
-    assert summary.resumed_submaps == 48
+    assert summary.resumed_tiles == 48
     _same_store(tmp_path / "local", out)

@@ -47,7 +47,7 @@ def _desc(lz: Localizer, cloud: PointCloud) -> np.ndarray:
 
 def test_check_params(loc: tuple[Localizer, Any]) -> None:
     lz, _ = loc
-    assert lz.check_params(10, "er", None) == 8  # the store's default k
+    assert lz.check_params(10, "er", None) == 8  # the store's default er_k
     assert lz.check_params(10, "none", 16) == 16
     for args in ((0, "er", None), (101, "er", None), (5, "nope", None), (5, "er", 17), (5, "er", 0)):
         with pytest.raises(LocalizeParameterError):
@@ -72,13 +72,13 @@ def test_er_single_matches_shortlist_reference(loc: tuple[Localizer, Any]) -> No
     from model.rerank import er_single
 
     lz, world = loc
-    res = lz.localize(_cloud(world, 10), top_k=25, rerank="er", k=5)
+    res = lz.localize(_cloud(world, 10), top_k=25, rerank="er", er_k=5)
     desc = _desc(lz, _cloud(world, 10))
     rows = np.arange(len(lz.store))
     ref = er_single(lz.store.graph, lz.store.descriptors, desc, 5, rows)
     by_id = {t.tile_id: float(ref[t.row]) for t in lz.store.tiles_by_rows(rows)}
     assert [m.distance for m in res.matches] == pytest.approx([by_id[m.tile_id] for m in res.matches], abs=1e-6)
-    assert res.k == 5
+    assert res.er_k == 5
 
 
 def test_prior_restricts_rows(loc: tuple[Localizer, Any]) -> None:
@@ -160,14 +160,14 @@ def test_batch_er_reranks_the_database_search_shortlists(loc: tuple[Localizer, A
     calls: list[int] = []
 
     class Counting(StoreDatabase):
-        def search(self, query: np.ndarray, k: int, *, rows_allowed: np.ndarray | None = None):
+        def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None):
             calls.append(len(query))
-            return super().search(query, k, rows_allowed=rows_allowed)
+            return super().search(query, n, rows_allowed=rows_allowed)
 
     lz6 = Localizer(lz.store, lz.embedder, shortlist=6)
     lz6.pipeline.db = Counting(lz.store)
     clouds = [_cloud(world, i) for i in (4, 11)]
-    res = lz6.localize_batch(clouds, top_k=6, k=5)
+    res = lz6.localize_batch(clouds, top_k=6, er_k=5)
     assert calls == [2]  # one search of the store for the whole batch (flat or IVF-PQ), no dense scan
     descs = np.stack([_desc(lz, c) for c in clouds])
     _, rows = lz.store.search(descs, 6)

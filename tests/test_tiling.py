@@ -12,32 +12,32 @@ from indexer.tiling import (
     faiss_id_to_grid,
     grid_center,
     grid_index,
-    submap_centers,
-    submaps_in_memory,
-    sweep_submaps,
+    sweep_tiles,
+    tile_centers,
     tile_id,
+    tiles_in_memory,
 )
 
 
 def test_centers_known_extent_each_policy() -> None:
     # 1 km² aligned on the 19 m grid at 0: multiples 0..988 -> 53 per axis.
-    c = submap_centers(0, 0, 1000, 1000)
+    c = tile_centers(0, 0, 1000, 1000)
     assert len(c) == 53 * 53 == 2809
-    assert len(submap_centers(0, 0, 1000, 1000, policy="contained")) == 48 * 48
-    assert len(submap_centers(0, 0, 1000, 1000, policy="intersects")) == 58 * 58
+    assert len(tile_centers(0, 0, 1000, 1000, policy="contained")) == 48 * 48
+    assert len(tile_centers(0, 0, 1000, 1000, policy="intersects")) == 58 * 58
     # Small, exact case: extent [500010, 500060] x [4000000, 4000020].
-    c = submap_centers(500010, 4000000, 500060, 4000020)
+    c = tile_centers(500010, 4000000, 500060, 4000020)
     e = [26317 * 19, 26318 * 19, 26319 * 19]  # 500023, 500042, 500061 > 500060 is out
     assert e[0] == 500023 and e[2] == 500061
     n = [210527 * 19]  # 4000013
     assert c.tolist() == [[500023.0, 4000013.0], [500042.0, 4000013.0]]
     assert n[0] == 4000013
     # Anchored in UTM: a sub-extent yields a subset of the same grid points.
-    big = {tuple(p) for p in submap_centers(0, 0, 2000, 2000)}
-    assert {tuple(p) for p in submap_centers(333, 777, 1200, 1500)} <= big
+    big = {tuple(p) for p in tile_centers(0, 0, 2000, 2000)}
+    assert {tuple(p) for p in tile_centers(333, 777, 1200, 1500)} <= big
     assert np.all(np.mod(c, 19.0) == 0)
     # Row-major, south to north.
-    c = submap_centers(0, 0, 100, 100)
+    c = tile_centers(0, 0, 100, 100)
     assert np.all(np.diff(c[:, 1]) >= 0)
 
 
@@ -56,7 +56,7 @@ def test_ids_round_trip() -> None:
 
 
 def _tiles(nx: int = 2, ny: int = 1, seed: int = 0) -> tuple[np.ndarray, np.ndarray, list[ChunkSource]]:
-    """nx × ny adjacent 200 m × 150 m 'files' (class 1 + k for file k), so submaps straddle them."""
+    """nx × ny adjacent 200 m × 150 m 'files' (class 1 + k for file k), so tiles straddle them."""
     rng = np.random.default_rng(seed)
     parts, sources = [], []
     for k in range(nx * ny):
@@ -83,10 +83,10 @@ def _canon(xyz: np.ndarray) -> np.ndarray:
 def test_streaming_equals_in_memory_and_straddles() -> None:
     xyz, cls, sources = _tiles(2, 3)
     report = TilingReport()
-    got = list(sweep_submaps(sources[::-1], min_points=10, report=report))
-    centers = submap_centers(0, 0, 400, 450)
+    got = list(sweep_tiles(sources[::-1], min_points=10, report=report))
+    centers = tile_centers(0, 0, 400, 450)
     assert report.n_centers == len(centers) == len(got) == report.n_yielded
-    ref = submaps_in_memory(xyz, cls, centers)
+    ref = tiles_in_memory(xyz, cls, centers)
     for sm, (rxyz, rcls) in zip(got, ref, strict=True):
         assert np.array_equal(_canon(sm.points), _canon(rxyz))
         assert sorted(sm.classification.tolist()) == sorted(rcls.tolist())
@@ -98,19 +98,19 @@ def test_streaming_equals_in_memory_and_straddles() -> None:
     assert report.peak_buffer_points <= 4 * 6000 < len(xyz)
 
 
-def test_skips_sparse_submaps_and_records_why() -> None:
+def test_skips_sparse_tiles_and_records_why() -> None:
     _, _, sources = _tiles()
     report = TilingReport()
-    got = list(sweep_submaps(sources, min_points=3000, report=report))
+    got = list(sweep_tiles(sources, min_points=3000, report=report))
     assert len(got) + len(report.skipped) == report.n_centers
     assert report.skipped and all("min_points 3000" in s.reason for s in report.skipped)
     assert all(s.n_points < 3000 for s in report.skipped)
 
 
-def test_iter_submaps_on_las_files(tmp_path) -> None:
+def test_iter_tiles_on_las_files(tmp_path) -> None:
     io = pytest.importorskip("indexer.io")
     pytest.importorskip("indexer.crs")
-    from indexer.tiling import iter_submaps
+    from indexer.tiling import iter_tiles
 
     xyz, cls, _ = _tiles(seed=3)
     xyz = xyz + [500000.0, 4000000.0, 0.0]
@@ -121,10 +121,10 @@ def test_iter_submaps_on_las_files(tmp_path) -> None:
         io.write_las(p, xyz[m], crs="EPSG:32611", classification=cls[m], scale=0.001)
         files.append(p)
     extent = (500000.0, 4000000.0, 500400.0, 4000150.0)
-    got = list(iter_submaps(files[::-1], utm_epsg=32611, min_points=10, extent=extent, chunk_size=2500))
-    centers = submap_centers(*extent)
+    got = list(iter_tiles(files[::-1], utm_epsg=32611, min_points=10, extent=extent, chunk_size=2500))
+    centers = tile_centers(*extent)
     assert [tuple(s.center) for s in got] == [tuple(c) for c in centers]
-    ref = submaps_in_memory(np.round(xyz, 3), cls, centers)
+    ref = tiles_in_memory(np.round(xyz, 3), cls, centers)
     for sm, (rxyz, _) in zip(got, ref, strict=True):
         assert len(sm.points) == len(rxyz)
         assert np.allclose(_canon(sm.points), _canon(rxyz), atol=2e-3)
@@ -143,10 +143,10 @@ def test_buffer_bounded_by_extent_and_gps_time_carried() -> None:
 
     extent = (0.0, 0.0, 190.0, 150.0)
     report = TilingReport()
-    got = list(sweep_submaps([with_gps(s, k) for k, s in enumerate(sources)], min_points=10, extent=extent,
+    got = list(sweep_tiles([with_gps(s, k) for k, s in enumerate(sources)], min_points=10, extent=extent,
                              report=report))
-    centers = submap_centers(*extent)
-    ref = submaps_in_memory(xyz, cls, centers)
+    centers = tile_centers(*extent)
+    ref = tiles_in_memory(xyz, cls, centers)
     assert [tuple(s.center) for s in got] == [tuple(c) for c in centers]
     for sm, (rxyz, _) in zip(got, ref, strict=True):
         assert np.array_equal(_canon(sm.points), _canon(rxyz))

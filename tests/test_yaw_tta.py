@@ -159,18 +159,23 @@ def test_yaw_tta_validated(grid_world: tuple[Any, np.ndarray, Pipeline], bad: in
 
 
 def test_eval_cli_option() -> None:
-    from model.commands import configure_eval
-    from model.evaluate import run_full_eval
+    from pydantic import ValidationError
+
+    from model.commands import configure_eval, eval_config_from_args
+    from model.evaluate import EvalConfig
 
     p = argparse.ArgumentParser()
     configure_eval(p)
     base = ["small", "--data", "d", "--out", "o"]
-    assert p.parse_args(base).yaw_tta == 1 and p.parse_args([*base, "--yaw-tta", "8"]).yaw_tta == 8
-    for bad in ("0", "17", "x"):
-        with pytest.raises(SystemExit):
-            p.parse_args([*base, "--yaw-tta", bad])
-    with pytest.raises(LocalizeParameterError):
-        run_full_eval("small", "nowhere", out_dir="nowhere", yaw_tta=0)
+    assert eval_config_from_args(p.parse_args(base)).yaw_tta == 1
+    assert eval_config_from_args(p.parse_args([*base, "--yaw-tta", "8"])).yaw_tta == 8
+    with pytest.raises(SystemExit):
+        p.parse_args([*base, "--yaw-tta", "x"])
+    for bad in ("0", "17"):  # the EvalConfig rejects these (agloc eval: exit 2, tests/test_evaluate.py)
+        with pytest.raises(ValidationError, match="yaw_tta"):
+            eval_config_from_args(p.parse_args([*base, "--yaw-tta", bad]))
+    with pytest.raises(ValidationError, match="yaw_tta"):
+        EvalConfig(yaw_tta=0)
 
 
 # -- service -----------------------------------------------------------------------------------------------
@@ -252,7 +257,7 @@ def test_eval_records_and_measures_yaw_tta(tmp_path: Any) -> None:
     from test_train import make_tiny_dataset
 
     from model.embed import Embedder, save_model
-    from model.evaluate import _database_descriptors, _eval_set, evaluate, run_full_eval
+    from model.evaluate import EvalConfig, _database_descriptors, _eval_set, evaluate, run_full_eval
     from model.network.config import get_config
     from model.network.model import RetrievalModel
     from model.train import rotate_batch
@@ -274,8 +279,8 @@ def test_eval_records_and_measures_yaw_tta(tmp_path: Any) -> None:
     assert pick.any()  # a random network is not rotation invariant: some query keeps another rotation
     got = [v for key, v in cache.items() if key[0] == "fq_rot"]
     assert len(got) == 1 and np.allclose(got[0][np.arange(len(pick)), pick], want, atol=1e-6)
-    s = run_full_eval(str(tmp_path / "m.safetensors"), root, out_dir=tmp_path / "ev", k=5, baselines=False,
-                      handcrafted=False, device="cpu", yaw_tta=2)
+    s = run_full_eval(str(tmp_path / "m.safetensors"), root, tmp_path / "ev",
+                      EvalConfig(er_k=5, baselines=False, handcrafted=False, yaw_tta=2), device="cpu")
     saved = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert s["yaw_tta"] == saved["yaw_tta"] == 2
     assert saved["runs"]["heldout_unknown_heading"]["yaw_tta"] == 2

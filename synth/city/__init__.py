@@ -1,4 +1,4 @@
-"""The synthetic city: procedural plan → meshes → ALS LAZ tiles + ground scans (``agloc synth``).
+"""The synthetic city: procedural plan → meshes → ALS files (LAZ) + ground scans (``agloc synth``).
 
 Output layout (``CITY`` = ``out_dir``)::
 
@@ -6,9 +6,10 @@ Output layout (``CITY`` = ``out_dir``)::
                                     epsg (of the LAZ files), utm_epsg (32611), als_density, params,
                                     config (the whole CityConfig), style, scanner, difficulty (preset +
                                     options), georef (ALS motion), changes (temporal changes),
-                                    categories (scans per category), trajectories, tiles, counts, timings
-    CITY/als/<E>_<N>.laz            500 m ALS tiles named by their UTM SW corner
-    CITY/ground/<traj>/<scan>.ply   ground submaps in the sensor's local frame (binary LE PLY)
+                                    categories (scans per category), trajectories, tiles (the names of the
+                                    ALS files; the key predates the word), counts, timings
+    CITY/als/<E>_<N>.laz            ALS files of 500 m squares named by their UTM SW corner
+    CITY/ground/<traj>/<scan>.ply   ground scans in the sensor's local frame (binary LE PLY)
     CITY/ground/poses.csv           scan_id,trajectory,file,easting,northing,z,yaw_rad,n_points: the
                                     true sensor pose in the ALS frame (UTM 11N metres, yaw radians
                                     counter-clockwise from east)
@@ -38,7 +39,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from synth.city.als import AlsPoints, simulate_als, write_tiles
+from synth.city.als import AlsPoints, simulate_als, write_als_files
 from synth.city.categories import CATEGORIES, write_scan_info
 from synth.city.config import (
     BASE_ELEVATION_M,
@@ -69,7 +70,7 @@ class CityInfo:
     origin_easting: float
     origin_northing: float
     epsg: int | None
-    tiles: list[Path]
+    als_files: list[Path]
     poses_csv: Path
     trajectories: list[str]
     n_als_points: int
@@ -110,7 +111,7 @@ def generate_city(out_dir: str | Path, *, seed: int, size_m: float | None = None
     _apply_georef(als.xyz, georef, cfg.size_m)
     timings["als_sim"] = time.perf_counter() - t
     t = time.perf_counter()
-    tiles = write_tiles(als, out / "als", origin, cfg.als.tile_m, cfg.crs, cfg.base_elevation_m)
+    als_files = write_als_files(als, out / "als", origin, cfg.als.tile_m, cfg.crs, cfg.base_elevation_m)
     timings["als_write"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -127,7 +128,7 @@ def generate_city(out_dir: str | Path, *, seed: int, size_m: float | None = None
                for c in plan.changes]
     rays = casters["als"].rays_cast + casters["ground"].rays_cast
     info = CityInfo(out_dir=out, seed=int(seed), size_m=cfg.size_m, origin_easting=origin[0],
-                    origin_northing=origin[1], epsg=epsg, tiles=tiles, poses_csv=out / "ground" / "poses.csv",
+                    origin_northing=origin[1], epsg=epsg, als_files=als_files, poses_csv=out / "ground" / "poses.csv",
                     trajectories=list(plan.walks), n_als_points=len(als.xyz), n_scans=len(rows),
                     n_ground_points=int(sum(r["n_points"] for r in rows)), changes=changes,
                     timings_s=timings, rays=rays, config=cfg, georef=georef)
@@ -236,7 +237,7 @@ def _city_json(info: CityInfo, cfg: CityConfig, plan: CityPlan, als: AlsPoints, 
                              "n_scans": sum(r["trajectory"] == n for r in rows)} for n, w in plan.walks.items()},
         "changes": info.changes,
         "categories": {c: cats.count(c) for c in CATEGORIES},
-        "tiles": [p.name for p in info.tiles],
+        "tiles": [p.name for p in info.als_files],
         "counts": {"als_points": info.n_als_points, "als_pulses": als.n_pulses, "scans": info.n_scans,
                    "ground_points": info.n_ground_points, "buildings": int(len(np.unique(plan.parts["bid"]))),
                    "trees": int(len(plan.trees["x"])), "overhang_slabs": int(plan.slabs["bid"].size),

@@ -1,4 +1,4 @@
-"""Airborne laser scanning (ALS) simulation and LAZ tile writing.
+"""Airborne laser scanning (ALS) simulation and ALS file (LAZ) writing.
 
 Model (documented simplifications):
 
@@ -22,10 +22,10 @@ Model (documented simplifications):
   (``2020-07-15T17:00:00Z`` by default), increasing along each line; 120 s turns between lines.
 - **Classes**: 2 ground, 5 vegetation (trunks, crowns, hedges), 6 building, 1 other (cars, poles,
   fences) — straight from the mesh material.
-- **Tiles**: ``tile_m`` (500 m) squares aligned to multiples of ``tile_m`` in UTM, named by their SW
-  corner in UTM metres: ``als/<E>_<N>.laz``. Coordinates are EPSG:32611 unless ``crs`` asks for another
+- **Files**: one ALS file per ``tile_m`` (500 m) square, the squares aligned to multiples of ``tile_m`` in UTM,
+  each named by its SW corner in UTM metres: ``als/<E>_<N>.laz``. Coordinates are EPSG:32611 unless ``crs`` asks for another
   CRS, in which case x/y are transformed with pyproj and z is divided by the CRS's vertical unit
-  (e.g. US survey feet); tile names keep the UTM corner.
+  (e.g. US survey feet); file names keep the UTM corner.
 """
 
 from __future__ import annotations
@@ -189,9 +189,9 @@ def _returns(caster: RayCaster, org: np.ndarray, d: np.ndarray, h, gps: np.ndarr
             np.concatenate(rn)[order], np.concatenate(nr)[order])
 
 
-def write_tiles(pts: AlsPoints, out_dir: Path, origin: tuple[float, float], tile_m: float,
-                crs: str | None = None, base_elevation_m: float = 0.0) -> list[Path]:
-    """Write ``pts`` as LAZ tiles under ``out_dir``; returns the tile paths (sorted by name).
+def write_als_files(pts: AlsPoints, out_dir: Path, origin: tuple[float, float], tile_m: float,
+                    crs: str | None = None, base_elevation_m: float = 0.0) -> list[Path]:
+    """Write ``pts`` as LAZ files of ``tile_m`` squares under ``out_dir``; returns their paths (sorted by name).
 
     City-frame z is shifted by ``base_elevation_m`` (metres above the ellipsoid/datum) on output.
     """

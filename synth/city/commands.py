@@ -29,13 +29,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="ALS flight-line heading, degrees clockwise from north (default 0: north–south)")
     parser.add_argument("--overlap", type=float, default=0.3, help="ALS side overlap of swaths, [0, 0.95) (0.3)")
     parser.add_argument("--crs", default=None,
-                        help="write the LAZ tiles in this CRS instead of EPSG:32611 (e.g. EPSG:2263, US feet; or "
+                        help="write the ALS files in this CRS instead of EPSG:32611 (e.g. EPSG:2263, US feet; or "
                         "UTM 11N in US feet: '+proj=tmerc +lon_0=-117 +k=0.9996 +x_0=1640416.6667 +units=us-ft')")
     parser.add_argument("--trajectory-km", type=float, default=3.0, help="total ground walk length, km (default 3)")
     parser.add_argument("--trajectories", type=int, default=None, help="number of walks (default: ~0.6 km each)")
-    parser.add_argument("--max-scan-points", type=int, default=50_000, help="cap per ground submap (default 50000)")
+    parser.add_argument("--max-scan-points", type=int, default=50_000, help="cap per ground scan (default 50000)")
     parser.add_argument("--window", type=float, default=30.0,
-                        help="ground submap: frames within ±WINDOW m of path (0: a single frame; default 30)")
+                        help="ground scan: frames within ±WINDOW m of path (0: a single frame; default 30)")
     parser.add_argument("--scanner", choices=sorted(SCANNER_PROFILES), default="vlp16",
                         help="ground scanner profile (default vlp16; see synth/city/config.py)")
     parser.add_argument("--sensor-height", type=float, default=None, help="override the profile's mounting height, m")
@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"city {info.out_dir}: {info.size_m:.0f} m x {info.size_m:.0f} m, seed {info.seed}, "
           f"EPSG:{info.epsg if info.epsg else '(WKT)'}, style {cfg.style}, scanner {cfg.scanner}, "
           f"difficulty {cfg.difficulty_preset}")
-    print(f"  ALS: {info.n_als_points:,} points in {len(info.tiles)} tiles "
+    print(f"  ALS: {info.n_als_points:,} points in {len(info.als_files)} ALS files "
           f"({info.n_als_points / info.size_m**2:.1f} pts/m2)")
     print(f"  ground: {info.n_scans} scans on {len(info.trajectories)} trajectories, "
           f"{info.n_ground_points:,} points")

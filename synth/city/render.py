@@ -4,7 +4,7 @@
   by height above the terrain, vegetation green, other (cars/poles/fences) blue, ground shaded grey by
   elevation; walks overlaid in red, scan starts as dots; new buildings (ground epoch only) cyan ×,
   demolished ones (ALS only) magenta +.
-- ``submap_<scan_id>.png``: one ground submap over its 100 m ALS submap: (left) top view, ALS grey
+- ``submap_<scan_id>.png``: one ground submap over its 100 m ALS tile: (left) top view, ALS grey
   and ground scan red; (middle) the ground scan seen from the sensor (pinhole, forward hemisphere,
   coloured by range); (right) the ALS points of the same place seen from the same pose.
 """
@@ -99,7 +99,7 @@ def render_city(out_dir: Path, *, plan: CityPlan, als: AlsPoints, origin: tuple[
     inbox = (np.abs(a[:, 0] - cx) <= 50) & (np.abs(a[:, 1] - cy) <= 50)
     a = a[inbox]
     fig, axs = plt.subplots(1, 3, figsize=(21, 7), dpi=100)
-    axs[0].scatter(a[:, 0] - cx, a[:, 1] - cy, s=0.3, c="0.45", lw=0, label=f"ALS 100 m submap ({len(a)} pts)")
+    axs[0].scatter(a[:, 0] - cx, a[:, 1] - cy, s=0.3, c="0.45", lw=0, label=f"ALS 100 m tile ({len(a)} pts)")
     gb = (np.abs(wx - cx) <= 60) & (np.abs(wy - cy) <= 60)
     axs[0].scatter(wx[gb] - cx, wy[gb] - cy, s=0.3, c="red", lw=0, alpha=0.6, label=f"ground scan ({len(loc)} pts)")
     axs[0].arrow(0, 0, 5 * c, 5 * sn, width=0.6, color="blue")
