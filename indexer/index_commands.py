@@ -60,6 +60,7 @@ def run_index(args: argparse.Namespace) -> int:
     from indexer.index_pipeline import IndexConfig, IndexJobError
     from indexer.index_pipeline import run_index as _run
     from indexer.store import StoreError
+    from model.commands import option_errors
 
     try:
         cfg = IndexConfig(
@@ -71,8 +72,8 @@ def run_index(args: argparse.Namespace) -> int:
             progress=not args.no_progress and sys.stderr.isatty(), engine=args.engine, address=args.address,
         )
     except ValidationError as exc:
-        bad = "; ".join(f"--{'-'.join(str(x) for x in e['loc']).replace('_', '-')}: {e['msg']}" for e in exc.errors())
-        print(f"agloc index: error: {bad}", file=sys.stderr)
+        print(f"agloc index: error: {option_errors(exc, {'inputs': 'ALS_FILE', 'policy': '--edge-policy'})}",
+              file=sys.stderr)
         return 2
     try:
         summary = _run(cfg)

@@ -10,9 +10,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from pydantic import ValidationError
+
     from model.evaluate import EvalConfig
     from model.train import TrainConfig
 
@@ -21,6 +24,17 @@ def _passive_omp() -> None:
     # Before torch is imported: the default active OpenMP wait makes 2-thread torch ~10x slower
     # when the cores are shared.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def option_name(field: object, options: Mapping[str, str]) -> str:
+    """The command-line option that sets a config ``field``: ``options[field]``, else ``--<field with dashes>``."""
+    return options.get(str(field), "--" + str(field).replace("_", "-"))
+
+
+def option_errors(exc: ValidationError, options: Mapping[str, str]) -> str:
+    """A config's validation errors as ``--option: message; ...`` (each field named by :func:`option_name`),
+    for the ``agloc <command>: error: ...`` line of every command built on a typed config."""
+    return "; ".join(f"{option_name(e['loc'][0] if e['loc'] else '?', options)}: {e['msg']}" for e in exc.errors())
 
 
 # ------------------------------------------------------------------------------------------ train
@@ -96,9 +110,7 @@ def run_train(args: argparse.Namespace) -> int:
     try:
         config = train_config_from_args(args)
     except ValidationError as exc:
-        bad = "; ".join(f"{_TRAIN_OPTION.get(str(e['loc'][0]), '--' + str(e['loc'][0]).replace('_', '-'))}: "
-                        f"{e['msg']}" for e in exc.errors())
-        print(f"agloc train: error: {bad}", file=sys.stderr)
+        print(f"agloc train: error: {option_errors(exc, _TRAIN_OPTION)}", file=sys.stderr)
         return 2
     s = train(args.data, args.out, config, resume=args.resume, stop_after_epochs=args.stop_after,
               device=args.device, num_threads=args.threads, progress=not args.no_progress)
@@ -150,10 +162,6 @@ _EVAL_OPTION = {"er_k": "--er-k", "er_k_grid": "--er-k-grid", "rotate": "--align
                 "handcrafted": "--no-handcrafted", "outside_margin_m": "--outside-margin"}
 
 
-def _eval_option(field: object) -> str:
-    return _EVAL_OPTION.get(str(field), "--" + str(field).replace("_", "-"))
-
-
 def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
     """The :class:`model.evaluate.EvalConfig` of parsed ``agloc eval`` options (pydantic's ``ValidationError``
     on invalid values; ``--outside-margin`` left out keeps the config's default)."""
@@ -180,13 +188,12 @@ def run_eval(args: argparse.Namespace) -> int:
     try:
         config = eval_config_from_args(args)
     except ValidationError as exc:
-        bad = "; ".join(f"{_eval_option(e['loc'][0] if e['loc'] else '?')}: {e['msg']}" for e in exc.errors())
-        print(f"agloc eval: error: {bad}", file=sys.stderr)
+        print(f"agloc eval: error: {option_errors(exc, _EVAL_OPTION)}", file=sys.stderr)
         return 2
     try:
         run_full_eval(args.model, args.data, args.out, config, threads=args.threads, device=args.device)
     except ConfigDataError as exc:
-        print(f"agloc eval: error: {_eval_option(exc.field)}: {exc}", file=sys.stderr)
+        print(f"agloc eval: error: {option_name(exc.field, _EVAL_OPTION)}: {exc}", file=sys.stderr)
         return 2
     return 0
 

@@ -64,14 +64,13 @@ def run(args: argparse.Namespace) -> int:
     nothing written."""
     from pydantic import ValidationError
 
+    from model.commands import option_errors
     from synth.dataset import build_dataset
 
     try:
         config = dataset_config_from_args(args)
     except ValidationError as exc:
-        bad = "; ".join(f"{_DATASET_OPTION.get(str(e['loc'][0]), '--' + str(e['loc'][0]).replace('_', '-'))}: "
-                        f"{e['msg']}" for e in exc.errors())
-        print(f"agloc dataset: error: {bad}", file=sys.stderr)
+        print(f"agloc dataset: error: {option_errors(exc, _DATASET_OPTION)}", file=sys.stderr)
         return 2
     summary = build_dataset(args.train, args.test, args.out, config)
     t = summary["training"]
