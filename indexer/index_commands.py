@@ -55,25 +55,20 @@ def run_index(args: argparse.Namespace) -> int:
     """Run ``agloc index``; prints the summary."""
     from pathlib import Path
 
-    from pydantic import ValidationError
-
     from indexer.index_pipeline import IndexConfig, IndexJobError
     from indexer.index_pipeline import run_index as _run
     from indexer.store import StoreError
-    from model.commands import option_errors
+    from model.commands import config_or_none
 
-    try:
-        cfg = IndexConfig(
-            inputs=list(args.als_files), out=Path(args.out), city=args.city, crs=args.crs, utm_zone=args.utm_zone,
-            tile_size=args.tile_size, stride=args.stride, min_points=args.min_points, model=args.model,
-            batch_size=max(1, args.batch_size), workers=max(1, args.workers), resume=args.resume,
-            append=args.append, ground=args.ground, index=args.index, policy=args.edge_policy,
-            strip_width=args.strip_width, raster_res=args.raster_res, skip_bad_files=args.skip_bad_files,
-            progress=not args.no_progress and sys.stderr.isatty(), engine=args.engine, address=args.address,
-        )
-    except ValidationError as exc:
-        print(f"agloc index: error: {option_errors(exc, {'inputs': 'ALS_FILE', 'policy': '--edge-policy'})}",
-              file=sys.stderr)
+    cfg = config_or_none("index", lambda: IndexConfig(
+        inputs=list(args.als_files), out=Path(args.out), city=args.city, crs=args.crs, utm_zone=args.utm_zone,
+        tile_size=args.tile_size, stride=args.stride, min_points=args.min_points, model=args.model,
+        batch_size=max(1, args.batch_size), workers=max(1, args.workers), resume=args.resume,
+        append=args.append, ground=args.ground, index=args.index, policy=args.edge_policy,
+        strip_width=args.strip_width, raster_res=args.raster_res, skip_bad_files=args.skip_bad_files,
+        progress=not args.no_progress and sys.stderr.isatty(), engine=args.engine, address=args.address,
+    ), {"inputs": "ALS_FILE", "policy": "--edge-policy"})
+    if cfg is None:
         return 2
     try:
         summary = _run(cfg)

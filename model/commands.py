@@ -10,14 +10,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from collections.abc import Mapping
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, TypeVar
 
 if TYPE_CHECKING:
     from pydantic import ValidationError
 
     from model.evaluate import EvalConfig
     from model.train import TrainConfig
+
+ConfigT = TypeVar("ConfigT")
 
 
 def _passive_omp() -> None:
@@ -35,6 +37,20 @@ def option_errors(exc: ValidationError, options: Mapping[str, str]) -> str:
     """A config's validation errors as ``--option: message; ...`` (each field named by :func:`option_name`),
     for the ``agloc <command>: error: ...`` line of every command built on a typed config."""
     return "; ".join(f"{option_name(e['loc'][0] if e['loc'] else '?', options)}: {e['msg']}" for e in exc.errors())
+
+
+def config_or_none(command: str, build: Callable[[], ConfigT], options: Mapping[str, str]) -> ConfigT | None:
+    """``build()``, the typed config of a command's options; None after printing ``agloc <command>: error:
+    --option: message`` to stderr when the options do not validate (the command then exits 2)."""
+    import sys
+
+    from pydantic import ValidationError
+
+    try:
+        return build()
+    except ValidationError as exc:
+        print(f"agloc {command}: error: {option_errors(exc, options)}", file=sys.stderr)
+        return None
 
 
 # ------------------------------------------------------------------------------------------ train
@@ -100,17 +116,12 @@ def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 def run_train(args: argparse.Namespace) -> int:
     """Train; prints the summary (epochs, final loss, weights path). Invalid options: a message, exit code 2."""
-    import sys
 
     _passive_omp()
-    from pydantic import ValidationError
-
     from model.train import train
 
-    try:
-        config = train_config_from_args(args)
-    except ValidationError as exc:
-        print(f"agloc train: error: {option_errors(exc, _TRAIN_OPTION)}", file=sys.stderr)
+    config = config_or_none("train", lambda: train_config_from_args(args), _TRAIN_OPTION)
+    if config is None:
         return 2
     s = train(args.data, args.out, config, resume=args.resume, stop_after_epochs=args.stop_after,
               device=args.device, num_threads=args.threads, progress=not args.no_progress)
@@ -181,14 +192,10 @@ def run_eval(args: argparse.Namespace) -> int:
     import sys
 
     _passive_omp()
-    from pydantic import ValidationError
-
     from model.evaluate import ConfigDataError, run_full_eval
 
-    try:
-        config = eval_config_from_args(args)
-    except ValidationError as exc:
-        print(f"agloc eval: error: {option_errors(exc, _EVAL_OPTION)}", file=sys.stderr)
+    config = config_or_none("eval", lambda: eval_config_from_args(args), _EVAL_OPTION)
+    if config is None:
         return 2
     try:
         run_full_eval(args.model, args.data, args.out, config, threads=args.threads, device=args.device)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from typing import TYPE_CHECKING
 
 from model.contract import MIN_POINTS, POSITIVE_RADIUS_M, STRIDE_M, TILE_SIZE_M
@@ -62,15 +61,11 @@ def dataset_config_from_args(args: argparse.Namespace) -> DatasetConfig:
 def run(args: argparse.Namespace) -> int:
     """Build the data set and print a short summary. Invalid options: a message naming the option, exit code 2,
     nothing written."""
-    from pydantic import ValidationError
-
-    from model.commands import option_errors
+    from model.commands import config_or_none
     from synth.dataset import build_dataset
 
-    try:
-        config = dataset_config_from_args(args)
-    except ValidationError as exc:
-        print(f"agloc dataset: error: {option_errors(exc, _DATASET_OPTION)}", file=sys.stderr)
+    config = config_or_none("dataset", lambda: dataset_config_from_args(args), _DATASET_OPTION)
+    if config is None:
         return 2
     summary = build_dataset(args.train, args.test, args.out, config)
     t = summary["training"]
