@@ -44,10 +44,12 @@ thing this module unpickles; never pass it anything received over the network.
 
 from __future__ import annotations
 
+import json
 import pickle
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -178,3 +180,9 @@ class Campus3D:
                 cand = cand[np.linalg.norm(dxy[cand] - qxy, axis=1) < radius]
             out.append(np.sort(cand))
         return out
+
+
+def read_build(root: str | Path) -> dict[str, Any]:
+    """:data:`BUILD_JSON` of an ``agloc dataset`` output (``{}`` when absent, e.g. the real CS-Campus3D)."""
+    p = Path(root) / BUILD_JSON
+    return json.loads(p.read_text()) if p.is_file() else {}

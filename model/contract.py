@@ -28,3 +28,6 @@ GROUND_CLASS: int = 2
 
 POSITIVE_RADIUS_M: float = 100.0
 """A database submap is a true match of a query when their centres are closer than this."""
+
+MAX_YAW_TTA: int = 16
+"""Most heading rotations one query may be embedded under (``QueryConfig.yaw_tta``, ``/localize?yaw_tta``)."""

@@ -59,7 +59,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from model.campus3d import Campus3D
+from model.campus3d import Campus3D, read_build
 from model.contract import POSITIVE_RADIUS_M
 from model.estimate import (
     AREA_TEST_KEEP,
@@ -198,12 +198,6 @@ class EvalConfig(BaseModel):
 
 
 # ------------------------------------------------------------------------------------ data sets
-
-
-def read_build(root: str | Path) -> dict[str, Any]:
-    """``build.json`` of the data set (``{}`` when absent)."""
-    p = Path(root) / "build.json"
-    return json.loads(p.read_text()) if p.is_file() else {}
 
 
 def set_names(root: str | Path, n_sets: int) -> list[str]:

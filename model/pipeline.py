@@ -54,7 +54,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from model.contract import TILE_SIZE_M
+from model.contract import MAX_YAW_TTA, TILE_SIZE_M
 from model.errors import InvalidPointCloud
 from model.estimate import DEFAULT_TOP_N, Calibration, Estimate, Pose, density_ratio, fuse_and_explain
 from model.registration import (
@@ -85,8 +85,6 @@ MAX_TOP_K: int = 100
 MAX_VERIFY_TOP: int = 50
 """Most matches one query may have registered."""
 
-MAX_YAW_TTA: int = 16
-"""Most heading rotations one query may be embedded under (:attr:`QueryConfig.yaw_tta`)."""
 
 YAW_TTA_SEED: int = 7919
 """Seeds the resampling of the corners a rotation moves outside ``[-1, 1]^2`` (per rotation index r, so the
@@ -462,7 +460,7 @@ def yaw_copies(points: np.ndarray, n_rot: int) -> np.ndarray:
     (r = 0: the cloud itself) with :func:`model.train.rotate_z`, the augmentation and the eval's "unknown
     heading" rotation (corners moved outside ``[-1, 1]^2`` replaced by copies of inside points, seeded by
     :data:`YAW_TTA_SEED` and r)."""
-    from model.train import rotate_z
+    from model.preprocess import rotate_z
 
     pts = np.asarray(points, np.float32)
     out = np.repeat(pts[:, None], int(n_rot), axis=1)

@@ -27,6 +27,7 @@ Python's salted ``hash()``).
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import sys
 import threading
@@ -397,3 +398,27 @@ def preprocess_submap(
         ground_method=ground,
         ground_z_source=source,
     )
+
+
+# -------------------------------------------------------------- rotations of a preprocessed submap
+def crop_resample(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Replace points outside ``[-1, 1]^2`` in xy by copies of random inside points (``(N, 3)``)."""
+    inside = np.abs(points[:, :2]).max(1) <= 1.0
+    if inside.all():
+        return points
+    if not inside.any():
+        return np.clip(points, -1.0, 1.0)
+    idx = np.nonzero(inside)[0]
+    out = points.copy()
+    bad = np.nonzero(~inside)[0]
+    out[bad] = points[rng.choice(idx, size=len(bad))]
+    return out
+
+
+def rotate_z(points: np.ndarray, yaw: float, rng: np.random.Generator) -> np.ndarray:
+    """Rotate ``(N, 3)`` points about z by ``yaw`` radians, then :func:`crop_resample`."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    out = points.copy()
+    out[:, 0] = c * points[:, 0] - s * points[:, 1]
+    out[:, 1] = s * points[:, 0] + c * points[:, 1]
+    return crop_resample(out, rng)

@@ -50,6 +50,7 @@ in-memory array in tests) serves.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -423,13 +424,13 @@ class EdgeMap:
 
     def __init__(self, read_window: ReadWindow, cfg: RegistrationConfig = DEFAULT_REGISTRATION,
                  max_blocks: int = 256) -> None:
-        import threading
         from collections import OrderedDict
 
         self.read_window, self.cfg, self.max_blocks = read_window, cfg, int(max_blocks)
         self.half = int(math.ceil(cfg.scan_radius_m / cfg.coarse_res_m))
         self.block = self.BLOCK_FFT - 2 * self.half
-        self._cache: OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+        self._cache: OrderedDict[tuple[int, int], CoarseBlock] = OrderedDict()
+        self._building: dict[tuple[int, int], threading.Lock] = {}
         self._lock = threading.Lock()
 
     def band(self, bounds: Bounds, res: float) -> BandWindow:
@@ -445,6 +446,21 @@ class EdgeMap:
             if key in self._cache:
                 self._cache.move_to_end(key)
                 return self._cache[key]
+            building = self._building.setdefault(key, threading.Lock())
+        with building:  # scans registered at the same time wait for one computation of a block
+            with self._lock:
+                if key in self._cache:
+                    return self._cache[key]
+            out = self._compute_block(bi, bj)
+            with self._lock:
+                self._cache[key] = out
+                self._building.pop(key, None)
+                while len(self._cache) > self.max_blocks:
+                    self._cache.popitem(last=False)
+        return out
+
+    def _compute_block(self, bi: int, bj: int) -> CoarseBlock:
+        """Block (bi, bj) of :meth:`coarse_block`, computed."""
         res, b, h, n, size = self.cfg.coarse_res_m, self.block, self.half, 2 * self.half + 1, self.BLOCK_FFT
         x_min, y_max = (bj * b - h) * res, ((bi + 1) * b + h) * res
         win = _band_window(self.read_window, (x_min, y_max - size * res, x_min + size * res, y_max), res, self.cfg)
@@ -452,16 +468,11 @@ class EdgeMap:
         k = None if win.known is None else _padded(win.known, size)
         if k is not None and k[: b + n - 1, : b + n - 1].all():
             k = None
-        out = CoarseBlock(
+        return CoarseBlock(
             band_ft=sfft.rfft2(v, workers=-1).astype(np.complex64),
             known_ft=None if k is None else sfft.rfft2(k, workers=-1).astype(np.complex64),
             n_known=(np.full((b, b), float(n * n)) if k is None else _box_sum(k, n)[:b, :b]).astype(np.float32),
             b_known=_box_sum(v, n)[:b, :b].astype(np.float32))
-        with self._lock:
-            self._cache[key] = out
-            while len(self._cache) > self.max_blocks:
-                self._cache.popitem(last=False)
-        return out
 
 
 class Registrar:

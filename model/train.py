@@ -75,11 +75,12 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from model.campus3d import Campus3D, SubmapRecord
+from model.campus3d import Campus3D, SubmapRecord, read_build
 from model.contract import POSITIVE_RADIUS_M
 from model.network.config import CONFIGS, NetworkConfig, get_config
 from model.network.losses import batch_hard_triplet, effective_rank, multi_similarity
 from model.network.model import RetrievalModel
+from model.preprocess import rotate_z
 from model.runtime import threads
 
 if TYPE_CHECKING:
@@ -400,29 +401,6 @@ def pick_hard_negatives(bank: np.ndarray, seen: np.ndarray, anchors: np.ndarray,
 # ---------------------------------------------------------------------------------- augmentation
 
 
-def crop_resample(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Replace points outside ``[-1, 1]^2`` in xy by copies of random inside points (``(N, 3)``)."""
-    inside = np.abs(points[:, :2]).max(1) <= 1.0
-    if inside.all():
-        return points
-    if not inside.any():
-        return np.clip(points, -1.0, 1.0)
-    idx = np.nonzero(inside)[0]
-    out = points.copy()
-    bad = np.nonzero(~inside)[0]
-    out[bad] = points[rng.choice(idx, size=len(bad))]
-    return out
-
-
-def rotate_z(points: np.ndarray, yaw: float, rng: np.random.Generator) -> np.ndarray:
-    """Rotate ``(N, 3)`` points about z by ``yaw`` radians, then :func:`crop_resample`."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    out = points.copy()
-    out[:, 0] = c * points[:, 0] - s * points[:, 1]
-    out[:, 1] = s * points[:, 0] + c * points[:, 1]
-    return crop_resample(out, rng)
-
-
 def augment(points: np.ndarray, rng: np.random.Generator, *, rotate: bool = True, jitter_sigma: float = 0.005,
             jitter_clip: float = 0.02, dropout_max: float = 0.2) -> np.ndarray:
     """Training augmentation of one ``(N, 3)`` float32 submap in ``[-1, 1]`` (see the module docstring)."""
@@ -556,15 +534,9 @@ def _atomic_torch_save(obj: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def read_build_info(root: str | Path) -> dict[str, Any]:
-    """``build.json`` of an ``agloc dataset`` output (``{}`` when absent, e.g. the real CS-Campus3D)."""
-    p = Path(root) / "build.json"
-    return json.loads(p.read_text()) if p.is_file() else {}
-
-
 def within_city_sets(root: str | Path, n_sets: int) -> list[int]:
     """Indices of the within-city evaluation sets (by ``build.json`` names; else ``[0]``)."""
-    info = read_build_info(root)
+    info = read_build(root)
     sets = [s["index"] for s in info.get("evaluation_sets", []) if "within-city" in s.get("name", "")]
     return sets or ([0] if n_sets else [])
 
@@ -701,7 +673,7 @@ def _run_spec(data_root: str | Path, out_dir: str | Path, config: TrainConfig, *
 def _load_train_data(data_root: str | Path, config: TrainConfig) -> _TrainData:
     """Read the training submaps, their positives, the step counts and the quick-validation subset."""
     ds = Campus3D(data_root)
-    build = read_build_info(data_root)
+    build = read_build(data_root)
     neg_r = float(build.get("params", {}).get("negative_radius", 2 * POSITIVE_RADIUS_M))
     pos_r = float(build.get("params", {}).get("positive_radius", POSITIVE_RADIUS_M))
     gc, ac = city_ids(ds.train_queries, ds.train_database)

@@ -75,7 +75,7 @@ def configure_localize(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--url", help=f"service URL (default: AGLOC_URL, else {DEFAULT_URL})")
     parser.add_argument("--top-k", type=int, default=5)
     parser.add_argument("--rerank", default="er", help="er (default), none, alpha_qe, superglobal")
-    parser.add_argument("--er-k", type=int, help="ER's k, the Expanded Reciprocal neighbourhood size (the API's k;"
+    parser.add_argument("--er-k", "--k", dest="er_k", type=int, help="ER's k, the Expanded Reciprocal neighbourhood size (the API's k;"
                         " default: the store's)")
     parser.add_argument("--prior", nargs=3, type=float, metavar=("LAT", "LON", "RADIUS_M"), help="search only near here")
     parser.add_argument("--batch", action="store_true", help="send all scans in one /localize/batch (re-ranked jointly)")

@@ -15,8 +15,8 @@ from fastapi.responses import JSONResponse, Response
 from fastapi.security import APIKeyHeader, HTTPBearer
 
 from indexer.localizer import GeoPrior, LocalizationResult, LocalizeParameterError
+from model.contract import MAX_YAW_TTA
 from model.errors import InvalidPointCloud
-from model.pipeline import MAX_YAW_TTA
 from service.errors import NotReady, UnsupportedMediaType
 from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from service.pool import WorkPool

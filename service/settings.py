@@ -37,6 +37,8 @@ from typing import Annotated
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from model.contract import MAX_YAW_TTA
+
 
 class ServiceSettings(BaseSettings):
     """Settings of the HTTP service; every field can come from ``AGLOC_<NAME>``."""
@@ -55,7 +57,7 @@ class ServiceSettings(BaseSettings):
     retry_after_s: int = Field(1, ge=1)
     model: str | None = Field(None, description="model name or path; default: the store manifest's")
     shortlist: int = Field(100, ge=1, le=10000)
-    yaw_tta: int = Field(1, ge=1, le=16, description="default heading test-time augmentation of /localize: rotations"
+    yaw_tta: int = Field(1, ge=1, le=MAX_YAW_TTA, description="default heading test-time augmentation of /localize: rotations"
                          " of the scan embedded, the best kept (1 = off; at most model.pipeline.MAX_YAW_TTA)")
     linger_s: float = Field(5.0, ge=0, description="max seconds discarding an oversized upload after 413")
     parse_memory_mb: int = Field(2048, ge=256, description="address-space cap of an upload-decoding process, MiB")

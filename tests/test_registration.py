@@ -6,10 +6,19 @@ import math
 
 import numpy as np
 import pytest
+from scipy import ndimage
 from towns import ORIGIN, SIZE_M, town, town_reader, wall_scan
 
 from model.estimate import Calibration, PoseCalibration
-from model.pipeline import GeoPrior, InMemoryDatabase, Pipeline, Query, QueryConfig, RegistrationStage
+from model.pipeline import (
+    GeoPrior,
+    InMemoryDatabase,
+    Pipeline,
+    Query,
+    QueryConfig,
+    RegistrationStage,
+    map_threads,
+)
 from model.registration import (
     DEFAULT_REGISTRATION,
     BandWindow,
@@ -18,6 +27,9 @@ from model.registration import (
     Peak,
     Registrar,
     Registration,
+    _inverse_corner,
+    _known,
+    _occupied_cells,
     array_reader,
     correlate,
     map_band,
@@ -238,3 +250,47 @@ def test_pipeline_prior_mode_and_a_scan_from_elsewhere():
     _, elsewhere = town(24)
     out = pipe.run(Query(xyz=wall_scan(elsewhere, sensor, 0.4, seed=25)), QueryConfig(rerank="none"))
     assert out.pose is not None and not out.pose.verified and out.pose.heading_sigma_deg == 180.0
+
+
+def test_batch_registers_each_scan_as_alone():
+    """A batch's scans are preprocessed and registered on several threads, sharing one map cache: each
+    pose equals the one the scan gets on its own, in order."""
+    ndsm, boxes = town(20)
+    places = [(233.0, 171.0, 0.9), (190.0, 230.0, -2.0), (150.0, 260.0, 2.5), (210.0, 190.0, 0.7)]
+    scans = [wall_scan(boxes, (ORIGIN[0] + x, ORIGIN[1] + y), yaw, seed=28 + i) for i, (x, y, yaw) in enumerate(places)]
+    cal = Calibration(pose=PoseCalibration(min_cells=200))
+    cfg = QueryConfig(rerank="none", top_k=5)
+    alone = [Pipeline(_town_db(ndsm), _ConstantEmbedder(), calibration=cal).run(Query(xyz=x), cfg).pose
+             for x in scans]
+    batch = Pipeline(_town_db(ndsm), _ConstantEmbedder(), calibration=cal).run_batch([Query(xyz=x) for x in scans], cfg)
+    assert [r.pose for r in batch] == alone and all(p is not None for p in alone)
+
+
+def test_map_threads_keeps_order_and_the_first_error():
+    assert map_threads(lambda v: v * v, list(range(9))) == [v * v for v in range(9)]
+
+    def fail_on_odd(v: int) -> int:
+        if v % 2:
+            raise ValueError(f"odd {v}")
+        return v
+
+    with pytest.raises(ValueError, match="odd 1"):
+        map_threads(fail_on_odd, [0, 1, 2, 3])
+
+
+def test_fast_paths_equal_their_definitions():
+    """The exact shortcuts of the registration against what they replace, on seeded random inputs."""
+    rng = np.random.default_rng(29)
+    xy = rng.uniform(-60, 60, (20000, 2))
+    xy = xy[np.hypot(*xy.T) <= 60]
+    np.testing.assert_array_equal(_occupied_cells(xy, 0.5, 60.0), np.unique(np.floor(xy / 0.5).astype(np.int64), axis=0))
+    spectra = (rng.normal(size=(3, 40, 21)) + 1j * rng.normal(size=(3, 40, 21))).astype(np.complex64)
+    np.testing.assert_allclose(_inverse_corner(spectra, (40, 40), (25, 31)),
+                               np.fft.irfft2(spectra, s=(40, 40), axes=(1, 2))[:, :25, :31], atol=1e-4)
+    for _ in range(50):
+        nan = rng.random((int(rng.integers(10, 60)), int(rng.integers(10, 60)))) < rng.uniform(0.05, 0.99)
+        if rng.random() < 0.5:
+            nan[:, : int(rng.integers(0, nan.shape[1]))] = True
+        r = float(rng.uniform(1, 20))
+        want = np.zeros(nan.shape, bool) if nan.all() else ndimage.distance_transform_edt(nan) <= r
+        np.testing.assert_array_equal(_known(nan, r), want)
