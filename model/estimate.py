@@ -128,7 +128,8 @@ class Pose:
     UTM), ``yaw_rad`` counter-clockwise from east, ``score`` / ``peak_ratio`` as in
     :class:`model.registration.Registration`, ``verified`` against a :class:`PoseCalibration`,
     ``radius_m`` / ``heading_sigma_deg`` its calibrated 90 % bounds (for an unverified pose: the
-    retrieval's radius and 180), ``mode`` ``"candidates"`` or ``"prior"``, ``structure_cells`` the scan's
+    retrieval's radius and 180), ``mode`` ``"candidates"``, ``"shortlist"`` (never verified) or ``"prior"`` (see
+    ``model.pipeline.make_pose``), ``structure_cells`` the scan's
     structure cells registered."""
 
     easting: float

@@ -108,8 +108,9 @@ class QueryConfig:
     top candidates fused into the position. verify: run the registration stage (when the database has
     rasters). verify_top: matches registered (1..:data:`MAX_VERIFY_TOP`); each is searched over a square
     of ``verify_window_m`` metres around its centre, and the pose over the whole map when it spans at
-    most ``verify_max_blocks`` coarse registration blocks (about 4 km² by default; else over the
-    blocks the matches touch, see :func:`model.registration.register_candidates`). max_prior_radius_m: largest prior radius registered
+    most ``verify_max_blocks`` coarse registration blocks (about 7 km² by default; else over the
+    blocks the matches touch, see :func:`model.registration.register_candidates`, and then the pose is
+    never verified: mode ``"shortlist"``). max_prior_radius_m: largest prior radius registered
     directly over the prior circle (larger priors only restrict the retrieval). yaw_tta: heading test-time
     augmentation, 1..:data:`MAX_YAW_TTA` rotations of the query embedded, the best-matching one kept
     (:func:`embed_query`; 1 = off).
@@ -123,7 +124,7 @@ class QueryConfig:
     verify: bool = True
     verify_top: int = 20
     verify_window_m: float = TILE_SIZE_M
-    verify_max_blocks: int = 64
+    verify_max_blocks: int = 100
     max_prior_radius_m: float = 500.0
     yaw_tta: int = 1
 
@@ -587,11 +588,16 @@ def rerank_joint(db: QueryDatabase, cands: Sequence[Candidates], desc: np.ndarra
 
 
 def make_pose(reg: Registration | None, calibration: Calibration, mode: str) -> Pose | None:
-    """A :class:`model.estimate.Pose` from a registration, verified against ``calibration.pose``."""
+    """A :class:`model.estimate.Pose` from a registration, verified against ``calibration.pose``. A
+    ``"shortlist"`` pose (searched only around the matches of a map too large to search whole) is never
+    verified: its ``peak_ratio`` has not seen the places left out, and on a 4.4 km² town of repeated
+    houses (seed 401) 7 of 150 such poses passed the thresholds 0.9–1.7 km from the truth; the whole-map
+    search placed all 7 within 0.6 m."""
     if reg is None:
         return None
     pc = calibration.pose
-    ok = bool(reg.score >= pc.min_score and reg.peak_ratio >= pc.min_ratio and reg.n_structure >= pc.min_cells)
+    ok = bool(mode != "shortlist" and reg.score >= pc.min_score and reg.peak_ratio >= pc.min_ratio
+              and reg.n_structure >= pc.min_cells)
     return Pose(easting=reg.easting, northing=reg.northing, yaw_rad=reg.yaw_rad, score=reg.score,
                 peak_ratio=reg.peak_ratio, verified=ok,
                 radius_m=float(pc.radius_m_90 if ok else calibration.radius_m_90),
@@ -633,9 +639,9 @@ class RegistrationStage:
             fits = candidate_fits(reg, centers, half)
             best, mode = register_prior(reg, db.to_xy(prior.lon, prior.lat), prior.radius_m), "prior"
         else:
-            fits, best = register_candidates(reg, centers, half, extent=self.extent,
-                                             max_blocks=config.verify_max_blocks)
-            mode = "candidates"
+            fits, best, whole = register_candidates(reg, centers, half, extent=self.extent,
+                                                    max_blocks=config.verify_max_blocks)
+            mode = "candidates" if whole else "shortlist"
         score = np.array([f.zncc if f is not None else -np.inf for f in fits])
         ranked = top[np.argsort(-score, kind="stable")]
         fitted: dict[int, Peak | None] = {int(i): f for i, f in zip(top, fits, strict=True)}

@@ -712,21 +712,24 @@ def _squares(centers: np.ndarray, half_size: float) -> list[Bounds]:
 
 
 def register_candidates(reg: Registrar, centers: np.ndarray, half_size: float, *, extent: Bounds | None = None,
-                        max_blocks: int = 64) -> tuple[list[Peak | None], Registration | None]:
-    """Register a scan (its :class:`Registrar`) against candidate places: :func:`candidate_fits`, and the
-    refined best pose, searched over every coarse block of ``extent`` (the map's bounds) when it spans
-    at most ``max_blocks`` blocks, else over the blocks the candidates' squares touch (their
-    correlation is computed anyway), at most ``max_blocks`` in candidate order. Its ``peak_ratio``
-    compares the best place with the best other place (≥ ``exclusion_m`` away) found.
+                        max_blocks: int = 100) -> tuple[list[Peak | None], Registration | None, bool]:
+    """Register a scan (its :class:`Registrar`) against candidate places: :func:`candidate_fits`, the
+    refined best pose, and whether that pose was searched over the whole map. The pose is searched over
+    every coarse block of ``extent`` (the map's bounds) when it spans at most ``max_blocks`` blocks, else
+    over the blocks the candidates' squares touch (their correlation is computed anyway), at most
+    ``max_blocks`` in candidate order. Its ``peak_ratio`` compares the best place with the best other
+    place (≥ ``exclusion_m`` away) found — on a partial search it cannot know the places not searched,
+    which is why a pose is only verified after a whole-map search (``model.pipeline.make_pose``).
     """
     fits = candidate_fits(reg, centers, half_size)
     if not reg.usable or len(centers) == 0:
-        return fits, None
+        return fits, None, False
     blocks = reg.blocks_of(extent) if extent is not None else []
-    if not blocks or len(blocks) > max_blocks:
+    whole = 0 < len(blocks) <= max_blocks
+    if not whole:
         blocks = list(dict.fromkeys(b for sq in _squares(centers, half_size) for b in reg.blocks_of(sq)))[:max_blocks]
     peaks = _merge_peaks([reg.coarse_peaks(b, reg.cfg.rescore_top) for b in blocks], reg.cfg.exclusion_m)
-    return fits, reg.best(peaks)
+    return fits, reg.best(peaks), whole
 
 
 def register_prior(reg: Registrar, center: tuple[float, float], radius_m: float) -> Registration | None:

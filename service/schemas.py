@@ -78,8 +78,9 @@ class PoseOut(BaseModel):
     score: float
     peak_ratio: float
     verified: bool
-    mode: str = Field(..., description="'candidates' (registered over the re-ranked matches) or 'prior' (over"
-                      " the prior circle)")
+    mode: str = Field(..., description="'candidates' (registered over the re-ranked matches and the whole map),"
+                      " 'shortlist' (a map too large to search whole: registered around the matches only, never"
+                      " verified) or 'prior' (over the prior circle)")
     structure_cells: int = Field(..., ge=0, description="the scan's structure cells (0.5 m, 1.5–40 m above its"
                                  " ground) that were registered")
 

@@ -159,7 +159,8 @@ def test_register_candidates_ranks_the_true_place_first():
     sensor = (ORIGIN[0] + 190, ORIGIN[1] + 230)
     st = scan_structure(wall_scan(boxes, sensor, -2.0, seed=13))
     centers = np.array([[ORIGIN[0] + 80, ORIGIN[1] + 90], [sensor[0] + 30, sensor[1] - 20], [ORIGIN[0] + 320, ORIGIN[1] + 70]])
-    peaks, best = register_candidates(Registrar(st, EdgeMap(town_reader(ndsm))), centers, 50.0)
+    peaks, best, whole = register_candidates(Registrar(st, EdgeMap(town_reader(ndsm))), centers, 50.0)
+    assert not whole  # no extent given: only the candidates' blocks
     assert best is not None and math.hypot(best.easting - sensor[0], best.northing - sensor[1]) < 0.5
     scores = [p.zncc for p in peaks]
     assert int(np.argmax(scores)) == 1
@@ -231,6 +232,8 @@ def test_pipeline_registers_reranks_and_answers_a_pose():
     nearest = np.hypot(*(pipe.db.centers - [pose.easting, pose.northing]).T).min()
     assert math.hypot(*(first - [pose.easting, pose.northing])) == pytest.approx(nearest)
     assert "verify" in res.query.timing_ms
+    partial = pipe.run(Query(xyz=xyz), QueryConfig(rerank="none", top_k=5, verify_max_blocks=1)).pose
+    assert partial is not None and partial.mode == "shortlist" and not partial.verified  # the map not searched whole
     plain = pipe.run(Query(xyz=xyz), QueryConfig(rerank="none", top_k=5, verify=False))
     assert plain.pose is None and plain.estimate is not None
     np.testing.assert_allclose(plain.estimate.xy, res.estimate.xy)  # the retrieval estimate is verification-free
