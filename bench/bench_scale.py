@@ -3,7 +3,7 @@
     # one store against the same city cut into shards, same scans (retrieval and pose)
     .venv/bin/python bench/bench_scale.py shards --store STORE --catalog CATALOG --city CITY [--limit 100]
     # IVF-PQ (the store's own builder, indexer.store._build_faiss) against exact search on synthetic descriptors
-    .venv/bin/python bench/bench_scale.py ivfpq --tiles 1000000 [--queries 200]
+    .venv/bin/python bench/bench_scale.py ivfpq --tiles 1000000 [--queries 200] [--nprobe 16 64 256] [--threads 1 2]
     # bytes per tile of each part of a real store (and of a catalog's shards)
     .venv/bin/python bench/bench_scale.py bytes STORE [CATALOG]
     # ER graph build time (model.rerank.build_database_graph, the store's builder) at a few sizes
@@ -16,12 +16,18 @@ the store and against the catalog: retrieval AR@1 / AR@5 in cosine order (``rera
 when its tile centre lies within ``model.contract.POSITIVE_RADIUS_M`` of the true position.
 
 ``ivfpq``: ``--tiles`` L2-normalised synthetic descriptors (``--dim``, default 256, the shipped model's size):
-a mixture of ``tiles / 50`` random directions with Gaussian spread (each tile's cosine to its place's direction
-≈ 0.8), queries are database rows with extra noise (a different epoch of the same place). Recall@100 of the
-IVF-PQ index (``nprobe`` of the store, :data:`indexer.store.DEFAULT_NPROBE`) against exact inner-product search,
-1-recall@100 (the exact nearest in the IVF-PQ top 100), single-query latency p50 / p99 of both (one thread
-unless ``--threads``), the index's bytes per tile on disk and the RSS it adds once read (RAM per tile), build
-time. Not a test: figures depend on the machine and its load.
+a mixture of ``tiles / --per-place`` (default 50) random directions with Gaussian spread (``--spread`` 0.75: each
+tile's cosine to its place's direction ≈ 0.8), queries are database rows with extra noise (a different epoch of
+the same place). With places of 50 the exact top 100 of a query is its place's 50 rows and 50 unrelated ones
+(the unstructured tail is IVF's worst case); ``--per-place 200`` puts the whole top 100 in one place (clustered);
+``--per-place 1`` is i.i.d. directions (no cluster structure). Built once by the store's own builder (``nprobe``
+:func:`indexer.store.ivf_nprobe` of its nlist); ``--nprobe P...`` sweeps the search-time nprobe over that index.
+Per nprobe: the share of the exact top 100 lying in the visited lists (IVF recall@100: what nprobe bounds),
+recall@100 of the returned PQ-ordered top 100 against exact inner-product search, 1-recall@100 (the exact
+nearest in the IVF-PQ top 100), single-query latency p50 / p99 per ``--threads`` value, and (``--refine R``,
+default 10) recall@100 and latency when the IVF-PQ top R × 100 is re-ranked by exact inner products. Then the
+exact flat index's latency (50 queries), the index's bytes per tile on disk and the RSS it adds once read (RAM
+per tile), build time. Not a test: figures depend on the machine and its load.
 
 Index-build throughput per core (local engine and Ray) is measured by ``bench/bench_index.py``.
 """
@@ -169,14 +175,16 @@ def _normed(x: np.ndarray) -> np.ndarray:
 
 
 def run_ivfpq(args: argparse.Namespace) -> None:
-    """Recall@100 and latency of the store's IVF-PQ builder against exact search."""
+    """Recall@100 and latency of the store's IVF-PQ builder against exact search; with ``--nprobe`` a sweep of the
+    search-time ``nprobe`` over the same built index (one build)."""
     import faiss
 
-    from indexer.store import _build_faiss
+    from indexer.store import _build_faiss, ivf_nprobe
 
-    faiss.omp_set_num_threads(int(args.threads))
+    threads = [int(t) for t in args.threads]
+    faiss.omp_set_num_threads(threads[0])
     n, dim, chunk = int(args.tiles), int(args.dim), 200_000
-    syn = Synthetic(n, dim, seed=args.seed)
+    syn = Synthetic(n, dim, seed=args.seed, per_place=args.per_place, spread=args.spread)
     t0 = time.perf_counter()
     db = np.empty((n, dim), np.float32)
     for s in range(0, n, chunk):
@@ -185,8 +193,8 @@ def run_ivfpq(args: argparse.Namespace) -> None:
     rng = np.random.default_rng(args.seed + 1)
     qi = rng.choice(n, int(args.queries), replace=False)
     queries = _normed(db[qi] + 0.5 * rng.standard_normal((len(qi), dim)).astype(np.float32) / np.sqrt(dim))
-    print(f"{n:,} synthetic descriptors ({dim} dims) made in {t_gen:.1f} s; {len(qi)} queries; "
-          f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} thread(s) for the searches")
+    print(f"{n:,} synthetic descriptors ({dim} dims; {len(syn.places):,} places of ~{args.per_place} rows, spread"
+          f" {args.spread}) made in {t_gen:.1f} s; {len(qi)} queries; faiss {faiss.__version__}")
     # exact ground truth (a chunked product: the same as IndexFlatIP)
     t0 = time.perf_counter()
     gt = np.zeros((len(qi), 100), np.int64)
@@ -198,41 +206,79 @@ def run_ivfpq(args: argparse.Namespace) -> None:
         top = np.argpartition(-cat_s, 99, axis=1)[:, :100]
         best, gt = np.take_along_axis(cat_s, top, 1), np.take_along_axis(cat_i, top, 1)
     print(f"exact top-100 in {time.perf_counter() - t0:.1f} s")
+    nn1 = np.array([gt[i][np.argmax(best[i])] for i in range(len(qi))])
+    gt_sets = [set(g) for g in gt]
     ids = np.arange(n, dtype=np.int64)
     faiss.omp_set_num_threads(os.cpu_count() or 1)
     t0 = time.perf_counter()
     index, info = _build_faiss(db, ids, "ivfpq")
     t_build = time.perf_counter() - t0
-    faiss.omp_set_num_threads(int(args.threads))
     print(f"IVF-PQ build (train + add, {os.cpu_count()} threads): {t_build:.1f} s; {info}")
-    flat = None
+    flat_lat: list[float] = []
     if not args.no_flat:
+        faiss.omp_set_num_threads(threads[0])
         flat = faiss.IndexFlatIP(dim)
         flat.add(db)
-    lat: dict[str, list[float]] = {"ivfpq": [], "flat": []}
-    found = np.zeros((len(qi), 100), np.int64)
-    for i, q in enumerate(queries):
-        t0 = time.perf_counter()
-        _, got = index.search(q[None], 100)
-        lat["ivfpq"].append((time.perf_counter() - t0) * 1000)
-        found[i] = got[0]
-        if flat is not None and i < 50:
+        for q in queries[:50]:
             t0 = time.perf_counter()
             flat.search(q[None], 100)
-            lat["flat"].append((time.perf_counter() - t0) * 1000)
-    recall = float(np.mean([len(set(a) & set(b)) / 100 for a, b in zip(found, gt, strict=True)]))
-    nn1 = np.array([gt[i][np.argmax(best[i])] for i in range(len(qi))])
-    r1 = float(np.mean([nn1[i] in set(found[i]) for i in range(len(qi))]))
-    del flat
+            flat_lat.append((time.perf_counter() - t0) * 1000)
+        del flat
+    ivf = faiss.extract_index_ivf(index)
+    built_nprobe = int(ivf.nprobe)
+    sweep = [int(p) for p in args.nprobe] if args.nprobe else [built_nprobe]
+    print(f"nlist {ivf.nlist}, nprobe as built (indexer.store.ivf_nprobe) {built_nprobe}"
+          f" (= ivf_nprobe({ivf.nlist}) {ivf_nprobe(ivf.nlist)})")
+    # the list each exact neighbour was added to (add assigns a vector to its nearest centroid)
+    faiss.omp_set_num_threads(os.cpu_count() or 1)
+    gt_list = ivf.quantizer.search(np.ascontiguousarray(db[gt.ravel()]), 1)[1].reshape(gt.shape)
+    refine = int(args.refine)
+    hdr = (["nprobe", "lists %", "IVF recall@100", "recall@100", "1-recall@100"]
+           + [f"p50/p99 ms {t}t" for t in threads]
+           + ([f"recall@100 exact top-{refine * 100}", f"p50/p99 ms +exact {threads[0]}t"] if refine else []))
+    print(" ".join(f"{h:>16}" for h in hdr))
+    for p in sweep:
+        ivf.nprobe = min(p, ivf.nlist)
+        faiss.omp_set_num_threads(os.cpu_count() or 1)
+        probed = ivf.quantizer.search(queries, ivf.nprobe)[1]
+        ivf_recall = float(np.mean([np.isin(gt_list[i], probed[i]).mean() for i in range(len(qi))]))
+        found = np.zeros((len(qi), 100), np.int64)
+        lats = []
+        for t in threads:
+            faiss.omp_set_num_threads(t)
+            index.search(queries[:5], 100)  # warm
+            lat = []
+            for i, q in enumerate(queries):
+                t0 = time.perf_counter()
+                _, got = index.search(q[None], 100)
+                lat.append((time.perf_counter() - t0) * 1000)
+                found[i] = got[0]
+            lats.append(f"{_pct(lat, 50):.2f}/{_pct(lat, 99):.2f}")
+        recall = float(np.mean([len(gt_sets[i] & set(found[i])) / 100 for i in range(len(qi))]))
+        r1 = float(np.mean([nn1[i] in set(found[i]) for i in range(len(qi))]))
+        vals = [str(ivf.nprobe), f"{100 * ivf.nprobe / ivf.nlist:.2f}", f"{ivf_recall:.3f}", f"{recall:.3f}",
+                f"{r1:.3f}"] + lats
+        if refine:  # the IVF-PQ top refine × 100 re-ranked by exact inner products from the raw rows
+            faiss.omp_set_num_threads(threads[0])
+            lat, rec = [], []
+            for i, q in enumerate(queries):
+                t0 = time.perf_counter()
+                _, got = index.search(q[None], refine * 100)
+                cand = got[0][got[0] >= 0]
+                top = cand[np.argsort(-(db[cand] @ q), kind="stable")[:100]]
+                lat.append((time.perf_counter() - t0) * 1000)
+                rec.append(len(gt_sets[i] & set(top)) / 100)
+            vals += [f"{np.mean(rec):.3f}", f"{_pct(lat, 50):.2f}/{_pct(lat, 99):.2f}"]
+        print(" ".join(f"{v:>16}" for v in vals))
+    ivf.nprobe = built_nprobe
+    print(f"exact flat p50 / p99, one query at a time ({threads[0]} thread(s), 50 queries):"
+          f" {_pct(flat_lat, 50):.2f} / {_pct(flat_lat, 99):.2f} ms")
     with tempfile.TemporaryDirectory() as tmp:
         path = str(Path(tmp) / "ivfpq.faiss")
         faiss.write_index(index, path)
         size = os.path.getsize(path)
-        del index
+        del index, ivf
         added = _rss_added_by_reading(path)
-    print(f"recall@100 vs exact: {recall:.3f}; 1-recall@100 (the exact nearest in the top 100): {r1:.3f}")
-    print(f"query p50 / p99, one query at a time: IVF-PQ {_pct(lat['ivfpq'], 50):.2f} / {_pct(lat['ivfpq'], 99):.2f} ms,"
-          f" exact flat {_pct(lat['flat'], 50):.2f} / {_pct(lat['flat'], 99):.2f} ms (50 queries)")
     print(f"descriptors.faiss: {size:,} bytes = {size / n:.1f} B/tile; RSS a fresh process adds by reading it:"
           f" {added:.0f} MiB ="
           f" {added * 2**20 / n:.1f} B/tile; peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB"
@@ -315,7 +361,14 @@ def main() -> None:
     p.add_argument("--tiles", type=int, default=1_000_000)
     p.add_argument("--dim", type=int, default=256)
     p.add_argument("--queries", type=int, default=200)
-    p.add_argument("--threads", type=int, default=1, help="faiss threads for the searches (default 1)")
+    p.add_argument("--threads", type=int, nargs="+", default=[1],
+                   help="faiss threads for the searches, one pass each (default 1)")
+    p.add_argument("--nprobe", type=int, nargs="+", default=None,
+                   help="search-time nprobe values swept over the same built index (default: the store's, as built)")
+    p.add_argument("--refine", type=int, default=10, help="also re-rank the IVF-PQ top REFINE x 100 by exact inner"
+                   " products (0: not)")
+    p.add_argument("--per-place", type=int, default=50, help="rows per synthetic place (cluster size; default 50)")
+    p.add_argument("--spread", type=float, default=0.75, help="Gaussian spread around a place's direction")
     p.add_argument("--no-flat", action="store_true", help="skip the exact flat index's latency (it needs a second"
                    " copy of the descriptors in memory)")
     p.add_argument("--seed", type=int, default=0)

@@ -86,7 +86,49 @@ those rows of ``descriptors.npy`` (faster than a FAISS selector for small sets, 
 larger allowed sets go through FAISS with an ``IDSelectorBatch``."""
 
 DEFAULT_NPROBE = 16
-"""IVF lists visited per IVF-PQ search."""
+"""The fewest IVF lists an IVF-PQ search visits (:func:`ivf_nprobe`'s floor; before the rule, every store's fixed
+value, and what manifests written then record)."""
+
+NPROBE_MAX = 256
+"""The most IVF lists an IVF-PQ search visits by default (:func:`ivf_nprobe`'s ceiling)."""
+
+NPROBE_LIST_DIVISOR = 16
+""":func:`ivf_nprobe` visits one IVF list in this many (between its floor and ceiling)."""
+
+
+def ivf_nprobe(nlist: int) -> int:
+    """IVF lists an IVF-PQ search visits for an index of ``nlist`` lists: ``clamp(nlist // 16, 16, 256)``, at most
+    ``nlist`` (the builder's nlist = min(65536, 4·sqrt(M), M/39): 111 at 200,000 tiles, 250 at 1 M, 256 from
+    about 4.2 M). Written into the index and the manifest's ``index.nprobe`` by the builder.
+
+    Measured with ``bench/bench_scale.py ivfpq --tiles 1000000 --nprobe 16 32 64 128 256 512 1024 --threads 1 2``
+    (synthetic 256-d descriptors, 20,000 places of 50 rows; 32 × 8-bit PQ; 200 noisy-copy queries; 2 shared
+    cores; docs/capacity.md §2), nlist 4,000, nprobe 16 → 250 → 512: the share of the exact top 100 that lies
+    in the visited lists 0.57 → 0.79 → 0.86, the exact nearest row in the IVF-PQ top 100 0.990 → 1.000 →
+    1.000, recall@100 of the returned (PQ-ordered) top 100 0.520 → 0.565 → 0.572, single-query p50 0.32 →
+    1.47 → 2.71 ms (1 or 2 threads alike). recall@100 ≥ 0.9 is out of reach of ``nprobe`` there: the 32-byte PQ
+    codes reorder the exact top 100's tail (the PQ-ordered recall stays at 0.57 with a quarter of the lists
+    visited), so the rule stops where the first stage stays near a millisecond per million tiles (6.25 % of the
+    lists; ≈ 5 ms expected at 10 M tiles with the ceiling, 2 % of 12,649 lists, not measured), far inside the
+    /localize budget (ER's exact pass alone costs 85–140 ms per million tiles).
+    """
+    nlist = int(nlist)
+    return max(1, min(nlist, max(DEFAULT_NPROBE, min(NPROBE_MAX, nlist // NPROBE_LIST_DIVISOR))))
+
+
+def search_nprobe(nlist: int | None, recorded: int | None) -> int:
+    """The ``nprobe`` a store's IVF-PQ searches use (opened index and geo-filtered searches): the larger of the
+    manifest's ``index.nprobe`` (``recorded``) and :func:`ivf_nprobe` of its ``nlist``, at most ``nlist``.
+
+    The rule overrides a smaller recorded value: ``nprobe`` is a search-time setting (the index bytes do not
+    depend on it), and every store built before the rule records the fixed 16, which was no choice made for that
+    store and loses the exact nearest tile from the top 100 for 14.5 % of the queries at 10 M tiles. A larger
+    recorded value (a manifest edited to search more lists) is kept.
+    """
+    rule = ivf_nprobe(nlist) if nlist else DEFAULT_NPROBE
+    used = max(rule, int(recorded)) if recorded else rule
+    return min(used, int(nlist)) if nlist else used
+
 
 class StoreError(Exception):
     """A store that cannot be used; the message is written for a user (missing file, version/model mismatch,
@@ -263,7 +305,7 @@ def _build_faiss(normed: np.ndarray, ids: np.ndarray, kind: str) -> tuple[Any, d
             train = normed[np.sort(rng.choice(m, size=n_train, replace=False))] if n_train < m else normed
             ivf.cp.seed = 1234
             ivf.train(np.ascontiguousarray(train))
-            ivf.nprobe = min(DEFAULT_NPROBE, nlist)
+            ivf.nprobe = ivf_nprobe(nlist)
             index = faiss.IndexIDMap2(ivf)
             index.add_with_ids(normed, ids)
             return index, {"type": "ivfpq", "nlist": nlist, "m": n_sub, "nbits": nbits, "nprobe": ivf.nprobe,
@@ -669,7 +711,7 @@ def _open_faiss(root: Path, info: StoreManifest) -> Any:
         raise StoreError(f"{root}: {FAISS_INDEX} holds {index.ntotal} vectors, the manifest says {info.counts.tiles}")
     if info.index.type == "ivfpq":
         try:
-            faiss.extract_index_ivf(index).nprobe = info.index.nprobe or DEFAULT_NPROBE
+            faiss.extract_index_ivf(index).nprobe = search_nprobe(info.index.nlist, info.index.nprobe)
         except RuntimeError:
             pass
     return index
@@ -838,7 +880,8 @@ class Store:
                 return dist, rows
             sel = faiss.IDSelectorBatch(np.ascontiguousarray(np.asarray(self.faiss_ids)[allowed]))
             if self.info.index.type == "ivfpq":
-                params: Any = faiss.SearchParametersIVF(sel=sel, nprobe=self.info.index.nprobe or DEFAULT_NPROBE)
+                params: Any = faiss.SearchParametersIVF(
+                    sel=sel, nprobe=search_nprobe(self.info.index.nlist, self.info.index.nprobe))
             else:
                 params = faiss.SearchParameters(sel=sel)
             sims, ids = self.index.search(q, n, params=params)

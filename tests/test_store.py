@@ -230,3 +230,46 @@ def test_tiny_stores(tmp_path: Path) -> None:
     assert st.verify_store(tmp_path / "one").ok
     with pytest.raises(st.StoreError, match="not empty"):
         _build(tmp_path / "one", recs[:1], desc[:1])
+
+
+def test_ivf_nprobe_rule(tmp_path: Path) -> None:
+    """nprobe = clamp(nlist // 16, 16, 256), at most nlist: built into the index, recorded in the manifest, and a
+    floor for stores whose manifest records less (every store written before the rule says 16)."""
+    import faiss
+
+    assert [st.ivf_nprobe(n) for n in (1, 10, 25, 300, 1789, 2191, 4000, 12649, 65536)] == \
+        [1, 10, 16, 18, 111, 136, 250, 256, 256]
+    assert st.search_nprobe(4000, 16) == 250 and st.search_nprobe(4000, 400) == 400 and st.search_nprobe(25, 64) == 25
+    assert st.search_nprobe(None, None) == st.DEFAULT_NPROBE
+    # a few thousand clustered vectors (places of 10): the index as built probes the rule's lists, and the exact
+    # nearest row of a noisy copy is in the IVF-PQ top 10 (it is not at nprobe 1)
+    rng = np.random.default_rng(7)
+    m, c = 11_000, 32
+    places = _desc(m // 10, c, seed=8)
+    x = places[rng.integers(0, len(places), m)] + 0.9 * rng.standard_normal((m, c)).astype(np.float32) / np.sqrt(c)
+    x = (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+    index, info = st._build_faiss(x, np.arange(m, dtype=np.int64), "ivfpq")
+    ivf = faiss.extract_index_ivf(index)
+    assert info["nlist"] == ivf.nlist == 282 and info["nprobe"] == ivf.nprobe == st.ivf_nprobe(282) == 17
+    q = x[:200] + 0.3 * rng.standard_normal((200, c)).astype(np.float32) / np.sqrt(c)
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
+    nn = np.argmax(q @ x.T, axis=1)
+
+    def hit() -> float:
+        return float(np.mean([nn[i] in row for i, row in enumerate(index.search(q, 10)[1])]))
+
+    assert hit() >= 0.99
+    ivf.nprobe = 1
+    assert hit() < 0.95
+    # a store: the manifest records the rule's value; a manifest that says less is raised to it, more is kept
+    recs = _records(40, 25)
+    path = _build(tmp_path / "pq", recs, _desc(len(recs), seed=3), index="ivfpq")
+    mpath = path / st.MANIFEST
+    man = json.loads(mpath.read_text())
+    nlist = man["index"]["nlist"]
+    assert man["index"]["nprobe"] == st.ivf_nprobe(nlist)
+    for recorded, used in ((1, st.ivf_nprobe(nlist)), (nlist - 1, nlist - 1)):
+        man["index"]["nprobe"] = recorded
+        mpath.write_text(json.dumps(man))
+        with st.Store.open(path) as s:
+            assert faiss.extract_index_ivf(s.index).nprobe == used
