@@ -20,6 +20,7 @@ import argparse
 import csv
 import math
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -34,6 +35,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from bench_service import _free_port, _percentiles, stop_server  # noqa: E402
 
+from indexer.store import indexed_with  # noqa: E402
 from model.registration import compass_heading_deg  # noqa: E402
 
 AGLOC = [sys.executable, "-m", "service.cli"]
@@ -47,6 +49,8 @@ def _default_store() -> tuple[Path, Path]:
     if not (city / "ground" / "poses.csv").exists():
         subprocess.run([*AGLOC, "synth", str(city), "--seed", "31", "--size", "500", "--trajectory-km", "0.4",
                         "--difficulty", "hard", "--max-scan-points", "300000", "--no-progress"], check=True, cwd=REPO)
+    if (store / "manifest.json").exists() and not indexed_with(store, "small"):
+        shutil.rmtree(store)  # made with older weights: the service would refuse it
     if not (store / "manifest.json").exists():
         subprocess.run([*AGLOC, "index", str(city / "als"), "--out", str(store), "--city", "bench",
                         "--no-progress"], check=True, cwd=REPO)

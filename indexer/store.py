@@ -598,6 +598,15 @@ def build_store(
 # --------------------------------------------------------------------------------------------- read
 
 
+def indexed_with(path: str | os.PathLike[str], model: str | os.PathLike[str]) -> bool:
+    """Whether the store at ``path`` was indexed with the weights ``model`` (a shipped name or a
+    .safetensors path): its manifest's ``model.sha256`` against the weights' sha256. Tools that cache a
+    store (the demo, the benches) index again when this is False; ``agloc serve`` refuses such a store."""
+    from model.embed import resolve_weights
+
+    return read_manifest(path).model.sha256 == sha256_file(resolve_weights(model))
+
+
 def read_manifest(path: str | os.PathLike[str]) -> StoreManifest:
     """The manifest of the store at ``path``, its format and version checked first (an older version gets how to
     rebuild the store), then its fields (:class:`indexer.manifest.StoreManifest`); raises :class:`StoreError`."""

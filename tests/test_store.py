@@ -13,6 +13,7 @@ import pytest
 from indexer import store as st
 from indexer.crs import lonlat_to_utm, utm_to_lonlat
 from indexer.tiling import faiss_id, grid_center, tile_id
+from model.files import sha256_file
 
 EPSG = 32611
 STRIDE = 19.0
@@ -273,3 +274,19 @@ def test_ivf_nprobe_rule(tmp_path: Path) -> None:
         mpath.write_text(json.dumps(man))
         with st.Store.open(path) as s:
             assert faiss.extract_index_ivf(s.index).nprobe == used
+
+
+def test_indexed_with_compares_the_weights_hash(tmp_path: Path) -> None:
+    """The demo and the benches index a cached store again when it was made with other weights."""
+    weights = tmp_path / "w.safetensors"
+    weights.write_bytes(b"weights")
+    recs = _records(3, 3)
+    desc = _desc(len(recs))
+    model = st.ModelInfo(name="w", config={"dim": 32}, sha256=sha256_file(weights), dim=32)
+    path = st.build_store(tmp_path / "store", descriptors=desc, tiles=recs, model=model, city="calgary",
+                          utm_epsg=EPSG, tile_size=100.0, stride=STRIDE, min_points=1000,
+                          sources=[{"path": "a.laz", "size_bytes": 1, "sha256": "00"}],
+                          created_utc="2026-01-01T00:00:00Z")
+    assert st.indexed_with(path, weights)
+    weights.write_bytes(b"other weights")
+    assert not st.indexed_with(path, weights)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import math
 import os
 import shutil
@@ -25,6 +24,7 @@ from pathlib import Path
 
 import httpx
 
+from indexer.store import indexed_with
 from model.contract import POSITIVE_RADIUS_M
 from model.registration import compass_heading_deg
 
@@ -92,25 +92,13 @@ def _prepare(args: argparse.Namespace) -> tuple[Path, Path]:
     if not (city / "ground" / "poses.csv").exists():
         _run([*AGLOC, "synth", str(city), "--seed", str(args.seed), "--size", str(args.size),
               "--trajectory-km", "1.0"])
-    if (store / "manifest.json").exists() and _store_model_sha(store) != _weights_sha(args.model):
+    if (store / "manifest.json").exists() and not indexed_with(store, args.model):
         print(f"demo: {store} was indexed with other weights (an older model); indexing again", flush=True)
         shutil.rmtree(store)
     if not (store / "manifest.json").exists():
         _run([*AGLOC, "index", str(city / "als"), "--out", str(store), "--city", "demo",
               "--model", args.model])
     return city, store
-
-
-def _store_model_sha(store: Path) -> str | None:
-    """sha256 of the weights a store was indexed with (its manifest's ``model.sha256``)."""
-    return json.loads((store / "manifest.json").read_text()).get("model", {}).get("sha256")
-
-
-def _weights_sha(model: str) -> str:
-    from model.embed import resolve_weights
-    from model.files import sha256_file
-
-    return sha256_file(resolve_weights(model))
 
 
 def _localize_scan(client: httpx.Client, url: str, city: Path, pose: dict[str, str], top_k: int,
