@@ -30,9 +30,15 @@ buildah bud --format docker --isolation chroot --layers "${vols[@]}" "${build_ar
 
 echo "== small store (host venv, shipped model)"
 mkdir -p "$WORK"
+if [ -f "$WORK/store/manifest.json" ] && ! "$(dirname "$VENV_AGLOC")/python" -c \
+     'import sys; from indexer.store import indexed_with; sys.exit(0 if indexed_with(sys.argv[1], "small") else 1)' \
+     "$WORK/store"; then
+  echo "the cached store was indexed with other weights: indexing again"
+  rm -rf "$WORK/store"
+fi
 if [ ! -f "$WORK/store/manifest.json" ]; then
-  rm -rf "$WORK/city" "$WORK/store"
-  $VENV_AGLOC synth "$WORK/city" --seed 4242 --size 250 --trajectory-km 0.3 --no-progress
+  rm -rf "$WORK/store"
+  [ -f "$WORK/city/ground/poses.csv" ] || { rm -rf "$WORK/city"; $VENV_AGLOC synth "$WORK/city" --seed 4242 --size 250 --trajectory-km 0.3 --no-progress; }
   $VENV_AGLOC index "$WORK/city/als" --out "$WORK/store" --city ctest --no-progress
 fi
 chmod -R a+rX "$WORK"
