@@ -199,14 +199,46 @@ def map_band(ndsm: np.ndarray, res: float, cfg: RegistrationConfig = DEFAULT_REG
     a = np.asarray(ndsm, dtype=np.float32)
     nan = np.isnan(a)
     tall = _close_roof_holes(np.nan_to_num(a, nan=0.0) > cfg.map_structure_m, nan, cfg.roof_hole_neighbours)
-    edge = tall & ~ndimage.binary_erosion(tall, border_value=1)
-    k = int(round(cfg.band_m / res))
-    if k > 0:
-        edge = ndimage.binary_dilation(edge, iterations=k)
+    edge = tall & ~_erode_cross(tall, 1)
+    edge = _dilate_cross(edge, int(round(cfg.band_m / res)))
     k_in = int(round(cfg.inward_band_m / res))
     if k_in > 0:
-        edge |= tall & ~ndimage.binary_erosion(tall, iterations=k_in, border_value=1)
+        edge |= tall & ~_erode_cross(tall, k_in)
     return edge.astype(np.float32), _known(nan, cfg.unknown_m / res).astype(np.float32)
+
+
+def _shifted(a: np.ndarray, fill: bool) -> tuple[np.ndarray, list[np.ndarray]]:
+    """``a`` (H, W) bool and its four edge neighbours (north, south, west, east) as views of a copy padded
+    with ``fill``."""
+    p = np.pad(a, 1, constant_values=fill)
+    return p[1:-1, 1:-1], [p[:-2, 1:-1], p[2:, 1:-1], p[1:-1, :-2], p[1:-1, 2:]]
+
+
+def _erode_cross(a: np.ndarray, iterations: int) -> np.ndarray:
+    """Binary erosion of ``a`` (H, W) bool by the 3 × 3 cross, ``iterations`` times, outside counted as set
+    (``scipy.ndimage.binary_erosion(a, iterations=n, border_value=1)``, by slices)."""
+    for _ in range(iterations):
+        a, nb = _shifted(a, True)
+        a = a & nb[0] & nb[1] & nb[2] & nb[3]
+    return a
+
+
+def _dilate_cross(a: np.ndarray, iterations: int) -> np.ndarray:
+    """Binary dilation of ``a`` (H, W) bool by the 3 × 3 cross, ``iterations`` times
+    (``scipy.ndimage.binary_dilation(a, iterations=n)``, by slices)."""
+    for _ in range(iterations):
+        a, nb = _shifted(a, False)
+        a = a | nb[0] | nb[1] | nb[2] | nb[3]
+    return a
+
+
+def _neighbour_count(a: np.ndarray) -> np.ndarray:
+    """(H, W) uint8: how many of each cell's 8 neighbours are set in ``a`` (H, W) bool; outside counts unset."""
+    p = np.pad(a, 1).view(np.uint8)
+    c = p[:-2, :-2] + p[:-2, 1:-1]
+    for di, dj in ((0, 2), (1, 0), (1, 2), (2, 0), (2, 1), (2, 2)):
+        c += p[di : di + a.shape[0], dj : dj + a.shape[1]]
+    return c
 
 
 def _known(nan: np.ndarray, radius_cells: float) -> np.ndarray:
@@ -227,10 +259,8 @@ def _known(nan: np.ndarray, radius_cells: float) -> np.ndarray:
 def _close_roof_holes(tall: np.ndarray, nan: np.ndarray, neighbours: int, passes: int = 2) -> np.ndarray:
     """``tall`` (H, W) bool with each no-data cell (``nan``) that has at least ``neighbours`` of its 8
     neighbours tall made tall, twice (holes of up to two cells)."""
-    ring = np.ones((3, 3), np.int32)
-    ring[1, 1] = 0
     for _ in range(passes):
-        add = nan & ~tall & (ndimage.convolve(tall.astype(np.int32), ring, mode="constant") >= neighbours)
+        add = nan & ~tall & (_neighbour_count(tall) >= neighbours)
         if not add.any():
             break
         tall = tall | add
@@ -245,7 +275,13 @@ def _block_max(a: np.ndarray, f: int) -> np.ndarray:
     hp, wp = -(-h // f) * f, -(-w // f) * f
     pad = np.zeros((hp, wp), dtype=a.dtype)
     pad[:h, :w] = a
-    return pad.reshape(hp // f, f, wp // f, f).max(axis=(1, 3))
+    rows = pad[0::f].copy()  # strided maxima, row phase then column phase: a 4-D reduction is far slower
+    for i in range(1, f):
+        np.maximum(rows, pad[i::f], out=rows)
+    out = rows[:, 0::f].copy()
+    for j in range(1, f):
+        np.maximum(out, rows[:, j::f], out=out)
+    return out
 
 
 # ------------------------------------------------------------------------------------------ templates

@@ -27,8 +27,12 @@ from model.registration import (
     Peak,
     Registrar,
     Registration,
+    _block_max,
+    _dilate_cross,
+    _erode_cross,
     _inverse_corner,
     _known,
+    _neighbour_count,
     _occupied_cells,
     array_reader,
     correlate,
@@ -297,3 +301,17 @@ def test_fast_paths_equal_their_definitions():
         r = float(rng.uniform(1, 20))
         want = np.zeros(nan.shape, bool) if nan.all() else ndimage.distance_transform_edt(nan) <= r
         np.testing.assert_array_equal(_known(nan, r), want)
+    ring = np.ones((3, 3), np.int32)
+    ring[1, 1] = 0
+    for _ in range(100):
+        a = rng.random((int(rng.integers(1, 40)), int(rng.integers(1, 40)))) < rng.random()
+        for n in (1, 2, 6):
+            np.testing.assert_array_equal(_erode_cross(a, n), ndimage.binary_erosion(a, iterations=n, border_value=1))
+            np.testing.assert_array_equal(_dilate_cross(a, n), ndimage.binary_dilation(a, iterations=n))
+        np.testing.assert_array_equal(_neighbour_count(a), ndimage.convolve(a.astype(np.int32), ring, mode="constant"))
+        for f in (1, 2, 3, 6):
+            h, w = a.shape
+            pad = np.zeros((-(-h // f) * f, -(-w // f) * f), np.float32)
+            pad[:h, :w] = a
+            want = pad.reshape(pad.shape[0] // f, f, pad.shape[1] // f, f).max(axis=(1, 3))
+            np.testing.assert_array_equal(_block_max(a.astype(np.float32), f), want)
