@@ -64,7 +64,7 @@ from typing import Any
 import numpy as np
 
 from indexer.manifest import StoreManifest
-from indexer.store import MANIFEST, Store, StoreError, TileRecord, build_store, read_manifest
+from indexer.store import MANIFEST, Store, StoreError, TileRecord, build_store, read_json, read_manifest
 from model.files import sha256_file
 
 COLLECTION = "collection.json"
@@ -315,8 +315,7 @@ def _crop_rasters(store: Store, extent: tuple[float, float, float, float], out: 
     layer = store.rasters
     b = layer.bounds
     ext = (max(extent[0], b[0]), max(extent[1], b[1]), min(extent[2], b[2]), min(extent[3], b[3]))
-    params = RasterParams(**{k: v for k, v in (layer.params or {}).items() if k in RasterParams.__dataclass_fields__})
-    params = replace(params, res=layer.res)
+    params = RasterParams().with_values_of(layer)
     # every block lies in the old grid, so none is computed from points: the source is never read
     dummy = memory_source(np.array([[b[0], b[1], 0.0]]))
     build_rasters([dummy], out, utm_epsg=store.utm_epsg, extent=ext, params=params, old=layer,
@@ -390,10 +389,7 @@ def read_collection(path: str | os.PathLike[str]) -> tuple[dict[str, Any], list[
     cp = root / COLLECTION
     if not cp.is_file():
         raise CatalogError(f"{root}: not an agloc catalog (no {COLLECTION})")
-    try:
-        coll = json.loads(cp.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise CatalogError(f"{cp}: unreadable collection ({exc})") from exc
+    coll = read_json(cp, "collection", CatalogError)
     if coll.get("agloc:format") != CATALOG_FORMAT or coll.get("agloc:format_version") != CATALOG_VERSION:
         raise CatalogError(f"{cp}: not an {CATALOG_FORMAT} v{CATALOG_VERSION} collection")
     shards = []
@@ -401,10 +397,7 @@ def read_collection(path: str | os.PathLike[str]) -> tuple[dict[str, Any], list[
         if link.get("rel") != "item":
             continue
         ip = (root / str(link["href"])).resolve()
-        try:
-            item = json.loads(ip.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise CatalogError(f"{ip}: unreadable shard item ({exc})") from exc
+        item = read_json(ip, "shard item", CatalogError)
         p = item["properties"]
         shards.append(ShardInfo(str(item["id"]), (ip.parent / item["assets"]["store"]["href"]).resolve(),
                                 int(str(p["proj:code"]).split(":")[1]), str(p["agloc:utm_zone"]), str(p["agloc:city"]),

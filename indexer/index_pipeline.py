@@ -366,8 +366,10 @@ def raster_stage(plan: IndexPlan) -> Path | None:
     except RasterError as exc:
         raise IndexJobError(f"--raster-res: {exc}") from exc
     old_layer = plan.old.rasters if plan.old is not None else None
-    if old_layer is not None and abs(old_layer.res - params.res) > 1e-9:
-        raise IndexJobError(f"--append: --raster-res {params.res} differs from the store's {old_layer.res}")
+    if old_layer is not None:
+        if abs(old_layer.res - params.res) > 1e-9:
+            raise IndexJobError(f"--append: --raster-res {params.res} differs from the store's {old_layer.res}")
+        params = params.with_values_of(old_layer)  # e.g. a store rounded to another quantum keeps it
     kw = {"utm_epsg": plan.utm_epsg, "crs": cfg.crs, "chunk_size": cfg.chunk_size, "extent": plan.extent,
           "params": params}
     run_in_child(_build_raster_layer, [str(s.path) for s in plan.sources], str(out), kw,

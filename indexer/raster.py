@@ -9,8 +9,8 @@ Format (store ``FORMAT_VERSION`` 2)::
 
 Every file is one float32 band, nodata NaN, CRS ``EPSG:<the store's UTM zone>``, north-up (row 0 at the north
 edge), square cells of ``res`` metres (default :data:`DEFAULT_RES`), written by GDAL's COG driver: tiles of
-:data:`BLOCK` × :data:`BLOCK`, DEFLATE with the floating-point predictor (lossless; the heights are rounded to
-``quantum_m``, default 1/32 m, before), internal overviews
+:data:`BLOCK` × :data:`BLOCK`, LERC_DEFLATE (the heights are rounded to ``quantum_m``, default 1/8 m, before;
+LERC's ``MAX_Z_ERROR`` is half of that, which stores those values exactly), internal overviews
 :data:`OVERVIEWS` (``max`` resampling for dsm/ndsm, ``average`` for dtm), IFDs before the data. The grid is
 snapped outward to multiples of ``BLOCK * res`` metres in UTM (so every block of the writer is one tile and an
 ``--append`` grows the grid by whole tiles); cells outside the data are NaN. The tags ``AGLOC_BAND``,
@@ -53,7 +53,7 @@ import os
 import shutil
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -91,9 +91,11 @@ class RasterParams:
     halo read around each block). dsm_fill_m: DSM holes up to this far from data take their neighbours' min.
     strip_width_m: width of the writer's strips of blocks (memory: each file is read once per strip it reaches).
     cache_mb: GDAL cache while writing. quantum_m: stored heights are rounded to multiples of this power of two
-    (1/32 m: error ≤ 1.6 cm, exact in float32), so that the lossless floating-point predictor + DEFLATE store
-    the three bands of the 1 km² benchmark city in 6.3 MiB instead of 17.5 MiB unrounded, and blocks copied by an
-    append stay bit-identical; 0 = no rounding.
+    (exact in float32; 1/8 m: error ≤ 6.25 cm, RMS 3.6 cm, below the vertical accuracy of public ALS and far
+    below the 2.5 m the registration thresholds at), so that blocks copied by an append stay bit-identical and
+    the files compress: the three bands of the 1 km² benchmark city (base level, ``bench/bench_index.py``'s
+    city) take 9.0 MiB at 1/32 m with DEFLATE + floating-point predictor, 7.6 MiB at 1/32 m, 6.1 at 1/16 and
+    4.8 at 1/8 with LERC_DEFLATE; 0 = no rounding (then DEFLATE + predictor, lossless).
     """
 
     res: float = DEFAULT_RES
@@ -101,7 +103,7 @@ class RasterParams:
     dsm_fill_m: float = 0.0
     strip_width_m: float = 2048.0
     cache_mb: int = 64
-    quantum_m: float = 2.0**-5
+    quantum_m: float = 2.0**-3
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.res) and 0.05 <= self.res <= 100.0):
@@ -116,6 +118,12 @@ class RasterParams:
         """The parameters that set the cell values (recorded in the files; the others only set memory use)."""
         return {"res": self.res, "fill_radius_m": self.fill_radius_m, "dsm_fill_m": self.dsm_fill_m,
                 "quantum_m": self.quantum_m}
+
+    def with_values_of(self, layer: RasterLayer) -> RasterParams:
+        """These parameters with the cell-value parameters (:meth:`values`) that ``layer``'s files record, so that
+        blocks computed now match the blocks copied from it."""
+        rec = {k: v for k, v in (layer.params or {}).items() if k in self.values() and k != "res"}
+        return replace(self, **rec, res=layer.res)
 
     @property
     def halo(self) -> int:
@@ -416,8 +424,12 @@ COG_OPTIONS = {"BLOCKSIZE": str(BLOCK), "OVERVIEWS": "FORCE_USE_EXISTING", "NUM_
 
 
 def _compression(params: RasterParams) -> dict[str, str]:
-    """Lossless DEFLATE (level 9: 5 % smaller than 6 on the synthetic cities, and readable by every GDAL, unlike
-    ZSTD or LERC) with the floating-point predictor (the values are already rounded to ``quantum_m``)."""
+    """GDAL creation options of the COGs. With rounded heights: LERC_DEFLATE with ``MAX_Z_ERROR`` = ``quantum_m`` / 2.
+    LERC codes each tile as integer steps of 2 · ``MAX_Z_ERROR`` = ``quantum_m`` above the tile's minimum, itself
+    a multiple of the quantum, so the stored values come back bit for bit (``tests/test_raster.py``); LERC is built
+    into GDAL since 2.4. Without rounding (``quantum_m`` 0): lossless DEFLATE with the floating-point predictor."""
+    if params.quantum_m > 0:
+        return {"COMPRESS": "LERC_DEFLATE", "MAX_Z_ERROR": repr(params.quantum_m / 2)}
     return {"COMPRESS": "DEFLATE", "PREDICTOR": "YES", "LEVEL": "9"}
 
 

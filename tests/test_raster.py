@@ -22,7 +22,7 @@ from indexer.store import MANIFEST, Store, StoreError, verify_store
 
 E0, N0 = 703232.0, 5662208.0  # multiples of the 256 m block (512 cells of 0.5 m)
 ROOF_Z = 115.0
-ZERR = 2.0**-6  # heights are stored rounded to 1/32 m
+ZERR = 2.0**-4  # heights are stored rounded to 1/8 m
 BOX = (60.0, 60.0, 100.0, 100.0)  # building footprint, metres from (E0, N0)
 
 
@@ -88,6 +88,23 @@ def test_rasterize_box_on_plane(layer: rs.RasterLayer) -> None:
     assert fin.size > 0.5 * nd.size and fin.min() >= 0.0 and fin.max() == pytest.approx(ROOF_Z - 100.6, abs=0.45)
 
 
+def test_lerc_stores_the_rounded_heights_exactly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """LERC with MAX_Z_ERROR = quantum / 2 gives back every base and overview cell of a lossless (DEFLATE +
+    predictor) build bit for bit."""
+    xyz, cls = _scene(seed=3)
+    rs.build_rasters([rs.memory_source(xyz, cls)], tmp_path / "lerc", utm_epsg=32611)
+    monkeypatch.setattr(rs, "_compression", lambda params: {"COMPRESS": "DEFLATE", "PREDICTOR": "YES"})
+    rs.build_rasters([rs.memory_source(xyz, cls)], tmp_path / "deflate", utm_epsg=32611)
+    for band in rs.BANDS:
+        for level in range(len(rs.OVERVIEWS) + 1):
+            kw = {"OVERVIEW_LEVEL": str(level - 1)} if level else {}
+            with rasterio.open(tmp_path / "lerc" / f"{band}.tif", **kw) as a, \
+                    rasterio.open(tmp_path / "deflate" / f"{band}.tif", **kw) as b:
+                va, vb = a.read(1), b.read(1)
+            assert np.isfinite(vb).any()
+            np.testing.assert_array_equal(va, vb)
+
+
 def test_dsm_fill(tmp_path: Path) -> None:
     """With ``dsm_fill_m`` 1 m the 1 m² gap takes the min of its neighbours (ground, not the roof)."""
     xyz, cls = _scene(seed=2)
@@ -145,7 +162,7 @@ def test_cog_layout(layer: rs.RasterLayer) -> None:
             assert tuple(d.transform)[:6] == (0.5, 0.0, E0, 0.0, -0.5, N0 + 256.0)
             assert np.isnan(d.nodata) and d.block_shapes[0] == (512, 512) and d.overviews(1) == [2, 4, 8, 16]
             st = d.tags(ns="IMAGE_STRUCTURE")
-            assert st["LAYOUT"] == "COG" and st["COMPRESSION"] == "DEFLATE" and st["PREDICTOR"] == "3"
+            assert st["LAYOUT"] == "COG" and st["COMPRESSION"] == "LERC_DEFLATE"
             assert d.tags()["AGLOC_BAND"] == band and d.descriptions[0] == band
         head = path.read_bytes()[:400]
         assert b"LAYOUT=IFDS_BEFORE_DATA" in head and b"BLOCK_ORDER=ROW_MAJOR" in head
@@ -158,7 +175,7 @@ def test_cog_layout(layer: rs.RasterLayer) -> None:
         ovr = d.read(1)
     base = layer.window(layer.bounds, 0.5, "ndsm").values
     np.testing.assert_array_equal(ovr, rs._pool(base.reshape(256, 2, 256, 2), "max"))
-    assert np.array_equal(rs.quantize(base, 2.0**-5), base, equal_nan=True)  # stored on the 1/32 m lattice
+    assert np.array_equal(rs.quantize(base, 2.0**-3), base, equal_nan=True)  # stored on the 1/8 m lattice
 
 
 def _reference(base: np.ndarray, lay: rs.RasterLayer, w: rs.MapWindow, how: str) -> np.ndarray:
@@ -262,6 +279,19 @@ def test_append_equals_scratch(tmp_path: Path) -> None:
         assert _cell(lay, "dsm", 80.25, 80.25) == pytest.approx(ROOF_Z, abs=ZERR)
     finally:
         lay.close()
+
+
+def test_params_take_the_cell_values_of_an_older_layer(tmp_path: Path) -> None:
+    """An append to a store rounded to another quantum (or other fill radii) keeps the store's values."""
+    xyz, cls = _scene(seed=6)
+    rs.build_rasters([rs.memory_source(xyz, cls)], tmp_path / "r", utm_epsg=32611,
+                     params=rs.RasterParams(quantum_m=2.0**-5, dsm_fill_m=1.0))
+    lay = rs.RasterLayer.open(tmp_path / "r")
+    try:
+        got = rs.RasterParams(strip_width_m=256.0).with_values_of(lay)
+    finally:
+        lay.close()
+    assert (got.quantum_m, got.dsm_fill_m, got.res, got.strip_width_m) == (2.0**-5, 1.0, 0.5, 256.0)
 
 
 def test_bad_inputs(tmp_path: Path) -> None:
