@@ -179,7 +179,7 @@ def run_ivfpq(args: argparse.Namespace) -> None:
     search-time ``nprobe`` over the same built index (one build)."""
     import faiss
 
-    from indexer.store import _build_faiss, ivf_nprobe
+    from indexer.store import _build_faiss, exact_rerank, ivf_nprobe
 
     threads = [int(t) for t in args.threads]
     faiss.omp_set_num_threads(threads[0])
@@ -264,8 +264,7 @@ def run_ivfpq(args: argparse.Namespace) -> None:
             for i, q in enumerate(queries):
                 t0 = time.perf_counter()
                 _, got = index.search(q[None], refine * 100)
-                cand = got[0][got[0] >= 0]
-                top = cand[np.argsort(-(db[cand] @ q), kind="stable")[:100]]
+                top = exact_rerank(db, q[None], got, 100)[1][0]
                 lat.append((time.perf_counter() - t0) * 1000)
                 rec.append(len(gt_sets[i] & set(top)) / 100)
             vals += [f"{np.mean(rec):.3f}", f"{_pct(lat, 50):.2f}/{_pct(lat, 99):.2f}"]

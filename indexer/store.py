@@ -85,6 +85,13 @@ EXACT_FILTER_MAX_ROWS = 16_384
 those rows of ``descriptors.npy`` (faster than a FAISS selector for small sets, and exact even with IVF-PQ);
 larger allowed sets go through FAISS with an ``IDSelectorBatch``."""
 
+REFINE_FACTOR = 10
+"""An IVF-PQ search (:meth:`Store.search`) takes this many times the requested ``n`` candidates from the PQ codes
+and keeps the ``n`` best by exact cosine over ``descriptors.npy`` (:func:`exact_rerank`). The 32-byte codes
+reorder the tail of the exact top 100 (recall@100 ≈ 0.57 at 1 M tiles whatever ``nprobe`` is); re-ranking the
+top 1,000 exactly gave 0.74 there (``bench/bench_scale.py ivfpq --tiles 1000000 --refine 10``, docs/capacity.md
+§2). Its cost is ``REFINE_FACTOR · n`` descriptor rows read per query (a few MB at the default shortlist)."""
+
 DEFAULT_NPROBE = 16
 """The fewest IVF lists an IVF-PQ search visits (:func:`ivf_nprobe`'s floor; before the rule, every store's fixed
 value, and what manifests written then record)."""
@@ -128,6 +135,31 @@ def search_nprobe(nlist: int | None, recorded: int | None) -> int:
     rule = ivf_nprobe(nlist) if nlist else DEFAULT_NPROBE
     used = max(rule, int(recorded)) if recorded else rule
     return min(used, int(nlist)) if nlist else used
+
+
+
+def exact_rerank(descriptors: np.ndarray, query: np.ndarray, rows: np.ndarray, n: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The ``n`` best of each query's candidate ``rows`` by exact cosine distance.
+
+    ``descriptors``: (M, C) rows (memory map or array; L2-normalised here); ``query``: (Q, C) float32,
+    L2-normalised; ``rows``: (Q, R) int64 candidates, -1 = none. Returns ``(distances, rows)``, both (Q, n):
+    ``1 - cos`` float32 ascending, ties broken by row; padded with +inf and -1 where fewer candidates exist.
+    """
+    nq = query.shape[0]
+    dist = np.full((nq, n), np.inf, dtype=np.float32)
+    out = np.full((nq, n), -1, dtype=np.int64)
+    for i in range(nq):
+        cand = np.unique(rows[i][rows[i] >= 0])  # sorted, so a stable sort breaks ties by row
+        if cand.size == 0:
+            continue
+        sub = np.asarray(descriptors[cand], dtype=np.float32)
+        sub = sub / np.maximum(np.linalg.norm(sub, axis=1, keepdims=True), 1e-12)
+        d = 1.0 - sub @ query[i]
+        order = np.argsort(d, kind="stable")[:n]
+        dist[i, : order.size] = d[order]
+        out[i, : order.size] = cand[order]
+    return dist, out
 
 
 class StoreError(Exception):
@@ -607,6 +639,15 @@ def indexed_with(path: str | os.PathLike[str], model: str | os.PathLike[str]) ->
     return read_manifest(path).model.sha256 == sha256_file(resolve_weights(model))
 
 
+def read_json(path: Path, what: str, error: type[Exception]) -> Any:
+    """The JSON document in the UTF-8 file ``path``; a file that cannot be read or parsed raises
+    ``error("{path}: unreadable {what} ({reason})")``."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise error(f"{path}: unreadable {what} ({exc})") from exc
+
+
 def read_manifest(path: str | os.PathLike[str]) -> StoreManifest:
     """The manifest of the store at ``path``, its format and version checked first (an older version gets how to
     rebuild the store), then its fields (:class:`indexer.manifest.StoreManifest`); raises :class:`StoreError`."""
@@ -616,10 +657,7 @@ def read_manifest(path: str | os.PathLike[str]) -> StoreManifest:
     mp = root / MANIFEST
     if not mp.is_file():
         raise StoreError(f"{root}: not an agloc store (no {MANIFEST}; an interrupted build leaves STORE.partial/)")
-    try:
-        manifest = json.loads(mp.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise StoreError(f"{mp}: unreadable manifest ({exc})") from exc
+    manifest = read_json(mp, "manifest", StoreError)
     fmt = manifest.get("format") if isinstance(manifest, dict) else None
     if fmt != FORMAT_NAME:
         raise StoreError(f"{root}: not an agloc store (manifest format is {fmt!r})")
@@ -859,7 +897,8 @@ class Store:
         candidates exist, rows are padded with -1 and distances with +inf. ``rows_allowed`` restricts the search
         to those rows (a geo filter, see :meth:`rows_within`): at most :data:`EXACT_FILTER_MAX_ROWS` rows are
         scored exactly with numpy over ``descriptors.npy``, more through FAISS with an ``IDSelectorBatch``.
-        Ties are broken by row.
+        With IVF-PQ the first :data:`REFINE_FACTOR` ``· n`` candidates of the codes are re-ranked by exact cosine
+        (:func:`exact_rerank`), so every distance returned is exact. Ties are broken by row.
         """
         import faiss
 
@@ -893,9 +932,12 @@ class Store:
                     sel=sel, nprobe=search_nprobe(self.info.index.nlist, self.info.index.nprobe))
             else:
                 params = faiss.SearchParameters(sel=sel)
-            sims, ids = self.index.search(q, n, params=params)
         else:
-            sims, ids = self.index.search(q, n)
+            params = None
+        if self.info.index.type == "ivfpq":
+            _, ids = self.index.search(q, min(len(self), n * REFINE_FACTOR), params=params)
+            return exact_rerank(self.descriptors, q, self.rows_for_faiss_ids(ids), n)
+        sims, ids = self.index.search(q, n, params=params)
         r = self.rows_for_faiss_ids(ids)
         valid = r >= 0
         dist = np.where(valid, 1.0 - sims, np.inf).astype(np.float32)

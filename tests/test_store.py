@@ -218,6 +218,36 @@ def test_ivfpq_option(tmp_path: Path) -> None:
     assert st.verify_store(path).ok
 
 
+def test_ivfpq_search_reranks_candidates_exactly(tmp_path: Path) -> None:
+    """IVF-PQ: the store returns the best n of the codes' first REFINE_FACTOR · n candidates by exact cosine, with
+    exact distances (the PQ distances differ), the same in a geo-filtered search through FAISS."""
+
+    recs = _records(40, 25)
+    path = _build(tmp_path / "pq", recs, _desc(len(recs), seed=3), index="ivfpq")
+    with st.Store.open(path) as s:
+        d = np.array(s.descriptors, dtype=np.float32)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        q = d[:20] + 0.05 * np.random.default_rng(4).standard_normal(d[:20].shape).astype(np.float32)
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        dist, rows = s.search(q, 5)
+        pq_sims, ids = s.index.search(q, 5 * st.REFINE_FACTOR)
+        assert not np.allclose(1.0 - pq_sims[:, :5], dist, atol=1e-4)  # the codes alone are approximate
+        for i in range(len(q)):
+            cand = s.rows_for_faiss_ids(ids[i])
+            cand = np.unique(cand[cand >= 0])
+            exact = 1.0 - d[cand] @ q[i]
+            want = cand[np.lexsort((cand, exact))][:5]
+            np.testing.assert_array_equal(rows[i], want)
+            np.testing.assert_allclose(dist[i], 1.0 - d[want] @ q[i], atol=1e-5)
+        faiss_path = st.EXACT_FILTER_MAX_ROWS
+        try:
+            st.EXACT_FILTER_MAX_ROWS = 0  # the selector path
+            _, rows_sel = s.search(q, 5, rows_allowed=np.arange(len(s)))
+        finally:
+            st.EXACT_FILTER_MAX_ROWS = faiss_path
+        np.testing.assert_array_equal(rows_sel, rows)
+
+
 def test_tiny_stores(tmp_path: Path) -> None:
     recs = _records(3, 1)
     desc = _desc(3)
