@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import os
 import shutil
 import subprocess
 import sys
@@ -33,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from bench_service import _free_port, _percentiles, stop_server  # noqa: E402
+from bench_service import _percentiles, start_server, stop_server, wait_ready  # noqa: E402
 
 from indexer.store import indexed_with  # noqa: E402
 from model.registration import compass_heading_deg  # noqa: E402
@@ -55,22 +54,6 @@ def _default_store() -> tuple[Path, Path]:
         subprocess.run([*AGLOC, "index", str(city / "als"), "--out", str(store), "--city", "bench",
                         "--no-progress"], check=True, cwd=REPO)
     return city, store
-
-
-def _wait(url: str, proc: subprocess.Popen) -> None:
-    import httpx
-
-    deadline = time.monotonic() + 180
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise SystemExit("server exited")
-        try:
-            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.3)
-    raise SystemExit("server did not become ready")
 
 
 def _stage_medians(timings: list[dict[str, float]]) -> str:
@@ -131,13 +114,10 @@ def main() -> int:
     scans = [((city / r["file"]).read_bytes(), r) for r in pick]
     print(f"city {city}: {len(rows)} scans; sending {len(scans)}, median {int(np.median([int(r['n_points']) for r in pick]))}"
           f" points, {np.median([len(d) for d, _ in scans]) / 1e6:.1f} MB binary PLY; server workers={args.workers}")
-    port = _free_port()
-    cmd = [sys.executable, str(REPO / "bench" / "bench_service.py"), "--_serve", str(store), str(port),
-           "--workers", str(args.workers)]
-    proc = subprocess.Popen(cmd, env={**os.environ, "PYTHONPATH": str(REPO)}, cwd=REPO)
-    url = f"http://127.0.0.1:{port}"
+    proc, url = start_server(store, args.workers)
     try:
-        _wait(url, proc)
+        if not wait_ready(url, proc, timeout_s=180, poll_s=0.3):
+            raise SystemExit("server exited" if proc.poll() is not None else "server did not become ready")
         with httpx.Client(timeout=600) as c:
             for data, _ in scans[:2]:  # warm-up (model, FAISS, raster handles, edge cache)
                 c.post(f"{url}/localize", files={"file": ("s.ply", data)}).raise_for_status()

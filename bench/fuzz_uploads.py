@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-for _p in (REPO, REPO / "tests"):
+for _p in (REPO, REPO / "tests", REPO / "bench"):
     if str(_p) not in sys.path:
         sys.path.insert(0, str(_p))
 
@@ -437,6 +437,7 @@ def serve(store: Path, port: int) -> None:
 
 
 def _start_server(tmp: Path) -> tuple[subprocess.Popen, str]:
+    from bench_service import wait_ready
     from service_fixtures import build_test_store, make_world
 
     store = build_test_store(tmp / "store", make_world(200.0, n_buildings=35, seed=3))
@@ -444,16 +445,8 @@ def _start_server(tmp: Path) -> tuple[subprocess.Popen, str]:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests")])}
     proc = subprocess.Popen([sys.executable, __file__, "--_serve", str(store), str(port)], env=env, cwd=REPO)
     url = f"http://127.0.0.1:{port}"
-    import httpx
-
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        try:
-            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
+    if wait_ready(url, proc):
+        return proc, url
     proc.kill()
     raise RuntimeError("fuzz server did not become ready")
 

@@ -46,7 +46,7 @@ if str(BENCH) not in sys.path:
     sys.path.insert(0, str(BENCH))
 
 import fuzz_uploads as fz  # noqa: E402  (puts the repo root and tests/ on sys.path)
-from bench_service import stop_server  # noqa: E402
+from bench_service import stop_server, wait_ready  # noqa: E402
 
 OVERSIZE_BYTES = 3_000_000
 MAX_UPLOAD_MB = 2.0
@@ -110,22 +110,14 @@ def build_soak_store(out: Path, n_tiles: int = 10_000, seed: int = 0) -> SoakSto
 def start_server(store: Path, env_extra: dict[str, str] | None = None, wait_s: float = 120.0
                  ) -> tuple[subprocess.Popen, str]:
     """``fuzz_uploads``' server process over ``store`` on a free loopback port; returns once /readyz is 200."""
-    import httpx
-
     port = fz._free_port()
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(fz.REPO), str(fz.REPO / "tests")]),
            "AGLOC_MAX_UPLOAD_MB": str(MAX_UPLOAD_MB), **(env_extra or {})}
     proc = subprocess.Popen([sys.executable, str(BENCH / "fuzz_uploads.py"), "--_serve", str(store), str(port)],
                             env=env, cwd=fz.REPO)
     url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + wait_s
-    while time.monotonic() < deadline and proc.poll() is None:
-        try:
-            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
+    if wait_ready(url, proc, timeout_s=wait_s):
+        return proc, url
     stop_server(proc)
     raise RuntimeError(f"soak server did not become ready (exit status {proc.poll()})")
 

@@ -92,6 +92,68 @@ def _scan_file(tmp: Path, name: str, i: int, yaw_deg: float) -> Path:
     return path
 
 
+def _load_with_key(page: Any, url: str) -> None:
+    """Load the page: it says the API wants a key, then shows the store, opaque raster tiles and the coverage
+    polygon once the key is entered."""
+    page.goto(f"{url}/")
+    page.locator(".msg.error", has_text="HTTP 401").first.wait_for()
+    page.fill("#api-key", KEY)
+    page.press("#api-key", "Enter")
+    page.locator("#store-info", has_text="testville: 25 tiles").wait_for()
+    page.wait_for_function(f"window.agloc.tilesLoaded && ({OPAQUE_TILES_JS})() >= 1")
+    assert page.evaluate(f"({OPAQUE_TILES_JS})()") >= 1
+    assert page.locator(".leaflet-overlay-pane path.leaflet-interactive").count() >= 1  # the coverage polygon
+
+
+def _check_answer_shown(page: Any, api: httpx.Client, scan: Path) -> None:
+    """The page's first pose, its marker and its result card against ``/localize``'s answer for ``scan``."""
+    answer = api.post("/localize", params={"top_k": 5, "scan_points": 2000},
+                      files={"file": (scan.name, scan.read_bytes())}).json()
+    want = answer["pose"]
+    shown = page.evaluate("(() => { const p = window.agloc.poses[0]; return {lat: p.lat, lon: p.lon,"
+                          " heading: p.heading_deg}; })()")
+    assert shown["lat"] == pytest.approx(want["lat"], abs=1e-9)
+    assert shown["lon"] == pytest.approx(want["lon"], abs=1e-9)
+    assert shown["heading"] == pytest.approx(want["heading_deg"], abs=1e-6)
+    page.wait_for_timeout(400)  # the pan to the answer has settled
+    page.wait_for_function("window.agloc.tilesLoaded")
+    drawn = page.evaluate(
+        "(([lat, lon]) => { const m = window.agloc.map; const p = m.latLngToContainerPoint([lat, lon]);"
+        " const r = m.getContainer().getBoundingClientRect(); return [p.x + r.left, p.y + r.top]; })",
+        [want["lat"], want["lon"]])
+    box = page.locator(".pose-marker").first.bounding_box()
+    assert box is not None
+    assert abs(box["x"] + box["width"] / 2 - drawn[0]) < 2 and abs(box["y"] + box["height"] / 2 - drawn[1]) < 2
+    card = page.locator(".result").first
+    verified = "verified" if want["verified"] else "unverified"  # the page says what the API says
+    assert card.locator(".state").inner_text() == verified
+    assert card.locator(".words").inner_text().startswith("Verified pose" if want["verified"] else "Unverified")
+    rows = card.locator("tr:has(td)")  # the top-k tiles with their scores, in the API's order
+    assert [rows.nth(i).locator("td").nth(1).inner_text() for i in range(rows.count())] == [
+        m["tile_id"] for m in answer["matches"]]
+
+
+def _check_error_messages(page: Any, api: httpx.Client, tmp: Path) -> None:
+    """A corrupt file, a file that is no point cloud, one over the size limit: the API's messages (422, 415,
+    413) on the page."""
+    bad = {
+        "broken.ply": b"ply\nformat binary_little_endian 1.0\nelement vertex 5000\nproperty float x\n"
+                      b"property float y\nproperty float z\nend_header\n" + b"\x00" * 100,
+        "notes.txt": b"not a point cloud\n" * 20,
+        "huge.ply": b"ply\n" + b"\x00" * int(MAX_UPLOAD_MB * 1.4e6),
+    }
+    for (name, data), status in zip(bad.items(), (422, 415, 413), strict=True):
+        (tmp / name).write_bytes(data)
+        got = api.post("/localize", files={"file": (name, data)})
+        assert got.status_code == status
+        detail = got.json()["detail"]
+        page.set_input_files("#file-input", str(tmp / name))
+        msg = page.locator(".msg.error", has_text=f"HTTP {status}").first
+        msg.wait_for()
+        want_text = f"HTTP {status}: {detail}"
+        assert msg.inner_text() == (want_text if name in detail else f"{name}: {want_text}")
+
+
 def test_map_page_in_chromium(browser: Any, server: LiveServer, tmp_path: Path) -> None:
     SHOTS.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -101,15 +163,7 @@ def test_map_page_in_chromium(browser: Any, server: LiveServer, tmp_path: Path) 
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
 
-    # the page loads without a key, says the API wants one, and loads the store once it is entered
-    page.goto(f"{server.url}/")
-    page.locator(".msg.error", has_text="HTTP 401").first.wait_for()
-    page.fill("#api-key", KEY)
-    page.press("#api-key", "Enter")
-    page.locator("#store-info", has_text="testville: 25 tiles").wait_for()
-    page.wait_for_function(f"window.agloc.tilesLoaded && ({OPAQUE_TILES_JS})() >= 1")
-    assert page.evaluate(f"({OPAQUE_TILES_JS})()") >= 1
-    assert page.locator(".leaflet-overlay-pane path.leaflet-interactive").count() >= 1  # the coverage polygon
+    _load_with_key(page, server.url)
     timings["load"] = time.perf_counter() - t0
     page.screenshot(path=str(SHOTS / "map-page-coverage.jpg"), type="jpeg", quality=80)
 
@@ -121,49 +175,9 @@ def test_map_page_in_chromium(browser: Any, server: LiveServer, tmp_path: Path) 
     page.locator(".pose-marker").first.wait_for(state="visible")
     timings["localize"] = time.perf_counter() - t1
     with httpx.Client(base_url=server.url, timeout=60, headers={"X-API-Key": KEY}) as api:
-        answer = api.post("/localize", params={"top_k": 5, "scan_points": 2000},
-                          files={"file": (scan.name, scan.read_bytes())}).json()
-        want = answer["pose"]
-        shown = page.evaluate("(() => { const p = window.agloc.poses[0]; return {lat: p.lat, lon: p.lon,"
-                              " heading: p.heading_deg}; })()")
-        assert shown["lat"] == pytest.approx(want["lat"], abs=1e-9)
-        assert shown["lon"] == pytest.approx(want["lon"], abs=1e-9)
-        assert shown["heading"] == pytest.approx(want["heading_deg"], abs=1e-6)
-        page.wait_for_timeout(400)  # the pan to the answer has settled
-        page.wait_for_function("window.agloc.tilesLoaded")
-        drawn = page.evaluate(
-            "(([lat, lon]) => { const m = window.agloc.map; const p = m.latLngToContainerPoint([lat, lon]);"
-            " const r = m.getContainer().getBoundingClientRect(); return [p.x + r.left, p.y + r.top]; })",
-            [want["lat"], want["lon"]])
-        box = page.locator(".pose-marker").first.bounding_box()
-        assert box is not None
-        assert abs(box["x"] + box["width"] / 2 - drawn[0]) < 2 and abs(box["y"] + box["height"] / 2 - drawn[1]) < 2
-        card = page.locator(".result").first
-        verified = "verified" if want["verified"] else "unverified"  # the page says what the API says
-        assert card.locator(".state").inner_text() == verified
-        assert card.locator(".words").inner_text().startswith("Verified pose" if want["verified"] else "Unverified")
-        rows = card.locator("tr:has(td)")  # the top-k tiles with their scores, in the API's order
-        assert [rows.nth(i).locator("td").nth(1).inner_text() for i in range(rows.count())] == [
-            m["tile_id"] for m in answer["matches"]]
+        _check_answer_shown(page, api, scan)
         page.screenshot(path=str(SHOTS / "map-page-answer.jpg"), type="jpeg", quality=80)
-
-        # a corrupt file, a file that is no point cloud, one over the size limit: the API's messages on the page
-        bad = {
-            "broken.ply": b"ply\nformat binary_little_endian 1.0\nelement vertex 5000\nproperty float x\n"
-                          b"property float y\nproperty float z\nend_header\n" + b"\x00" * 100,
-            "notes.txt": b"not a point cloud\n" * 20,
-            "huge.ply": b"ply\n" + b"\x00" * int(MAX_UPLOAD_MB * 1.4e6),
-        }
-        for (name, data), status in zip(bad.items(), (422, 415, 413), strict=True):
-            (tmp_path / name).write_bytes(data)
-            got = api.post("/localize", files={"file": (name, data)})
-            assert got.status_code == status
-            detail = got.json()["detail"]
-            page.set_input_files("#file-input", str(tmp_path / name))
-            msg = page.locator(".msg.error", has_text=f"HTTP {status}").first
-            msg.wait_for()
-            want_text = f"HTTP {status}: {detail}"
-            assert msg.inner_text() == (want_text if name in detail else f"{name}: {want_text}")
+        _check_error_messages(page, api, tmp_path)
 
     # two scans at once: one batch, two more poses, a track through all three
     more = [_scan_file(tmp_path, "scan_b.ply", 7, -60.0), _scan_file(tmp_path, "scan_c.ply", 17, 150.0)]
