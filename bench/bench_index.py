@@ -231,17 +231,17 @@ def run_rasters(als: str, out: str, raster_res: float) -> dict:
     """The raster pass alone over ``als`` into ``out``, in this process: seconds, bytes, peak RSS (MiB, VmHWM)."""
     import shutil
 
-    from indexer.index_pipeline import _peak_rss_mib
+    from indexer.index_stream import peak_rss_mib
     from indexer.raster import RasterParams, build_rasters, las_sources
 
     if Path(out).exists():
         shutil.rmtree(out)
     files = sorted(Path(als).glob("*.la[sz]"))
-    rss0 = _peak_rss_mib()
+    rss0 = peak_rss_mib()
     t = time.perf_counter()
     sec = build_rasters(las_sources(files, utm_epsg=32611), out, utm_epsg=32611, params=RasterParams(res=raster_res))
     return {"seconds": time.perf_counter() - t, "bytes": _dir_bytes(Path(out)), "width": sec["width"],
-            "height": sec["height"], "rss_before_mib": rss0, "peak_rss_mib": _peak_rss_mib()}
+            "height": sec["height"], "rss_before_mib": rss0, "peak_rss_mib": peak_rss_mib()}
 
 
 def rasters_only(work: Path, sizes: list[float], a: argparse.Namespace) -> int:
