@@ -41,6 +41,7 @@ import resource
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -174,114 +175,215 @@ def _normed(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12), dtype=np.float32)
 
 
-def run_ivfpq(args: argparse.Namespace) -> None:
-    """Recall@100 and latency of the store's IVF-PQ builder against exact search; with ``--nprobe`` a sweep of the
-    search-time ``nprobe`` over the same built index (one build)."""
+_CHUNK_ROWS = 200_000  # database rows generated, or scanned by the exact search, at a time
+
+
+@dataclass(frozen=True)
+class _Truth:
+    """Exact inner-product search of the Q queries: the ground truth every IVF-PQ figure is measured against."""
+
+    top100: np.ndarray  # (Q, 100) int64 row ids of each query's exact top 100, unordered
+    top100_sets: list[set[int]]  # the same rows as one set per query, for recall
+    nearest: np.ndarray  # (Q,) int64 row id of each query's exact nearest row
+
+
+def _p50_p99(lat_ms: list[float]) -> str:
+    """``"p50/p99"`` of latencies in ms, two decimals."""
+    return f"{_pct(lat_ms, 50):.2f}/{_pct(lat_ms, 99):.2f}"
+
+
+def _recall_at_100(found: np.ndarray, truth: _Truth) -> float:
+    """Mean share of each query's exact top 100 among its ``found`` rows (``(Q, 100)`` row ids)."""
+    return float(np.mean([len(truth.top100_sets[i] & set(f)) / 100 for i, f in enumerate(found)]))
+
+
+def _make_descriptors(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray]:
+    """The database ``(tiles, dim)`` and the queries ``(queries, dim)``, float32, L2-normalised: each query is a
+    database row with extra noise (another epoch of the same place). Prints what was made."""
     import faiss
 
-    from indexer.store import _build_faiss, exact_rerank, ivf_nprobe
-
-    threads = [int(t) for t in args.threads]
-    faiss.omp_set_num_threads(threads[0])
-    n, dim, chunk = int(args.tiles), int(args.dim), 200_000
+    n, dim = int(args.tiles), int(args.dim)
     syn = Synthetic(n, dim, seed=args.seed, per_place=args.per_place, spread=args.spread)
     t0 = time.perf_counter()
     db = np.empty((n, dim), np.float32)
-    for s in range(0, n, chunk):
-        db[s:s + chunk] = syn.chunk(s, min(n, s + chunk))
+    for s in range(0, n, _CHUNK_ROWS):
+        db[s:s + _CHUNK_ROWS] = syn.chunk(s, min(n, s + _CHUNK_ROWS))
     t_gen = time.perf_counter() - t0
     rng = np.random.default_rng(args.seed + 1)
-    qi = rng.choice(n, int(args.queries), replace=False)
-    queries = _normed(db[qi] + 0.5 * rng.standard_normal((len(qi), dim)).astype(np.float32) / np.sqrt(dim))
+    rows = rng.choice(n, int(args.queries), replace=False)
+    queries = _normed(db[rows] + 0.5 * rng.standard_normal((len(rows), dim)).astype(np.float32) / np.sqrt(dim))
     print(f"{n:,} synthetic descriptors ({dim} dims; {len(syn.places):,} places of ~{args.per_place} rows, spread"
-          f" {args.spread}) made in {t_gen:.1f} s; {len(qi)} queries; faiss {faiss.__version__}")
-    # exact ground truth (a chunked product: the same as IndexFlatIP)
+          f" {args.spread}) made in {t_gen:.1f} s; {len(rows)} queries; faiss {faiss.__version__}")
+    return db, queries
+
+
+def _exact_truth(db: np.ndarray, queries: np.ndarray) -> _Truth:
+    """Exact top 100 of each query over ``db`` by a chunked product (the same as ``IndexFlatIP``), keeping the
+    running best 100 scores per query across chunks. Prints the time."""
     t0 = time.perf_counter()
-    gt = np.zeros((len(qi), 100), np.int64)
-    best = np.full((len(qi), 100), -np.inf, np.float32)
-    for s in range(0, n, chunk):
-        sims = queries @ db[s:s + chunk].T
-        cat_s = np.concatenate([best, sims], axis=1)
-        cat_i = np.concatenate([gt, np.arange(s, s + sims.shape[1])[None].repeat(len(qi), 0)], axis=1)
-        top = np.argpartition(-cat_s, 99, axis=1)[:, :100]
-        best, gt = np.take_along_axis(cat_s, top, 1), np.take_along_axis(cat_i, top, 1)
+    nq = len(queries)
+    top = np.zeros((nq, 100), np.int64)
+    scores = np.full((nq, 100), -np.inf, np.float32)
+    for s in range(0, len(db), _CHUNK_ROWS):
+        sims = queries @ db[s:s + _CHUNK_ROWS].T
+        cat_scores = np.concatenate([scores, sims], axis=1)
+        cat_rows = np.concatenate([top, np.arange(s, s + sims.shape[1])[None].repeat(nq, 0)], axis=1)
+        best = np.argpartition(-cat_scores, 99, axis=1)[:, :100]
+        scores, top = np.take_along_axis(cat_scores, best, 1), np.take_along_axis(cat_rows, best, 1)
     print(f"exact top-100 in {time.perf_counter() - t0:.1f} s")
-    nn1 = np.array([gt[i][np.argmax(best[i])] for i in range(len(qi))])
-    gt_sets = [set(g) for g in gt]
-    ids = np.arange(n, dtype=np.int64)
+    nearest = np.array([top[i][np.argmax(scores[i])] for i in range(nq)])
+    return _Truth(top100=top, top100_sets=[set(t) for t in top], nearest=nearest)
+
+
+def _build_ivfpq(db: np.ndarray) -> Any:
+    """The store's IVF-PQ index over ``db`` (ids = row numbers), trained and filled on all cores. Prints the
+    time and the builder's info."""
+    import faiss
+
+    from indexer.store import _build_faiss
+
+    ids = np.arange(len(db), dtype=np.int64)
     faiss.omp_set_num_threads(os.cpu_count() or 1)
     t0 = time.perf_counter()
     index, info = _build_faiss(db, ids, "ivfpq")
     t_build = time.perf_counter() - t0
     print(f"IVF-PQ build (train + add, {os.cpu_count()} threads): {t_build:.1f} s; {info}")
-    flat_lat: list[float] = []
-    if not args.no_flat:
-        faiss.omp_set_num_threads(threads[0])
-        flat = faiss.IndexFlatIP(dim)
-        flat.add(db)
-        for q in queries[:50]:
+    return index
+
+
+def _flat_latencies_ms(db: np.ndarray, queries: np.ndarray, threads: int) -> list[float]:
+    """Single-query latency, ms, of exact top-100 search (an ``IndexFlatIP`` over a copy of ``db``) per query."""
+    import faiss
+
+    faiss.omp_set_num_threads(threads)
+    flat = faiss.IndexFlatIP(db.shape[1])
+    flat.add(db)
+    lat = []
+    for q in queries:
+        t0 = time.perf_counter()
+        flat.search(q[None], 100)
+        lat.append((time.perf_counter() - t0) * 1000)
+    return lat
+
+
+def _visited_share(ivf: Any, queries: np.ndarray, truth_lists: np.ndarray) -> float:
+    """IVF recall@100: mean share of each query's exact top 100 whose list (``truth_lists``, ``(Q, 100)``) is
+    among the ``ivf.nprobe`` lists the query visits."""
+    import faiss
+
+    faiss.omp_set_num_threads(os.cpu_count() or 1)
+    probed = ivf.quantizer.search(queries, ivf.nprobe)[1]
+    return float(np.mean([np.isin(truth_lists[i], probed[i]).mean() for i in range(len(queries))]))
+
+
+def _timed_top100(index: Any, queries: np.ndarray, threads: list[int]) -> tuple[np.ndarray, list[list[float]]]:
+    """IVF-PQ top 100 of each query, searched one query at a time, once per thread count in ``threads``:
+    the rows found ``(Q, 100)`` (of the last pass) and the latencies, ms, of each pass."""
+    import faiss
+
+    found = np.zeros((len(queries), 100), np.int64)
+    lat_per_pass = []
+    for t in threads:
+        faiss.omp_set_num_threads(t)
+        index.search(queries[:5], 100)  # warm
+        lat = []
+        for i, q in enumerate(queries):
             t0 = time.perf_counter()
-            flat.search(q[None], 100)
-            flat_lat.append((time.perf_counter() - t0) * 1000)
-        del flat
+            _, got = index.search(q[None], 100)
+            lat.append((time.perf_counter() - t0) * 1000)
+            found[i] = got[0]
+        lat_per_pass.append(lat)
+    return found, lat_per_pass
+
+
+def _refined_top100(index: Any, db: np.ndarray, queries: np.ndarray, refine: int, threads: int
+                    ) -> tuple[np.ndarray, list[float]]:
+    """The IVF-PQ top ``refine`` × 100 of each query re-ranked by exact inner products from the raw rows of
+    ``db``, one query at a time: the best 100 rows ``(Q, 100)`` and the latency, ms, of search + re-rank."""
+    import faiss
+
+    from indexer.store import exact_rerank
+
+    faiss.omp_set_num_threads(threads)
+    found = np.zeros((len(queries), 100), np.int64)
+    lat = []
+    for i, q in enumerate(queries):
+        t0 = time.perf_counter()
+        _, got = index.search(q[None], refine * 100)
+        found[i] = exact_rerank(db, q[None], got, 100)[1][0]
+        lat.append((time.perf_counter() - t0) * 1000)
+    return found, lat
+
+
+def _print_nprobe_sweep(index: Any, db: np.ndarray, queries: np.ndarray, truth: _Truth, nprobes: list[int],
+                        threads: list[int], refine: int) -> None:
+    """Prints one row per search-time nprobe (capped at nlist): share of lists visited, IVF recall@100,
+    recall@100 and 1-recall@100 of the PQ-ordered top 100, its p50/p99 latency per thread count and, when
+    ``refine`` > 0, recall@100 and latency with exact re-ranking. Leaves the index's nprobe as it was."""
+    import faiss
+
     ivf = faiss.extract_index_ivf(index)
-    built_nprobe = int(ivf.nprobe)
-    sweep = [int(p) for p in args.nprobe] if args.nprobe else [built_nprobe]
-    print(f"nlist {ivf.nlist}, nprobe as built (indexer.store.ivf_nprobe) {built_nprobe}"
-          f" (= ivf_nprobe({ivf.nlist}) {ivf_nprobe(ivf.nlist)})")
+    built_nprobe = ivf.nprobe
     # the list each exact neighbour was added to (add assigns a vector to its nearest centroid)
     faiss.omp_set_num_threads(os.cpu_count() or 1)
-    gt_list = ivf.quantizer.search(np.ascontiguousarray(db[gt.ravel()]), 1)[1].reshape(gt.shape)
-    refine = int(args.refine)
+    truth_lists = ivf.quantizer.search(np.ascontiguousarray(db[truth.top100.ravel()]), 1)[1]
+    truth_lists = truth_lists.reshape(truth.top100.shape)
     hdr = (["nprobe", "lists %", "IVF recall@100", "recall@100", "1-recall@100"]
            + [f"p50/p99 ms {t}t" for t in threads]
            + ([f"recall@100 exact top-{refine * 100}", f"p50/p99 ms +exact {threads[0]}t"] if refine else []))
     print(" ".join(f"{h:>16}" for h in hdr))
-    for p in sweep:
+    for p in nprobes:
         ivf.nprobe = min(p, ivf.nlist)
-        faiss.omp_set_num_threads(os.cpu_count() or 1)
-        probed = ivf.quantizer.search(queries, ivf.nprobe)[1]
-        ivf_recall = float(np.mean([np.isin(gt_list[i], probed[i]).mean() for i in range(len(qi))]))
-        found = np.zeros((len(qi), 100), np.int64)
-        lats = []
-        for t in threads:
-            faiss.omp_set_num_threads(t)
-            index.search(queries[:5], 100)  # warm
-            lat = []
-            for i, q in enumerate(queries):
-                t0 = time.perf_counter()
-                _, got = index.search(q[None], 100)
-                lat.append((time.perf_counter() - t0) * 1000)
-                found[i] = got[0]
-            lats.append(f"{_pct(lat, 50):.2f}/{_pct(lat, 99):.2f}")
-        recall = float(np.mean([len(gt_sets[i] & set(found[i])) / 100 for i in range(len(qi))]))
-        r1 = float(np.mean([nn1[i] in set(found[i]) for i in range(len(qi))]))
-        vals = [str(ivf.nprobe), f"{100 * ivf.nprobe / ivf.nlist:.2f}", f"{ivf_recall:.3f}", f"{recall:.3f}",
-                f"{r1:.3f}"] + lats
-        if refine:  # the IVF-PQ top refine × 100 re-ranked by exact inner products from the raw rows
-            faiss.omp_set_num_threads(threads[0])
-            lat, rec = [], []
-            for i, q in enumerate(queries):
-                t0 = time.perf_counter()
-                _, got = index.search(q[None], refine * 100)
-                top = exact_rerank(db, q[None], got, 100)[1][0]
-                lat.append((time.perf_counter() - t0) * 1000)
-                rec.append(len(gt_sets[i] & set(top)) / 100)
-            vals += [f"{np.mean(rec):.3f}", f"{_pct(lat, 50):.2f}/{_pct(lat, 99):.2f}"]
+        vals = [str(ivf.nprobe), f"{100 * ivf.nprobe / ivf.nlist:.2f}",
+                f"{_visited_share(ivf, queries, truth_lists):.3f}"]
+        found, lat_per_pass = _timed_top100(index, queries, threads)
+        nearest_found = float(np.mean([truth.nearest[i] in set(f) for i, f in enumerate(found)]))
+        vals += [f"{_recall_at_100(found, truth):.3f}", f"{nearest_found:.3f}"]
+        vals += [_p50_p99(lat) for lat in lat_per_pass]
+        if refine:
+            refined, lat = _refined_top100(index, db, queries, refine, threads[0])
+            vals += [f"{_recall_at_100(refined, truth):.3f}", _p50_p99(lat)]
         print(" ".join(f"{v:>16}" for v in vals))
     ivf.nprobe = built_nprobe
+
+
+def _print_footprint(index_path: str, tiles: int, raw_bytes: int) -> None:
+    """Prints the index file's bytes per tile, the RSS a fresh process adds by reading it (MiB and bytes per
+    tile) and this process's peak RSS, which includes the ``raw_bytes`` of descriptors held by the benchmark."""
+    size = os.path.getsize(index_path)
+    added = _rss_added_by_reading(index_path)
+    print(f"descriptors.faiss: {size:,} bytes = {size / tiles:.1f} B/tile; RSS a fresh process adds by reading it:"
+          f" {added:.0f} MiB ="
+          f" {added * 2**20 / tiles:.1f} B/tile; peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB"
+          f" (incl. the {raw_bytes / 2**20:.0f} MiB of raw descriptors of the benchmark)")
+
+
+def run_ivfpq(args: argparse.Namespace) -> None:
+    """Recall@100 and latency of the store's IVF-PQ builder against exact search; with ``--nprobe`` a sweep of the
+    search-time ``nprobe`` over the same built index (one build)."""
+    import faiss
+
+    from indexer.store import ivf_nprobe
+
+    threads = [int(t) for t in args.threads]
+    faiss.omp_set_num_threads(threads[0])
+    db, queries = _make_descriptors(args)
+    truth = _exact_truth(db, queries)
+    index = _build_ivfpq(db)
+    flat_lat = [] if args.no_flat else _flat_latencies_ms(db, queries[:50], threads[0])
+    ivf = faiss.extract_index_ivf(index)
+    built_nprobe = int(ivf.nprobe)
+    print(f"nlist {ivf.nlist}, nprobe as built (indexer.store.ivf_nprobe) {built_nprobe}"
+          f" (= ivf_nprobe({ivf.nlist}) {ivf_nprobe(ivf.nlist)})")
+    nprobes = [int(p) for p in args.nprobe] if args.nprobe else [built_nprobe]
+    _print_nprobe_sweep(index, db, queries, truth, nprobes, threads, int(args.refine))
     print(f"exact flat p50 / p99, one query at a time ({threads[0]} thread(s), 50 queries):"
           f" {_pct(flat_lat, 50):.2f} / {_pct(flat_lat, 99):.2f} ms")
     with tempfile.TemporaryDirectory() as tmp:
         path = str(Path(tmp) / "ivfpq.faiss")
-        faiss.write_index(index, path)
-        size = os.path.getsize(path)
-        del index, ivf
-        added = _rss_added_by_reading(path)
-    print(f"descriptors.faiss: {size:,} bytes = {size / n:.1f} B/tile; RSS a fresh process adds by reading it:"
-          f" {added:.0f} MiB ="
-          f" {added * 2**20 / n:.1f} B/tile; peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB"
-          f" (incl. the {db.nbytes / 2**20:.0f} MiB of raw descriptors of the benchmark)")
+        faiss.write_index(index, path)  # with nprobe as built
+        del index, ivf  # the reading process is measured with this one's copy freed
+        _print_footprint(path, len(db), db.nbytes)
 
 
 def run_graph(args: argparse.Namespace) -> None:
