@@ -572,11 +572,12 @@ class Catalog:
         return replace(t, row=int(t.row + self.offsets[s]))
 
     # -- search -------------------------------------------------------------------------------------
-    def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
+    def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None,
+               normalised: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """First-stage retrieval over the shards (:meth:`indexer.store.Store.search` in each, merged by cosine
         distance, ties by global row). ``rows_allowed`` (global rows): only the shards holding them are searched.
-        Returns ``(distances, rows)``, both ``(Q, n)``, padded with +inf / -1."""
+        ``normalised``: the (M, C) normalised descriptors by global row, when the caller holds them (each shard
+        scores its slice). Returns ``(distances, rows)``, both ``(Q, n)``, padded with +inf / -1."""
         q = np.atleast_2d(np.asarray(query, dtype=np.float32))
         n = max(int(n), 0)
         if rows_allowed is None:
@@ -587,7 +588,9 @@ class Catalog:
             parts = [(s, loc) for s, _, loc in self._split_rows(allowed)]
         dists, rows = [], []
         for s, loc in parts:
-            d, r = self.stores[s].search(q, n, rows_allowed=loc)
+            o = int(self.offsets[s])
+            own = None if normalised is None else normalised[o : o + len(self.stores[s])]
+            d, r = self.stores[s].search(q, n, rows_allowed=loc, normalised=own)
             dists.append(d)
             rows.append(np.where(r >= 0, r + self.offsets[s], -1))
         out_d = np.full((len(q), n), np.inf, np.float32)

@@ -369,7 +369,10 @@ def raster_stage(plan: IndexPlan) -> Path | None:
     if old_layer is not None:
         if abs(old_layer.res - params.res) > 1e-9:
             raise IndexJobError(f"--append: --raster-res {params.res} differs from the store's {old_layer.res}")
-        params = params.with_values_of(old_layer)  # e.g. a store rounded to another quantum keeps it
+        try:
+            params = params.with_values_of(old_layer)  # e.g. a store rounded to another quantum keeps it
+        except RasterError as exc:
+            raise IndexJobError(f"--append: the store's raster parameters: {exc}") from exc
     kw = {"utm_epsg": plan.utm_epsg, "crs": cfg.crs, "chunk_size": cfg.chunk_size, "extent": plan.extent,
           "params": params}
     run_in_child(_build_raster_layer, [str(s.path) for s in plan.sources], str(out), kw,

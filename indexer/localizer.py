@@ -75,7 +75,7 @@ class StoreDatabase:
     def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`indexer.store.Store.search`."""
-        return self.store.search(np.asarray(query, np.float32), n, rows_allowed=rows_allowed)
+        return self.store.search(np.asarray(query, np.float32), n, rows_allowed=rows_allowed, normalised=self._fd)
 
     def rows_within(self, lon: float, lat: float, radius_m: float) -> np.ndarray:
         """:meth:`indexer.store.Store.rows_within`."""

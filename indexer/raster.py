@@ -123,6 +123,7 @@ class RasterParams:
         """These parameters with the cell-value parameters (:meth:`values`) that ``layer``'s files record, so that
         blocks computed now match the blocks copied from it."""
         rec = {k: v for k, v in (layer.params or {}).items() if k in self.values() and k != "res"}
+        rec.setdefault("quantum_m", 0.0)  # files that record no quantum hold unrounded heights: keep them exact
         return replace(self, **rec, res=layer.res)
 
     @property

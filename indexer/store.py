@@ -90,7 +90,11 @@ REFINE_FACTOR = 10
 and keeps the ``n`` best by exact cosine over ``descriptors.npy`` (:func:`exact_rerank`). The 32-byte codes
 reorder the tail of the exact top 100 (recall@100 ≈ 0.57 at 1 M tiles whatever ``nprobe`` is); re-ranking the
 top 1,000 exactly gave 0.74 there (``bench/bench_scale.py ivfpq --tiles 1000000 --refine 10``, docs/capacity.md
-§2). Its cost is ``REFINE_FACTOR · n`` descriptor rows read per query (a few MB at the default shortlist)."""
+§2). Its cost is ``REFINE_FACTOR · n`` descriptor rows read per query (1,000 rows, 1 MB, for 100 results), at
+most :data:`REFINE_MAX_CANDIDATES`."""
+
+REFINE_MAX_CANDIDATES = 16_384
+"""The most IVF-PQ candidates one query re-ranks exactly (a cap for large ``n``)."""
 
 DEFAULT_NPROBE = 16
 """The fewest IVF lists an IVF-PQ search visits (:func:`ivf_nprobe`'s floor; before the rule, every store's fixed
@@ -138,27 +142,33 @@ def search_nprobe(nlist: int | None, recorded: int | None) -> int:
 
 
 
-def exact_rerank(descriptors: np.ndarray, query: np.ndarray, rows: np.ndarray, n: int
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """The ``n`` best of each query's candidate ``rows`` by exact cosine distance.
+def exact_rerank(descriptors: np.ndarray, query: np.ndarray, rows: np.ndarray, n: int, *,
+                 normalised: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The ``n`` best candidate rows of each query by exact cosine distance.
 
-    ``descriptors``: (M, C) rows (memory map or array; L2-normalised here); ``query``: (Q, C) float32,
-    L2-normalised; ``rows``: (Q, R) int64 candidates, -1 = none. Returns ``(distances, rows)``, both (Q, n):
-    ``1 - cos`` float32 ascending, ties broken by row; padded with +inf and -1 where fewer candidates exist.
+    ``descriptors``: (M, C) rows (memory map or array), L2-normalised here unless ``normalised``; ``query``:
+    (Q, C) float32, L2-normalised; ``rows``: (Q, R) int64 candidates per query, or (R,) candidates shared by
+    every query (one product), -1 = none. Returns ``(distances, rows)``, both (Q, n): ``1 - cos`` float32
+    ascending, ties broken by row; padded with +inf and -1 where fewer candidates exist.
     """
     nq = query.shape[0]
     dist = np.full((nq, n), np.inf, dtype=np.float32)
     out = np.full((nq, n), -1, dtype=np.int64)
-    for i in range(nq):
-        cand = np.unique(rows[i][rows[i] >= 0])  # sorted, so a stable sort breaks ties by row
+    shared = rows.ndim == 1
+    for i in range(1 if shared else nq):
+        r = rows if shared else rows[i]
+        cand = np.unique(r[r >= 0])  # sorted, so a stable sort breaks ties by row
         if cand.size == 0:
             continue
         sub = np.asarray(descriptors[cand], dtype=np.float32)
-        sub = sub / np.maximum(np.linalg.norm(sub, axis=1, keepdims=True), 1e-12)
-        d = 1.0 - sub @ query[i]
-        order = np.argsort(d, kind="stable")[:n]
-        dist[i, : order.size] = d[order]
-        out[i, : order.size] = cand[order]
+        if not normalised:
+            sub = sub / np.maximum(np.linalg.norm(sub, axis=1, keepdims=True), 1e-12)
+        at = slice(None) if shared else slice(i, i + 1)
+        sims = query[at] @ sub.T  # (Q or 1, R)
+        order = np.argsort(-sims, axis=1, kind="stable")[:, :n]
+        k = order.shape[1]
+        dist[at, :k] = 1.0 - np.take_along_axis(sims, order, axis=1)
+        out[at, :k] = cand[order]
     return dist, out
 
 
@@ -888,8 +898,8 @@ class Store:
         return np.where(ok, pos_c, -1).astype(np.int64)
 
     # -- search -------------------------------------------------------------------------------------
-    def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
+    def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None,
+               normalised: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """First-stage retrieval.
 
         ``query``: (Q, C) or (C,) float32 (L2-normalised here). Returns ``(distances, rows)``, both (Q, n):
@@ -898,7 +908,10 @@ class Store:
         to those rows (a geo filter, see :meth:`rows_within`): at most :data:`EXACT_FILTER_MAX_ROWS` rows are
         scored exactly with numpy over ``descriptors.npy``, more through FAISS with an ``IDSelectorBatch``.
         With IVF-PQ the first :data:`REFINE_FACTOR` ``· n`` candidates of the codes are re-ranked by exact cosine
-        (:func:`exact_rerank`), so every distance returned is exact. Ties are broken by row.
+        (:func:`exact_rerank`), so every distance returned is exact; a larger ``n`` re-ranks a longer list, so
+        ``search(q, 1)`` can differ from the first of ``search(q, 100)``. ``normalised``: the (M, C) L2-normalised
+        descriptors, when the caller holds them (``indexer.localizer.StoreDatabase``), scored instead of rows
+        read from ``descriptors.npy``. Ties are broken by row.
         """
         import faiss
 
@@ -912,20 +925,14 @@ class Store:
         rows = np.full((nq, max(n, 0)), -1, dtype=np.int64)
         if n <= 0 or len(self) == 0:
             return dist, rows
+        exact_rows = self.descriptors if normalised is None else normalised
         if rows_allowed is not None:
             allowed = np.unique(np.asarray(rows_allowed, dtype=np.int64).ravel())
             allowed = allowed[(allowed >= 0) & (allowed < len(self))]
             if allowed.size == 0:
                 return dist, rows
             if allowed.size <= EXACT_FILTER_MAX_ROWS:
-                sub = np.asarray(self.descriptors[allowed], dtype=np.float32)
-                sub = sub / np.maximum(np.linalg.norm(sub, axis=1, keepdims=True), 1e-12)
-                sims = q @ sub.T  # (Q, R)
-                kk = min(n, allowed.size)
-                order = np.argsort(-sims, axis=1, kind="stable")[:, :kk]
-                dist[:, :kk] = 1.0 - np.take_along_axis(sims, order, axis=1)
-                rows[:, :kk] = allowed[order]
-                return dist, rows
+                return exact_rerank(exact_rows, q, allowed, n, normalised=normalised is not None)
             sel = faiss.IDSelectorBatch(np.ascontiguousarray(np.asarray(self.faiss_ids)[allowed]))
             if self.info.index.type == "ivfpq":
                 params: Any = faiss.SearchParametersIVF(
@@ -935,8 +942,9 @@ class Store:
         else:
             params = None
         if self.info.index.type == "ivfpq":
-            _, ids = self.index.search(q, min(len(self), n * REFINE_FACTOR), params=params)
-            return exact_rerank(self.descriptors, q, self.rows_for_faiss_ids(ids), n)
+            wide = min(len(self), max(n, min(n * REFINE_FACTOR, REFINE_MAX_CANDIDATES)))
+            _, ids = self.index.search(q, wide, params=params)
+            return exact_rerank(exact_rows, q, self.rows_for_faiss_ids(ids), n, normalised=normalised is not None)
         sims, ids = self.index.search(q, n, params=params)
         r = self.rows_for_faiss_ids(ids)
         valid = r >= 0

@@ -210,7 +210,7 @@ def test_window_resampling(layer: rs.RasterLayer, band: str, res: float,
     ref = _reference(base, layer, w, rs.RESAMPLING[band])
     if rs.RESAMPLING[band] == "max":
         np.testing.assert_array_equal(w.values, ref)
-    else:  # the mean, rounded to 1/32 m in the overview
+    else:  # the mean, rounded to 1/8 m in the overview
         np.testing.assert_allclose(w.values, ref, atol=ZERR, rtol=0)
 
 

@@ -218,10 +218,10 @@ def test_ivfpq_option(tmp_path: Path) -> None:
     assert st.verify_store(path).ok
 
 
-def test_ivfpq_search_reranks_candidates_exactly(tmp_path: Path) -> None:
+def test_ivfpq_search_reranks_candidates_exactly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """IVF-PQ: the store returns the best n of the codes' first REFINE_FACTOR · n candidates by exact cosine, with
-    exact distances (the PQ distances differ), the same in a geo-filtered search through FAISS."""
-
+    exact distances (the PQ distances differ); a geo-filtered search through FAISS keeps to the allowed rows and
+    is re-ranked the same way; the caller's normalised copy gives the same answer."""
     recs = _records(40, 25)
     path = _build(tmp_path / "pq", recs, _desc(len(recs), seed=3), index="ivfpq")
     with st.Store.open(path) as s:
@@ -229,23 +229,31 @@ def test_ivfpq_search_reranks_candidates_exactly(tmp_path: Path) -> None:
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         q = d[:20] + 0.05 * np.random.default_rng(4).standard_normal(d[:20].shape).astype(np.float32)
         q /= np.linalg.norm(q, axis=1, keepdims=True)
+
+        def exact_best(ids: np.ndarray, qi: np.ndarray, n: int) -> np.ndarray:
+            cand = s.rows_for_faiss_ids(ids)
+            cand = np.unique(cand[cand >= 0])
+            return cand[np.lexsort((cand, 1.0 - d[cand] @ qi))][:n]
+
         dist, rows = s.search(q, 5)
         pq_sims, ids = s.index.search(q, 5 * st.REFINE_FACTOR)
         assert not np.allclose(1.0 - pq_sims[:, :5], dist, atol=1e-4)  # the codes alone are approximate
         for i in range(len(q)):
-            cand = s.rows_for_faiss_ids(ids[i])
-            cand = np.unique(cand[cand >= 0])
-            exact = 1.0 - d[cand] @ q[i]
-            want = cand[np.lexsort((cand, exact))][:5]
-            np.testing.assert_array_equal(rows[i], want)
-            np.testing.assert_allclose(dist[i], 1.0 - d[want] @ q[i], atol=1e-5)
-        faiss_path = st.EXACT_FILTER_MAX_ROWS
-        try:
-            st.EXACT_FILTER_MAX_ROWS = 0  # the selector path
-            _, rows_sel = s.search(q, 5, rows_allowed=np.arange(len(s)))
-        finally:
-            st.EXACT_FILTER_MAX_ROWS = faiss_path
-        np.testing.assert_array_equal(rows_sel, rows)
+            np.testing.assert_array_equal(rows[i], exact_best(ids[i], q[i], 5))
+            np.testing.assert_allclose(dist[i], 1.0 - d[rows[i]] @ q[i], atol=1e-5)
+        np.testing.assert_array_equal(s.search(q, 5, normalised=d)[1], rows)
+        monkeypatch.setattr(st, "EXACT_FILTER_MAX_ROWS", 0)  # the FAISS selector path
+        allowed = np.arange(0, len(s), 2)
+        _, rows_sel = s.search(q, 5, rows_allowed=allowed)
+        assert np.isin(rows_sel, allowed).all()
+        import faiss
+
+        ivf = faiss.extract_index_ivf(s.index)
+        sel = faiss.IDSelectorBatch(np.ascontiguousarray(np.asarray(s.faiss_ids)[allowed]))
+        params = faiss.SearchParametersIVF(sel=sel, nprobe=ivf.nprobe)
+        _, ids_sel = s.index.search(q, 5 * st.REFINE_FACTOR, params=params)
+        for i in range(len(q)):
+            np.testing.assert_array_equal(rows_sel[i], exact_best(ids_sel[i], q[i], 5))
 
 
 def test_tiny_stores(tmp_path: Path) -> None:

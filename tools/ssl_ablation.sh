@@ -3,7 +3,7 @@
 # evaluation of every run on the plan's validation and held-out sets and the large held-out town.
 #
 #   tools/ssl_ablation.sh INIT.safetensors     # the previous shipped small (git show 12d5133:model/weights/small.*)
-#   tools/ssl_ablation_summary.py [--card]     # mean ± sd per set; --card writes it into model/weights/small.json
+#   .venv/bin/python tools/ssl_ablation_summary.py [--card]     # mean ± sd per set; --card writes it into model/weights/small.json
 #
 # Needs data/ds-plan1-train, data/ds-plan1 (tools/make_data.sh) and data/ds-large. Two runs at a time, one
 # thread each (about 25 min for an SSL run and 10 min without on the 2 cores). Runs go to runs/ssl-ablation/.
