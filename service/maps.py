@@ -2,7 +2,8 @@
 
 Tiles: ``GET /maps/{z}/{x}/{y}.png`` are 256 px XYZ tiles in Web Mercator (``WebMercatorQuad``, y from the
 north) cut by ``rio-tiler`` from the store's COGs (``STORE/rasters/``, :mod:`indexer.raster`): a hillshade of
-the surface (the DSM, the DTM where the DSM has no return), tinted by the height above ground (the DSM minus
+the surface (the DSM, the DTM where the DSM has no return; smoothed by :data:`SHADE_SIGMA_M` so that the
+heights' storage quantum does not draw a line at every step), tinted by the height above ground (the DSM minus
 the DTM: grey ground, yellow → red → purple up to 30 m). Cells without data, and tiles outside the rasters,
 are transparent. Nothing comes from outside the store: there is no basemap. Rendered tiles are kept in a
 bounded LRU cache (:data:`CACHE_TILES` per store). ``GET /maps/tilejson.json`` describes the layer
@@ -46,6 +47,12 @@ SUN_AZIMUTH_DEG = 315.0
 """Hillshade light from the north-west (degrees clockwise from north) ..."""
 SUN_ALTITUDE_DEG = 45.0
 """... 45° above the horizon."""
+SHADE_SIGMA_M = 1.0
+"""Gaussian spread (metres on the ground) of the smoothing applied to the surface before it is shaded: the
+rasters store heights rounded to a quantum (1/8 m by default, :mod:`indexer.raster`), so a gentle slope is a
+staircase whose every step would be shaded as a line; at 1 m a step spreads to a ramp of ~2.5 m."""
+SHADE_MAX_BUFFER_PX = 48
+"""Most pixels read around a tile for that smoothing (at deep overzoom the spread is cut to a third of it)."""
 HEIGHT_STOPS_M = (0.0, 2.0, 10.0, 30.0)
 """Heights above ground (metres) of the tint colours :data:`HEIGHT_COLOURS`, interpolated linearly."""
 HEIGHT_COLOURS = ((236, 232, 222), (250, 215, 140), (232, 120, 70), (130, 40, 90))
@@ -108,6 +115,27 @@ def hillshade(surface: np.ndarray, pixel_m: float) -> np.ndarray:
     return np.where(np.isfinite(shade), np.clip(shade, 0.0, 1.0), light[2]).astype(np.float32)
 
 
+def shade_buffer_px(pixel_m: float) -> int:
+    """Pixels read around a tile: one for the slope, three spreads of :data:`SHADE_SIGMA_M` for the smoothing."""
+    return int(min(SHADE_MAX_BUFFER_PX, 1 + math.ceil(3.0 * SHADE_SIGMA_M / pixel_m)))
+
+
+def smooth_surface(surface: np.ndarray, pixel_m: float, buffer_px: int) -> np.ndarray:
+    """``surface`` ((H + 2B, W + 2B) float32 metres, NaN = none) smoothed by a Gaussian of :data:`SHADE_SIGMA_M`
+    (at most a third of the buffer ``B``), over known cells only (normalised convolution), and cut to the
+    (H + 2, W + 2) that :func:`hillshade` takes. NaN cells stay NaN."""
+    from scipy.ndimage import gaussian_filter
+
+    sigma = min(SHADE_SIGMA_M / pixel_m, max(buffer_px - 1, 0) / 3.0)
+    known = np.isfinite(surface)
+    num = gaussian_filter(np.where(known, surface, 0.0).astype(np.float32), sigma, mode="nearest", truncate=3.0)
+    den = gaussian_filter(known.astype(np.float32), sigma, mode="nearest", truncate=3.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        smooth = np.where(known, num / den, np.nan).astype(np.float32)
+    cut = buffer_px - 1
+    return smooth[cut : smooth.shape[0] - cut, cut : smooth.shape[1] - cut]
+
+
 def tint(height_m: np.ndarray) -> np.ndarray:
     """(H, W) heights above ground (metres, NaN = 0) → (3, H, W) float32 RGB in 0..255 (:data:`HEIGHT_COLOURS`)."""
     h = np.nan_to_num(height_m, nan=0.0)
@@ -158,20 +186,24 @@ class MapRenderer:
     def _render(self, z: int, x: int, y: int) -> bytes:
         from rio_tiler.io import Reader
 
+        pixel_m = ground_pixel_m(y, z)
+        buf = shade_buffer_px(pixel_m)
         with Reader(self.dsm_path) as dsm_src, Reader(self.dtm_path) as dtm_src:
             if not dsm_src.tile_exists(x, y, z):
                 return self.empty_png
-            dsm = dsm_src.tile(x, y, z, tilesize=TILE_PX, buffer=1).data[0].astype(np.float32)
-            dtm = dtm_src.tile(x, y, z, tilesize=TILE_PX, buffer=1).data[0].astype(np.float32)
+            dsm = dsm_src.tile(x, y, z, tilesize=TILE_PX, buffer=buf).data[0].astype(np.float32)
+            dtm = dtm_src.tile(x, y, z, tilesize=TILE_PX, buffer=buf).data[0].astype(np.float32)
+        inner = (slice(buf, buf + TILE_PX), slice(buf, buf + TILE_PX))
         surface = np.where(np.isfinite(dsm), dsm, dtm)
-        if not np.isfinite(surface[1:-1, 1:-1]).any():
+        if not np.isfinite(surface[inner]).any():
             return self.empty_png
         with np.errstate(invalid="ignore"):
-            height = np.maximum(dsm - dtm, 0.0)[1:-1, 1:-1]
+            height = np.maximum(dsm - dtm, 0.0)[inner]
         flat = math.sin(math.radians(SUN_ALTITUDE_DEG))
-        light = 0.35 + 0.65 * hillshade(surface, ground_pixel_m(y, z)) / flat  # 1 on flat ground
+        shade = hillshade(smooth_surface(surface, pixel_m, buf), pixel_m)
+        light = 0.35 + 0.65 * shade / flat  # 1 on flat ground
         rgb = tint(height) * light
-        alpha = np.where(np.isfinite(surface[1:-1, 1:-1]), 255, 0).astype(np.uint8)
+        alpha = np.where(np.isfinite(surface[inner]), 255, 0).astype(np.uint8)
         return _png(np.clip(rgb, 0, 255).astype(np.uint8), alpha)
 
 

@@ -17,7 +17,15 @@ from service_fixtures import LiveServer, ground_scan, ply_bytes, shared_raster_w
 
 from indexer.crs import lonlat_to_utm
 from service.app import Resources, create_app
-from service.maps import SUN_ALTITUDE_DEG, TILE_PX, ground_pixel_m, hillshade, tile_latitude
+from service.maps import (
+    SUN_ALTITUDE_DEG,
+    TILE_PX,
+    ground_pixel_m,
+    hillshade,
+    shade_buffer_px,
+    smooth_surface,
+    tile_latitude,
+)
 from service.settings import ServiceSettings
 
 KEY = "map-key"
@@ -152,6 +160,26 @@ def test_hillshade_and_tile_geometry() -> None:
     holed = np.zeros((10, 10), np.float32)
     holed[4, 4] = np.nan
     assert np.isfinite(hillshade(holed, 1.0)).all()
+
+
+def test_smoothing_takes_the_height_quantum_out_of_the_shade() -> None:
+    """A 2 % slope stored on the rasters' 1/8 m quantum is a staircase: shaded as it is, every step is a line
+    (the shade jumps where the step is); smoothed first (:func:`smooth_surface`) the jumps become a ripple of
+well under half their size around the true slope's shade.
+    NaN cells stay NaN and the result has the one-cell border :func:`hillshade` takes."""
+    pixel_m, buf, n = 0.5, shade_buffer_px(0.5), 64
+    cols = np.arange(n + 2 * buf, dtype=np.float32)[None, :].repeat(n + 2 * buf, 0)
+    stairs = np.round(0.02 * pixel_m * cols / 0.125) * 0.125
+    raw = hillshade(stairs[buf - 1 : buf + n + 1, buf - 1 : buf + n + 1], pixel_m)
+    smooth_in = smooth_surface(stairs, pixel_m, buf)
+    assert smooth_in.shape == (n + 2, n + 2)
+    smooth = hillshade(smooth_in, pixel_m)
+    true = hillshade(0.02 * pixel_m * cols[: n + 2, : n + 2], pixel_m)
+    assert np.ptp(raw) > 0.05 and np.ptp(smooth) < 0.45 * np.ptp(raw)  # a line at each step; a soft ripple
+    assert abs(float(smooth.mean()) - float(true.mean())) < 0.005
+    holed = stairs.copy()
+    holed[buf + 10, buf + 10] = np.nan
+    assert np.isnan(smooth_surface(holed, pixel_m, buf)[11, 11])
 
 
 def test_schemathesis_map_operations_on_a_store_with_rasters(server: LiveServer) -> None:
