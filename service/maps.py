@@ -22,6 +22,7 @@ from __future__ import annotations
 import functools
 import math
 import threading
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -74,17 +75,25 @@ STATIC_FILES: dict[str, Path] = {"agloc/map.js": STATIC_DIR / "map.js", **_leafl
 MEDIA_TYPES = {".js": "text/javascript", ".css": "text/css", ".png": "image/png"}
 
 
-def _png(rgb: np.ndarray, alpha: np.ndarray) -> bytes:
-    """PNG bytes of ``rgb`` (3, H, W) uint8 with ``alpha`` (H, W) uint8 (a PNG has no georeference: rasterio's
-    warning about that is silenced)."""
-    import warnings
-
+def _ignore_png_georeference_warning() -> None:
+    """Ignore rasterio's ``NotGeoreferencedWarning`` process-wide: every PNG tile raises it (a PNG holds no
+    georeference). ``warnings.catch_warnings`` around each render, as ``rio_tiler.utils.render`` also does, is
+    not thread-safe: one render thread restoring the filters while another writes lets the warning through.
+    A filter installed once, before any render thread starts, is in every filter list such a restore brings
+    back."""
     from rasterio.errors import NotGeoreferencedWarning
+
+    warnings.filterwarnings("ignore", category=NotGeoreferencedWarning, module="rasterio")
+
+
+_ignore_png_georeference_warning()
+
+
+def _png(rgb: np.ndarray, alpha: np.ndarray) -> bytes:
+    """PNG bytes of ``rgb`` (3, H, W) uint8 with ``alpha`` (H, W) uint8."""
     from rio_tiler.utils import render
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", NotGeoreferencedWarning)
-        return render(rgb, alpha, img_format="PNG")
+    return render(rgb, alpha, img_format="PNG")
 
 
 def _transparent_png() -> bytes:
