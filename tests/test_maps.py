@@ -165,8 +165,8 @@ def test_hillshade_and_tile_geometry() -> None:
 def test_smoothing_takes_the_height_quantum_out_of_the_shade() -> None:
     """A 2 % slope stored on the rasters' 1/8 m quantum is a staircase: shaded as it is, every step is a line
     (the shade jumps where the step is); smoothed first (:func:`smooth_surface`) the jumps become a ripple of
-well under half their size around the true slope's shade.
-    NaN cells stay NaN and the result has the one-cell border :func:`hillshade` takes."""
+    well under half their size around the true slope's shade. NaN cells stay NaN and the result has the
+    one-cell border :func:`hillshade` takes."""
     pixel_m, buf, n = 0.5, shade_buffer_px(0.5), 64
     cols = np.arange(n + 2 * buf, dtype=np.float32)[None, :].repeat(n + 2 * buf, 0)
     stairs = np.round(0.02 * pixel_m * cols / 0.125) * 0.125
