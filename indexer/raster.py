@@ -93,9 +93,9 @@ class RasterParams:
     cache_mb: GDAL cache while writing. quantum_m: stored heights are rounded to multiples of this power of two
     (exact in float32; 1/8 m: error ≤ 6.25 cm, RMS 3.6 cm, below the vertical accuracy of public ALS and far
     below the 2.5 m the registration thresholds at), so that blocks copied by an append stay bit-identical and
-    the files compress: the three bands of the 1 km² benchmark city (base level, ``bench/bench_index.py``'s
-    city) take 9.0 MiB at 1/32 m with DEFLATE + floating-point predictor, 7.6 MiB at 1/32 m, 6.1 at 1/16 and
-    4.8 at 1/8 with LERC_DEFLATE; 0 = no rounding (then DEFLATE + predictor, lossless).
+    the files compress: the rasters of ``bench/bench_index.py --sizes 1``'s 1 km² city take 6.4 MiB at 1/8 m
+    with LERC_DEFLATE, against 11.9 MiB at 1/32 m with DEFLATE + floating-point predictor; 0 = no rounding
+    (then DEFLATE + predictor, lossless).
     """
 
     res: float = DEFAULT_RES

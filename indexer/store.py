@@ -141,7 +141,6 @@ def search_nprobe(nlist: int | None, recorded: int | None) -> int:
     return min(used, int(nlist)) if nlist else used
 
 
-
 def exact_rerank(descriptors: np.ndarray, query: np.ndarray, rows: np.ndarray, n: int, *,
                  normalised: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """The ``n`` best candidate rows of each query by exact cosine distance.
