@@ -17,7 +17,12 @@ def configure_index(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("als_files", nargs="+", metavar="ALS_FILE",
                         help="ALS files (LAS/LAZ/COPC; any CRS, feet or metres), globs or directories of them")
-    parser.add_argument("--out", required=True, metavar="STORE", help="store directory to write")
+    parser.add_argument("--out", required=True, metavar="STORE",
+                        help="store directory to write, or an object-store URL (s3://bucket/city: built in --work-dir,"
+                             " then pushed; see agloc push)")
+    parser.add_argument("--work-dir", default=None, metavar="DIR",
+                        help="with --out URL: where the store is built (default: a folder of AGLOC_CACHE_DIR, else"
+                             " ~/.cache/agloc; --resume needs the same one)")
     parser.add_argument("--city", default="city", help="city name, the first part of each tile id (default: city)")
     parser.add_argument("--crs", default=None, help="CRS for files whose header has none, e.g. EPSG:2154")
     parser.add_argument("--utm-zone", default=None, help="UTM zone, e.g. 11N or EPSG:32611 (default: from the data)")
@@ -57,11 +62,14 @@ def run_index(args: argparse.Namespace) -> int:
 
     from indexer.index_pipeline import IndexConfig, IndexJobError
     from indexer.index_pipeline import run_index as _run
+    from indexer.remote import build_dir, is_url
     from indexer.store import StoreError
     from model.commands import config_or_none
 
+    url = args.out if is_url(args.out) else None
+    out = build_dir(url, args.work_dir) if url else Path(args.out)
     cfg = config_or_none("index", lambda: IndexConfig(
-        inputs=list(args.als_files), out=Path(args.out), city=args.city, crs=args.crs, utm_zone=args.utm_zone,
+        inputs=list(args.als_files), out=out, push_to=url, city=args.city, crs=args.crs, utm_zone=args.utm_zone,
         tile_size=args.tile_size, stride=args.stride, min_points=args.min_points, model=args.model,
         batch_size=max(1, args.batch_size), workers=max(1, args.workers), resume=args.resume,
         append=args.append, ground=args.ground, index=args.index, policy=args.edge_policy,

@@ -65,6 +65,7 @@ from indexer.index_plan import (
 )
 from indexer.index_stream import PreparedTile, TileStream, peak_rss_mib, run_in_child
 from indexer.io import gps_to_utc
+from model.files import atomic_bytes
 
 __all__ = [
     "GROUND_CHOICES", "JOB_FORMAT", "EmbedderLike", "IndexConfig", "IndexJobError", "IndexSummary", "SourceFile",
@@ -109,6 +110,8 @@ class IndexSummary:
     stream_s: float = 0.0
     raster_bytes: int = 0
     skipped_files: list[str] = field(default_factory=list)
+    pushed_to: str | None = None
+    pushed_bytes: int = 0
 
     def text(self) -> str:
         """A human-readable summary (the CLI prints it)."""
@@ -128,6 +131,9 @@ class IndexSummary:
                      f" largest worker process {self.peak_rss_workers_mib:.0f} MiB")
         if self.raster_bytes:
             lines.append(f"rasters: {self.raster_bytes / 2**20:.1f} MiB")
+        if self.pushed_to:
+            lines.append(f"pushed to {self.pushed_to}: {self.pushed_bytes / 2**20:.1f} MiB uploaded"
+                         f" ({self.seconds.get('push', 0.0):.1f} s)")
         return "\n".join(lines)
 
 
@@ -153,16 +159,6 @@ def model_er_k(embedder: Any) -> int:
 
 
 # --------------------------------------------------------------------------------------------- shards
-
-
-def atomic_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a synced temporary file and a rename."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 @dataclass
@@ -451,7 +447,29 @@ def finish_interrupted_swap(cfg: IndexConfig, out: Path, partial: Path, prev: Pa
 def run_index(cfg: IndexConfig, embedder: EmbedderLike | None = None, *, on_shard: OnShard | None = None
               ) -> IndexSummary:
     """Run one indexing job (see the module docstring); returns its summary. ``embedder`` overrides ``cfg.model``
-    (tests pass a stand-in); ``on_shard`` is called with the shard count after each shard (tests inject crashes)."""
+    (tests pass a stand-in); ``on_shard`` is called with the shard count after each shard (tests inject crashes).
+    With ``cfg.push_to`` the store is built at ``cfg.out`` and then pushed (:func:`indexer.remote.push`)."""
+    if cfg.push_to is None:
+        return build_index(cfg, embedder, on_shard=on_shard)
+    from indexer.remote import RemoteError, prepare_push_target, push
+
+    prepare_push_target(cfg)
+    summary = build_index(cfg, embedder, on_shard=on_shard)
+    t = time.perf_counter()
+    try:
+        summary.pushed_bytes = push(summary.store, cfg.push_to, progress=cfg.progress)
+    except RemoteError as exc:
+        raise RemoteError(f"{exc}; the store is complete at {summary.store}: once the cause is fixed, push it with"
+                          f" agloc push {summary.store} {cfg.push_to}") from exc
+    summary.pushed_to = cfg.push_to
+    summary.seconds["push"] = round(time.perf_counter() - t, 3)
+    summary.total_s += summary.seconds["push"]
+    return summary
+
+
+def build_index(cfg: IndexConfig, embedder: EmbedderLike | None = None, *, on_shard: OnShard | None = None
+                ) -> IndexSummary:
+    """Build the store at ``cfg.out`` (stages 1–6 of the module docstring), ``cfg.push_to`` aside."""
     from indexer.store import ModelInfo
 
     t_start = time.perf_counter()

@@ -52,7 +52,8 @@ class IndexConfig(BaseModel):
     space and ``probe_timeout_s`` s plus 1 s per MB of file; a file that fails stops the job (``skip_bad_files``
     false) or is skipped and listed in the manifest's ``skipped_sources``. ``engine`` ``"ray"`` runs the tiling,
     preprocessing and embedding on a Ray cluster (``address``; None starts a local one) instead of local worker
-    processes, with the same store."""
+    processes, with the same store. ``push_to``: an object-store URL (``indexer.remote``): the store is built at
+    ``out`` (then a local work directory) and pushed to the URL once complete; an append first pulls it there."""
 
     model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=False)
 
@@ -81,6 +82,7 @@ class IndexConfig(BaseModel):
     probe_timeout_s: float = Field(60.0, gt=0)
     engine: Literal["local", "ray"] = "local"
     address: str | None = None
+    push_to: str | None = None
 
     @field_validator("inputs", mode="before")
     @classmethod

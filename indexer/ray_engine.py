@@ -123,7 +123,7 @@ class _Strips:
 
     def report(self, k: int, meta: dict[str, Any]) -> None:
         """Strip ``k`` done: its count recorded (atomically) for a later resume."""
-        from indexer.index_pipeline import atomic_bytes
+        from model.files import atomic_bytes
 
         self.consumed += int(meta["tiles"])
         if k >= len(self.counts):

@@ -66,7 +66,7 @@ from indexer.manifest import (
     StoreManifest,
 )
 from indexer.manifest import validation_problems as _validation_problems
-from model.files import sha256_file
+from model.files import atomic_bytes, sha256_file
 from model.rerank.er import DEFAULT_K, DEFAULT_K_MAX
 
 MANIFEST = "manifest.json"
@@ -412,15 +412,6 @@ def _file_entries(root: Path) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
 def _add_rasters(out: Path, src_dir: str | os.PathLike[str], utm_epsg: int) -> dict[str, Any]:
     """Link (else copy) the COGs of ``src_dir`` into ``out/rasters/``; returns the manifest's ``rasters`` section.
 
@@ -631,7 +622,7 @@ def build_store(
                          stride=stride, min_points=min_points, faiss_ntotal=faiss_ntotal, index_info=index_info,
                          graph_info=graph_info, raster_info=raster_info, default_k=default_k, sources=srcs,
                          skipped_sources=skipped, extra=extra_sec, created_utc=created_utc)
-    _atomic_write_text(out / MANIFEST, manifest.dumps())
+    atomic_bytes(out / MANIFEST, manifest.dumps().encode("utf-8"))
     tm["checksums"] = time.perf_counter() - t3
     return out
 

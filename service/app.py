@@ -94,7 +94,8 @@ def load_resources(settings: ServiceSettings) -> Resources:
     if settings.store is None:
         raise ResourceError("no store configured (agloc serve STORE or AGLOC_STORE)")
     try:
-        manifest = reference_manifest(settings.store)
+        path = local_store(settings)
+        manifest = reference_manifest(path)
         model_info = manifest.get("model") or {}
         # the model the manifest names: what `agloc index --model` was given (a shipped name or a
         # weights path), else the model's own name
@@ -106,7 +107,7 @@ def load_resources(settings: ServiceSettings) -> Resources:
     except Exception as exc:  # any failure to load weights is a reason for /readyz, not a crash
         raise ResourceError(f"cannot load model {model_ref!r}: {exc}") from exc
     try:
-        store = open_store_or_catalog(settings.store, expected_model_hash=str(embedder.model_hash))
+        store = open_store_or_catalog(path, expected_model_hash=str(embedder.model_hash))
     except StoreError as exc:
         raise ResourceError(str(exc)) from exc
     try:
@@ -116,6 +117,18 @@ def load_resources(settings: ServiceSettings) -> Resources:
         store.close()
         raise
     return Resources(store, embedder, Localizer(store, embedder, shortlist=settings.shortlist))
+
+
+def local_store(settings: ServiceSettings) -> Path:
+    """The store or catalog directory to open: ``settings.store``, or for a URL its local copy below
+    ``settings.cache_dir``, brought up to date first (:func:`indexer.remote.pull`: only what changed is
+    downloaded; every file checked against its sha256)."""
+    from indexer.remote import cache_path, default_cache_dir, is_url, pull
+
+    ref = settings.store
+    if not is_url(str(ref)):
+        return Path(str(ref))
+    return pull(str(ref), cache_path(str(ref), settings.cache_dir or default_cache_dir() / "stores"))
 
 
 def _check_checksums(root: Path, manifest: dict[str, Any]) -> None:

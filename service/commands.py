@@ -24,9 +24,10 @@ class _WorkersRenamed(argparse.Action):
 # -- agloc serve ----------------------------------------------------------------------------------------
 def configure_serve(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``agloc serve STORE|CATALOG``; unset ones fall back to ``AGLOC_*`` env vars, then defaults."""
-    parser.add_argument("store", nargs="?", type=Path, metavar="STORE|CATALOG",
+    parser.add_argument("store", nargs="?", metavar="STORE|CATALOG",
                         help="store directory written by `agloc index`, or a catalog of shard stores written by"
-                             " `agloc catalog build`/`split` (or AGLOC_STORE)")
+                             " `agloc catalog build`/`split`, or the object-store URL of either (s3://...; pulled into"
+                             " AGLOC_CACHE_DIR first) (or AGLOC_STORE)")
     parser.add_argument("--host", help="bind address (default 127.0.0.1, AGLOC_HOST)")
     parser.add_argument("--port", type=int, help="port (default 8000, AGLOC_PORT)")
     parser.add_argument("--threads", dest="workers", type=int, metavar="N", help="CPU worker threads (default 2, AGLOC_WORKERS)")

@@ -2,7 +2,8 @@
 
 | setting | env | default |
 |---|---|---|
-| store | ``AGLOC_STORE`` | none (``/readyz`` fails until given); a store or a catalog directory (``collection.json``) |
+| store | ``AGLOC_STORE`` | none (``/readyz`` fails until given); a store or a catalog directory (``collection.json``), or the URL of one in object storage (``s3://...``, pulled into ``cache_dir`` at start) |
+| cache_dir | ``AGLOC_CACHE_DIR`` | none = ``$XDG_CACHE_HOME/agloc``, else ``~/.cache/agloc`` (local copies of stores served from a URL) |
 | host / port | ``AGLOC_HOST`` / ``AGLOC_PORT`` | ``127.0.0.1`` / ``8000`` |
 | max_upload_mb | ``AGLOC_MAX_UPLOAD_MB`` | 200 (MB = 10^6 bytes, on the bytes received) |
 | max_batch_files | ``AGLOC_MAX_BATCH_FILES`` | 100 |
@@ -45,8 +46,11 @@ class ServiceSettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="AGLOC_", extra="ignore")
 
-    store: Path | None = Field(None, description="store directory written by `agloc index`, or a catalog of shard"
-                               " stores (`agloc catalog build`/`split`)")
+    store: Path | str | None = Field(None, description="store directory written by `agloc index`, or a catalog of"
+                                     " shard stores (`agloc catalog build`/`split`), or the object-store URL of either"
+                                     " (`agloc push`; pulled into cache_dir when the service starts)")
+    cache_dir: Path | None = Field(None, description="local copies of stores served from a URL (default:"
+                                   " indexer.remote.default_cache_dir())")
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     max_upload_mb: float = Field(200.0, gt=0, description="upload size limit in MB (10^6 bytes)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -82,3 +83,33 @@ def raster_resources():
     from service_fixtures import shared_raster_world_and_store
 
     yield from _store_resources(shared_raster_world_and_store()[1])
+
+
+@pytest.fixture(scope="session")
+def s3_endpoint() -> Iterator[str]:
+    """A local S3-compatible server (moto, in a thread on 127.0.0.1) with a bucket ``agloc``; yields its endpoint.
+    For the session, fsspec's ``s3`` options point at it, and so do ``FSSPEC_S3_ENDPOINT_URL`` and the ``AWS_*``
+    credentials for the processes the tests start."""
+    import fsspec
+    import fsspec.config
+    from moto.server import ThreadedMotoServer
+
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    endpoint = f"http://{host}:{port}"
+    env = {"FSSPEC_S3_ENDPOINT_URL": endpoint, "AWS_ACCESS_KEY_ID": "agloc-test", "AWS_SECRET_ACCESS_KEY": "agloc-test",
+           "AWS_DEFAULT_REGION": "us-east-1"}
+    with pytest.MonkeyPatch.context() as mp:
+        for k, v in env.items():
+            mp.setenv(k, v)
+        mp.setitem(fsspec.config.conf, "s3", {"endpoint_url": endpoint, "key": "agloc-test", "secret": "agloc-test"})
+        fsspec.filesystem("s3").mkdir("agloc")
+        yield endpoint
+    server.stop()
+
+
+@pytest.fixture
+def s3_url(s3_endpoint: str, request: pytest.FixtureRequest) -> str:
+    """A prefix of its own in the test bucket, ``s3://agloc/<test name>``."""
+    return f"s3://agloc/{re.sub(r'[^A-Za-z0-9_-]+', '-', request.node.name)}"

@@ -175,6 +175,24 @@ def test_append_equals_scratch(tmp_path: Path, city: Path) -> None:
     _same_store(scratch, out)
 
 
+def test_out_url_builds_locally_then_pushes_and_append_pulls_first(tmp_path: Path, city: Path, s3_url: str) -> None:
+    """``--out s3://...``: the store is built in the work directory and pushed; a second plain build to the URL is
+    refused as for a local store; ``--append`` from another machine's empty work directory pulls the store first,
+    and the pushed result equals a from-scratch build."""
+    from indexer.remote import RemoteError, pull
+
+    ab = [str(city / "a.laz"), str(city / "b.laz")]
+    summary = run_index(_cfg(ab, tmp_path / "work", push_to=s3_url), embedder=ToyEmbedder())
+    assert summary.pushed_to == s3_url and summary.pushed_bytes > 0 and "pushed to s3://" in summary.text()
+    _same_store(tmp_path / "work", pull(s3_url, tmp_path / "copy"))
+    with pytest.raises(RemoteError, match="holds a store; pass --append"):
+        run_index(_cfg(ab, tmp_path / "other", push_to=s3_url), embedder=ToyEmbedder())
+    run_index(_cfg([str(city)], tmp_path / "elsewhere", push_to=s3_url, append=True), embedder=ToyEmbedder())
+    scratch = tmp_path / "scratch"
+    run_index(_cfg([str(city)], scratch), embedder=ToyEmbedder())
+    _same_store(scratch, pull(s3_url, tmp_path / "copy"))
+
+
 def test_append_resume_after_kill(tmp_path: Path, city: Path) -> None:
     """``--append`` killed after its first shard, then ``--append --resume``: the swap (``STORE`` → ``STORE.prev``)
     runs and the store equals a from-scratch build (regression: ``prev`` was rebound to the job dict)."""
