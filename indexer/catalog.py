@@ -45,8 +45,16 @@ merged shortlist over one database graph, of one of two kinds, chosen when the c
 With either graph, ER's threshold test scores the query against every tile of the catalog (one product over the
 ``(M, C)`` normalised descriptors), as for a single store, prior or not. The registration stage reads a mosaic
 of the shards' rasters (:class:`RasterMosaic`: per cell the NaN-ignoring max over the shards that cover it;
-cells in two shards are equal when they come from one build). A catalog is served in one UTM zone: shards of
-several zones are refused by :meth:`Catalog.open` (serve one catalog per zone).
+cells in two shards are equal when they come from one build).
+
+UTM zones. Shards may lie in different zones (a country across a zone boundary: each shard indexed in its own).
+A catalog answers in one frame, the zone holding most of its tiles (:func:`frame_epsg`, ``Catalog.utm_epsg``):
+tile records of the other zones come with their centre and footprint bbox converted into it (their ids keep
+their own zone and grid), their rasters are read through :class:`ReprojectedLayer`, and a prior is routed to
+each shard in the shard's own zone. Positions, poses and tiles are then all in the frame's EPSG, extended UTM
+where a shard lies beyond the frame's six degrees. The scale error that brings (pyproj's point scale at 52° N) is
+0.17 % three degrees of longitude past the zone's edge and 0.43 % six degrees past (17 and 43 cm over a 100 m
+tile), against at most 0.04 % inside the zone; beyond that, serve one catalog per region.
 """
 
 from __future__ import annotations
@@ -63,6 +71,7 @@ from typing import Any
 
 import numpy as np
 
+from indexer.crs import utm_to_utm, utm_zone_label
 from indexer.manifest import StoreManifest
 from indexer.store import MANIFEST, Store, StoreError, TileRecord, build_store, read_json, read_manifest
 from model.files import sha256_file
@@ -426,6 +435,66 @@ def union_graph(graphs: Sequence[Any], sizes: Sequence[int]) -> Any:
     return DatabaseGraph(nb.astype(np.int32), sims, rep.astype(np.int32), kk, k_def, int(graphs[0].dim))
 
 
+def frame_epsg(stores: Sequence[Any]) -> int:
+    """The UTM zone (EPSG) a catalog answers in: the zone holding most of its tiles (ties: the lowest code)."""
+    tiles: dict[int, int] = {}
+    for st in stores:
+        tiles[int(st.utm_epsg)] = tiles.get(int(st.utm_epsg), 0) + len(st)
+    return min(tiles, key=lambda epsg: (-tiles[epsg], epsg))
+
+
+class ReprojectedLayer:
+    """A shard's raster layer (``indexer.raster.RasterLayer``) read in another UTM zone, the catalog's frame: a
+    window's cell takes the value of the layer's cell under the cell's centre (nearest; NaN outside the layer).
+    The centres are mapped by an affine fit of the zone-to-zone transform over the window (a 5 × 5 grid of exact
+    points; off by less than a millimetre over a kilometre, far below a cell). Heights are unchanged: both zones
+    are of one datum."""
+
+    def __init__(self, layer: Any, src_epsg: int, dst_epsg: int) -> None:
+        self.layer, self.src_epsg, self.crs_epsg = layer, int(src_epsg), int(dst_epsg)
+        self.res = float(layer.res)
+        x0, y0, x1, y1 = layer.bounds
+        t = np.linspace(0.0, 1.0, 9)
+        ex = np.concatenate([x0 + (x1 - x0) * t, np.full(9, x1), x1 - (x1 - x0) * t, np.full(9, x0)])
+        ey = np.concatenate([np.full(9, y0), y0 + (y1 - y0) * t, np.full(9, y1), y1 - (y1 - y0) * t])
+        bx, by = utm_to_utm(ex, ey, self.src_epsg, self.crs_epsg)
+        self.bounds = (float(bx.min()), float(by.min()), float(bx.max()), float(by.max()))
+
+    def window(self, bounds: tuple[float, float, float, float], res: float, band: str = "ndsm") -> Any:
+        """``model.registration.MapWindow`` of ``band`` over ``bounds`` (metres, the frame) at ``res`` metres, on
+        the frame's grid of multiples of ``res`` (as ``RasterLayer.window``)."""
+        from indexer.raster import snap_window
+        from model.registration import MapWindow
+
+        r = float(res)
+        wx0, wy0, w, h = snap_window(bounds, r)
+        box = (wx0 * r, wy0 * r, (wx0 + w) * r, (wy0 + h) * r)
+        cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+        fit = self._affine(box, cx, cy)
+        gx, gy = np.meshgrid((wx0 + np.arange(w) + 0.5) * r - cx, (wy0 + h - np.arange(h) - 0.5) * r - cy)
+        u = fit[0, 0] * gx + fit[0, 1] * gy + fit[0, 2]
+        v = fit[1, 0] * gx + fit[1, 1] * gy + fit[1, 2]
+        src = self.layer.window((float(u.min()) - r, float(v.min()) - r, float(u.max()) + r, float(v.max()) + r), r,
+                                band)
+        col = np.floor((u - src.x_min) / src.res).astype(np.int64)
+        row = np.floor((src.y_max - v) / src.res).astype(np.int64)
+        sh, sw = src.values.shape
+        ok = (col >= 0) & (col < sw) & (row >= 0) & (row < sh)
+        values = np.full((h, w), np.nan, np.float32)
+        values[ok] = src.values[row[ok], col[ok]]
+        return MapWindow(values=values, x_min=wx0 * r, y_max=(wy0 + h) * r, res=r)
+
+    def _affine(self, box: tuple[float, float, float, float], cx: float, cy: float) -> np.ndarray:
+        """``(2, 3)``: frame (x − cx, y − cy, 1) → the layer's zone, least squares over a 5 × 5 grid of ``box``."""
+        gx, gy = np.meshgrid(np.linspace(box[0], box[2], 5), np.linspace(box[1], box[3], 5))
+        u, v = utm_to_utm(gx.ravel(), gy.ravel(), self.crs_epsg, self.src_epsg)
+        a = np.column_stack([gx.ravel() - cx, gy.ravel() - cy, np.ones(gx.size)])
+        return np.linalg.lstsq(a, np.column_stack([u, v]), rcond=None)[0].T
+
+    def close(self) -> None:
+        self.layer.close()
+
+
 class RasterMosaic:
     """The shards' raster layers read as one (the ``indexer.raster.RasterLayer`` reading API): a window is the
     NaN-ignoring max over the layers whose bounds meet it (cells outside every layer NaN)."""
@@ -475,8 +544,9 @@ class Catalog:
         """The first shard's manifest (model, calibration under ``extra``): shards share one model."""
         self.info: StoreManifest = first.info
         """The same, typed (:class:`indexer.manifest.StoreManifest`)."""
-        self.utm_epsg: int = first.utm_epsg
-        self.utm_zone: str = first.utm_zone
+        self.utm_epsg: int = frame_epsg(stores)
+        """The frame every answer is in (:func:`frame_epsg`); tiles of other zones are converted into it."""
+        self.utm_zone: str = utm_zone_label(self.utm_epsg)
         cities = sorted({s.city for s in stores})
         self.city: str = cities[0] if len(cities) == 1 else "+".join(cities)
         self.model_name: str = first.model_name
@@ -491,7 +561,8 @@ class Catalog:
         self.graph_kind = "global" if graph is not None else "shards"
         self.k_max: int = int(self.graph.k_max) if self.graph is not None else 0
         self.default_k: int = int(self.graph.k_default) if self.graph is not None else first.default_k
-        layers = [s.rasters for s in stores]
+        layers = [s.rasters if s.rasters is None or s.utm_epsg == self.utm_epsg else
+                  ReprojectedLayer(s.rasters, s.utm_epsg, self.utm_epsg) for s in stores]
         self.rasters = RasterMosaic(layers) if all(ly is not None for ly in layers) else None
         self._coverage: dict[str, Any] | None = None
 
@@ -500,13 +571,9 @@ class Catalog:
     def open(cls, path: str | os.PathLike[str], *, expected_model_hash: str | None = None) -> Catalog:
         """Open the catalog at ``path``: every shard with :meth:`indexer.store.Store.open` after checking its
         manifest's sha256 against the collection's. Refuses (:class:`CatalogError` / ``StoreError``) a missing or
-        changed shard, shards of several UTM zones and a model other than ``expected_model_hash``."""
+        changed shard and a model other than ``expected_model_hash``."""
         root = Path(path).resolve()
         coll, shards = read_collection(root)
-        epsgs = sorted({s.epsg for s in shards})
-        if len(epsgs) > 1:
-            raise CatalogError(f"{root}: shards in {len(epsgs)} UTM zones (EPSG {', '.join(map(str, epsgs))}); a"
-                               " catalog is served in one zone: build one catalog per zone")
         stores: list[Store] = []
         try:
             for s in shards:
@@ -569,7 +636,15 @@ class Catalog:
         return out
 
     def _with_row(self, t: TileRecord, s: int) -> TileRecord:
-        return replace(t, row=int(t.row + self.offsets[s]))
+        """Shard ``s``'s record with its global row, its centre and footprint in the catalog's frame."""
+        src = int(self.stores[s].utm_epsg)
+        if src == self.utm_epsg:
+            return replace(t, row=int(t.row + self.offsets[s]))
+        (e,), (n,) = utm_to_utm([t.easting], [t.northing], src, self.utm_epsg)
+        x0, y0, x1, y1 = t.footprint_utm
+        cx, cy = utm_to_utm([x0, x1, x1, x0], [y0, y0, y1, y1], src, self.utm_epsg)
+        return replace(t, row=int(t.row + self.offsets[s]), easting=float(e), northing=float(n),
+                       footprint_utm=(float(cx.min()), float(cy.min()), float(cx.max()), float(cy.max())))
 
     # -- search -------------------------------------------------------------------------------------
     def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None,
@@ -611,11 +686,13 @@ class Catalog:
         (lon, lat) WGS84 degrees (its bounding square)."""
         from indexer.crs import lonlat_to_utm
 
-        e, n = lonlat_to_utm(np.array([float(lon)]), np.array([float(lat)]), self.utm_epsg)
-        e0, n0, r = float(np.ravel(e)[0]), float(np.ravel(n)[0]), float(radius_m)
-        return [i for i, s in enumerate(self.shards)
-                if s.bbox_utm[0] <= e0 + r and s.bbox_utm[2] >= e0 - r and s.bbox_utm[1] <= n0 + r
-                and s.bbox_utm[3] >= n0 - r]
+        r, out = float(radius_m), []
+        for i, s in enumerate(self.shards):  # each shard's bbox is in its own zone
+            e, n = lonlat_to_utm(np.array([float(lon)]), np.array([float(lat)]), s.epsg)
+            e0, n0 = float(np.ravel(e)[0]), float(np.ravel(n)[0])
+            if s.bbox_utm[0] <= e0 + r and s.bbox_utm[2] >= e0 - r and s.bbox_utm[1] <= n0 + r and s.bbox_utm[3] >= n0 - r:
+                out.append(i)
+        return out
 
     def rows_within(self, lon: float, lat: float, radius_m: float) -> np.ndarray:
         """Global rows (sorted int64) of the tiles whose centre lies within ``radius_m`` metres of (lon, lat),
@@ -627,12 +704,12 @@ class Catalog:
     def tile(self, tile_id: str) -> TileRecord | None:
         """The tile with this id (global row), or None: asked of the shards whose UTM bbox holds the centre the
         id names (``…-<E>-<N>``), else of every shard."""
-        m = re.search(r"-(\d+)-(\d+)$", tile_id)
+        m = re.search(r"-(\d{1,2}[NS])-(\d+)-(\d+)$", tile_id)
         order = list(range(len(self.stores)))
         if m:
-            e, n = float(m.group(1)), float(m.group(2))
-            near = [i for i, s in enumerate(self.shards)
-                    if s.bbox_utm[0] - 1 <= e <= s.bbox_utm[2] + 1 and s.bbox_utm[1] - 1 <= n <= s.bbox_utm[3] + 1]
+            zone, e, n = m.group(1), float(m.group(2)), float(m.group(3))
+            near = [i for i, s in enumerate(self.shards) if s.utm_zone == zone
+                    and s.bbox_utm[0] - 1 <= e <= s.bbox_utm[2] + 1 and s.bbox_utm[1] - 1 <= n <= s.bbox_utm[3] + 1]
             order = near + [i for i in order if i not in near]
         for s in order:
             t = self.stores[s].tile(tile_id)

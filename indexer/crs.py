@@ -39,6 +39,7 @@ __all__ = [
     "utm_epsg_for_crs_bounds",
     "utm_epsg_for_lonlat",
     "utm_to_lonlat",
+    "utm_to_utm",
     "utm_zone_label",
     "vertical_unit_factor",
 ]
@@ -253,3 +254,18 @@ def lonlat_to_utm(
     t = _get_transformer(_crs_from_epsg(4326), _crs_from_epsg(int(utm_epsg)))
     e, n = t.transform(np.asarray(lon, np.float64), np.asarray(lat, np.float64))
     return np.asarray(e, np.float64), np.asarray(n, np.float64)
+
+
+def utm_to_utm(
+    easting: np.ndarray | float, northing: np.ndarray | float, src_epsg: int, dst_epsg: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """UTM metres in EPSG:``src_epsg`` → the same places in EPSG:``dst_epsg`` (another zone, extended beyond its
+    six degrees where the place lies outside it), float64 arrays; unchanged when the zones are equal."""
+    _check_utm_epsg(int(src_epsg))
+    _check_utm_epsg(int(dst_epsg))
+    e, n = np.asarray(easting, np.float64), np.asarray(northing, np.float64)
+    if int(src_epsg) == int(dst_epsg):
+        return e.copy(), n.copy()
+    t = _get_transformer(_crs_from_epsg(int(src_epsg)), _crs_from_epsg(int(dst_epsg)))
+    x, y = t.transform(e, n)
+    return np.asarray(x, np.float64), np.asarray(y, np.float64)

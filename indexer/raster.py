@@ -580,6 +580,19 @@ def describe_rasters(raster_dir: str | os.PathLike[str], rel_dir: str = RASTER_D
 # --------------------------------------------------------------------------------------------- read
 
 
+def snap_window(bounds: tuple[float, float, float, float], res: float) -> tuple[int, int, int, int]:
+    """The cells of a window over ``bounds`` (x_min, y_min, x_max, y_max; metres) at ``res`` metres, snapped
+    outward to multiples of ``res``: ``(wx0, wy0, w, h)``, the window covering ``[wx0·res, (wx0 + w)·res)`` ×
+    ``[wy0·res, (wy0 + h)·res)``. ``ValueError`` past :data:`MAX_WINDOW_CELLS`."""
+    x0, y0, x1, y1 = (float(v) for v in bounds)
+    wx0, wx1 = math.floor(x0 / res + 1e-9), math.ceil(x1 / res - 1e-9)
+    wy0, wy1 = math.floor(y0 / res + 1e-9), math.ceil(y1 / res - 1e-9)
+    w, h = max(1, wx1 - wx0), max(1, wy1 - wy0)
+    if w * h > MAX_WINDOW_CELLS:
+        raise ValueError(f"window of {w} × {h} cells is larger than {MAX_WINDOW_CELLS} cells")
+    return wx0, wy0, w, h
+
+
 class RasterLayer:
     """The rasters of a store, read-only (see the module docstring). ``bounds`` (xmin, ymin, xmax, ymax; metres
     UTM), ``res`` (m), ``crs_epsg``, ``grid`` (:class:`RasterGrid`)."""
@@ -713,11 +726,8 @@ class RasterLayer:
         if kk < 1 or abs(k - kk) > 1e-6:
             raise ValueError(f"res {res} m is not a multiple of the raster's {self.res} m")
         r = kk * self.res
-        wx0, wx1 = math.floor(x0 / r + 1e-9), math.ceil(x1 / r - 1e-9)
-        wy0, wy1 = math.floor(y0 / r + 1e-9), math.ceil(y1 / r - 1e-9)
-        w, h = max(1, wx1 - wx0), max(1, wy1 - wy0)
-        if w * h > MAX_WINDOW_CELLS:
-            raise ValueError(f"window of {w} × {h} cells is larger than {MAX_WINDOW_CELLS} cells")
+        wx0, wy0, w, h = snap_window(bounds, r)
+        wy1 = wy0 + h
         level = max(i for i, f in enumerate((1, *OVERVIEWS)) if kk % f == 0)
         f = 1 if level == 0 else OVERVIEWS[level - 1]
         m = kk // f

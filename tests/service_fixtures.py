@@ -97,10 +97,11 @@ def tile_centers(world: World) -> np.ndarray:
 
 
 def build_test_store(out: Path, world: World, embedder: Any | None = None, *, calibration: dict | None = None,
-                     rasters: bool = False) -> Path:
-    """Index every tile of ``world`` with the real preprocessing and the real store writer. ``rasters``: also
-    the DTM/DSM/nDSM layer from the world's points (written beside ``out`` first), so the service registers
-    scans to a metric pose and serves map tiles."""
+                     rasters: bool = False, epsg: int = EPSG, centers: np.ndarray | None = None) -> Path:
+    """Index every tile of ``world`` (its points in EPSG:``epsg``) with the real preprocessing and the real store
+    writer, or only those at ``centers`` ((K, 2) metres, grid multiples). ``rasters``: also the DTM/DSM/nDSM
+    layer from the world's points (written beside ``out`` first), so the service registers scans to a metric pose
+    and serves map tiles."""
     from indexer.crs import utm_zone_label
     from indexer.raster import build_rasters, memory_source
     from indexer.store import ModelInfo, TileRecord, build_store
@@ -109,14 +110,14 @@ def build_test_store(out: Path, world: World, embedder: Any | None = None, *, ca
     from model.preprocess import preprocess_submap
 
     embedder = embedder or HandcraftedEmbedder()
-    zone = utm_zone_label(EPSG)
+    zone = utm_zone_label(epsg)
     records, points = [], []
-    for e, n in tile_centers(world):
+    for e, n in tile_centers(world) if centers is None else centers:
         xyz, cls = crop(world, e, n)
         sub = preprocess_submap(xyz, (e, n), ground="classification", classification=cls, submap_id=f"{e:.0f}-{n:.0f}")
         i, j = grid_index((e, n))
         records.append(TileRecord(
-            tile_id=tile_id(CITY, zone, e, n), faiss_id=faiss_id(i, j, EPSG), easting=float(e), northing=float(n),
+            tile_id=tile_id(CITY, zone, e, n), faiss_id=faiss_id(i, j, epsg), easting=float(e), northing=float(n),
             footprint_utm=(e - 50.0, n - 50.0, e + 50.0, n + 50.0), n_points=len(xyz), n_nonground=sub.n_nonground,
             source_files=["world.laz"], acquisition_date="2024-05-01", date_source="header_creation_date",
         ))
@@ -126,9 +127,9 @@ def build_test_store(out: Path, world: World, embedder: Any | None = None, *, ca
     raster_dir = None
     if rasters:
         raster_dir = out.parent / f"{out.name}-rasters"
-        build_rasters([memory_source(world.xyz, world.classification)], raster_dir, utm_epsg=EPSG)
+        build_rasters([memory_source(world.xyz, world.classification)], raster_dir, utm_epsg=epsg)
     return build_store(out, descriptors=desc, tiles=records, model=ModelInfo.from_embedder(embedder), city=CITY,
-                       utm_epsg=EPSG, tile_size=TILE_SIZE_M, stride=STRIDE_M, min_points=1000, k_max=16, default_k=8,
+                       utm_epsg=epsg, tile_size=TILE_SIZE_M, stride=STRIDE_M, min_points=1000, k_max=16, default_k=8,
                        extra=extra, created_utc="2026-01-01T00:00:00Z", rasters=raster_dir)
 
 

@@ -6,13 +6,23 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
 import pytest
-from service_fixtures import LiveServer, build_test_store, ground_scan, make_world, ply_bytes, tile_centers
+from service_fixtures import (
+    ORIGIN_E,
+    ORIGIN_N,
+    LiveServer,
+    build_test_store,
+    ground_scan,
+    make_world,
+    ply_bytes,
+    tile_centers,
+)
 
 from indexer.catalog import COLLECTION, Catalog, CatalogError, build_catalog, read_collection, split_store
 from indexer.crs import utm_to_lonlat
@@ -234,3 +244,91 @@ def test_serve_a_catalog(city: dict[str, Any]) -> None:
         r = cl.get("/tiles", params={"limit": 1000})
         assert r.json()["numberMatched"] == len(c) == len({f["id"] for f in r.json()["features"]})
         assert cl.get("/coverage").json()["properties"]["tile_count"] == len(c)
+
+
+# --------------------------------------------------------------------------------------------- two UTM zones
+
+
+@pytest.fixture(scope="module")
+def two_zones(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The 260 m world near the 11N/12N boundary (lon −114.1°) indexed as two shards of one catalog: its western
+    tiles in 11N, its eastern part in 12N (the points converted, tiles on the 12N grid, rasters built in 12N),
+    and the whole world in 11N with rasters for reference."""
+    from indexer.crs import utm_to_utm
+    from model.contract import STRIDE_M
+
+    root = tmp_path_factory.mktemp("zones")
+    world = make_world(260.0, n_buildings=45, seed=5)
+    c = tile_centers(world)
+    mid = float(np.quantile(np.unique(c[:, 0]), 0.6))
+    west = build_test_store(root / "west", world, rasters=True, centers=c[c[:, 0] <= mid])
+    e12, n12 = utm_to_utm(world.xyz[:, 0], world.xyz[:, 1], EPSG, 32612)
+    world12 = replace(world, xyz=np.column_stack([e12, n12, world.xyz[:, 2]]))
+    g = np.arange(np.floor(e12.min() / STRIDE_M), np.ceil(e12.max() / STRIDE_M) + 1) * STRIDE_M
+    h = np.arange(np.floor(n12.min() / STRIDE_M), np.ceil(n12.max() / STRIDE_M) + 1) * STRIDE_M
+    cand = np.array([(x, y) for y in h for x in g])
+    corners = np.array([(-50.0, -50.0), (50.0, -50.0), (50.0, 50.0), (-50.0, 50.0)])
+    keep = []
+    for x, y in cand:  # the whole 100 m square inside the world, and the centre east of the 11N shard's part
+        ex, ny = utm_to_utm(x + corners[:, 0], y + corners[:, 1], 32612, EPSG)
+        (ce,), _ = utm_to_utm([x], [y], 32612, EPSG)
+        inside = (ex.min() >= ORIGIN_E and ex.max() <= ORIGIN_E + 260 and ny.min() >= ORIGIN_N
+                  and ny.max() <= ORIGIN_N + 260)
+        keep.append(inside and ce > mid)
+    east = build_test_store(root / "east", world12, rasters=True, epsg=32612, centers=cand[np.array(keep)])
+    whole = build_test_store(root / "whole", world, rasters=True)
+    cat = build_catalog(root / "cat", [west, east])
+    return {"world": world, "cat": cat, "west": west, "east": east, "whole": whole, "mid": mid}
+
+
+def test_a_catalog_across_two_zones_answers_in_one_frame(two_zones: dict[str, Any]) -> None:
+    """Records of the 12N shard come converted into the frame (11N, the zone of most tiles); a prior routes to
+    each shard in its own zone; a scan in the 12N part gets its metric pose in 11N, where it was taken."""
+    from indexer.crs import utm_to_utm
+
+    world = two_zones["world"]
+    with Catalog.open(two_zones["cat"]) as cat, Store.open(two_zones["east"]) as east:
+        assert cat.utm_epsg == EPSG and cat.utm_zone == "11N" and len(east) > 0
+        assert len(cat.stores[0]) > len(east)
+        t12 = max(east.tiles_by_rows(range(len(east))), key=lambda r: r.easting)  # the farthest from 11N
+        t = cat.tile(t12.tile_id)
+        assert t is not None and "-12N-" in t.tile_id and t.row == len(cat.stores[0]) + t12.row
+        (e, ), (n, ) = utm_to_utm([t12.easting], [t12.northing], 32612, EPSG)
+        assert math.hypot(t.easting - e, t.northing - n) < 1e-6 and (t.lon, t.lat) == (t12.lon, t12.lat)
+        assert t.footprint_utm[0] < t.easting < t.footprint_utm[2]
+        assert [r.tile_id for r in cat.tiles_by_rows([t.row])] == [t.tile_id]
+        lon, lat = t12.lon, t12.lat
+        near = cat.rows_within(lon, lat, 30.0)
+        assert t.row in near.tolist()
+        assert cat.shards_near(lon, lat, 10.0) == [1]
+
+        loc = Localizer(cat, HandcraftedEmbedder())
+        c = tile_centers(world)
+        hits = 0
+        east_centres = [(x, y) for x, y in c if x > two_zones["mid"] + 19.0][:4]
+        for x, y in east_centres:
+            res = loc.localize(_cloud(world, x, y), top_k=5)
+            assert res.epsg == EPSG
+            if res.pose is not None and math.hypot(res.pose.easting - x, res.pose.northing - y) < 2.0:
+                hits += 1
+        assert hits == len(east_centres)
+
+
+def test_reprojected_rasters_match_the_native_ones(two_zones: dict[str, Any]) -> None:
+    """The 12N shard's nDSM read in 11N (nearest cell) against the same points rasterised in 11N."""
+    from indexer.catalog import ReprojectedLayer
+
+    with Store.open(two_zones["east"]) as east, Store.open(two_zones["whole"]) as whole:
+        layer = ReprojectedLayer(east.rasters, 32612, EPSG)
+        x0 = two_zones["mid"] + 30.0
+        box = (x0, ORIGIN_N + 40.0, x0 + 60.0, ORIGIN_N + 220.0)
+        # base cells (0.5 m, 40 % of them hold points) and pooled 2 m cells (all but the world's edge hold some)
+        for res, filled, agree in ((0.5, 0.25, 0.85), (2.0, 0.98, 0.95)):
+            a = layer.window(box, res, "ndsm")
+            b = whole.rasters.window(box, res, "ndsm")
+            assert (a.x_min, a.y_max, a.values.shape) == (b.x_min, b.y_max, b.values.shape)
+            assert abs(np.isfinite(a.values).mean() - np.isfinite(b.values).mean()) < 0.02
+            both = np.isfinite(a.values) & np.isfinite(b.values)
+            assert both.mean() > filled
+            assert (np.abs(a.values[both] - b.values[both]) < 0.5).mean() > agree  # heights within 0.5 m
+        assert layer.bounds[0] < x0 and layer.bounds[2] > x0 + 60.0
