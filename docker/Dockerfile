@@ -16,13 +16,13 @@ COPY model ./model
 COPY indexer ./indexer
 COPY service ./service
 COPY synth ./synth
-RUN pip install -q --upgrade pip && pip install -q -c constraints-cpu.txt . \
-    && python -c "import model, indexer, synth, service.app"
+RUN pip install -q --upgrade pip && pip install -q -c constraints-cpu.txt '.[s3]' \
+    && python -c "import model, indexer, synth, service.app, s3fs"
 
 FROM ${BASE} AS runtime
 COPY --from=builder /opt/venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 \
-    AGLOC_HOST=0.0.0.0 AGLOC_PORT=8000 AGLOC_STORE=/data/store \
+    AGLOC_HOST=0.0.0.0 AGLOC_PORT=8000 AGLOC_STORE=/data/store AGLOC_CACHE_DIR=/data/cache \
     OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 MALLOC_ARENA_MAX=2
 RUN (getent passwd agloc >/dev/null || useradd --system --uid 10001 --home-dir /home/agloc --create-home agloc) \
     && mkdir -p /data && chown agloc /data

@@ -44,6 +44,8 @@ COMMANDS: list[tuple[tuple[str, ...], str, str, str, str]] = [
     (("pull",), "indexer.remote_commands", "configure_pull", "run_pull",
      "download a store or catalog from object storage into a directory"),
     (("serve",), "service.commands", "configure_serve", "run_serve", "serve a store or a catalog over HTTP"),
+    (("route",), "service.commands", "configure_route", "run_route",
+     "one HTTP front for several serving nodes (routes by prior, merges answers)"),
     (("localize",), "service.commands", "configure_localize", "run_localize",
      "localize ground scans through a running service"),
     (("openapi",), "service.commands", "configure_openapi", "run_openapi",

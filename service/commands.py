@@ -68,6 +68,38 @@ def run_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- agloc route ----------------------------------------------------------------------------------------
+def configure_route(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``agloc route NODE_URL...``; unset ones fall back to ``AGLOC_ROUTER_*`` env vars."""
+    parser.add_argument("nodes", nargs="*", metavar="NODE_URL",
+                        help="base URLs of the `agloc serve` nodes, e.g. http://node-1:8000 (or AGLOC_ROUTER_NODES)")
+    parser.add_argument("--host", help="bind address (default 127.0.0.1, AGLOC_ROUTER_HOST)")
+    parser.add_argument("--port", type=int, help="port (default 8080, AGLOC_ROUTER_PORT)")
+    parser.add_argument("--timeout", type=float, dest="timeout_s", help="seconds to wait for a node (default 120)")
+    parser.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+
+
+def run_route(args: argparse.Namespace) -> int:
+    """Serve the router (:mod:`service.router`) with uvicorn."""
+    import uvicorn
+    from pydantic import ValidationError
+
+    from service.router import RouterSettings, create_router
+
+    overrides = {"nodes": args.nodes or None, "host": args.host, "port": args.port, "timeout_s": args.timeout_s}
+    try:
+        settings = RouterSettings(**{k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as exc:
+        print(f"agloc route: error: invalid settings: {exc}", file=sys.stderr)
+        return 2
+    if not settings.nodes:
+        print("agloc route: error: no nodes (agloc route NODE_URL... or AGLOC_ROUTER_NODES)", file=sys.stderr)
+        return 2
+    print(f"agloc route: {len(settings.nodes)} nodes on http://{settings.host}:{settings.port}", file=sys.stderr)
+    uvicorn.run(create_router(settings), host=settings.host, port=settings.port, log_level=args.log_level)
+    return 0
+
+
 # -- agloc localize (client) ------------------------------------------------------------------------------
 def configure_localize(parser: argparse.ArgumentParser) -> None:
     """Arguments of the ``agloc localize SCAN... --url URL`` client; ``AGLOC_URL`` / ``AGLOC_API_KEY`` are read when

@@ -9,6 +9,7 @@ VENV_AGLOC=.venv/bin/agloc
 IMAGE=localhost/agloc:test
 WORK=${AGLOC_CONTAINER_WORK:-.cache/container-test}
 PORT=${AGLOC_CONTAINER_PORT:-18765}
+S3_PORT=${AGLOC_CONTAINER_S3_PORT:-18766}
 
 build_args=()
 if [ -x ../shared/tools/container-base.sh ]; then
@@ -61,4 +62,24 @@ scan=${scans[0]}
 echo "== localize $scan through the container"
 $VENV_AGLOC localize "$scan" --url "http://127.0.0.1:$PORT"
 curl -fsS -o /dev/null -w "GET /coverage -> %{http_code}\n" "http://127.0.0.1:$PORT/coverage"
+kill "$srv"; wait "$srv" 2>/dev/null || true; srv=
+
+echo "== serve s3://agloc/ctest from the image (a local S3 server, moto, on 127.0.0.1:$S3_PORT)"
+.venv/bin/moto_server -H 127.0.0.1 -p "$S3_PORT" >/dev/null 2>&1 &
+s3=$!
+trap 'kill "${s3:-0}" 2>/dev/null || true; cleanup' EXIT
+s3env=(FSSPEC_S3_ENDPOINT_URL="http://127.0.0.1:$S3_PORT" AWS_ACCESS_KEY_ID=ctest AWS_SECRET_ACCESS_KEY=ctest
+       AWS_DEFAULT_REGION=us-east-1)
+for _ in $(seq 1 30); do curl -fsS -o /dev/null "http://127.0.0.1:$S3_PORT/" 2>/dev/null && break; sleep 0.5; done
+curl -fsS -X PUT -o /dev/null "http://127.0.0.1:$S3_PORT/agloc"
+env "${s3env[@]}" $VENV_AGLOC push "$WORK/store" s3://agloc/ctest --no-progress
+buildah run --isolation chroot "${s3env[@]/#/--env=}" "$ctr" -- \
+  agloc serve s3://agloc/ctest --host 127.0.0.1 --port "$PORT" --log-level warning &
+srv=$!
+for _ in $(seq 1 120); do
+  if curl -fsS "http://127.0.0.1:$PORT/readyz" >/dev/null 2>&1; then break; fi
+  kill -0 "$srv" 2>/dev/null || { echo "service exited"; exit 1; }
+  sleep 1
+done
+$VENV_AGLOC localize "$scan" --url "http://127.0.0.1:$PORT"
 echo "container-test: OK"
