@@ -48,14 +48,18 @@ echo "== serve from the image on 127.0.0.1:$PORT"
 ctr=$(buildah from --pull=never "$IMAGE")
 cleanup() { kill "${srv:-0}" 2>/dev/null || true; wait "${srv:-0}" 2>/dev/null || true; buildah rm "$ctr" >/dev/null 2>&1 || true; }
 trap cleanup EXIT
+wait_ready() {  # the service in the background ($srv) answers /readyz, within 120 s
+  for _ in $(seq 1 120); do
+    if curl -fsS "http://127.0.0.1:$PORT/readyz" >/dev/null 2>&1; then return 0; fi
+    kill -0 "$srv" 2>/dev/null || { echo "service exited"; exit 1; }
+    sleep 1
+  done
+  echo "service not ready after 120 s"; exit 1
+}
 buildah run --isolation chroot -v "$PWD/$WORK/store:/data/store:ro" "$ctr" -- \
   agloc serve /data/store --host 127.0.0.1 --port "$PORT" --log-level warning &
 srv=$!
-for _ in $(seq 1 120); do
-  if curl -fsS "http://127.0.0.1:$PORT/readyz" >/dev/null 2>&1; then break; fi
-  kill -0 "$srv" 2>/dev/null || { echo "service exited"; exit 1; }
-  sleep 1
-done
+wait_ready
 curl -fsS "http://127.0.0.1:$PORT/readyz"; echo
 scans=("$WORK"/city/ground/*/*.ply)
 scan=${scans[0]}
@@ -76,10 +80,6 @@ env "${s3env[@]}" $VENV_AGLOC push "$WORK/store" s3://agloc/ctest --no-progress
 buildah run --isolation chroot "${s3env[@]/#/--env=}" "$ctr" -- \
   agloc serve s3://agloc/ctest --host 127.0.0.1 --port "$PORT" --log-level warning &
 srv=$!
-for _ in $(seq 1 120); do
-  if curl -fsS "http://127.0.0.1:$PORT/readyz" >/dev/null 2>&1; then break; fi
-  kill -0 "$srv" 2>/dev/null || { echo "service exited"; exit 1; }
-  sleep 1
-done
+wait_ready
 $VENV_AGLOC localize "$scan" --url "http://127.0.0.1:$PORT"
 echo "container-test: OK"
