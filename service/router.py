@@ -19,7 +19,8 @@ the merge orders by those distances; ``initial_rank`` is the rank in the match's
 
 Errors: a node's 4xx (a bad scan or parameter: every node judges the same bytes) is passed on as it is; a node that
 cannot be reached, times out or answers 5xx makes the answer 502 naming the node (the answer would miss its
-tiles); 503 from a node (busy) is passed on with its ``Retry-After``. The ``X-API-Key`` header is forwarded: the
+tiles), one that is not ready (down since, or never up) 503 with ``Retry-After`` naming it; 503 from a node
+(busy) is passed on with its ``Retry-After``. The ``X-API-Key`` header is forwarded: the
 nodes check keys. Every answer carries ``X-Agloc-Nodes``, the nodes asked.
 """
 
@@ -69,7 +70,11 @@ class RouterSettings(BaseSettings):
 
 
 class NodeError(Exception):
-    """A node that cannot answer (unreachable, timed out, 5xx); the message names it."""
+    """A node that cannot answer (unreachable, timed out, 5xx: 502) or is not ready (503); the message names it."""
+
+    def __init__(self, message: str, status: int = 502) -> None:
+        super().__init__(message)
+        self.status = status
 
 
 @dataclass
@@ -197,7 +202,7 @@ class Router:
                 pass  # a malformed prior: every node answers 422 on it
         missing = [n for n in nodes if not n.ready]
         if missing:
-            raise NodeError("; ".join(f"node {n.url} is not ready: {n.reason}" for n in missing))
+            raise NodeError("; ".join(f"node {n.url} is not ready: {n.reason}" for n in missing), 503)
         return nodes
 
     async def ask(self, nodes: list[Node], request: Request, body: bytes) -> list[httpx.Response]:
@@ -249,7 +254,7 @@ def create_router(settings: RouterSettings | None = None) -> FastAPI:
 
     @app.exception_handler(NodeError)
     async def _node_error(_: Request, exc: NodeError) -> JSONResponse:
-        return error_response(502, str(exc))
+        return error_response(exc.status, str(exc), {"Retry-After": "5"} if exc.status == 503 else None)
 
     async def forwarded(request: Request, merge: Any) -> Response:
         router: Router = request.app.state.router

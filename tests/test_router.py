@@ -116,7 +116,7 @@ def test_tiles_errors_and_a_node_down(cluster: dict[str, Any]) -> None:
     assert r.status_code == 422
 
 
-def test_a_node_down_is_502_naming_it_and_a_prior_elsewhere_still_answers(tmp_path: Path,
+def test_a_node_down_is_named_and_a_prior_elsewhere_still_answers(tmp_path: Path,
                                                                           cluster: dict[str, Any]) -> None:
     world, shards = cluster["world"], cluster["shards"]
     c = tile_centers(world)
@@ -129,8 +129,10 @@ def test_a_node_down_is_502_naming_it_and_a_prior_elsewhere_still_answers(tmp_pa
             with LiveServer(create_router(RouterSettings(nodes=nodes, timeout_s=10))) as router:
                 assert httpx.get(f"{router.url}/readyz", timeout=30).status_code == 200
                 live.__exit__(None, None, None)  # the eastern node goes away
-                r = _post(router.url, body, verify="false")
+                r = _post(router.url, body, verify="false")  # the router learns it on this request
                 assert r.status_code == 502 and live.url in r.json()["detail"]
+                r = _post(router.url, body, verify="false")  # and knows it is not ready from then on
+                assert r.status_code == 503 and live.url in r.json()["detail"] and r.headers["Retry-After"] == "5"
                 lon, lat = _lonlat(*west)
                 r = _post(router.url, body, verify="false", prior_lat=lat, prior_lon=lon, prior_radius_m=10)
                 assert r.status_code == 200 and r.headers["X-Agloc-Nodes"] == node_w.url
