@@ -20,7 +20,8 @@ the merge orders by those distances; ``initial_rank`` is the rank in the match's
 Errors: a node's 4xx (a bad scan or parameter: every node judges the same bytes) is passed on as it is; a node that
 cannot be reached, times out or answers 5xx makes the answer 502 naming the node (the answer would miss its
 tiles), one that is not ready (down since, or never up) 503 with ``Retry-After`` naming it; 503 from a node
-(busy) is passed on with its ``Retry-After``. The ``X-API-Key`` header is forwarded: the
+(busy) is passed on with its ``Retry-After``. The router forwards at most ``max_inflight`` requests at once
+(``AGLOC_ROUTER_MAX_INFLIGHT``, 32; their bodies are held in memory), lets as many wait, and answers more with 503. The ``X-API-Key`` header is forwarded: the
 nodes check keys. Every answer carries ``X-Agloc-Nodes``, the nodes asked.
 """
 
@@ -60,6 +61,8 @@ class RouterSettings(BaseSettings):
     port: int = Field(8080, ge=0, le=65535)
     timeout_s: float = Field(120.0, gt=0, description="seconds to wait for a node's answer")
     max_upload_mb: float = Field(200.0, gt=0, description="request body limit in MB (10^6 bytes)")
+    max_inflight: int = Field(32, ge=1, description="requests forwarded at once; more wait, up to as many again,"
+                              " then 503 (bodies are held in memory while forwarded)")
 
     @field_validator("nodes", mode="before")
     @classmethod
@@ -256,7 +259,25 @@ def create_router(settings: RouterSettings | None = None) -> FastAPI:
     async def _node_error(_: Request, exc: NodeError) -> JSONResponse:
         return error_response(exc.status, str(exc), {"Retry-After": "5"} if exc.status == 503 else None)
 
+    slots = asyncio.Semaphore(settings.max_inflight)
+    waiting = [0]  # requests waiting for a slot
+
     async def forwarded(request: Request, merge: Any) -> Response:
+        """:func:`_forward` with at most ``max_inflight`` requests at once and as many waiting; more: 503."""
+        if waiting[0] >= settings.max_inflight:
+            return error_response(503, f"busy: {2 * settings.max_inflight} requests in the router"
+                                  " (AGLOC_ROUTER_MAX_INFLIGHT)", {"Retry-After": "1"})
+        waiting[0] += 1
+        try:
+            await slots.acquire()
+        finally:
+            waiting[0] -= 1
+        try:
+            return await _forward(request, merge)
+        finally:
+            slots.release()
+
+    async def _forward(request: Request, merge: Any) -> Response:
         router: Router = request.app.state.router
         body = await _body(request, settings.max_upload_mb)
         if isinstance(body, Response):

@@ -4,8 +4,11 @@ a node down answered 502 naming it."""
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import math
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -158,3 +161,47 @@ def test_merge_answers() -> None:
     assert out["pose"] == here and out["estimate"] == {"node": 1}  # verified beats a higher unverified score
     out = merge_answers([_answer(0, [0.1], here), _answer(1, [0.2], far)], 5)
     assert out["pose"]["verified"] is False and out["pose"]["score"] == 0.6
+
+
+def _slow_node(release: threading.Event, arrived: list[int]) -> Any:
+    """A stand-in node: ready, one shard, and a /localize that answers only once ``release`` is set."""
+    from fastapi import FastAPI
+
+    app = FastAPI()
+
+    @app.get("/readyz")
+    def ready() -> dict[str, Any]:
+        return {"status": "ready", "tiles": 1, "model_hash": "m", "shards": None}
+
+    @app.get("/coverage")
+    def coverage() -> dict[str, Any]:
+        return {"bbox": [-114.2, 51.0, -114.1, 51.1], "properties": {"tile_size_m": 100.0}}
+
+    @app.post("/localize")
+    def localize() -> dict[str, Any]:
+        arrived.append(1)
+        release.wait(30)
+        return {"matches": [], "pose": None, "estimate": None, "timing_ms": {"total": 1.0}, "query": {}}
+
+    return app
+
+
+def test_the_router_sheds_load_past_its_limit() -> None:
+    """max_inflight 1: one request forwarded, one waiting, and one more answered 503 with Retry-After at once."""
+    release, arrived = threading.Event(), []
+    with LiveServer(_slow_node(release, arrived)) as node, \
+            LiveServer(create_router(RouterSettings(nodes=[node.url], max_inflight=1))) as router:
+        with concurrent.futures.ThreadPoolExecutor(3) as pool:
+            first = pool.submit(_post, router.url, b"x")
+            deadline = time.monotonic() + 20
+            while not arrived and time.monotonic() < deadline:
+                time.sleep(0.01)
+            later = [pool.submit(_post, router.url, b"x") for _ in range(2)]
+            done, _ = concurrent.futures.wait(later, timeout=20, return_when=concurrent.futures.FIRST_COMPLETED)
+            shed = done.pop().result()  # whichever came second: the other one is waiting for the slot
+            assert shed.status_code == 503 and shed.headers["Retry-After"] == "1"
+            assert "MAX_INFLIGHT" in shed.json()["detail"]
+            release.set()
+            assert first.result().status_code == 200
+            assert sorted(f.result().status_code for f in later) == [200, 503]
+        assert len(arrived) == 2
