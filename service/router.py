@@ -46,6 +46,10 @@ from service.errors import error_response
 
 METRES_PER_DEGREE = 111_320.0
 """Length of a degree of latitude (and of longitude at the equator), metres: the prior circle's bounding box."""
+PROBE_TIMEOUT_S = 5.0
+"""Seconds a readiness probe of a node may take."""
+PROBE_EVERY_S = 2.0
+"""A node that is not ready is probed again at most this often (requests meanwhile answer 503 naming it)."""
 VERIFIED_APART_M = 10.0
 """Two nodes' verified poses farther apart than this make the merged pose unverified (the place is ambiguous),
 the distance at which a node's own registration looks for a second place (``peak_ratio``)."""
@@ -88,6 +92,8 @@ class Node:
     url: str
     ready: bool = False
     reason: str = "not asked yet"
+    probed: float = -math.inf
+    """``time.monotonic()`` of the last readiness probe."""
     model_hash: str | None = None
     tiles: int = 0
     boxes: list[tuple[float, float, float, float]] = field(default_factory=list)
@@ -166,8 +172,14 @@ class Router:
         self.nodes = [Node(u) for u in settings.nodes]
 
     async def refresh(self) -> None:
-        """Read every node not yet ready (``/readyz``, ``/coverage``); then check that all serve one model."""
-        await asyncio.gather(*(self._read(n) for n in self.nodes if not n.ready))
+        """Probe the nodes not ready (``/readyz``, ``/coverage``; each at most every :data:`PROBE_EVERY_S` s, within
+        :data:`PROBE_TIMEOUT_S` s, so a node that is down does not hold every request); then check that all serve
+        one model."""
+        now = time.monotonic()
+        due = [n for n in self.nodes if not n.ready and now - n.probed >= PROBE_EVERY_S]
+        for n in due:
+            n.probed = now
+        await asyncio.gather(*(self._read(n) for n in due))
         models = {n.model_hash for n in self.nodes if n.ready}
         if len(models) > 1:
             for n in self.nodes:
@@ -175,12 +187,12 @@ class Router:
 
     async def _read(self, node: Node) -> None:
         try:
-            r = await self.client.get(f"{node.url}/readyz")
+            r = await self.client.get(f"{node.url}/readyz", timeout=PROBE_TIMEOUT_S)
             if r.status_code != 200:
                 node.reason = f"/readyz answered {r.status_code}: {_detail(r)}"
                 return
             ready = r.json()
-            c = await self.client.get(f"{node.url}/coverage")
+            c = await self.client.get(f"{node.url}/coverage", timeout=PROBE_TIMEOUT_S)
             c.raise_for_status()
             cov = c.json()
             footprints = [s["bbox"] for s in ready.get("shards") or []] or [cov["bbox"]]
