@@ -9,7 +9,9 @@ bbox), and refuses nodes of different models. Then:
   the request goes to the nodes whose shards' tile centres can lie in the prior circle (:func:`centre_box`
   against the circle's bounding box), without one to every node, concurrently, body and query as received. One node's answer is returned as it is; several are merged by
   :func:`merge_answers`.
-* ``GET /tiles/{id}``: the nodes in turn until one knows the id; 404 from all is 404.
+* ``GET /tiles/{id}``: the nodes in turn until one knows the id; 404 from all is 404. ``GET /tiles?bbox``: the
+  nodes' tiles one node after the other, paged over the whole (``numberMatched`` their sum). Items' links point
+  at the router.
 * ``GET /coverage``: the union of the nodes' coverage. ``/healthz``; ``/readyz``: 200 when every node is ready.
 
 What merging gives. With ``rerank=none`` the merged matches are exactly one store's cosine top-k over all nodes
@@ -323,14 +325,32 @@ def create_router(settings: RouterSettings | None = None) -> FastAPI:
 
     @app.get("/tiles/{tile_id}")
     async def tile(request: Request, tile_id: str) -> Response:
-        """The first node that knows the tile (404 when none does)."""
+        """The first node that knows the tile (404 when none does); its links point at the router."""
         router: Router = request.app.state.router
         for node in await router.targets(request):
             r = (await router.ask([node], request, b""))[0]
             if r.status_code != 404:
                 passed = _passed_on([node], [r])
-                return passed or Response(r.content, media_type=r.headers.get("content-type"))
+                if passed is not None:
+                    return passed
+                return JSONResponse(_relinked(r.json(), node.url, str(request.base_url)),
+                                    media_type="application/geo+json")
         return error_response(404, f"no tile {tile_id!r} on any node")
+
+    @app.get("/tiles")
+    async def tiles(request: Request) -> Response:
+        """The nodes' tiles in a bbox as one paged FeatureCollection: node after node, in the router's node order
+        (each node's own order within), ``numberMatched`` their sum, ``limit``/``offset`` over the whole."""
+        router: Router = request.app.state.router
+        try:
+            limit = int(request.query_params.get("limit", 100))
+            offset = int(request.query_params.get("offset", 0))
+        except ValueError:
+            return error_response(422, "limit and offset must be integers")
+        if not (1 <= limit <= 1000 and 0 <= offset <= 10_000_000):
+            return error_response(422, "limit must be in 1..1000 and offset in 0..10000000")
+        page = await _tiles_page(router, await router.targets(request), request, limit, offset)
+        return page if isinstance(page, Response) else JSONResponse(page, media_type="application/geo+json")
 
     @app.get("/coverage")
     async def coverage(request: Request) -> Response:
@@ -370,6 +390,54 @@ async def _body(request: Request, max_upload_mb: float) -> bytes | Response:
             return error_response(413, f"upload larger than {max_upload_mb:g} MB (AGLOC_ROUTER_MAX_UPLOAD_MB)")
         chunks.append(chunk)
     return b"".join(chunks)
+
+
+async def _tiles_page(router: Router, nodes: list[Node], request: Request, limit: int, offset: int
+                      ) -> dict[str, Any] | Response:
+    """``/tiles`` over ``nodes``: each node's count (a one-tile page), then the pages that cover
+    ``[offset, offset + limit)``, links pointing at the router."""
+    bbox = request.query_params.get("bbox")
+    base = str(request.base_url).rstrip("/")
+
+    async def page(node: Node, n: int, skip: int) -> httpx.Response:
+        params = {"limit": n, "offset": skip, **({"bbox": bbox} if bbox else {})}
+        headers = {k: v for k, v in request.headers.items() if k.lower() == "x-api-key"}
+        try:
+            return await router.client.get(f"{node.url}/tiles", params=params, headers=headers)
+        except httpx.HTTPError as exc:
+            raise NodeError(f"node {node.url} did not answer ({type(exc).__name__}: {exc})") from exc
+
+    firsts = list(await asyncio.gather(*(page(n, 1, 0) for n in nodes)))
+    passed = _passed_on(nodes, firsts)
+    if passed is not None:
+        return passed
+    counts = [int(r.json()["numberMatched"]) for r in firsts]
+    feats: list[dict[str, Any]] = []
+    skip = offset
+    for node, n in zip(nodes, counts, strict=True):
+        if len(feats) < limit and skip < n:
+            r = await page(node, limit - len(feats), skip)
+            passed = _passed_on([node], [r])
+            if passed is not None:
+                return passed
+            feats += [_relinked(f, node.url, base) for f in r.json()["features"]]
+        skip = max(0, skip - n)
+    total = sum(counts)
+    query = f"{'bbox=' + bbox + '&' if bbox else ''}limit={limit}"
+    links = [{"rel": "self", "href": f"{base}/tiles?{query}&offset={offset}", "type": "application/geo+json"}]
+    if offset + len(feats) < total:
+        links.append({"rel": "next", "href": f"{base}/tiles?{query}&offset={offset + limit}",
+                      "type": "application/geo+json"})
+    return {"type": "FeatureCollection", "features": feats, "numberMatched": total, "numberReturned": len(feats),
+            "links": links}
+
+
+def _relinked(item: dict[str, Any], node_url: str, base: str) -> dict[str, Any]:
+    """A node's STAC item with its links pointing at the router (``base``) instead of the node."""
+    root = base.rstrip("/")
+    links = [{**ln, "href": root + ln["href"][len(node_url):]} if str(ln.get("href", "")).startswith(node_url)
+             else ln for ln in item.get("links") or []]
+    return {**item, "links": links}
 
 
 def _top_k(request: Request) -> int:

@@ -113,6 +113,28 @@ def test_tiles_errors_and_a_node_down(cluster: dict[str, Any]) -> None:
         r = httpx.get(f"{router.url}/tiles/{tid}", timeout=30)
         assert r.status_code == 200 and r.json()["id"] == tid
     assert httpx.get(f"{router.url}/tiles/nowhere-11N-1-2", timeout=30).status_code == 404
+    r = httpx.get(f"{router.url}/tiles/{ids[1]}", timeout=30)
+    assert all(ln["href"].startswith(router.url) for ln in r.json()["links"])
+    with Store.open(cluster["store"]) as st:
+        every = {t.tile_id for t in st.tiles_by_rows(range(len(st)))}
+    whole = httpx.get(f"{router.url}/tiles", params={"limit": 1000}, timeout=30).json()
+    assert whole["numberMatched"] == len(every) and {f["id"] for f in whole["features"]} == every
+    paged, offset = [], 0
+    while True:  # pages of 7 across the two nodes: every tile once
+        page = httpx.get(f"{router.url}/tiles", params={"limit": 7, "offset": offset}, timeout=30).json()
+        paged += [f["id"] for f in page["features"]]
+        assert page["numberReturned"] == len(page["features"]) <= 7
+        nxt = [ln["href"] for ln in page["links"] if ln["rel"] == "next"]
+        if not nxt:
+            break
+        assert nxt[0].startswith(router.url)
+        offset += 7
+    assert sorted(paged) == sorted(every)
+    lon, lat = _lonlat(*(float(v) for v in tile_centers(cluster["world"])[0]))
+    box = f"{lon - 1e-4},{lat - 1e-4},{lon + 1e-4},{lat + 1e-4}"
+    near = httpx.get(f"{router.url}/tiles", params={"bbox": box}, timeout=30).json()
+    assert 0 < near["numberMatched"] < len(every)
+    assert httpx.get(f"{router.url}/tiles", params={"bbox": "1,2"}, timeout=30).status_code == 422
     r = _post(router.url, b"ply\nformat binary_little_endian 1.0\nelement vertex 99\n")
     assert r.status_code == 422 and r.json()["detail"]  # the nodes' own answer to a bad scan
     r = _post(router.url, b"x", top_k=0)
