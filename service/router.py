@@ -33,18 +33,19 @@ import asyncio
 import math
 import re
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
 import httpx
-from fastapi import FastAPI, Request
+from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from service.errors import error_response
+from service.stac import GEOJSON
 
 METRES_PER_DEGREE = 111_320.0
 """Length of a degree of latitude (and of longitude at the equator), metres: the prior circle's bounding box."""
@@ -172,6 +173,42 @@ class Router:
         self.settings = settings
         self.client = client
         self.nodes = [Node(u) for u in settings.nodes]
+        self.slots = asyncio.Semaphore(settings.max_inflight)
+        self.waiting = 0
+        """Requests waiting for a slot."""
+
+    async def forward(self, request: Request, merge: Callable[[list[dict[str, Any]]], dict[str, Any]]) -> Response:
+        """A request with an upload to its nodes (:meth:`targets`), answered as one (``merge`` of several nodes'
+        JSON). At most ``max_inflight`` at once and as many waiting; more: 503."""
+        cap = self.settings.max_inflight
+        if self.waiting >= cap:
+            return error_response(503, f"busy: {2 * cap} requests in the router (AGLOC_ROUTER_MAX_INFLIGHT)",
+                                  {"Retry-After": "1"})
+        self.waiting += 1
+        try:
+            await self.slots.acquire()
+        finally:
+            self.waiting -= 1
+        try:
+            return await self._forward(request, merge)
+        finally:
+            self.slots.release()
+
+    async def _forward(self, request: Request, merge: Callable[[list[dict[str, Any]]], dict[str, Any]]) -> Response:
+        body = await _body(request, self.settings.max_upload_mb)
+        if isinstance(body, Response):
+            return body
+        t0 = time.perf_counter()
+        nodes = await self.targets(request)
+        answers = await self.ask(nodes, request, body)
+        header = {"X-Agloc-Nodes": ",".join(n.url for n in nodes)}
+        passed = _passed_on(nodes, answers)
+        if passed is not None:
+            passed.headers.update(header)
+            return passed
+        out = answers[0].json() if len(answers) == 1 else merge([r.json() for r in answers])
+        _add_route_time(out, (time.perf_counter() - t0) * 1000.0)
+        return JSONResponse(out, headers=header)
 
     async def refresh(self) -> None:
         """Probe the nodes not ready (``/readyz``, ``/coverage``; each at most every :data:`PROBE_EVERY_S` s, within
@@ -256,6 +293,88 @@ def _passed_on(nodes: list[Node], answers: list[httpx.Response]) -> Response | N
     return None
 
 
+routes = APIRouter()
+
+
+def _router(request: Request) -> Router:
+    return request.app.state.router
+
+
+@routes.post("/localize")
+async def localize(request: Request) -> Response:
+    """``/localize`` of the nodes the prior meets (all without one), merged."""
+    return await _router(request).forward(request, lambda a: merge_answers(a, _top_k(request)))
+
+
+@routes.post("/localize/batch")
+async def localize_batch(request: Request) -> Response:
+    """``/localize/batch`` of the same nodes, merged scan by scan."""
+    def merge(answers: list[dict[str, Any]]) -> dict[str, Any]:
+        per_scan = zip(*(a["results"] for a in answers), strict=True)
+        return {"results": [merge_answers(list(s), _top_k(request)) for s in per_scan],
+                "timing_ms": {k: max(float(a["timing_ms"].get(k, 0.0)) for a in answers)
+                              for k in answers[0]["timing_ms"]}}
+    return await _router(request).forward(request, merge)
+
+
+@routes.get("/tiles/{tile_id}")
+async def tile(request: Request, tile_id: str) -> Response:
+    """The first node that knows the tile (404 when none does); its links point at the router."""
+    router = _router(request)
+    for node in await router.targets(request):
+        r = (await router.ask([node], request, b""))[0]
+        if r.status_code != 404:
+            passed = _passed_on([node], [r])
+            if passed is not None:
+                return passed
+            return JSONResponse(_relinked(r.json(), node.url, str(request.base_url)), media_type=GEOJSON)
+    return error_response(404, f"no tile {tile_id!r} on any node")
+
+
+@routes.get("/tiles")
+async def tiles(request: Request) -> Response:
+    """The nodes' tiles in a bbox as one paged FeatureCollection: node after node, in the router's node order
+    (each node's own order within), ``numberMatched`` their sum, ``limit``/``offset`` over the whole."""
+    router = _router(request)
+    try:
+        limit = int(request.query_params.get("limit", 100))
+        offset = int(request.query_params.get("offset", 0))
+    except ValueError:
+        return error_response(422, "limit and offset must be integers")
+    if not (1 <= limit <= 1000 and 0 <= offset <= 10_000_000):
+        return error_response(422, "limit must be in 1..1000 and offset in 0..10000000")
+    page = await _tiles_page(router, await router.targets(request), request, limit, offset)
+    return page if isinstance(page, Response) else JSONResponse(page, media_type=GEOJSON)
+
+
+@routes.get("/coverage")
+async def coverage(request: Request) -> Response:
+    """The nodes' coverage features as one FeatureCollection."""
+    router = _router(request)
+    nodes = await router.targets(request)
+    answers = await router.ask(nodes, request, b"")
+    passed = _passed_on(nodes, answers)
+    if passed is not None:
+        return passed
+    return JSONResponse({"type": "FeatureCollection", "features": [r.json() for r in answers]}, media_type=GEOJSON)
+
+
+@routes.get("/healthz")
+async def healthz() -> dict[str, str]:
+    return {"status": "ok"}
+
+
+@routes.get("/readyz")
+async def readyz(request: Request) -> JSONResponse:
+    """200 when every node is ready (and all serve one model), else 503; each node's state."""
+    router = _router(request)
+    await router.refresh()
+    ok = bool(router.nodes) and all(n.ready for n in router.nodes)
+    body = {"status": "ready" if ok else "not ready", "tiles": sum(n.tiles for n in router.nodes),
+            "nodes": [n.status() for n in router.nodes]}
+    return JSONResponse(body, status_code=200 if ok else 503)
+
+
 def create_router(settings: RouterSettings | None = None) -> FastAPI:
     """The router app over ``settings.nodes``."""
     settings = settings or RouterSettings()
@@ -273,111 +392,7 @@ def create_router(settings: RouterSettings | None = None) -> FastAPI:
     async def _node_error(_: Request, exc: NodeError) -> JSONResponse:
         return error_response(exc.status, str(exc), {"Retry-After": "5"} if exc.status == 503 else None)
 
-    slots = asyncio.Semaphore(settings.max_inflight)
-    waiting = [0]  # requests waiting for a slot
-
-    async def forwarded(request: Request, merge: Any) -> Response:
-        """:func:`_forward` with at most ``max_inflight`` requests at once and as many waiting; more: 503."""
-        if waiting[0] >= settings.max_inflight:
-            return error_response(503, f"busy: {2 * settings.max_inflight} requests in the router"
-                                  " (AGLOC_ROUTER_MAX_INFLIGHT)", {"Retry-After": "1"})
-        waiting[0] += 1
-        try:
-            await slots.acquire()
-        finally:
-            waiting[0] -= 1
-        try:
-            return await _forward(request, merge)
-        finally:
-            slots.release()
-
-    async def _forward(request: Request, merge: Any) -> Response:
-        router: Router = request.app.state.router
-        body = await _body(request, settings.max_upload_mb)
-        if isinstance(body, Response):
-            return body
-        t0 = time.perf_counter()
-        nodes = await router.targets(request)
-        answers = await router.ask(nodes, request, body)
-        header = {"X-Agloc-Nodes": ",".join(n.url for n in nodes)}
-        passed = _passed_on(nodes, answers)
-        if passed is not None:
-            passed.headers.update(header)
-            return passed
-        out = answers[0].json() if len(answers) == 1 else merge([r.json() for r in answers], request)
-        _add_route_time(out, (time.perf_counter() - t0) * 1000.0)
-        return JSONResponse(out, headers=header)
-
-    @app.post("/localize")
-    async def localize(request: Request) -> Response:
-        """``/localize`` of the nodes the prior meets (all without one), merged."""
-        return await forwarded(request, lambda a, r: merge_answers(a, _top_k(r)))
-
-    @app.post("/localize/batch")
-    async def localize_batch(request: Request) -> Response:
-        """``/localize/batch`` of the same nodes, merged scan by scan."""
-        def merge(answers: list[dict[str, Any]], r: Request) -> dict[str, Any]:
-            per_scan = zip(*(a["results"] for a in answers), strict=True)
-            return {"results": [merge_answers(list(s), _top_k(r)) for s in per_scan],
-                    "timing_ms": {k: max(float(a["timing_ms"].get(k, 0.0)) for a in answers)
-                                  for k in answers[0]["timing_ms"]}}
-        return await forwarded(request, merge)
-
-    @app.get("/tiles/{tile_id}")
-    async def tile(request: Request, tile_id: str) -> Response:
-        """The first node that knows the tile (404 when none does); its links point at the router."""
-        router: Router = request.app.state.router
-        for node in await router.targets(request):
-            r = (await router.ask([node], request, b""))[0]
-            if r.status_code != 404:
-                passed = _passed_on([node], [r])
-                if passed is not None:
-                    return passed
-                return JSONResponse(_relinked(r.json(), node.url, str(request.base_url)),
-                                    media_type="application/geo+json")
-        return error_response(404, f"no tile {tile_id!r} on any node")
-
-    @app.get("/tiles")
-    async def tiles(request: Request) -> Response:
-        """The nodes' tiles in a bbox as one paged FeatureCollection: node after node, in the router's node order
-        (each node's own order within), ``numberMatched`` their sum, ``limit``/``offset`` over the whole."""
-        router: Router = request.app.state.router
-        try:
-            limit = int(request.query_params.get("limit", 100))
-            offset = int(request.query_params.get("offset", 0))
-        except ValueError:
-            return error_response(422, "limit and offset must be integers")
-        if not (1 <= limit <= 1000 and 0 <= offset <= 10_000_000):
-            return error_response(422, "limit must be in 1..1000 and offset in 0..10000000")
-        page = await _tiles_page(router, await router.targets(request), request, limit, offset)
-        return page if isinstance(page, Response) else JSONResponse(page, media_type="application/geo+json")
-
-    @app.get("/coverage")
-    async def coverage(request: Request) -> Response:
-        """The nodes' coverage features as one FeatureCollection."""
-        router: Router = request.app.state.router
-        nodes = await router.targets(request)
-        answers = await router.ask(nodes, request, b"")
-        passed = _passed_on(nodes, answers)
-        if passed is not None:
-            return passed
-        return JSONResponse({"type": "FeatureCollection", "features": [r.json() for r in answers]},
-                            media_type="application/geo+json")
-
-    @app.get("/healthz")
-    async def healthz() -> dict[str, str]:
-        return {"status": "ok"}
-
-    @app.get("/readyz")
-    async def readyz(request: Request) -> JSONResponse:
-        """200 when every node is ready (and all serve one model), else 503; each node's state."""
-        router: Router = request.app.state.router
-        await router.refresh()
-        ok = bool(router.nodes) and all(n.ready for n in router.nodes)
-        body = {"status": "ready" if ok else "not ready", "tiles": sum(n.tiles for n in router.nodes),
-                "nodes": [n.status() for n in router.nodes]}
-        return JSONResponse(body, status_code=200 if ok else 503)
-
+    app.include_router(routes)
     return app
 
 
@@ -424,10 +439,9 @@ async def _tiles_page(router: Router, nodes: list[Node], request: Request, limit
         skip = max(0, skip - n)
     total = sum(counts)
     query = f"{'bbox=' + bbox + '&' if bbox else ''}limit={limit}"
-    links = [{"rel": "self", "href": f"{base}/tiles?{query}&offset={offset}", "type": "application/geo+json"}]
+    links = [{"rel": "self", "href": f"{base}/tiles?{query}&offset={offset}", "type": GEOJSON}]
     if offset + len(feats) < total:
-        links.append({"rel": "next", "href": f"{base}/tiles?{query}&offset={offset + limit}",
-                      "type": "application/geo+json"})
+        links.append({"rel": "next", "href": f"{base}/tiles?{query}&offset={offset + limit}", "type": GEOJSON})
     return {"type": "FeatureCollection", "features": feats, "numberMatched": total, "numberReturned": len(feats),
             "links": links}
 
