@@ -52,9 +52,10 @@ A catalog answers in one frame, the zone holding most of its tiles (:func:`frame
 tile records of the other zones come with their centre and footprint bbox converted into it (their ids keep
 their own zone and grid), their rasters are read through :class:`ReprojectedLayer`, and a prior is routed to
 each shard in the shard's own zone. Positions, poses and tiles are then all in the frame's EPSG, extended UTM
-where a shard lies beyond the frame's six degrees. The scale error that brings (pyproj's point scale at 52° N) is
-0.17 % three degrees of longitude past the zone's edge and 0.43 % six degrees past (17 and 43 cm over a 100 m
-tile), against at most 0.04 % inside the zone; beyond that, serve one catalog per region.
+where a shard lies beyond the frame's six degrees. The scale error that brings (pyproj's point scale at 52° N,
+``pyproj.Proj("EPSG:32631").get_factors(3 + d, 52).meridional_scale`` d degrees from the central meridian) is
+0.17 % three degrees of longitude past the zone's edge (d = 6) and 0.43 % six degrees past (d = 9; 17 and 43 cm
+over a 100 m tile), against at most 0.04 % inside the zone; beyond that, serve one catalog per region.
 """
 
 from __future__ import annotations
@@ -446,9 +447,10 @@ def frame_epsg(stores: Sequence[Any]) -> int:
 class ReprojectedLayer:
     """A shard's raster layer (``indexer.raster.RasterLayer``) read in another UTM zone, the catalog's frame: a
     window's cell takes the value of the layer's cell under the cell's centre (nearest; NaN outside the layer).
-    The centres are mapped by an affine fit of the zone-to-zone transform over the window (a 5 × 5 grid of exact
-    points; off by less than a millimetre over a kilometre, far below a cell). Heights are unchanged: both zones
-    are of one datum."""
+    The centres are mapped by an affine fit of the zone-to-zone transform over the window, least squares over a
+    5 × 5 grid of exact points. At the 11N/12N boundary it is off by at most 0.1 mm over a 200 m window, 2.6 mm
+    over 1 km and 41 mm over 4 km, far below a 0.5 m cell (``tests/test_catalog.py``). Heights are unchanged: both
+    zones are of one datum."""
 
     def __init__(self, layer: Any, src_epsg: int, dst_epsg: int) -> None:
         self.layer, self.src_epsg, self.crs_epsg = layer, int(src_epsg), int(dst_epsg)

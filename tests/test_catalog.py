@@ -332,3 +332,14 @@ def test_reprojected_rasters_match_the_native_ones(two_zones: dict[str, Any]) ->
             assert both.mean() > filled
             assert (np.abs(a.values[both] - b.values[both]) < 0.5).mean() > agree  # heights within 0.5 m
         assert layer.bounds[0] < x0 and layer.bounds[2] > x0 + 60.0
+    from indexer.crs import utm_to_utm
+
+    for size, most_mm in ((200.0, 0.2), (1000.0, 3.0), (4000.0, 50.0)):  # the affine fit against pyproj
+        box = (ORIGIN_E, ORIGIN_N, ORIGIN_E + size, ORIGIN_N + size)
+        cx, cy = ORIGIN_E + size / 2, ORIGIN_N + size / 2
+        fit = layer._affine(box, cx, cy)
+        gx, gy = np.meshgrid(np.linspace(box[0], box[2], 60), np.linspace(box[1], box[3], 60))
+        u, v = utm_to_utm(gx.ravel(), gy.ravel(), EPSG, 32612)
+        du = fit[0, 0] * (gx.ravel() - cx) + fit[0, 1] * (gy.ravel() - cy) + fit[0, 2] - u
+        dv = fit[1, 0] * (gx.ravel() - cx) + fit[1, 1] * (gy.ravel() - cy) + fit[1, 2] - v
+        assert np.hypot(du, dv).max() * 1000 < most_mm
