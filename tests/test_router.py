@@ -83,6 +83,24 @@ def test_no_prior_merges_to_the_single_store_cosine_answer(cluster: dict[str, An
             assert [m["rank"] for m in got] == list(range(1, 11)) and "route" in r.json()["timing_ms"]
 
 
+def test_a_batch_is_merged_scan_by_scan(cluster: dict[str, Any]) -> None:
+    """/localize/batch through the router: each scan's merged top 10 is the whole store's (rerank=none)."""
+    world = cluster["world"]
+    centres = tile_centers(world)[[0, -1]]
+    scans = [ground_scan(world, float(e), float(n)) for e, n in centres]
+    files = [("files", (f"s{i}.ply", ply_bytes(x))) for i, x in enumerate(scans)]
+    r = httpx.post(f"{cluster['router'].url}/localize/batch", params={"rerank": "none", "verify": "false"},
+                   files=files, timeout=60)
+    assert r.status_code == 200, r.text
+    results = r.json()["results"]
+    assert len(results) == 2 and "route" in results[0]["timing_ms"] and "total" in r.json()["timing_ms"]
+    with Store.open(cluster["store"]) as st:
+        loc = Localizer(st, HandcraftedEmbedder())
+        for scan, got in zip(scans, results, strict=True):
+            want = loc.localize(PointCloud(xyz=scan), top_k=10, rerank="none", verify=False)
+            assert [m["tile_id"] for m in got["matches"]] == [m.tile_id for m in want.matches]
+
+
 def test_a_prior_goes_to_its_node_only_and_the_pose_is_metric(cluster: dict[str, Any]) -> None:
     world, router, nodes = cluster["world"], cluster["router"], cluster["nodes"]
     c = tile_centers(world)
