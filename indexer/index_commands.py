@@ -67,6 +67,9 @@ def run_index(args: argparse.Namespace) -> int:
     from model.commands import config_or_none
 
     url = args.out if is_url(args.out) else None
+    if args.work_dir and url is None:
+        print("agloc index: error: --work-dir is for --out URL (a local --out is built in place)", file=sys.stderr)
+        return 2
     out = build_dir(url, args.work_dir) if url else Path(args.out)
     cfg = config_or_none("index", lambda: IndexConfig(
         inputs=list(args.als_files), out=out, push_to=url, city=args.city, crs=args.crs, utm_zone=args.utm_zone,

@@ -321,6 +321,10 @@ def test_cli_verify(tmp_path: Path, city: Path, capsys: pytest.CaptureFixture[st
 
     assert cli_index(pi.parse_args(["x.laz", "--out", str(tmp_path / "n"), "--batch-size", "0", "--stride", "0"])) == 2
     assert "--stride: Input should be greater than 0" in capsys.readouterr().err
+    assert cli_index(pi.parse_args(["x.laz", "--out", str(tmp_path / "n"), "--work-dir", str(tmp_path / "w")])) == 2
+    assert "--work-dir is for --out URL" in capsys.readouterr().err
+    a = pi.parse_args(["x.laz", "--out", "s3://bucket/city", "--work-dir", "w"])
+    assert a.out == "s3://bucket/city" and a.work_dir == "w"
 
 
 # ------------------------------------------------------------------------------------------- real files
