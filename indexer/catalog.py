@@ -637,16 +637,18 @@ class Catalog:
             out.append((int(s), pos, rows[pos] - self.offsets[s]))
         return out
 
-    def _with_row(self, t: TileRecord, s: int) -> TileRecord:
-        """Shard ``s``'s record with its global row, its centre and footprint in the catalog's frame."""
-        src = int(self.stores[s].utm_epsg)
-        if src == self.utm_epsg:
-            return replace(t, row=int(t.row + self.offsets[s]))
-        (e,), (n,) = utm_to_utm([t.easting], [t.northing], src, self.utm_epsg)
-        x0, y0, x1, y1 = t.footprint_utm
-        cx, cy = utm_to_utm([x0, x1, x1, x0], [y0, y0, y1, y1], src, self.utm_epsg)
-        return replace(t, row=int(t.row + self.offsets[s]), easting=float(e), northing=float(n),
-                       footprint_utm=(float(cx.min()), float(cy.min()), float(cx.max()), float(cy.max())))
+    def _with_rows(self, tiles: Sequence[TileRecord], s: int) -> list[TileRecord]:
+        """Shard ``s``'s records with their global rows, their centres and footprints in the catalog's frame (one
+        zone conversion for all of them: per record it costs about 100 times as much)."""
+        off, src = int(self.offsets[s]), int(self.stores[s].utm_epsg)
+        if src == self.utm_epsg or not tiles:
+            return [replace(t, row=int(t.row + off)) for t in tiles]
+        e, n = utm_to_utm([t.easting for t in tiles], [t.northing for t in tiles], src, self.utm_epsg)
+        b = np.array([t.footprint_utm for t in tiles], dtype=np.float64)  # (K, 4): xmin, ymin, xmax, ymax
+        cx, cy = utm_to_utm(b[:, [0, 2, 2, 0]], b[:, [1, 1, 3, 3]], src, self.utm_epsg)  # (K, 4) corners
+        return [replace(t, row=int(t.row + off), easting=float(e[i]), northing=float(n[i]),
+                        footprint_utm=(float(cx[i].min()), float(cy[i].min()), float(cx[i].max()), float(cy[i].max())))
+                for i, t in enumerate(tiles)]
 
     # -- search -------------------------------------------------------------------------------------
     def search(self, query: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None,
@@ -716,7 +718,7 @@ class Catalog:
         for s in order:
             t = self.stores[s].tile(tile_id)
             if t is not None:
-                return self._with_row(t, s)
+                return self._with_rows([t], s)[0]
         return None
 
     def tiles_by_rows(self, rows: Iterable[int]) -> list[TileRecord]:
@@ -726,8 +728,8 @@ class Catalog:
             raise IndexError(f"row outside the catalog (0..{len(self) - 1})")
         out: list[TileRecord | None] = [None] * len(rl)
         for s, pos, loc in self._split_rows(rl):
-            for p, t in zip(pos.tolist(), self.stores[s].tiles_by_rows(loc.tolist()), strict=True):
-                out[p] = self._with_row(t, s)
+            for p, t in zip(pos.tolist(), self._with_rows(self.stores[s].tiles_by_rows(loc.tolist()), s), strict=True):
+                out[p] = t
         return out  # type: ignore[return-value]
 
     def tiles_in_bbox(self, west: float, south: float, east: float, north: float, *, limit: int = 100,
@@ -744,7 +746,7 @@ class Catalog:
             total += n
             if want > len(page) and skip < n:
                 got, _ = st.tiles_in_bbox(west, south, east, north, limit=want - len(page), offset=skip)
-                page += [self._with_row(t, s) for t in got]
+                page += self._with_rows(got, s)
             skip = max(0, skip - n)
         return page, total
 
