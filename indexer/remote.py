@@ -231,8 +231,8 @@ def _remote_files(remote: Remote) -> dict[str, tuple[int, str]]:
 
 
 def pull_store(remote: Remote, local: str | os.PathLike[str], progress: Any = None,
-               expected_manifest_sha256: str | None = None) -> int:
-    """Make ``local`` a copy of the store at ``remote`` (module docstring); returns the bytes downloaded.
+               expected_manifest_sha256: str | None = None) -> None:
+    """Make ``local`` a copy of the store at ``remote`` (module docstring).
     ``expected_manifest_sha256``: refuse a manifest with another sha256 (a catalog item's record)."""
     root = Path(local)
     raw = remote.read(MANIFEST)
@@ -245,23 +245,20 @@ def pull_store(remote: Remote, local: str | os.PathLike[str], progress: Any = No
     root.mkdir(parents=True, exist_ok=True)
     have = _local_files(root)
     (root / MANIFEST).unlink(missing_ok=True)
-    got = 0
-    for rel, (size, sha) in sorted(want.items()):
-        got += fetch_file(remote, rel, root / rel, (size, sha), trusted=have.get(rel) == (size, sha),
-                          progress=progress)
+    for rel, entry in sorted(want.items()):
+        fetch_file(remote, rel, root / rel, entry, trusted=have.get(rel) == entry, progress=progress)
     _remove_unlisted(root, set(want))
     atomic_bytes(root / MANIFEST, raw)
-    return got + len(raw)
 
 
 def fetch_file(remote: Remote, rel: str, target: Path, entry: tuple[int, str], *, trusted: bool = False,
-               progress: Any = None) -> int:
+               progress: Any = None) -> None:
     """Download ``rel`` to ``target`` unless ``target`` already has ``entry`` (size, sha256) — taken on trust from an
-    earlier pull's manifest when ``trusted``, else hashed; returns the bytes downloaded. The download goes to
+    earlier pull's manifest when ``trusted``, else hashed. The download goes to
     ``NAME.part``, is checked and renamed into place."""
     size, sha = entry
     if target.is_file() and target.stat().st_size == size and (trusted or sha256_file(target) == sha):
-        return 0
+        return
     target.parent.mkdir(parents=True, exist_ok=True)
     part = target.with_name(target.name + ".part")
     remote.download(rel, part)
@@ -272,7 +269,6 @@ def fetch_file(remote: Remote, rel: str, target: Path, entry: tuple[int, str], *
     os.replace(part, target)
     if progress is not None:
         progress.update(size)
-    return size
 
 
 def _claim(root: Path) -> None:
