@@ -8,6 +8,7 @@ because the CPUs may be shared.
 
     .venv/bin/python bench/bench_model.py                  # small (targets: p50 <= 30 ms, >= 60 submaps/s)
     .venv/bin/python bench/bench_model.py --configs small paper
+    .venv/bin/python bench/bench_model.py --configs small polar --no-ops  # the plan-view network beside small
     .venv/bin/python bench/bench_model.py --threads 1 --train-variants   # agloc-train step variants, bf16
     .venv/bin/python bench/bench_model.py --threads 1 --erank small --data data/ds-plan1 --sets 0 1 2
     .venv/bin/python bench/bench_model.py --threads 1 --yaw-tta 1 4 8    # batch-1 query cost of heading TTA
@@ -35,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from model.handcrafted import HandcraftedEmbedder  # noqa: E402
 from model.network.config import count_parameters, get_config  # noqa: E402
 from model.network.losses import batch_hard_triplet, total_loss  # noqa: E402
-from model.network.model import RetrievalModel  # noqa: E402
+from model.network.model import RetrievalModel, build_network  # noqa: E402
 from model.network.octree_input import OctreeBatch, build_octree, synthetic_submaps  # noqa: E402
 from model.network.ops import nempty_neighbours, octree_conv, octree_dwconv, to_padded_index  # noqa: E402
 from model.network.ssl import PatchSSLHeads, PatchSSLLoss, Teacher  # noqa: E402
@@ -70,11 +71,30 @@ def pct(xs: list[float], q: float) -> float:
     return float(np.quantile(np.asarray(xs), q)) * 1e3
 
 
+def bench_plain_step(name: str, model: torch.nn.Module, reps: int, device: torch.device) -> None:
+    """Print the time of one training step without SSL (32 queries + 32 positives, triplet + AdamW)."""
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-4)
+    pts = torch.from_numpy(synthetic_submaps(64, 4096, seed=1)).to(device)
+    pos = torch.eye(32, dtype=torch.bool, device=device)
+
+    def step() -> None:
+        desc = model(pts)
+        loss, _ = batch_hard_triplet(desc[:32], desc[32:], pos, margin=0.3)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    tt = timeit(step, reps, warmup=1)
+    print(f"[{name}] train step (32 queries + 32 positives, triplet + AdamW, no SSL): "
+          f"median {statistics.median(tt) * 1e3:.0f} ms {cpu_note()}")
+
+
 def bench_config(name: str, reps1: int, reps32: int, reps_train: int, device: torch.device) -> None:
     """Print the figures for one config."""
     torch.manual_seed(0)
     cfg = get_config(name)
-    model = RetrievalModel(cfg).to(device).eval()
+    model = build_network(cfg).to(device).eval()
     print(f"[{name}] parameters: {count_parameters(model):,}")
     pts = torch.from_numpy(synthetic_submaps(32, 4096, seed=0)).to(device)
     with torch.inference_mode():
@@ -83,9 +103,13 @@ def bench_config(name: str, reps1: int, reps32: int, reps_train: int, device: to
         print(f"[{name}] batch 1: p50 {pct(t1, 0.5):.1f} ms, p95 {pct(t1, 0.95):.1f} ms ({reps1} runs) {cpu_note()}")
         t32 = timeit(lambda: model(pts), reps32, warmup=1)
         print(f"[{name}] batch 32: {32 / statistics.median(t32):.1f} submaps/s (median of {reps32}) {cpu_note(32)}")
-        ob = OctreeBatch.from_points(pts, cfg.octree_depth, cfg.full_depth)
-        print(f"[{name}] non-empty nodes per submap by depth: "
-              + ", ".join(f"{d}:{ob.num_nodes(d) / 32:.0f}" for d in range(2, cfg.octree_depth + 1)))
+        if cfg.polar is None:
+            ob = OctreeBatch.from_points(pts, cfg.octree_depth, cfg.full_depth)
+            print(f"[{name}] non-empty nodes per submap by depth: "
+                  + ", ".join(f"{d}:{ob.num_nodes(d) / 32:.0f}" for d in range(2, cfg.octree_depth + 1)))
+    if cfg.polar is not None:
+        bench_plain_step(name, model, reps_train, device)
+        return
 
     model.train()
     heads = PatchSSLHeads(cfg, {d: model.backbone.channels(d) for d in cfg.feature_depths}).to(device)

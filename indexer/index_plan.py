@@ -65,7 +65,7 @@ class IndexConfig(BaseModel):
     tile_size: float = Field(TILE_SIZE_M, gt=0)
     stride: float = Field(STRIDE_M, gt=0)
     min_points: int = Field(MIN_POINTS, ge=1)
-    model: str = "small"
+    model: str = "polar"
     batch_size: int = Field(32, ge=1)
     workers: int = Field(1, ge=1)
     resume: bool = False

@@ -60,7 +60,8 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``agloc train``."""
     parser.add_argument("data", help="CS-Campus3D-layout data set root (agloc dataset output or CS-Campus3D)")
     parser.add_argument("--out", required=True, help="run folder (checkpoint.pt, log.jsonl, final.safetensors + card)")
-    parser.add_argument("--config", default="small", choices=["paper", "small", "tiny"], help="network preset")
+    parser.add_argument("--config", default="small", choices=["paper", "small", "tiny", "polar"],
+                        help="network preset (polar: the plan-view network, trained with --no-ssl)")
     parser.add_argument("--epochs", type=int, default=10, help="epochs of the schedule (default 10)")
     parser.add_argument("--steps-per-epoch", type=int, default=None,
                         help="cap on steps per epoch (default: one pass over the ground queries)")
@@ -76,6 +77,14 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
                         help="scene-level loss: the paper's batch-hard triplet or multi-similarity (default triplet)")
     parser.add_argument("--hard-negatives", type=int, default=0,
                         help="extra aerial submaps per step, geographically distant, mined from a descriptor bank")
+    parser.add_argument("--positive-radius", type=float, default=None,
+                        help="m: training positives are same-city aerial submaps closer than this (default: the "
+                        "data set's, 100 m)")
+    parser.add_argument("--negative-radius", type=float, default=None,
+                        help="m: same-city aerial submaps at least this far are negatives (default: the data "
+                        "set's, 200 m)")
+    parser.add_argument("--occlusion", type=float, default=0.0,
+                        help="probability that a ground submap loses a random 90-300 degree wedge (default 0)")
     parser.add_argument("--init", default=None,
                         help="start from these weights (shipped name or .safetensors of the same config)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:1, ...")
@@ -100,18 +109,20 @@ def _positive_int(text: str) -> int:
 
 # TrainConfig field -> the ``agloc train`` option that sets it (the others are ``--<field with dashes>``)
 _TRAIN_OPTION = {"network": "--config", "max_steps_per_epoch": "--steps-per-epoch", "global_loss": "--loss",
-                 "ssl": "--no-ssl"}
+                 "ssl": "--no-ssl", "positive_radius_m": "--positive-radius", "negative_radius_m": "--negative-radius",
+                 "augmentation": "--occlusion"}
 
 
 def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The :class:`model.train.TrainConfig` of parsed ``agloc train`` options (pydantic's ``ValidationError``
     on invalid values; the fields without an option keep their defaults)."""
-    from model.train import TrainConfig
+    from model.train import Augmentation, TrainConfig
 
     return TrainConfig(network=args.config, epochs=args.epochs, max_steps_per_epoch=args.steps_per_epoch,
                        seed=args.seed, ssl=not args.no_ssl, batch_queries=args.batch_queries, lr=args.lr,
                        nce_weight=args.nce_weight, nce_temperature=args.nce_temperature, global_loss=args.loss,
-                       hard_negatives=args.hard_negatives, init=args.init)
+                       hard_negatives=args.hard_negatives, init=args.init, positive_radius_m=args.positive_radius,
+                       negative_radius_m=args.negative_radius, augmentation=Augmentation(occlusion=args.occlusion))
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -210,7 +221,8 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def configure_info(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``agloc model info``."""
-    parser.add_argument("--config", default="small", choices=["paper", "small", "tiny"], help="network preset")
+    parser.add_argument("--config", default="small", choices=["paper", "small", "tiny", "polar"],
+                        help="network preset")
     parser.add_argument("--weights", default=None, help="also show the card of a model (name or .safetensors path)")
 
 

@@ -21,7 +21,8 @@ from safetensors.torch import load_file, save_file
 from model.files import sha256_file
 from model.handcrafted import HandcraftedEmbedder, validate_points
 from model.network.config import NetworkConfig, count_parameters
-from model.network.model import RetrievalModel
+from model.network.model import RetrievalModel, build_network
+from model.network.polar import PolarNetwork
 
 WEIGHTS_DIR: Path = Path(__file__).resolve().parent / "weights"
 """Where shipped models live (``<name>.safetensors`` + ``<name>.json``)."""
@@ -55,6 +56,19 @@ DESIGN_CHOICES: dict[str, str] = {
     "in attention/aggregator",
 }
 
+POLAR_DESIGN_CHOICES: dict[str, str] = {
+    "input": "polar occupancy of the (B, N, 3) points in [-1, 1]: rings x sectors cells of the unit disc (50 m), "
+    "one channel per height threshold above the submap's ground (model.network.polar)",
+    "features": "3x3 convolutions, circular along the sectors and zero-padded along the rings, BN + ReLU; "
+    "max-pooling halves the rings between stages and, from the second pooling on, the sectors",
+    "invariance": "max and mean over the sectors per ring and channel: a rotation by a multiple of the sector "
+    "pooling leaves the descriptor unchanged, other rotations about so",
+    "head": "linear to 256, L2-normalised",
+    "loss": "batch-hard triplet (margin 0.3) + symmetric in-batch InfoNCE; no patch-level SSL (no patch features)",
+    "optimiser": "AdamW, weight decay 1e-4, linear warm-up then cosine decay",
+}
+"""The ``design`` entry of a polar network's card (:data:`DESIGN_CHOICES` is the OctFormer network's)."""
+
 
 def _canonical_header(path: Path) -> None:
     """Rewrite a ``.safetensors`` file's JSON header with sorted keys, so that the same tensors and
@@ -73,7 +87,7 @@ def _canonical_header(path: Path) -> None:
     os.replace(tmp, path)
 
 
-def save_model(model: RetrievalModel, config: NetworkConfig, path: str | Path, card: dict[str, Any] | None = None) -> str:
+def save_model(model: RetrievalModel | PolarNetwork, config: NetworkConfig, path: str | Path, card: dict[str, Any] | None = None) -> str:
     """Write ``path`` (``.safetensors``) and its JSON model card beside it; returns the model hash.
 
     The card holds ``card`` plus: name, format, config, model_hash, parameters, descriptor_dim, design.
@@ -98,7 +112,7 @@ def save_model(model: RetrievalModel, config: NetworkConfig, path: str | Path, c
             "descriptor_dim": config.descriptor_dim,
         }
     )
-    full.setdefault("design", DESIGN_CHOICES)
+    full.setdefault("design", POLAR_DESIGN_CHOICES if config.polar is not None else DESIGN_CHOICES)
     path.with_suffix(".json").write_text(json.dumps(full, indent=2, sort_keys=True) + "\n")
     return digest
 
@@ -117,11 +131,11 @@ def default_device() -> torch.device:
 
 
 class Embedder:
-    """Wraps a :class:`RetrievalModel` for inference: ``embed(points) -> (B, 256)`` float32."""
+    """Wraps a :class:`RetrievalModel` or a :class:`PolarNetwork` for inference: ``embed(points) -> (B, 256)`` float32."""
 
     def __init__(
         self,
-        model: RetrievalModel,
+        model: RetrievalModel | PolarNetwork,
         config: NetworkConfig,
         name: str,
         model_hash: str | None = None,
@@ -157,7 +171,7 @@ class Embedder:
         if card.get("model_hash") not in (None, digest):
             raise ValueError(f"{path}: weights hash {digest[:12]} does not match its card ({card['model_hash'][:12]})")
         config = NetworkConfig.from_dict(card["config"])
-        model = RetrievalModel(config)
+        model = build_network(config)
         model.load_state_dict(load_file(str(path), device="cpu"), strict=True)
         return cls(model, config, card.get("name", path.stem), digest, card, device)
 

@@ -30,7 +30,14 @@ service receives scans in the sensor frame with unknown heading, so the model mu
 invariant); after the rotation the square's corners leave ``[-1, 1]^2`` and are replaced by copies
 of the points inside, i.e. a square crop in the rotated frame, as the service crops a scan in its
 sensor frame; Gaussian jitter (sigma 0.005 = 0.25 m, clipped at 0.02); point dropout (a random
-fraction up to 20 % of the points replaced by copies of the kept ones, N stays 4096).
+fraction up to 20 % of the points replaced by copies of the kept ones, N stays 4096); for ground
+submaps only and with probability ``augmentation.occlusion`` (default 0), the loss of one azimuth wedge
+of 90 to 300 degrees (:func:`occlude_wedge`): a blind side, or the forward cone of a solid-state scanner.
+
+Radii: the positives and negatives use the data set's radii (``build.json``: 100 m / 200 m for ``agloc
+dataset``) unless ``positive_radius_m`` / ``negative_radius_m`` set training's own; a positive 100 m
+away shares little of the query's 100 m square, so a tighter radius (e.g. 20 m, negatives from 50 m)
+teaches the geometry rather than the neighbourhood.
 
 Optimiser: AdamW (lr 5e-4, weight decay 1e-4), linear warm-up over the first 3 % of the steps then
 cosine decay to 0, gradient-norm clip 1.0. Teacher EMA: ``TrainingObjective.update_teacher(epoch)``
@@ -73,13 +80,13 @@ from typing import TYPE_CHECKING, Any, Literal, TextIO
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from model.campus3d import Campus3D, SubmapRecord, read_build
 from model.contract import POSITIVE_RADIUS_M
 from model.network.config import CONFIGS, NetworkConfig, get_config
 from model.network.losses import batch_hard_triplet, effective_rank, multi_similarity
-from model.network.model import RetrievalModel
+from model.network.model import RetrievalModel, build_network
 from model.preprocess import rotate_z
 from model.runtime import threads
 
@@ -119,6 +126,9 @@ class Augmentation(BaseModel):
     jitter_clip: float = Field(0.02, ge=0, description="jitter clipped at +-this, normalised units (0.02 = 1 m)")
     dropout_max: float = Field(0.2, ge=0, lt=1, description="point dropout: a uniform random fraction in [0, this) "
                                "of the points replaced by copies of the kept ones (0 = none)")
+    occlusion: float = Field(0.0, ge=0, le=1, description="ground submaps only: probability of losing the points "
+                             "of one random azimuth wedge of 90 to 300 degrees about the centre (a blind side, a "
+                             "solid-state scanner's forward cone), replaced by copies of the others (0 = never)")
 
 
 class TrainConfig(BaseModel):
@@ -129,7 +139,7 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    network: str = Field("small", description="network preset (model.network.config.CONFIGS: paper, small, tiny)")
+    network: str = Field("small", description="network preset (model.network.config.CONFIGS: paper, small, tiny, polar)")
     epochs: int = Field(10, ge=1, description="epochs of the schedule (learning-rate decay and SSL teacher warm-up)")
     max_steps_per_epoch: int | None = Field(None, ge=1, description="cap on steps per epoch (None: one pass over "
                                             "the ground queries with an aerial positive)")
@@ -150,6 +160,11 @@ class TrainConfig(BaseModel):
     ms_eps: float = Field(0.1, ge=0, description="multi-similarity mining margin (cosine similarity)")
     hard_negatives: int = Field(0, ge=0, description="extra aerial submaps per step, negatives of every query, "
                                 "mined from the descriptor bank")
+    positive_radius_m: float | None = Field(None, gt=0, description="m: same-city aerial submaps closer than this "
+                                            "are a ground query's training positives (None: the data set's "
+                                            "positive_radius, build.json, 100 m by default)")
+    negative_radius_m: float | None = Field(None, gt=0, description="m: same-city aerial submaps at least this far "
+                                            "are negatives (None: the data set's negative_radius, 200 m by default)")
     augmentation: Augmentation = Field(default_factory=Augmentation, description="training augmentation")
     init: str | None = Field(None, description="initial weights (shipped name or .safetensors path of the same "
                              "network; None: the seed's random init)")
@@ -168,6 +183,15 @@ class TrainConfig(BaseModel):
     def _path_as_text(cls, v: Any) -> Any:
         """Accept a path as well as a string."""
         return os.fspath(v) if isinstance(v, os.PathLike) else v
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TrainConfig:
+        if self.ssl and get_config(self.network).polar is not None:
+            raise ValueError(f"the {self.network} network has no patch features for the SSL term; train it "
+                             "without SSL (--no-ssl)")
+        if self.positive_radius_m and self.negative_radius_m and self.negative_radius_m < self.positive_radius_m:
+            raise ValueError("negative_radius_m is less than positive_radius_m (a pair would be both)")
+        return self
 
     def global_loss_fn(self) -> GlobalLoss:
         """The :class:`GlobalLoss` of this config."""
@@ -402,9 +426,11 @@ def pick_hard_negatives(bank: np.ndarray, seen: np.ndarray, anchors: np.ndarray,
 
 
 def augment(points: np.ndarray, rng: np.random.Generator, *, rotate: bool = True, jitter_sigma: float = 0.005,
-            jitter_clip: float = 0.02, dropout_max: float = 0.2) -> np.ndarray:
+            jitter_clip: float = 0.02, dropout_max: float = 0.2, occlusion: float = 0.0) -> np.ndarray:
     """Training augmentation of one ``(N, 3)`` float32 submap in ``[-1, 1]`` (see the module docstring)."""
     p = points
+    if occlusion > 0 and rng.random() < occlusion:
+        p = occlude_wedge(p, rng)
     if rotate:
         p = rotate_z(p, float(rng.uniform(0.0, 2.0 * math.pi)), rng)
     if jitter_sigma > 0:
@@ -419,6 +445,22 @@ def augment(points: np.ndarray, rng: np.random.Generator, *, rotate: bool = True
             p = p.copy()
             p[drop] = p[rng.choice(keep, size=n_drop)]
     return np.clip(p, -1.0, 1.0).astype(np.float32)
+
+
+def occlude_wedge(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``(N, 3)`` points without those of a random azimuth wedge of 90 to 300 degrees about the centre (what a
+    blind side or a forward-looking solid-state scanner's 60 to 270 degrees leave), replaced by copies of the
+    others (N unchanged; the points as they are when fewer than 5 % would stay)."""
+    start = rng.uniform(0.0, 2.0 * math.pi)
+    width = rng.uniform(0.5 * math.pi, 5.0 * math.pi / 3.0)
+    azimuth = np.arctan2(points[:, 1], points[:, 0])
+    gone = np.mod(azimuth - start, 2.0 * math.pi) < width
+    keep = np.nonzero(~gone)[0]
+    if len(keep) < 0.05 * len(points):
+        return points
+    out = points.copy()
+    out[gone] = points[rng.choice(keep, size=int(gone.sum()))]
+    return out
 
 
 def rotate_batch(points: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -674,8 +716,10 @@ def _load_train_data(data_root: str | Path, config: TrainConfig) -> _TrainData:
     """Read the training submaps, their positives, the step counts and the quick-validation subset."""
     ds = Campus3D(data_root)
     build = read_build(data_root)
-    neg_r = float(build.get("params", {}).get("negative_radius", 2 * POSITIVE_RADIUS_M))
-    pos_r = float(build.get("params", {}).get("positive_radius", POSITIVE_RADIUS_M))
+    neg_r = config.negative_radius_m or float(build.get("params", {}).get("negative_radius", 2 * POSITIVE_RADIUS_M))
+    pos_r = config.positive_radius_m or float(build.get("params", {}).get("positive_radius", POSITIVE_RADIUS_M))
+    if neg_r < pos_r:
+        raise ValueError(f"negative radius {neg_r:g} m is less than the positive radius {pos_r:g} m")
     gc, ac = city_ids(ds.train_queries, ds.train_database)
     ground = load_records(ds.train_queries, gc)
     aerial = load_records(ds.train_database, ac)
@@ -724,7 +768,7 @@ def _hparams(spec: _RunSpec, data: _TrainData) -> dict[str, Any]:
 def _build_trainee(spec: _RunSpec) -> _Trainee:
     """The model from ``torch.manual_seed(seed)`` (or the config's ``init`` weights), the SSL objective, AdamW."""
     torch.manual_seed(spec.seed)
-    model = RetrievalModel(spec.cfg)
+    model = build_network(spec.cfg)
     if spec.config.init is not None:
         _load_init(model, spec.cfg, spec.config.init)
     objective = None
@@ -779,7 +823,9 @@ def _check_same_run(ck: dict[str, Any], ck_path: Path, spec: _RunSpec, hparams: 
         raise ValueError(f"{ck_path}: checkpoint of a different run ({same}, {ck['config_name']}); "
                          f"this run: {mine}, {spec.cfg.name}")
     if "train_config" in ck:
-        theirs, ours = json.loads(ck["train_config"]), spec.config.model_dump(mode="json")
+        # through the model, so that fields added since the checkpoint compare at their defaults
+        theirs = TrainConfig.model_validate_json(ck["train_config"]).model_dump(mode="json")
+        ours = spec.config.model_dump(mode="json")
         diff = [f"{k} {theirs.get(k)!r} (checkpoint) vs {ours.get(k)!r}" for k in sorted(set(theirs) | set(ours))
                 if theirs.get(k) != ours.get(k)]
         if diff:
@@ -841,7 +887,7 @@ def _sample_batch(spec: _RunSpec, data: _TrainData, state: _TrainState, qi: np.n
         allowed = distant_mask(data.aerial, data.ground.xy[qi], data.ground.city[qi], data.neg_r)
         pi = np.concatenate([pi, pick_hard_negatives(state.bank, state.seen, pi, allowed, spec.config.hard_negatives, rng)])
     qpts = np.stack([augment(data.ground.points[i], rng, **spec.aug_kw) for i in qi])
-    dpts = np.stack([augment(data.aerial.points[i], rng, **spec.aug_kw) for i in pi])
+    dpts = np.stack([augment(data.aerial.points[i], rng, **{**spec.aug_kw, "occlusion": 0.0}) for i in pi])
     pmask, nmask = pair_masks(data.ground.xy[qi], data.ground.city[qi], data.aerial.xy[pi], data.aerial.city[pi],
                               data.pos_r, data.neg_r)
     return pi, qpts, dpts, pmask, nmask
@@ -990,7 +1036,7 @@ def load_checkpoint_model(path: str | Path) -> tuple[RetrievalModel, NetworkConf
     """The student :class:`RetrievalModel` of a training checkpoint (``torch.load(weights_only=True)``)."""
     ck = torch.load(path, map_location="cpu", weights_only=True)
     cfg = NetworkConfig.from_dict(json.loads(ck["config"]))
-    model = RetrievalModel(cfg)
+    model = build_network(cfg)
     state = ck["state"]
     if any(k.startswith("model.") for k in state):
         state = {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")}

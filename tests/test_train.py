@@ -306,7 +306,7 @@ def test_cli_rejects_invalid_options(argv: list[str], message: str, capsys: pyte
     ("val_database", 0, "greater than or equal to 1"),
     ("max_steps_per_epoch", 0, "greater than or equal to 1"),
     ("epochs", 2.5, "fractional part"),
-    ("network", "huge", "unknown network preset 'huge'; known: paper, small, tiny"),
+    ("network", "huge", "unknown network preset 'huge'; known: paper, polar, small, tiny"),
     ("global_loss", "arcface", "'triplet' or 'ms'"),
     ("augmentation", {"dropout_max": 1.0}, "less than 1"),
     ("augmentation", {"jiter_sigma": 0.0}, "Extra inputs are not permitted"),
@@ -488,3 +488,35 @@ def test_training_objective_ms() -> None:
     assert np.isfinite(float(loss.detach())) and "ms/pos_sim" in st
     with pytest.raises(ValueError, match="global loss"):
         TrainingObjective(RetrievalModel(cfg), cfg, global_loss="arcface")
+
+
+def test_occlusion_removes_one_wedge() -> None:
+    from model.train import augment, occlude_wedge
+
+    p = np.random.default_rng(4).uniform(-1, 1, (4096, 3)).astype(np.float32)
+    out = occlude_wedge(p, np.random.default_rng(0))
+    assert out.shape == p.shape
+    az = np.degrees(np.arctan2(out[:, 1], out[:, 0])) % 360
+    hist = np.histogram(az, bins=36, range=(0, 360))[0]
+    assert 8 <= int((hist == 0).sum()) <= 30  # a 90-300 degree wedge is empty; the rest is kept
+    assert np.array_equal(out, occlude_wedge(p, np.random.default_rng(0)))
+    assert np.array_equal(augment(p, np.random.default_rng(1), rotate=False, jitter_sigma=0, dropout_max=0), p)
+
+
+def test_polar_training_run(tiny_root: Path, tmp_path: Path) -> None:
+    from pydantic import ValidationError
+
+    from model.embed import Embedder
+    from model.train import train
+
+    with pytest.raises(ValidationError, match="no patch features"):
+        _cfg(network="polar", ssl=True)
+    cfg = _cfg(network="polar", ssl=False, epochs=2, positive_radius_m=60.0, negative_radius_m=120.0,
+               augmentation={"occlusion": 0.5})
+    s = train(tiny_root, tmp_path / "polar", cfg, **RUN)
+    assert s["finished"] and s["global_step"] == 4
+    assert "< 60 m" in s["hparams"]["mining"] and ">= 120 m" in s["hparams"]["mining"]
+    emb = Embedder.load(tmp_path / "polar" / "final.safetensors", device="cpu")
+    assert emb.config.polar is not None and emb.model_hash == s["model_hash"]
+    with pytest.raises(ValidationError, match="negative_radius_m is less"):
+        _cfg(network="polar", ssl=False, positive_radius_m=60.0, negative_radius_m=30.0)

@@ -1,8 +1,10 @@
 """Named configurations of the retrieval network (paper Section 3.2) and helpers for ``agloc model info``.
 
-Three presets: ``paper`` (the published size, about 34.5 M parameters, sized after HOTFormerLoc's
+Four presets: ``paper`` (the published size, about 34.5 M parameters, sized after HOTFormerLoc's
 CS-Campus3D setup: octree depth 7, full depth 2, an OctFormer stage at depth 5, features at depths
-4, 3, 2, 256-d descriptor), ``small`` (sized for 2-core CPU training and serving) and ``tiny`` (tests).
+4, 3, 2, 256-d descriptor), ``small`` (sized for 2-core CPU training and serving), ``tiny`` (tests), and
+``polar``: not the paper's OctFormer but the plan-view network of :mod:`model.network.polar` (a config
+whose ``polar`` field is set builds that network; its octree fields are unused).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any
 import torch
 
 from model.contract import DESCRIPTOR_DIM
+from model.network.polar import PolarConfig
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,8 @@ class NetworkConfig:
     batch_queries: int = 8
     """Not in the paper: ground queries per step, each with one aerial positive (plus the other pairs'
     aerial submaps as in-batch negatives), i.e. 2 * batch_queries clouds per step."""
+    polar: PolarConfig | None = None
+    """Set: the network is :class:`model.network.polar.PolarNetwork` with this grid (octree fields unused)."""
     notes: dict[str, str] = field(default_factory=dict, compare=False)
 
     @property
@@ -99,6 +104,8 @@ class NetworkConfig:
         d["stages"] = tuple(StageConfig(**s) for s in d["stages"])
         d["stem_channels"] = tuple(d["stem_channels"])
         d["feature_depths"] = tuple(d["feature_depths"])
+        if d.get("polar") is not None:
+            d["polar"] = PolarConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["polar"].items()})
         known = {f.name for f in dataclasses.fields(NetworkConfig)}
         return NetworkConfig(**{k: v for k, v in d.items() if k in known})
 
@@ -179,11 +186,26 @@ TINY = NetworkConfig(
     epochs=4,
 )
 
-CONFIGS: dict[str, NetworkConfig] = {c.name: c for c in (PAPER, SMALL, TINY)}
+POLAR = NetworkConfig(
+    name="polar",
+    octree_depth=0,
+    full_depth=0,
+    stem_channels=(),
+    stages=(),
+    feature_depths=(),
+    polar=PolarConfig(),
+    lr=1e-3,
+    notes={
+        "sizing": "32 rings x 64 sectors over the 50 m disc, occupancy at 1 / 3 / 6 / 10 m above ground; circular "
+        "convolutions 16-32-64-128(+128) channels; about 0.4 M parameters (model.network.polar)"
+    },
+)
+
+CONFIGS: dict[str, NetworkConfig] = {c.name: c for c in (PAPER, SMALL, TINY, POLAR)}
 
 
 def get_config(name: str) -> NetworkConfig:
-    """The named preset (``paper``, ``small``, ``tiny``); raises ``KeyError`` listing the names."""
+    """The named preset (``paper``, ``small``, ``tiny``, ``polar``); raises ``KeyError`` listing the names."""
     try:
         return CONFIGS[name]
     except KeyError:
@@ -198,9 +220,18 @@ def count_parameters(module: torch.nn.Module, trainable_only: bool = False) -> i
 def describe(config: NetworkConfig, model: torch.nn.Module | None = None) -> str:
     """A human-readable summary for ``agloc model info`` (builds the model when ``model`` is None)."""
     if model is None:
-        from model.network.model import RetrievalModel
+        from model.network.model import build_network
 
-        model = RetrievalModel(config)
+        model = build_network(config)
+    if config.polar is not None:
+        g = config.polar
+        return "\n".join([
+            f"config {config.name}: polar plan-view network, {g.rings} rings x {g.sectors} sectors, occupancy at "
+            f"{list(g.heights_m)} m above ground",
+            f"  circular convolutions {list(g.channels)} (+{g.head_convs}), sector max + mean, descriptor "
+            f"{config.descriptor_dim}",
+            f"  parameters (retrieval network): {count_parameters(model):,}",
+        ])
     lines = [
         f"config {config.name}: octree depth {config.octree_depth} (full depth {config.full_depth}), "
         f"input features {config.input_channels}",

@@ -11,6 +11,7 @@ from model.network.aggregator import MultiScaleAggregator
 from model.network.backbone import Backbone
 from model.network.config import NetworkConfig, count_parameters
 from model.network.octree_input import OctreeBatch
+from model.network.polar import PolarNetwork
 
 
 @dataclass
@@ -70,3 +71,11 @@ class RetrievalModel(nn.Module):
         parts["norms"] = count_parameters(bb.norms)
         parts["aggregator"] = count_parameters(self.aggregator)
         return parts
+
+
+def build_network(config: NetworkConfig) -> RetrievalModel | PolarNetwork:
+    """The retrieval network of ``config``: :class:`PolarNetwork` when ``config.polar`` is set, else the
+    paper's :class:`RetrievalModel`."""
+    if config.polar is not None:
+        return PolarNetwork(config.polar, config.descriptor_dim)
+    return RetrievalModel(config)

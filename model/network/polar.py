@@ -1,0 +1,122 @@
+"""The polar network: a plan-view retrieval network that is invariant to the query's heading by construction.
+
+A ground scanner and an airborne one agree on *where* things stand (façades, walls, trunks and crowns seen
+from the street; roofs, walls and crowns seen from the air) far better than on how each looks, and the
+heading of a ground scan is unknown. So this network looks at the submap in plan view, on a polar grid
+around its centre:
+
+1. **Occupancy** (:func:`polar_occupancy`): ``rings x sectors`` cells of the inscribed disc (radius 1 of
+   the ``[-1, 1]`` submap, 50 m); channel ``c`` is 1 where some point stands at least ``heights_m[c]`` above
+   the submap's ground (occupancy, not counts, so the scanner's density does not matter).
+2. **Features**: 3 x 3 convolutions, circular along the sectors and zero-padded along the rings, each with
+   BatchNorm and ReLU; max-pooling halves the rings after every stage but the last and, from the second
+   stage on, the sectors too. A rotation of the submap about its centre by ``k`` sectors shifts the
+   features circularly along the sectors (exactly for ``k`` a multiple of the total sector pooling, about
+   so in between).
+3. **Heading invariance**: per ring and channel, the maximum and the mean over the sectors, which a
+   circular shift does not change; a linear layer maps them to the descriptor, L2-normalised.
+
+Input contract as the OctFormer network's (:mod:`model.preprocess`): ``(B, N, 3)`` in ``[-1, 1]``, x, y
+from the centre, z above the centre's ground, all divided by 50 m. It has no patch features, so it trains
+without the patch-level SSL term.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model.contract import TILE_SIZE_M
+
+
+@dataclass(frozen=True)
+class PolarConfig:
+    """The polar grid and the convolution widths of :class:`PolarNetwork`."""
+
+    rings: int = 32
+    """Rings of the polar grid over radius 0..1 (50 m): 1.56 m each for 32."""
+    sectors: int = 64
+    """Sectors over the full circle (5.6 degrees each for 64)."""
+    heights_m: tuple[float, ...] = (1.0, 3.0, 6.0, 10.0)
+    """Occupancy channels: points at least this many metres above the submap's ground."""
+    channels: tuple[int, ...] = (16, 32, 64, 128)
+    """Output channels of the convolution stages."""
+    head_convs: int = 1
+    """Extra convolutions of the last stage's width after the last stage."""
+
+    def __post_init__(self) -> None:
+        pools = len(self.channels) - 1
+        if self.rings % (2**pools) or self.sectors % (2 ** max(0, pools - 1)):
+            raise ValueError(f"rings ({self.rings}) must divide by {2**pools} and sectors ({self.sectors}) by "
+                             f"{2 ** max(0, pools - 1)} for {len(self.channels)} stages")
+        if list(self.heights_m) != sorted(self.heights_m) or not self.heights_m:
+            raise ValueError("heights_m must be a non-empty increasing sequence")
+
+    @property
+    def out_rings(self) -> int:
+        """Rings left after pooling."""
+        return self.rings // 2 ** (len(self.channels) - 1)
+
+
+def polar_occupancy(points: torch.Tensor, cfg: PolarConfig) -> torch.Tensor:
+    """``(B, N, 3)`` points in ``[-1, 1]`` -> ``(B, C, rings, sectors)`` float32 occupancy (1 or 0), ``C =
+    len(cfg.heights_m)``; ring ``i`` covers radii ``[i, i + 1) / rings``, sector ``j`` azimuths ``[j, j + 1) *
+    2 pi / sectors`` counter-clockwise from +x; points outside the unit disc are left out."""
+    b, n, _ = points.shape
+    c, rr, ss = len(cfg.heights_m), cfg.rings, cfg.sectors
+    x, y, z = points.float().unbind(-1)
+    r = torch.hypot(x, y)
+    ring = (r * rr).long().clamp_max(rr - 1)
+    sector = torch.floor(torch.atan2(y, x) * (ss / (2 * math.pi))).long() % ss
+    thresholds = torch.tensor(cfg.heights_m, dtype=torch.float32, device=points.device) / (TILE_SIZE_M / 2)
+    valid = (z[..., None] >= thresholds) & (r < 1.0)[..., None]  # (B, N, C)
+    batch = torch.arange(b, device=points.device).view(b, 1, 1)
+    chan = torch.arange(c, device=points.device).view(1, 1, c)
+    cell = ((batch * c + chan) * rr + ring[..., None]) * ss + sector[..., None]
+    out = torch.zeros(b * c * rr * ss, dtype=torch.float32, device=points.device)
+    out[cell[valid]] = 1.0
+    return out.view(b, c, rr, ss)
+
+
+class CircularConv(nn.Module):
+    """3 x 3 convolution, circular along the sectors (last axis), zero-padded along the rings; BN, ReLU."""
+
+    def __init__(self, c_in: int, c_out: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(c_in, c_out, 3, padding=0, bias=False)
+        self.norm = nn.BatchNorm2d(c_out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, C_in, R, S)`` -> ``(B, C_out, R, S)``."""
+        x = F.pad(F.pad(x, (1, 1, 0, 0), mode="circular"), (0, 0, 1, 1))
+        return F.relu(self.norm(self.conv(x)))
+
+
+class PolarNetwork(nn.Module):
+    """Points -> polar occupancy -> circular convolutions -> sector max and mean -> linear -> L2 (module docstring)."""
+
+    def __init__(self, cfg: PolarConfig, descriptor_dim: int) -> None:
+        super().__init__()
+        self.cfg = cfg
+        layers: list[nn.Module] = []
+        c_in = len(cfg.heights_m)
+        for i, c_out in enumerate(cfg.channels):
+            if i:
+                layers.append(nn.MaxPool2d((2, 1) if i == 1 else (2, 2)))
+            layers.append(CircularConv(c_in, c_out))
+            c_in = c_out
+        layers.extend(CircularConv(c_in, c_in) for _ in range(cfg.head_convs))
+        self.features = nn.Sequential(*layers)
+        self.head = nn.Linear(2 * c_in * cfg.out_rings, descriptor_dim)
+
+    def forward(self, points: torch.Tensor, return_patches: bool = False) -> torch.Tensor:
+        """``(B, N, 3)`` float in ``[-1, 1]`` -> ``(B, descriptor_dim)`` L2-normalised descriptors."""
+        if return_patches:
+            raise ValueError("the polar network has no patch features (train it without SSL)")
+        h = self.features(polar_occupancy(points, self.cfg))
+        pooled = torch.cat([h.amax(dim=3), h.mean(dim=3)], dim=1).flatten(1)
+        return F.normalize(self.head(pooled), dim=1)

@@ -1,0 +1,106 @@
+"""The polar plan-view network: its occupancy grid, heading invariance and weights round trip (its training:
+``test_train.py``)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model.network.config import NetworkConfig, get_config
+from model.network.model import build_network
+from model.network.polar import PolarConfig, PolarNetwork, polar_occupancy
+
+
+def _cloud(seed: int, n: int = 4096) -> torch.Tensor:
+    """``(1, n, 3)`` random points in the unit square, z from 0 to 0.4 (0 to 20 m)."""
+    g = torch.Generator().manual_seed(seed)
+    p = torch.rand(1, n, 3, generator=g) * 2 - 1
+    p[..., 2] = torch.rand(1, n, generator=g) * 0.4
+    return p
+
+
+def _rotated(points: torch.Tensor, yaw: float) -> torch.Tensor:
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return points @ rot.T
+
+
+def test_occupancy_cells_and_channels() -> None:
+    cfg = PolarConfig(rings=8, sectors=16, heights_m=(1.0, 5.0), channels=(4, 8))
+    # r 0.3 -> ring 2; azimuth 100 degrees -> sector 4 (22.5 degrees each); z 2 m -> channel 0 only
+    a = math.radians(100.0)
+    pts = torch.tensor([[[0.3 * math.cos(a), 0.3 * math.sin(a), 2.0 / 50],
+                         [-0.5, 0.0, 7.0 / 50],   # r 0.5 -> ring 4, azimuth 180 -> sector 8, both channels
+                         [0.0, -0.95, 0.5 / 50],  # below the lowest height: nowhere
+                         [0.9, 0.9, 8.0 / 50]]])  # outside the disc: nowhere
+    occ = polar_occupancy(pts, cfg)
+    assert occ.shape == (1, 2, 8, 16)
+    assert occ[0, 0, 2, 4] == 1 and occ[0, 1, 2, 4] == 0
+    assert occ[0, 0, 4, 8] == 1 and occ[0, 1, 4, 8] == 1
+    assert float(occ.sum()) == 3.0
+
+
+def test_descriptor_is_heading_invariant() -> None:
+    cfg = get_config("polar")
+    torch.manual_seed(0)
+    net = build_network(cfg).eval()
+    assert isinstance(net, PolarNetwork)
+    p = _cloud(1)
+    with torch.inference_mode():
+        d = net(p)
+        assert d.shape == (1, cfg.descriptor_dim)
+        assert float(d.norm()) == pytest.approx(1.0, abs=1e-5)
+        # 4 sectors (the pooling along sectors) of 64: exactly invariant, whatever the weights
+        for k in (1, 3, 10):
+            dk = net(_rotated(p, 2 * math.pi * 4 * k / cfg.polar.sectors))
+            assert torch.allclose(d, dk, atol=1e-4), k
+        other = net(_cloud(2))
+        assert float((d * other).sum()) < float((d * net(_rotated(p, 2 * math.pi * 4 / 64))).sum())
+
+
+def test_config_round_trip_and_grid_checks(tmp_path: Path) -> None:
+    from model.embed import Embedder, save_model
+
+    cfg = get_config("polar")
+    assert NetworkConfig.from_dict(cfg.to_dict()) == cfg
+    torch.manual_seed(0)
+    net = build_network(cfg)
+    save_model(net, cfg, tmp_path / "p.safetensors", {"metrics": {}})
+    emb = Embedder.load(tmp_path / "p.safetensors", device="cpu")
+    assert emb.config.polar == cfg.polar
+    p = _cloud(3).numpy()
+    with torch.inference_mode():
+        want = net.eval()(torch.from_numpy(p)).numpy()
+    np.testing.assert_allclose(emb.embed(p), want, atol=1e-6)
+    with pytest.raises(ValueError, match="must divide"):
+        PolarConfig(rings=30)
+    with pytest.raises(ValueError, match="increasing"):
+        PolarConfig(heights_m=(3.0, 1.0))
+    with pytest.raises(ValueError, match="no patch features"):
+        net(torch.from_numpy(p), return_patches=True)
+
+
+def test_shipped_polar_card() -> None:
+    """The shipped default model loads by name, matches its card and carries what the service and the docs read."""
+    from indexer.index_plan import IndexConfig
+    from model.embed import Embedder
+    from model.estimate import Calibration
+
+    assert IndexConfig(inputs=["x.laz"], out=Path("s")).model == "polar"
+    emb = Embedder.load("polar", device="cpu")
+    card = emb.card
+    assert emb.config.polar is not None and card["model_hash"] == emb.model_hash
+    train = card["training"]["train_config"]
+    assert train["network"] == "polar" and train["ssl"] is False and train["positive_radius_m"] == 20.0
+    assert {"va01_heldout", "ho_suburban_os128_heldout", "ho_industrial_livox_heldout"} <= set(card["metrics"])
+    cal = Calibration.from_mapping(card["calibration"], "card")
+    assert cal.max_density_ratio == card["calibration"]["max_density_ratio"]
+    assert cal.pose.min_score == card["calibration"]["pose"]["min_score"]
+    p = _cloud(5).numpy()
+    p[..., :2] *= 0.7  # inside the unit square under any rotation
+    yawed = _rotated(torch.from_numpy(p), 2 * math.pi * 12 / 64).numpy()
+    np.testing.assert_allclose(emb.embed(p), emb.embed(yawed), atol=1e-4)

@@ -1,0 +1,59 @@
+"""Write the retrieval figures of several ``agloc eval`` runs into a model card's ``metrics``.
+
+``agloc eval --write-card`` writes one evaluation set's figures (and the calibration); a card reports every
+set of the data plan apart. This reads each run's ``results.json`` and sets ``card["metrics"][<set>]`` to its
+AR@1, AR@5, AR@20, AR@1 %, mAP (fractions) per ranking, with the set's name, heading, ER ``k``, sizes and the
+chance level; the other keys of the card are kept.
+
+    .venv/bin/python tools/card_metrics.py model/weights/polar.json runs/eval-polar-0 runs/eval-polar-1 ... \
+        --note "agloc eval polar --data data/ds-plan1 --eval-set {0,1,2} --er-k 10"
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+FIGURES = ("AR@1", "AR@5", "AR@1%", "mAP")
+
+
+def set_metrics(results: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    """``(key, metrics)`` of one ``results.json``: key ``<set name>_<role>`` (e.g. ``va01_heldout``)."""
+    (run,) = results["runs"].values()
+    name = run["eval_set_name"]
+    key = re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_").replace("_held_out_city", "_heldout")
+    out: dict[str, Any] = {"eval_set": name, "heading": run["heading"], "k": run["k"],
+                           "n_queries": run["n_queries"], "n_database": run["n_database"]}
+    for method, m in run["methods"].items():
+        out[method] = {f: round(float(m[f]), 4) for f in FIGURES} | {"AR@20": round(float(m["curve"][19]), 4)}
+    first = next(iter(run["methods"].values()))
+    out["chance"] = {"AR@1": round(float(first["chance_AR@1"]), 4), "AR@5": round(float(first["chance_AR@5"]), 4)}
+    return key, out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("card", type=Path, help="model card (JSON beside the weights)")
+    ap.add_argument("runs", nargs="+", type=Path, help="agloc eval --out folders (results.json in each)")
+    ap.add_argument("--note", required=True, help="how the figures were made (the commands)")
+    args = ap.parse_args(argv)
+    card = json.loads(args.card.read_text())
+    metrics: dict[str, Any] = {"note": args.note}
+    for folder in args.runs:
+        results = json.loads((folder / "results.json").read_text())
+        if results["model_hash"] != card["model_hash"]:
+            raise SystemExit(f"{folder}: evaluated model {results['model_hash'][:12]}, the card is "
+                             f"{card['model_hash'][:12]}")
+        key, m = set_metrics(results)
+        metrics[key] = m
+    card["metrics"] = metrics
+    args.card.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    print(f"{args.card}: metrics of {len(args.runs)} sets ({', '.join(k for k in metrics if k != 'note')})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
