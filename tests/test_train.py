@@ -518,5 +518,13 @@ def test_polar_training_run(tiny_root: Path, tmp_path: Path) -> None:
     assert "< 60 m" in s["hparams"]["mining"] and ">= 120 m" in s["hparams"]["mining"]
     emb = Embedder.load(tmp_path / "polar" / "final.safetensors", device="cpu")
     assert emb.config.polar is not None and emb.model_hash == s["model_hash"]
+    # stopped after one epoch and resumed: the same weights, byte for byte
+    train(tiny_root, tmp_path / "split", cfg, stop_after_epochs=1, **RUN)
+    assert train(tiny_root, tmp_path / "split", cfg, resume=True, **RUN)["model_hash"] == s["model_hash"]
+    # continued from the weights in a later run (--init): the config name must match
+    more = train(tiny_root, tmp_path / "more", cfg.model_copy(update={"init": s["weights"]}), **RUN)
+    assert more["finished"] and more["model_hash"] != s["model_hash"]
+    with pytest.raises(ValueError, match="config 'polar', this run trains 'tiny'"):
+        train(tiny_root, tmp_path / "bad", cfg.model_copy(update={"init": s["weights"], "network": "tiny"}), **RUN)
     with pytest.raises(ValidationError, match="negative_radius_m is less"):
         _cfg(network="polar", ssl=False, positive_radius_m=60.0, negative_radius_m=30.0)
