@@ -194,10 +194,9 @@ POLAR = NetworkConfig(
     stages=(),
     feature_depths=(),
     polar=PolarConfig(),
-    lr=1e-3,
     notes={
         "sizing": "32 rings x 64 sectors over the 50 m disc, occupancy at 1 / 3 / 6 / 10 m above ground; circular "
-        "convolutions 16-32-64-128(+128) channels; about 0.4 M parameters (model.network.polar)"
+        "convolutions 16-32-64-128(+128) channels; 0.51 M parameters (model.network.polar)"
     },
 )
 
