@@ -34,9 +34,11 @@ def option_name(field: object, options: Mapping[str, str]) -> str:
 
 
 def option_errors(exc: ValidationError, options: Mapping[str, str]) -> str:
-    """A config's validation errors as ``--option: message; ...`` (each field named by :func:`option_name`),
-    for the ``agloc <command>: error: ...`` line of every command built on a typed config."""
-    return "; ".join(f"{option_name(e['loc'][0] if e['loc'] else '?', options)}: {e['msg']}" for e in exc.errors())
+    """A config's validation errors as ``--option: message; ...`` (each field named by :func:`option_name`; an
+    error of several fields together, without one, as its message alone), for the ``agloc <command>: error:
+    ...`` line of every command built on a typed config."""
+    return "; ".join(f"{option_name(e['loc'][0], options)}: {e['msg']}" if e["loc"] else e["msg"]
+                     for e in exc.errors())
 
 
 def config_or_none(command: str, build: Callable[[], ConfigT], options: Mapping[str, str]) -> ConfigT | None:

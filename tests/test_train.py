@@ -265,9 +265,11 @@ def test_cli_builds_the_api_config() -> None:
     assert train_config_from_args(_train_args()) == TrainConfig()  # the CLI's defaults are the config's
     args = _train_args("--config", "tiny", "--epochs", "3", "--steps-per-epoch", "5", "--seed", "7", "--no-ssl",
                        "--batch-queries", "6", "--lr", "1e-3", "--nce-weight", "0", "--nce-temperature", "0.05",
-                       "--loss", "ms", "--hard-negatives", "2", "--init", "small")
+                       "--loss", "ms", "--hard-negatives", "2", "--init", "small", "--positive-radius", "20",
+                       "--negative-radius", "50", "--occlusion", "0.25")
     want = TrainConfig(network="tiny", epochs=3, max_steps_per_epoch=5, seed=7, ssl=False, batch_queries=6, lr=1e-3,
-                       nce_weight=0.0, nce_temperature=0.05, global_loss="ms", hard_negatives=2, init="small")
+                       nce_weight=0.0, nce_temperature=0.05, global_loss="ms", hard_negatives=2, init="small",
+                       positive_radius_m=20.0, negative_radius_m=50.0, augmentation={"occlusion": 0.25})
     assert train_config_from_args(args) == want
     for bad in (["--threads", "0"], ["--stop-after=-1"]):  # run controls: argparse rejects them
         with pytest.raises(SystemExit):
@@ -281,6 +283,9 @@ def test_cli_builds_the_api_config() -> None:
     (["--batch-queries", "1"], "--batch-queries: Input should be greater than or equal to 2"),
     (["--nce-temperature", "0"], "--nce-temperature: Input should be greater than 0"),
     (["--lr", "nan"], "--lr: Input should be a finite number"),
+    (["--occlusion", "1.5"], "--occlusion: Input should be less than or equal to 1"),
+    (["--config", "polar"], "error: Value error, the polar network has no patch features"),
+    (["--positive-radius", "60", "--negative-radius", "30"], "error: Value error, negative_radius_m is less"),
 ])
 def test_cli_rejects_invalid_options(argv: list[str], message: str, capsys: pytest.CaptureFixture[str],
                                      tmp_path: Path) -> None:
