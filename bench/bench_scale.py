@@ -111,7 +111,7 @@ def run_shards(args: argparse.Namespace) -> None:
         for name, res in dbs.items():
             loc = res.localizer
             r: dict[str, Any] = {}
-            for mode, kw in (("cos", {"rerank": "none", "verify": False}), ("er", {"verify": False}),
+            for mode, kw in (("cos", {"rerank": "none", "verify": False}), ("er", {"rerank": "er", "verify": False}),
                              ("pose", {"verify": True})):
                 t0 = time.perf_counter()
                 out = loc.localize(cloud, top_k=5, name=c.scan_id, **kw)

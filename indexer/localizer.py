@@ -179,17 +179,21 @@ class Localizer:
         """Names accepted by ``rerank=`` for this store (ER needs the store's database graph)."""
         return self.pipeline.available_rerankers()
 
-    def check_params(self, top_k: int, rerank: str, er_k: int | None) -> int:
+    def default_rerank(self) -> str:
+        """The re-ranker of a request that names none (:meth:`model.pipeline.Pipeline.default_rerank`)."""
+        return self.pipeline.default_rerank()
+
+    def check_params(self, top_k: int, rerank: str | None, er_k: int | None) -> int:
         """Validate parameters; return ER's k to use (``er_k`` None: the store's default). Raises
         LocalizeParameterError."""
         return int(self._config(top_k, rerank, er_k).er_k or 1)
 
-    def _config(self, top_k: int, rerank: str, er_k: int | None, verify: bool = QueryConfig.verify,
+    def _config(self, top_k: int, rerank: str | None, er_k: int | None, verify: bool = QueryConfig.verify,
                 verify_top: int = QueryConfig.verify_top, yaw_tta: int = QueryConfig.yaw_tta) -> QueryConfig:
         return self.pipeline.resolve(top_k=int(top_k), rerank=rerank, er_k=er_k, verify=bool(verify),
                                      verify_top=int(verify_top), yaw_tta=int(yaw_tta))
 
-    def localize(self, cloud: Any, *, top_k: int = QueryConfig.top_k, rerank: str = QueryConfig.rerank,
+    def localize(self, cloud: Any, *, top_k: int = QueryConfig.top_k, rerank: str | None = QueryConfig.rerank,
                  er_k: int | None = None, prior: GeoPrior | None = None, name: str = "query",
                  verify: bool = QueryConfig.verify, verify_top: int = QueryConfig.verify_top,
                  yaw_tta: int = QueryConfig.yaw_tta) -> LocalizationResult:
@@ -204,7 +208,7 @@ class Localizer:
         return self._result(res, add_to_total=True)
 
     def localize_batch(self, clouds: Sequence[Any], *, top_k: int = QueryConfig.top_k,
-                       rerank: str = QueryConfig.rerank, er_k: int | None = None, prior: GeoPrior | None = None,
+                       rerank: str | None = QueryConfig.rerank, er_k: int | None = None, prior: GeoPrior | None = None,
                        names: Sequence[str] | None = None, verify: bool = QueryConfig.verify,
                        verify_top: int = QueryConfig.verify_top,
                        yaw_tta: int = QueryConfig.yaw_tta) -> list[LocalizationResult]:

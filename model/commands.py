@@ -87,6 +87,9 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
                         "set's, 200 m)")
     parser.add_argument("--occlusion", type=float, default=0.0,
                         help="probability that a ground submap loses a random 90-300 degree wedge (default 0)")
+    parser.add_argument("--field-of-view", type=float, default=0.0,
+                        help="probability that a ground submap keeps only a forward-looking scanner's view: a "
+                        "random 40-240 degree cone, its apex 0-40 m behind the centre (default 0)")
     parser.add_argument("--init", default=None,
                         help="start from these weights (shipped name or .safetensors of the same config)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:1, ...")
@@ -124,7 +127,8 @@ def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
                        seed=args.seed, ssl=not args.no_ssl, batch_queries=args.batch_queries, lr=args.lr,
                        nce_weight=args.nce_weight, nce_temperature=args.nce_temperature, global_loss=args.loss,
                        hard_negatives=args.hard_negatives, init=args.init, positive_radius_m=args.positive_radius,
-                       negative_radius_m=args.negative_radius, augmentation=Augmentation(occlusion=args.occlusion))
+                       negative_radius_m=args.negative_radius, augmentation=Augmentation(occlusion=args.occlusion,
+                                                                             field_of_view=args.field_of_view))
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -174,6 +178,10 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--outside-margin", type=float, default=None, metavar="M",
                         help="out-of-area split: scans farther than M metres from every indexed submap centre "
                         "are outside (default 150)")
+    parser.add_argument("--rerank", default=None,
+                        help="the pipeline's re-ranker for the position estimate and its calibration: er, none, "
+                        "alpha_qe or superglobal (default: the model card's calibration.rerank, else er); "
+                        "--write-card records it, and /localize then runs it when a request names none")
     parser.add_argument("--write-card", action="store_true",
                         help="write metrics and the radius calibration into the model's JSON card")
     parser.add_argument("--threads", type=_positive_int, default=None,
@@ -195,7 +203,7 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
     return EvalConfig(eval_set=args.eval_set, er_k=args.er_k, er_k_grid=args.er_k_grid, rotate=not args.aligned,
                       both=args.both, seed=args.seed, yaw_tta=args.yaw_tta, baselines=not args.no_baselines,
                       handcrafted=not args.no_handcrafted, also_within=args.also_within,
-                      write_card=args.write_card, **margin)
+                      write_card=args.write_card, rerank=args.rerank, **margin)
 
 
 def run_eval(args: argparse.Namespace) -> int:

@@ -202,6 +202,8 @@ class Calibration:
     density ratio of held-out queries answered correctly), a :func:`density_ratio` above it caps the
     confidence at half of ``low_confidence`` (None: no out-of-area test). density_k: the ratio's k.
     source: where these came from. pose: the registration's :class:`PoseCalibration` (key ``calibration.pose``).
+    rerank: the re-ranker these were measured with, which the pipeline runs when a query names none (key
+    ``calibration.rerank``; None: Expanded Reciprocal).
     """
 
     radius_m_90: float = POSITIVE_RADIUS_M
@@ -211,6 +213,7 @@ class Calibration:
     density_k: int = DEFAULT_DENSITY_K
     source: str = "default"
     pose: PoseCalibration = field(default_factory=PoseCalibration)
+    rerank: str | None = None
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any] | None, source: str) -> Calibration | None:
@@ -225,6 +228,7 @@ class Calibration:
             density_k=int(data.get("density_k", cls.density_k)),
             source=source,
             pose=PoseCalibration.from_mapping(data.get("pose"), source),
+            rerank=None if data.get("rerank") is None else str(data["rerank"]),
         )
 
     @classmethod

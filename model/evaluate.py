@@ -16,12 +16,14 @@ city's aerial submaps) and one embedder (a trained model or the hand-crafted bas
   ``superglobal`` (M 400, K 9, beta 0.15) and ``ecn`` (t 3, q 8);
 * metrics (:mod:`model.metrics`): AR@1, AR@5, AR@10, AR@25, AR@1% and mAP with true matches within
   100 m, AR@1 within 25 m and 50 m, the AR@N curve N = 1..25;
-* the position estimate (the pipeline's estimate stage on the single-query ER shortlist) and
-  its error; :func:`model.estimate.calibrate_radius` gives the 90 % radius;
+* the position estimate (the pipeline's estimate stage on the shortlist re-ranked by the pipeline's
+  ``rerank``: single-query ER unless the config or the model card's ``calibration.rerank`` names another of
+  :data:`model.pipeline.RERANKERS`) and its error; :func:`model.estimate.calibrate_radius` gives the 90 %
+  radius;
 * the out-of-area test (the pipeline's :func:`model.estimate.density_ratio` of each query's cosine
   search against the database graph): its threshold ``max_density_ratio`` is the
   :data:`model.estimate.AREA_TEST_KEEP` quantile of the ratio of held-out queries whose rank-1
-  (single-query ER) answer is correct; every confidence reported after calibration is capped by it
+  (pipeline) answer is correct; every confidence reported after calibration is capped by it
   (:func:`model.estimate.area_capped`), as the service does;
 * figures: the AR@N curves of every ranking, and recall maps (query positions coloured by the rank of
   their first true match: 1, ≤5, ≤10, ≤15, ≤20, ≤25, >25) for initial vs ER, as the paper's figures.
@@ -78,6 +80,8 @@ from model.estimate import (
 from model.metrics import mean_average_precision, positives_within, ranking_from_distances, recall_at_n
 from model.pipeline import (
     MAX_YAW_TTA,
+    RERANK_ER,
+    RERANKERS,
     Candidates,
     InMemoryDatabase,
     Pipeline,
@@ -156,6 +160,10 @@ class EvalConfig(BaseModel):
     outside_margin_m: float = Field(OUTSIDE_MARGIN_M, gt=0, description="out-of-area split (m): a scan is outside "
                                     "the indexed half when every indexed submap centre is farther than this")
     write_card: bool = Field(False, description="write the metrics and the calibration into the model's JSON card")
+    rerank: Literal[RERANKERS] | None = Field(  # type: ignore[valid-type]
+        None, description="the pipeline's re-ranker, whose answers give the position estimate, its calibration and "
+        "the out-of-area test (what /localize runs; recorded as calibration.rerank with write_card); None: the "
+        "model card's calibration.rerank, else er")
 
     @field_validator("eval_set", mode="before")
     @classmethod
@@ -255,15 +263,16 @@ def _normalise(x: np.ndarray) -> np.ndarray:
 
 
 def single_query_answers(fq: np.ndarray, fd: np.ndarray, k: int, shortlist: int = SHORTLIST, graph: Any = None,
-                         centers: np.ndarray | None = None) -> list[Answer]:
-    """The pipeline's single-query ER answers (what ``/localize`` runs) of ``fq (Q, C)`` against the
-    in-memory database ``fd (M, C)`` (centres ``(M, 2)`` metres; None: estimates at the origin)."""
+                         centers: np.ndarray | None = None, rerank: str = RERANK_ER) -> list[Answer]:
+    """The pipeline's single-query answers (what ``/localize`` runs; ``rerank`` one of
+    :data:`model.pipeline.RERANKERS`, default ER) of ``fq (Q, C)`` against the in-memory database ``fd (M, C)``
+    (centres ``(M, 2)`` metres; None: estimates at the origin)."""
     from model.rerank import build_database_graph
 
     fq, fd = _normalise(fq), _normalise(fd)
     if graph is None:
         graph = build_database_graph(fd, k_max=max(DEFAULT_K_MAX, int(k)), k_default=int(k))
-    pipe = Pipeline(InMemoryDatabase(fd, centers, graph), config=QueryConfig(top_k=1, er_k=int(k),
+    pipe = Pipeline(InMemoryDatabase(fd, centers, graph), config=QueryConfig(top_k=1, er_k=int(k), rerank=rerank,
                                                                              shortlist=int(shortlist)))
     return pipe.locate(fq, pipe.resolve())
 
@@ -286,10 +295,10 @@ def er_single_distances(fq: np.ndarray, fd: np.ndarray, k: int, shortlist: int =
 
 
 def method_distances(fq: np.ndarray, fd: np.ndarray, k: int, *, baselines: bool = True, shortlist: int = SHORTLIST,
-                     graph: Any = None, centers: np.ndarray | None = None
+                     graph: Any = None, centers: np.ndarray | None = None, rerank: str = RERANK_ER
                      ) -> tuple[dict[str, np.ndarray], dict[str, float], list[Answer]]:
     """``{method: (Q, M) distances}``, ``{method: seconds}`` for every ranking of the module docstring,
-    and the pipeline's single-query answers (database centres ``centers (M, 2)`` metres)."""
+    and the pipeline's single-query answers under ``rerank`` (database centres ``centers (M, 2)`` metres)."""
     from model.rerank import expanded_reciprocal
 
     fq, fd = _normalise(fq), _normalise(fd)
@@ -318,6 +327,8 @@ def method_distances(fq: np.ndarray, fd: np.ndarray, k: int, *, baselines: bool 
         timed("alpha_qe", lambda: bl.alpha_qe(fq, fd, **BASELINES["alpha_qe"]))
         timed("superglobal", lambda: bl.superglobal(fq, fd, **BASELINES["superglobal"]))
         timed("ecn", lambda: bl.ecn(fq, fd, **BASELINES["ecn"]))
+    if rerank != RERANK_ER:
+        answers = single_query_answers(fq, fd, k, shortlist, graph, centers, rerank)
     return dists, secs, answers
 
 
@@ -539,13 +550,14 @@ def _database_graph(embedder: Any, data: EvalSetData, fd: np.ndarray, k: int, ca
 
 
 def _estimate_figures(est: dict[str, np.ndarray], est_init: dict[str, np.ndarray], ratios: np.ndarray,
-                      r1_ok: np.ndarray) -> dict[str, Any]:
-    """The result's ``estimate`` block from the ER and initial estimates (``(Q,)`` arrays, m), the ``(Q,)``
-    density ratios and the ``(Q,)`` bool rank-1-correct flags."""
+                      r1_ok: np.ndarray, rerank: str = RERANK_ER) -> dict[str, Any]:
+    """The result's ``estimate`` block from the pipeline's (re-ranked by ``rerank``) and initial estimates
+    (``(Q,)`` arrays, m), the ``(Q,)`` density ratios and the ``(Q,)`` bool rank-1-correct flags."""
     n = len(r1_ok)
     radius = calibrate_radius(est["error_m"], 0.9) if n else float("nan")
     return {
-        "method": f"fuse_position on the single-query ER shortlist (top_n {DEFAULT_TOP_N}, support 100 m)",
+        "method": f"fuse_position on the single-query shortlist re-ranked by {rerank} (top_n {DEFAULT_TOP_N}, "
+                  "support 100 m)",
         "median_error_m": float(np.median(est["error_m"])) if n else None,
         "median_rank1_error_m": float(np.median(est["rank1_error_m"])) if n else None,
         "median_error_initial_m": float(np.median(est_init["error_m"])) if n else None,
@@ -602,8 +614,10 @@ def evaluate(
     plots: bool = True,
     tag: str | None = None,
     yaw_tta: int = 1,
+    rerank: str = RERANK_ER,
 ) -> dict[str, Any]:
     """Evaluate ``embedder`` on one evaluation set; returns the results dict (see the module docstring).
+    ``rerank``: the pipeline's re-ranker, whose answers give the position estimate and its confidences.
 
     ``cache``: a dict reused across calls (loaded sets, database descriptors and graphs per embedder).
     Writes ``<tag>.json``, ``<tag>_recall_curve.png`` and ``<tag>_recall_map.png`` into ``out_dir``.
@@ -621,11 +635,13 @@ def evaluate(
     t_q = time.time() - t0
     graph = _database_graph(embedder, data, fd, k, cache)
     dists, secs, answers = method_distances(fq, fd, k, baselines=baselines, shortlist=shortlist, graph=graph,
-                                            centers=data.d_xy)
+                                            centers=data.d_xy, rerank=rerank)
     methods = {m: rank_metrics(d, data.q_xy, data.d_xy) for m, d in dists.items()}
     est = answer_estimates(answers, data.d_xy, data.q_xy)
     est_init = position_estimates(dists["initial"], data.d_xy, data.q_xy, shortlist=shortlist)
-    r1_ok = np.array([h == 1 for h in methods["er_single"]["first_hit"]], bool)
+    first = methods["er_single"]["first_hit"] if rerank == RERANK_ER else \
+        rank_metrics(answers_distances(answers, len(fd)), data.q_xy, data.d_xy)["first_hit"]
+    r1_ok = np.array([h == 1 for h in first], bool)
     # the pipeline's density_ratio, on the eval's own cosine matrix (the same rows; keeps its float bits)
     ratios = density_ratios(dists["initial"], graph) if len(fq) else np.zeros(0)
     result: dict[str, Any] = {
@@ -633,10 +649,10 @@ def evaluate(
         "eval_set_name": data.name,
         "heading": "unknown (random seeded yaw)" if rotate_queries else "aligned (east/north frame)",
         "rotate_queries": bool(rotate_queries), "seed": int(seed), "yaw_tta": int(yaw_tta), "k": int(k),
-        "shortlist": int(shortlist), "n_queries": len(fq), "n_database": len(fd), "baseline_params": BASELINES if baselines else {},
+        "shortlist": int(shortlist), "rerank": rerank, "n_queries": len(fq), "n_database": len(fd), "baseline_params": BASELINES if baselines else {},
         "seconds": {"embed_database": round(t_db, 2), "embed_queries": round(t_q, 2), **secs},
         "methods": methods,
-        "estimate": _estimate_figures(est, est_init, ratios, r1_ok),
+        "estimate": _estimate_figures(est, est_init, ratios, r1_ok, rerank),
         "per_query": _per_query_lists(est, ratios, r1_ok),
     }
     if out_dir is not None:
@@ -662,18 +678,18 @@ def apply_area_test(result: dict[str, Any], max_ratio: float | None, out_dir: st
 
 
 def _confidence_inputs(fq: np.ndarray, fd: np.ndarray, d_xy: np.ndarray, q_xy: np.ndarray, graph: Any,
-                       k: int) -> dict[str, np.ndarray]:
+                       k: int, rerank: str = RERANK_ER) -> dict[str, np.ndarray]:
     """Per query of ``fq (Q, C)`` against ``fd (M, C)`` (centres ``d_xy (M, 2)``, truth ``q_xy (Q, 2)``, m):
-    the pipeline's fusion confidence (single-query ER shortlist), density ratio and whether the rank-1
-    centre lies within the true-match radius."""
-    est = answer_estimates(single_query_answers(fq, fd, k, graph=graph, centers=d_xy), d_xy, q_xy)
+    the pipeline's fusion confidence (single-query shortlist re-ranked by ``rerank``), density ratio and
+    whether the rank-1 centre lies within the true-match radius."""
+    est = answer_estimates(single_query_answers(fq, fd, k, graph=graph, centers=d_xy, rerank=rerank), d_xy, q_xy)
     return {"confidence": est["confidence"], "density_ratio": density_ratios(1.0 - fq @ fd.T, graph),
             "rank1_ok": est["rank1_error_m"] < POSITIVE_RADIUS_M}
 
 
 def out_of_area_split(embedder: Any, data_root: str | Path, eval_set: int, *, k: int, seed: int = 0,
                       margin_m: float = OUTSIDE_MARGIN_M, cache: dict[Any, Any] | None = None,
-                      yaw_tta: int = 1) -> dict[str, Any]:
+                      yaw_tta: int = 1, rerank: str = RERANK_ER) -> dict[str, Any]:
     """Out-of-area test inside one (held-out) city: four folds, each indexing the west, east, south or
     north half of its database (split at the median centre). Scans (rotated, ``seed``) with a true match
     among the indexed tiles are *in area*; scans farther than ``margin_m`` from every indexed centre lie
@@ -699,7 +715,7 @@ def out_of_area_split(embedder: Any, data_root: str | Path, eval_set: int, *, k:
         graph = build_database_graph(fd[keep], k_max=max(DEFAULT_K_MAX, int(k)), k_default=int(k))
         fq = _queries_against(embedder, data, True, seed, yaw_tta, fd[keep], cache)
         for sel, acc in ((q_in, inside), (q_out, outside)):
-            acc.append(_confidence_inputs(fq[sel], fd[keep], data.d_xy[keep], data.q_xy[sel], graph, k))
+            acc.append(_confidence_inputs(fq[sel], fd[keep], data.d_xy[keep], data.q_xy[sel], graph, k, rerank))
         folds.append({"indexed": label, "n_database": int(keep.sum()), "n_inside": int(q_in.sum()),
                       "n_outside": int(q_out.sum())})
 
@@ -712,7 +728,8 @@ def out_of_area_split(embedder: Any, data_root: str | Path, eval_set: int, *, k:
 
 
 def ood_confidence(embedder: Any, data_root: str | Path, query_set: int, database_set: int, *, k: int,
-                   seed: int = 0, cache: dict[Any, Any] | None = None, yaw_tta: int = 1) -> dict[str, Any]:
+                   seed: int = 0, cache: dict[Any, Any] | None = None, yaw_tta: int = 1,
+                   rerank: str = RERANK_ER) -> dict[str, Any]:
     """Queries of ``query_set`` (rotated) against the database of another city (``database_set``): every
     answer is wrong (the scan lies outside the indexed area); returns their fusion confidences and
     density ratios."""
@@ -721,7 +738,7 @@ def ood_confidence(embedder: Any, data_root: str | Path, query_set: int, databas
     fd = _database_descriptors(embedder, ddata, cache)
     fq = _queries_against(embedder, qdata, True, seed, yaw_tta, fd, cache)
     graph = _database_graph(embedder, ddata, fd, k, cache)
-    inp = _confidence_inputs(fq, fd, ddata.d_xy, np.zeros((len(fq), 2)), graph, k)
+    inp = _confidence_inputs(fq, fd, ddata.d_xy, np.zeros((len(fq), 2)), graph, k, rerank)
     return {"query_set": qdata.name, "database_set": ddata.name, "n_queries": len(fq),
             "confidence": inp["confidence"], "density_ratio": inp["density_ratio"]}
 
@@ -738,14 +755,15 @@ def out_of_area_figures(embedder: Any, data_root: str | Path, test_idx: int, hea
     """The out-of-area test's figures under the calibrated ``max_ratio``: on :func:`out_of_area_split` of
     the held-out set (``split``, outside = farther than ``margin_m`` m) and, with ``other_city``, held-out scans against that city's database
     (``other_city``: in-area = the held-out run ``head``); each with the fusion confidence alone for
-    comparison (``*_fusion_only``)."""
+    comparison (``*_fusion_only``). The answers are re-ranked as ``head``'s were (its ``rerank``)."""
+    rerank = str(head.get("rerank", RERANK_ER))
     out: dict[str, Any] = {"statistic": "density_ratio (model.estimate): query's k-th cosine distance / median "
                                         "k-th neighbour distance of its k nearest database rows",
                            "k": DEFAULT_DENSITY_K, "max_density_ratio": max_ratio, "keep": AREA_TEST_KEEP,
                            "calibrated_on": f"{head['eval_set_name']}, {head['heading']}: rank-1 correct queries",
                            "n_rank1_correct": int(np.sum(head["per_query"]["rank1_correct"]))}
     sp = out_of_area_split(embedder, data_root, test_idx, k=k, seed=seed, margin_m=margin_m, cache=cache,
-                           yaw_tta=yaw_tta)
+                           yaw_tta=yaw_tta, rerank=rerank)
     ins, outs = sp["inside"], sp["outside"]
     c_in = capped_confidences(ins["confidence"], ins["density_ratio"], max_ratio)
     c_out = capped_confidences(outs["confidence"], outs["density_ratio"], max_ratio)
@@ -762,7 +780,8 @@ def out_of_area_figures(embedder: Any, data_root: str | Path, test_idx: int, hea
         **area_test_figures(ins["confidence"], outs["confidence"], prefix="fusion_only_"),
     }
     if other_city is not None:
-        ood = ood_confidence(embedder, data_root, test_idx, other_city, k=k, seed=seed, cache=cache, yaw_tta=yaw_tta)
+        ood = ood_confidence(embedder, data_root, test_idx, other_city, k=k, seed=seed, cache=cache, yaw_tta=yaw_tta,
+                             rerank=rerank)
         c_head = np.asarray(head["per_query"]["confidence"], np.float64)
         c_o = capped_confidences(ood["confidence"], ood["density_ratio"], max_ratio)
         out["other_city"] = {
@@ -992,14 +1011,17 @@ def _full_eval(model: str, data_root: str | Path, out: Path, config: EvalConfig,
     else:
         k_val = int(c.er_k)
     summary["k"] = k_val
+    summary["rerank"] = rerank = pipeline_rerank(c, emb)
     variants = [c.rotate] if not c.both else [True, False]
     runs, tables = _heldout_runs(emb, data_root, names[test_idx], test_idx, k_val, variants, seed=c.seed, out=out,
-                                 baselines=c.baselines, handcrafted=c.handcrafted, cache=cache, yaw_tta=c.yaw_tta)
+                                 baselines=c.baselines, handcrafted=c.handcrafted, cache=cache, yaw_tta=c.yaw_tta,
+                                 rerank=rerank)
     if c.also_within:
         for i in within:
             r = evaluate(emb, data_root, eval_set=i, k=k_val, rotate_queries=c.rotate, seed=c.seed, out_dir=out,
                          baselines=c.baselines, cache=cache,
-                         tag=f"within{i}_{'unknown_heading' if c.rotate else 'aligned'}", yaw_tta=c.yaw_tta)
+                         tag=f"within{i}_{'unknown_heading' if c.rotate else 'aligned'}", yaw_tta=c.yaw_tta,
+                         rerank=rerank)
             runs[f"within{i}"] = r
             tables.append(_run_table(names[i], r, k_val, result_rows(r)))
     head = runs[f"heldout_{'unknown_heading' if variants[0] else 'aligned'}"]
@@ -1020,6 +1042,17 @@ def _full_eval(model: str, data_root: str | Path, out: Path, config: EvalConfig,
     return summary
 
 
+def pipeline_rerank(config: EvalConfig, embedder: Any) -> str:
+    """The pipeline's re-ranker of an eval: ``config.rerank``, else the model card's ``calibration.rerank``, else
+    ER (what ``/localize`` runs for a request that names none)."""
+    from model.estimate import Calibration
+
+    if config.rerank is not None:
+        return str(config.rerank)
+    card = Calibration.resolve(None, embedder).rerank
+    return str(card) if card in RERANKERS else RERANK_ER
+
+
 def _select_k_on_within(emb: Any, data_root: str | Path, names: list[str], within: list[int],
                         k_grid: list[int] | None, rotate: bool, seed: int, cache: dict[Any, Any],
                         yaw_tta: int = 1) -> dict[str, Any]:
@@ -1038,9 +1071,10 @@ def _select_k_on_within(emb: Any, data_root: str | Path, names: list[str], withi
 
 def _heldout_runs(emb: Any, data_root: str | Path, set_name: str, test_idx: int, k_val: int, variants: list[bool],
                   *, seed: int, out: Path, baselines: bool, handcrafted: bool,
-                  cache: dict[Any, Any], yaw_tta: int = 1) -> tuple[dict[str, Any], list[str]]:
+                  cache: dict[Any, Any], yaw_tta: int = 1, rerank: str = RERANK_ER) -> tuple[dict[str, Any], list[str]]:
     """:func:`evaluate` on the held-out set per heading variant (``True`` = unknown heading), beside the
-    hand-crafted embedder when ``handcrafted``; returns ``(runs by tag, printed tables)``."""
+    hand-crafted embedder when ``handcrafted`` (both answered by the pipeline under ``rerank``); returns
+    ``(runs by tag, printed tables)``."""
     from model.handcrafted import HandcraftedEmbedder
 
     runs: dict[str, Any] = {}
@@ -1048,13 +1082,14 @@ def _heldout_runs(emb: Any, data_root: str | Path, set_name: str, test_idx: int,
     for rot in variants:
         vname = "unknown_heading" if rot else "aligned"
         r = evaluate(emb, data_root, eval_set=test_idx, k=k_val, rotate_queries=rot, seed=seed, out_dir=out,
-                     baselines=baselines, cache=cache, tag=f"heldout_{vname}", yaw_tta=yaw_tta)
+                     baselines=baselines, cache=cache, tag=f"heldout_{vname}", yaw_tta=yaw_tta, rerank=rerank)
         runs[f"heldout_{vname}"] = r
         rows = result_rows(r)
         if handcrafted and not isinstance(emb, HandcraftedEmbedder):
             hc = HandcraftedEmbedder()
             rh = evaluate(hc, data_root, eval_set=test_idx, k=k_val, rotate_queries=rot, seed=seed, out_dir=out,
-                          baselines=False, cache=cache, tag=f"heldout_{vname}_handcrafted", yaw_tta=yaw_tta)
+                          baselines=False, cache=cache, tag=f"heldout_{vname}_handcrafted", yaw_tta=yaw_tta,
+                          rerank=rerank)
             runs[f"heldout_{vname}_handcrafted"] = rh
             rows += result_rows(rh, prefix="hand-crafted: ")
         tables.append(_run_table(set_name, r, k_val, rows))
@@ -1085,7 +1120,7 @@ def _calibrate(emb: Any, data_root: str | Path, test_idx: int, runs: dict[str, A
     calibration: dict[str, Any] = {
         "radius_m_90": round(float(est["radius_m_90"]), 2), "coverage": est["coverage_at_radius"],
         "n_queries": head["n_queries"], "eval_set": head["eval_set_name"], "heading": head["heading"],
-        "estimator": est["method"], "separation_ref": DEFAULT_SEPARATION_REF, "low_confidence": DEFAULT_LOW_CONFIDENCE,
+        "estimator": est["method"], "rerank": str(head.get("rerank", RERANK_ER)), "separation_ref": DEFAULT_SEPARATION_REF, "low_confidence": DEFAULT_LOW_CONFIDENCE,
         "max_density_ratio": max_ratio, "density_k": DEFAULT_DENSITY_K, "area_test_keep": AREA_TEST_KEEP,
         "median_error_m": est["median_error_m"],
         "confidence_auroc_rank1_correct": est["confidence_auroc_rank1_correct"],
@@ -1119,9 +1154,13 @@ def _report_text(tables: list[str], est: dict[str, Any], c: dict[str, Any], area
     return text + "\n" + area_test_text(area)
 
 
+CARD_POSE_KEYS: tuple[str, ...] = ("pose", "pose_note")
+"""Keys of a card's ``calibration`` that ``agloc eval-pose --write-calibration`` writes; ``--write-card`` keeps them."""
+
+
 def _write_card_metrics(model: str, runs: dict[str, Any], summary: dict[str, Any]) -> None:
-    """Write the runs' metrics, the calibration and (``--er-k auto``) the chosen ER ``k`` into the model
-    card beside the weights ``model`` resolves to."""
+    """Write the runs' metrics, the calibration (keeping the card's :data:`CARD_POSE_KEYS`) and (``--er-k auto``)
+    the chosen ER ``k`` into the model card beside the weights ``model`` resolves to."""
     from model.embed import resolve_weights
 
     card_path = resolve_weights(model).with_suffix(".json")
@@ -1131,7 +1170,8 @@ def _write_card_metrics(model: str, runs: dict[str, Any], summary: dict[str, Any
                               for m, v in r["methods"].items()} | {"eval_set": r["eval_set_name"],
                                                                     "heading": r["heading"], "k": r["k"]}
                        for name, r in runs.items()}
-    card["calibration"] = summary["calibration"]
+    kept = {key: v for key, v in (card.get("calibration") or {}).items() if key in CARD_POSE_KEYS}
+    card["calibration"] = summary["calibration"] | kept  # the registration's thresholds are agloc eval-pose's
     if "k_selection" in summary:
         card["er_k"] = {"k": summary["k"], "chosen_on": summary["k_selection"]["set"]}
     card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")

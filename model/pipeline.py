@@ -102,7 +102,9 @@ class LocalizeParameterError(ValueError):
 class QueryConfig:
     """Every default of a query, in one place.
 
-    top_k: matches returned (1..:data:`MAX_TOP_K`). rerank: a name of :data:`RERANKERS`. er_k: ER
+    top_k: matches returned (1..:data:`MAX_TOP_K`). rerank: a name of :data:`RERANKERS` (None: the
+    calibration's ``rerank``, the one the model card was calibrated with, else ER when the database has its
+    graph, else none; see :meth:`Pipeline.resolve`). er_k: ER
     neighbourhood k (None: the database's ``default_k``; at most its ``k_max``). shortlist: rows
     retrieved by the first-stage search and re-ranked per query (at least ``top_k``). estimate_top_n:
     top candidates fused into the position. verify: run the registration stage (when the database has
@@ -117,7 +119,7 @@ class QueryConfig:
     """
 
     top_k: int = 10
-    rerank: str = RERANK_ER
+    rerank: str | None = None
     er_k: int | None = None
     shortlist: int = 100
     estimate_top_n: int = DEFAULT_TOP_N
@@ -716,10 +718,20 @@ class Pipeline:
         er = [RERANK_ER] if self.db.graph is not None and int(self.db.k_max) > 0 else []
         return [*er, RERANK_NONE, *SHORTLIST_BASELINES]
 
+    def default_rerank(self) -> str:
+        """The re-ranker of a query that names none: the calibration's, else ER, of those available."""
+        available = self.available_rerankers()
+        for name in (self.calibration.rerank, RERANK_ER):
+            if name in available:
+                return str(name)
+        return RERANK_NONE
+
     def resolve(self, config: QueryConfig | None = None, **overrides: Any) -> QueryConfig:
-        """``config`` (default: the pipeline's) with ``overrides``, validated, ``er_k`` filled in.
-        Raises :class:`LocalizeParameterError`."""
+        """``config`` (default: the pipeline's) with ``overrides``, validated, ``rerank`` and ``er_k`` filled
+        in. Raises :class:`LocalizeParameterError`."""
         cfg = replace(config or self.config, **overrides)
+        if cfg.rerank is None:
+            cfg = replace(cfg, rerank=self.default_rerank())
         if not 1 <= int(cfg.top_k) <= MAX_TOP_K:
             raise LocalizeParameterError(f"top_k must be between 1 and {MAX_TOP_K}, got {cfg.top_k}")
         if not 1 <= int(cfg.verify_top) <= MAX_VERIFY_TOP:

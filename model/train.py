@@ -32,7 +32,10 @@ of the points inside, i.e. a square crop in the rotated frame, as the service cr
 sensor frame; Gaussian jitter (sigma 0.005 = 0.25 m, clipped at 0.02); point dropout (a random
 fraction up to 20 % of the points replaced by copies of the kept ones, N stays 4096); for ground
 submaps only and with probability ``augmentation.occlusion`` (default 0), the loss of one azimuth wedge
-of 90 to 300 degrees (:func:`occlude_wedge`): a blind side, or the forward cone of a solid-state scanner.
+of 90 to 300 degrees (:func:`occlude_wedge`): a blind side, or the forward cone of a solid-state scanner;
+with probability ``augmentation.field_of_view`` (default 0), only what a forward-looking scanner sees while
+walking (:func:`restrict_field_of_view`): the points inside a cone 40 to 240 degrees wide whose apex lies 0 to
+40 m behind the centre.
 
 Radii: the positives and negatives use the data set's radii (``build.json``: 100 m / 200 m for ``agloc
 dataset``) unless ``positive_radius_m`` / ``negative_radius_m`` set training's own; a positive 100 m
@@ -129,6 +132,10 @@ class Augmentation(BaseModel):
     occlusion: float = Field(0.0, ge=0, le=1, description="ground submaps only: probability of losing the points "
                              "of one random azimuth wedge of 90 to 300 degrees about the centre (a blind side, a "
                              "solid-state scanner's forward cone), replaced by copies of the others (0 = never)")
+    field_of_view: float = Field(0.0, ge=0, le=1, description="ground submaps only: probability of keeping only "
+                                 "the points inside a random cone 40 to 240 degrees wide with its apex 0 to 40 m "
+                                 "behind the centre (a forward-looking scanner swept along a walk), replaced by "
+                                 "copies of the others (0 = never)")
 
 
 class TrainConfig(BaseModel):
@@ -426,11 +433,14 @@ def pick_hard_negatives(bank: np.ndarray, seen: np.ndarray, anchors: np.ndarray,
 
 
 def augment(points: np.ndarray, rng: np.random.Generator, *, rotate: bool = True, jitter_sigma: float = 0.005,
-            jitter_clip: float = 0.02, dropout_max: float = 0.2, occlusion: float = 0.0) -> np.ndarray:
+            jitter_clip: float = 0.02, dropout_max: float = 0.2, occlusion: float = 0.0,
+            field_of_view: float = 0.0) -> np.ndarray:
     """Training augmentation of one ``(N, 3)`` float32 submap in ``[-1, 1]`` (see the module docstring)."""
     p = points
     if occlusion > 0 and rng.random() < occlusion:
         p = occlude_wedge(p, rng)
+    if field_of_view > 0 and rng.random() < field_of_view:
+        p = restrict_field_of_view(p, rng)
     if rotate:
         p = rotate_z(p, float(rng.uniform(0.0, 2.0 * math.pi)), rng)
     if jitter_sigma > 0:
@@ -460,6 +470,26 @@ def occlude_wedge(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return points
     out = points.copy()
     out[gone] = points[rng.choice(keep, size=int(gone.sum()))]
+    return out
+
+
+def restrict_field_of_view(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``(N, 3)`` points, in ``[-1, 1]``, that a forward-looking scanner sees while walking: those inside a cone
+    of random full width 40 to 240 degrees facing a random azimuth, its apex 0 to 0.8 (0 to 40 m) behind the
+    centre along that azimuth. The others are replaced by copies of the kept ones (N unchanged; the points as
+    they are when fewer than 5 % would stay)."""
+    azimuth = rng.uniform(0.0, 2.0 * math.pi)
+    half_width = math.radians(rng.uniform(20.0, 120.0))
+    behind = rng.uniform(0.0, 0.8)
+    forward = np.array([math.cos(azimuth), math.sin(azimuth)], np.float32)
+    rel = points[:, :2] + behind * forward
+    along = rel @ forward
+    seen = along > np.linalg.norm(rel, axis=1) * math.cos(half_width)
+    keep = np.nonzero(seen)[0]
+    if len(keep) < 0.05 * len(points):
+        return points
+    out = points.copy()
+    out[~seen] = points[rng.choice(keep, size=int((~seen).sum()))]
     return out
 
 
@@ -887,7 +917,8 @@ def _sample_batch(spec: _RunSpec, data: _TrainData, state: _TrainState, qi: np.n
         allowed = distant_mask(data.aerial, data.ground.xy[qi], data.ground.city[qi], data.neg_r)
         pi = np.concatenate([pi, pick_hard_negatives(state.bank, state.seen, pi, allowed, spec.config.hard_negatives, rng)])
     qpts = np.stack([augment(data.ground.points[i], rng, **spec.aug_kw) for i in qi])
-    dpts = np.stack([augment(data.aerial.points[i], rng, **{**spec.aug_kw, "occlusion": 0.0}) for i in pi])
+    dpts = np.stack([augment(data.aerial.points[i], rng, **{**spec.aug_kw, "occlusion": 0.0, "field_of_view": 0.0})
+                     for i in pi])
     pmask, nmask = pair_masks(data.ground.xy[qi], data.ground.city[qi], data.aerial.xy[pi], data.aerial.city[pi],
                               data.pos_r, data.neg_r)
     return pi, qpts, dpts, pmask, nmask

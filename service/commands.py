@@ -107,7 +107,8 @@ def configure_localize(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scans", nargs="+", type=Path, metavar="SCAN", help="PLY/PCD/LAS/LAZ scans in the sensor frame")
     parser.add_argument("--url", help=f"service URL (default: AGLOC_URL, else {DEFAULT_URL})")
     parser.add_argument("--top-k", type=int, default=5)
-    parser.add_argument("--rerank", default="er", help="er (default), none, alpha_qe, superglobal")
+    parser.add_argument("--rerank", default=None, help="er, none, alpha_qe or superglobal (default: the service's, "
+                        "the one its model card was calibrated with)")
     parser.add_argument("--er-k", "--k", dest="er_k", type=int, help="ER's k, the Expanded Reciprocal neighbourhood size (the API's k;"
                         " default: the store's)")
     parser.add_argument("--prior", nargs=3, type=float, metavar=("LAT", "LON", "RADIUS_M"), help="search only near here")
@@ -160,7 +161,9 @@ def run_localize(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         print(f"agloc localize: error: invalid settings: {exc}", file=sys.stderr)
         return 2
-    params: dict[str, Any] = {"top_k": args.top_k, "rerank": args.rerank, "verify": not args.no_verify}
+    params: dict[str, Any] = {"top_k": args.top_k, "verify": not args.no_verify}
+    if args.rerank is not None:
+        params["rerank"] = args.rerank
     if args.er_k is not None:
         params["k"] = args.er_k  # the HTTP name of ER's k
     if args.prior:

@@ -106,7 +106,8 @@ def _prior(lat: float | None, lon: float | None, radius_m: float | None) -> GeoP
 def localize_params(
     request: Request,
     top_k: int = Query(10, ge=1, le=100, description="matches returned"),
-    rerank: RerankMethod = Query(RerankMethod.er, description="re-ranking method"),
+    rerank: RerankMethod | None = Query(None, description="re-ranking method (default: the one the model card was"
+                                        " calibrated with, /readyz default_rerank; er when the card names none)"),
     k: int | None = Query(None, ge=1, le=10000, description="ER's k, the Expanded Reciprocal neighbourhood size (er_k;"
                           " not top_k; default: the store's; at most its graph's K_max)"),
     prior_lat: float | None = Query(None, ge=-90, le=90, description="prior latitude, WGS84 degrees"),
@@ -123,9 +124,10 @@ def localize_params(
 ) -> dict[str, Any]:
     """The query parameters /localize and /localize/batch share, checked against the loaded store."""
     prior = _prior(prior_lat, prior_lon, prior_radius_m)
-    res.localizer.check_params(top_k, rerank.value, k)  # the HTTP name k is ER's k, er_k in Python
+    method = None if rerank is None else rerank.value
+    res.localizer.check_params(top_k, method, k)  # the HTTP name k is ER's k, er_k in Python
     tta = int(request.app.state.settings.yaw_tta if yaw_tta is None else yaw_tta)
-    return {"top_k": top_k, "rerank": rerank.value, "er_k": k, "prior": prior, "verify": verify,
+    return {"top_k": top_k, "rerank": method, "er_k": k, "prior": prior, "verify": verify,
             "verify_top": verify_top, "yaw_tta": tta}
 
 
@@ -354,6 +356,7 @@ async def readyz(request: Request) -> dict[str, Any]:
         "model": res.store.model_name,
         "model_hash": res.store.model_hash,
         "rerankers": res.localizer.available_rerankers(),
+        "default_rerank": res.localizer.default_rerank(),
         "shards": res.store.shard_status() if hasattr(res.store, "shard_status") else None,
     }
 

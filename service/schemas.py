@@ -220,4 +220,6 @@ class ReadyResponse(BaseModel):
     model: str
     model_hash: str
     rerankers: list[str]
+    default_rerank: str = Field(..., description="the re-ranker of a request that names none: the model card's "
+                                "calibration.rerank, else er (when the store has its graph), else none")
     shards: list[ShardStatus] | None = Field(None, description="the shard stores when serving a catalog (null: one store)")

@@ -147,6 +147,9 @@ def test_calibration_sources() -> None:
     S.manifest = {}
     assert Calibration.resolve(S(), E()).radius_m_90 == 77.0 and Calibration.resolve(S(), E()).source == "model card"
     assert Calibration.resolve(S()).radius_m_90 == 100.0 and Calibration.resolve(S()).source == "default"
+    assert Calibration.resolve(S()).rerank is None
+    E.config = {"calibration": {"radius_m_90": 77.0, "rerank": "none"}}
+    assert Calibration.resolve(S(), E()).rerank == "none"
 
 
 def test_calibrate_pose_excludes_wrong_outside_and_ambiguous_answers() -> None:

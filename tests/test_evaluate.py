@@ -70,6 +70,27 @@ def test_evaluate_handcrafted(tiny_root: Path, tmp_path: Path) -> None:
     assert a["heading"].startswith("aligned")
 
 
+def test_evaluate_estimates_with_the_pipeline_rerank(tiny_root: Path) -> None:
+    from model.evaluate import EvalConfig, evaluate, pipeline_rerank
+    from model.handcrafted import HandcraftedEmbedder
+
+    cache: dict = {}
+    er = evaluate(HandcraftedEmbedder(), tiny_root, k=5, seed=1, baselines=False, cache=cache)
+    cos = evaluate(HandcraftedEmbedder(), tiny_root, k=5, seed=1, baselines=False, cache=cache, rerank="none")
+    assert (er["rerank"], cos["rerank"]) == ("er", "none") and "re-ranked by none" in cos["estimate"]["method"]
+    # the rankings do not depend on it; the estimate's rank-1 flags follow the pipeline's answers
+    assert cos["methods"]["er_single"]["first_hit"] == er["methods"]["er_single"]["first_hit"]
+    for r, m in ((er, "er_single"), (cos, "initial")):
+        assert r["per_query"]["rank1_correct"] == [h == 1 for h in r["methods"][m]["first_hit"]]
+    assert er["per_query"]["rank1_correct"] != cos["per_query"]["rank1_correct"]
+
+    class Card:
+        card = {"calibration": {"radius_m_90": 50.0, "rerank": "none"}}
+
+    assert pipeline_rerank(EvalConfig(), Card()) == "none" and pipeline_rerank(EvalConfig(), object()) == "er"
+    assert pipeline_rerank(EvalConfig(rerank="alpha_qe"), Card()) == "alpha_qe"
+
+
 def _tree_digest(root: Path) -> str:
     """sha256 over every file under ``root`` (relative path and bytes, in sorted path order)."""
     h = hashlib.sha256()
@@ -226,7 +247,9 @@ def test_run_full_eval_writes_card(tiny_root: Path, tmp_path: Path) -> None:
 
     torch.manual_seed(0)
     cfg = get_config("tiny")
-    save_model(RetrievalModel(cfg), cfg, tmp_path / "m.safetensors", {"metrics": {}})
+    pose = {"min_score": 0.3, "min_ratio": 1.1, "radius_m_90": 0.5, "heading_deg_90": 0.5}
+    save_model(RetrievalModel(cfg), cfg, tmp_path / "m.safetensors",
+               {"metrics": {}, "calibration": {"radius_m_90": 1.0, "rerank": "none", "pose": pose}})
     config = EvalConfig(er_k="auto", er_k_grid=(3, 5), baselines=False, also_within=True, write_card=True)
     before = torch.get_num_threads()
     inside = 1 if before != 1 else 2
@@ -241,6 +264,9 @@ def test_run_full_eval_writes_card(tiny_root: Path, tmp_path: Path) -> None:
     card = json.loads((tmp_path / "m.json").read_text())
     cal = card["calibration"]
     assert cal["n_queries"] == 20 and cal["coverage"] >= 0.9 and "radius_m_90" in cal
+    # the card's re-ranker was the pipeline's and is recorded again; the registration's thresholds are kept
+    assert cal["rerank"] == s["rerank"] == s["runs"]["heldout_unknown_heading"]["rerank"] == "none"
+    assert cal["pose"] == pose and cal["radius_m_90"] != 1.0
     assert "heldout_unknown_heading" in card["metrics"] and "out_of_area" in s
     # the out-of-area test: calibrated on the held-out city, measured on its split and the other city
     area = s["out_of_area"]

@@ -105,6 +105,21 @@ def test_batch_none_equals_singles(loc: tuple[Localizer, Any]) -> None:
     assert lz.localize_batch([]) == []
 
 
+def test_default_rerank_is_the_calibrated_one(loc: tuple[Localizer, Any]) -> None:
+    lz, world = loc
+    cloud = _cloud(world, 3)
+    assert lz.default_rerank() == "er" and lz.localize(cloud).rerank == "er"  # no calibration.rerank: ER
+    none = Localizer(lz.store, lz.embedder, calibration=Calibration(radius_m_90=30.0, rerank="none"))
+    assert none.default_rerank() == "none"
+    got, want = none.localize(cloud, verify=False), lz.localize(cloud, rerank="none", verify=False)
+    assert got.rerank == "none" and [m.tile_id for m in got.matches] == [m.tile_id for m in want.matches]
+    assert none.localize_batch([cloud])[0].rerank == "none" and none.localize(cloud, rerank="er").rerank == "er"
+    # a calibrated re-ranker the store cannot run (ER without its graph) falls back to the cosine order
+    no_graph = Pipeline(InMemoryDatabase(lz.pipeline.db.normalised, lz.pipeline.db.centers),
+                        calibration=Calibration(rerank="er"))
+    assert no_graph.available_rerankers()[0] == "none" and no_graph.resolve().rerank == "none"
+
+
 def test_too_sparse(loc: tuple[Localizer, Any]) -> None:
     lz, world = loc
     few = ground_scan(world, *tile_centers(world)[0], max_points=40)

@@ -90,6 +90,7 @@ def test_health_and_ready(client: httpx.Client) -> None:
     body = r.json()
     assert body["status"] == "ready" and body["tiles"] == 25 and body["model"] == "scancontext"
     assert "er" in body["rerankers"] and "none" in body["rerankers"]
+    assert body["default_rerank"] == "er"  # the hand-crafted embedder has no card naming another
 
 
 # -- /localize --------------------------------------------------------------------------------------

@@ -321,7 +321,7 @@ def tiny_ground() -> tuple:
     return RayCaster(build_scene(plan, "ground")), pos, yaw[5:6]
 
 
-@pytest.mark.parametrize("name", ["vlp16", "hdl32", "os128", "van32", "livox"])
+@pytest.mark.parametrize("name", ["vlp16", "hdl32", "os128", "van32", "livox", "mid40"])
 def test_scanner_profiles_beams_fov_points(tiny_ground: tuple, name: str) -> None:
     from synth.city.config import scanner_profile
     from synth.city.ground import simulate_frames

@@ -266,10 +266,11 @@ def test_cli_builds_the_api_config() -> None:
     args = _train_args("--config", "tiny", "--epochs", "3", "--steps-per-epoch", "5", "--seed", "7", "--no-ssl",
                        "--batch-queries", "6", "--lr", "1e-3", "--nce-weight", "0", "--nce-temperature", "0.05",
                        "--loss", "ms", "--hard-negatives", "2", "--init", "small", "--positive-radius", "20",
-                       "--negative-radius", "50", "--occlusion", "0.25")
+                       "--negative-radius", "50", "--occlusion", "0.25", "--field-of-view", "0.5")
     want = TrainConfig(network="tiny", epochs=3, max_steps_per_epoch=5, seed=7, ssl=False, batch_queries=6, lr=1e-3,
                        nce_weight=0.0, nce_temperature=0.05, global_loss="ms", hard_negatives=2, init="small",
-                       positive_radius_m=20.0, negative_radius_m=50.0, augmentation={"occlusion": 0.25})
+                       positive_radius_m=20.0, negative_radius_m=50.0,
+                       augmentation={"occlusion": 0.25, "field_of_view": 0.5})
     assert train_config_from_args(args) == want
     for bad in (["--threads", "0"], ["--stop-after=-1"]):  # run controls: argparse rejects them
         with pytest.raises(SystemExit):
@@ -284,6 +285,7 @@ def test_cli_builds_the_api_config() -> None:
     (["--nce-temperature", "0"], "--nce-temperature: Input should be greater than 0"),
     (["--lr", "nan"], "--lr: Input should be a finite number"),
     (["--occlusion", "1.5"], "--occlusion: Input should be less than or equal to 1"),
+    (["--field-of-view=-0.1"], "--field-of-view: Input should be greater than or equal to 0"),
     (["--config", "polar"], "error: Value error, the polar network has no patch features"),
     (["--positive-radius", "60", "--negative-radius", "30"], "error: Value error, negative_radius_m is less"),
 ])
@@ -508,6 +510,31 @@ def test_occlusion_removes_one_wedge() -> None:
     assert np.array_equal(augment(p, np.random.default_rng(1), rotate=False, jitter_sigma=0, dropout_max=0), p)
 
 
+def test_field_of_view_keeps_one_forward_cone() -> None:
+    import math
+
+    from model.train import augment, restrict_field_of_view
+
+    p = np.random.default_rng(4).uniform(-1, 1, (4096, 3)).astype(np.float32)
+    widths = []
+    for seed in range(8):
+        out = restrict_field_of_view(p, np.random.default_rng(seed))
+        assert out.shape == p.shape and np.array_equal(out, restrict_field_of_view(p, np.random.default_rng(seed)))
+        # the cone of the documented draws: azimuth, half width 20-120 degrees, apex 0-0.8 behind the centre
+        r = np.random.default_rng(seed)
+        az, half, behind = r.uniform(0, 2 * math.pi), math.radians(r.uniform(20, 120)), r.uniform(0, 0.8)
+        widths.append(math.degrees(2 * half))
+        u = np.array([math.cos(az), math.sin(az)])
+        rel = p[:, :2] + behind * u
+        inside = rel @ u > np.linalg.norm(rel, axis=1) * math.cos(half)
+        kept = {tuple(x) for x in out}
+        assert kept == {tuple(x) for x in p[inside]}  # exactly the cone's points; copies of them fill the rest
+    assert min(widths) < 120 < max(widths)
+    aug = augment(p, np.random.default_rng(1), rotate=False, jitter_sigma=0, dropout_max=0, field_of_view=1.0)
+    assert len(np.unique(aug, axis=0)) < len(p)
+    assert np.array_equal(augment(p, np.random.default_rng(1), rotate=False, jitter_sigma=0, dropout_max=0), p)
+
+
 def test_polar_training_run(tiny_root: Path, tmp_path: Path) -> None:
     from pydantic import ValidationError
 
@@ -517,7 +544,7 @@ def test_polar_training_run(tiny_root: Path, tmp_path: Path) -> None:
     with pytest.raises(ValidationError, match="no patch features"):
         _cfg(network="polar", ssl=True)
     cfg = _cfg(network="polar", ssl=False, epochs=2, positive_radius_m=60.0, negative_radius_m=120.0,
-               augmentation={"occlusion": 0.5})
+               augmentation={"occlusion": 0.5, "field_of_view": 0.5})
     s = train(tiny_root, tmp_path / "polar", cfg, **RUN)
     assert s["finished"] and s["global_step"] == 4
     assert "< 60 m" in s["hparams"]["mining"] and ">= 120 m" in s["hparams"]["mining"]

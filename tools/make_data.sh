@@ -2,6 +2,8 @@
 # Data-set plan of data_plan.md: 8 training cities (5 styles x 4 scanners x ALS 4-30 pts/m2, half 'hard'),
 # 1 validation city, 2 held-out cities whose town style AND ground scanner are both absent from training,
 # then the CS-Campus3D-layout set. All cities in the default CRS (EPSG:32611, UTM metres).
+# A second validation city with a solid-state scanner (mid40, another pattern than the held-out livox) gets a
+# data set of its own (VA02_DATASET_DIR, default data/ds-va02), so the sets of DATASET_DIR keep their indices.
 # Usage: tools/make_data.sh [CITIES_DIR] [DATASET_DIR]   (defaults data/cities/plan1, data/ds-plan1)
 set -euo pipefail
 CITIES=${1:-data/cities/plan1}
@@ -34,3 +36,9 @@ t0=$SECONDS
 "$AG" dataset --train "$CITIES"/tr0? --test "$CITIES"/va01 "$CITIES"/ho_suburban_os128 "$CITIES"/ho_industrial_livox \
   --out "$OUT" --no-negatives --workers 2 --test-trajectories none  # every training walk trains; va01 validates
 echo "dataset: $((SECONDS - t0)) s"
+# second validation city: solid state (a 38.4 degree cone, not the held-out livox's 70), a training style
+city va02 --seed 202 --size 600 --trajectory-km 1.0 --style river --scanner mid40 --density 12
+t0=$SECONDS
+"$AG" dataset --train "$CITIES"/va01 --test "$CITIES"/va02 --out "${VA02_DATASET_DIR:-data/ds-va02}" --no-negatives \
+  --test-trajectories none  # va01 only fills the training slot; set 0 is va02
+echo "dataset va02: $((SECONDS - t0)) s"

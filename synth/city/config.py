@@ -91,6 +91,9 @@ SCANNER_PROFILES: dict[str, GroundParams] = {
     # Livox Avia handheld: solid state, non-repetitive rosette in a 70° cone facing forward, 80 m
     "livox": GroundParams(pattern="solid_state", cone_deg=70.0, rays_per_frame=24_000, max_range_m=80.0,
                           sensor_height_m=1.6, elev_min_deg=-35.0, elev_max_deg=35.0),
+    # Livox Mid-40 on a car roof: solid state, rosette in a narrow 38.4° cone facing forward, 90 m
+    "mid40": GroundParams(pattern="solid_state", cone_deg=38.4, rays_per_frame=10_000, max_range_m=90.0,
+                          sensor_height_m=2.2, elev_min_deg=-19.2, elev_max_deg=19.2),
     # Hesai-like 32 beams on a mapping-van roof, tilted down (+5°…−40°), 60 m
     "van32": GroundParams(n_beams=32, elev_min_deg=-40.0, elev_max_deg=5.0, az_step_deg=0.2,
                           max_range_m=60.0, sensor_height_m=3.0),
