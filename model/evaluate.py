@@ -639,8 +639,7 @@ def evaluate(
     methods = {m: rank_metrics(d, data.q_xy, data.d_xy) for m, d in dists.items()}
     est = answer_estimates(answers, data.d_xy, data.q_xy)
     est_init = position_estimates(dists["initial"], data.d_xy, data.q_xy, shortlist=shortlist)
-    first = methods["er_single"]["first_hit"] if rerank == RERANK_ER else \
-        rank_metrics(answers_distances(answers, len(fd)), data.q_xy, data.d_xy)["first_hit"]
+    first = rank_metrics(answers_distances(answers, len(fd)), data.q_xy, data.d_xy)["first_hit"]  # the pipeline's
     r1_ok = np.array([h == 1 for h in first], bool)
     # the pipeline's density_ratio, on the eval's own cosine matrix (the same rows; keeps its float bits)
     ratios = density_ratios(dists["initial"], graph) if len(fq) else np.zeros(0)
