@@ -464,12 +464,17 @@ def occlude_wedge(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     start = rng.uniform(0.0, 2.0 * math.pi)
     width = rng.uniform(0.5 * math.pi, 5.0 * math.pi / 3.0)
     azimuth = np.arctan2(points[:, 1], points[:, 0])
-    gone = np.mod(azimuth - start, 2.0 * math.pi) < width
-    keep = np.nonzero(~gone)[0]
+    return refill_lost(points, np.mod(azimuth - start, 2.0 * math.pi) < width, rng)
+
+
+def refill_lost(points: np.ndarray, lost: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``(N, 3)`` points with those where ``lost (N,) bool`` replaced by random copies of the others (N unchanged);
+    the points as they are when fewer than 5 % would stay."""
+    keep = np.nonzero(~lost)[0]
     if len(keep) < 0.05 * len(points):
         return points
     out = points.copy()
-    out[gone] = points[rng.choice(keep, size=int(gone.sum()))]
+    out[lost] = points[rng.choice(keep, size=int(lost.sum()))]
     return out
 
 
@@ -484,13 +489,7 @@ def restrict_field_of_view(points: np.ndarray, rng: np.random.Generator) -> np.n
     forward = np.array([math.cos(azimuth), math.sin(azimuth)], np.float32)
     rel = points[:, :2] + behind * forward
     along = rel @ forward
-    seen = along > np.linalg.norm(rel, axis=1) * math.cos(half_width)
-    keep = np.nonzero(seen)[0]
-    if len(keep) < 0.05 * len(points):
-        return points
-    out = points.copy()
-    out[~seen] = points[rng.choice(keep, size=int((~seen).sum()))]
-    return out
+    return refill_lost(points, along <= np.linalg.norm(rel, axis=1) * math.cos(half_width), rng)
 
 
 def rotate_batch(points: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
