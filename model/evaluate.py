@@ -242,6 +242,12 @@ class EvalSetData:
     database: np.ndarray
     q_xy: np.ndarray
     d_xy: np.ndarray
+    root: str = ""
+
+    @property
+    def key(self) -> tuple[str, int]:
+        """``(data-set root, set index)``: what the evaluation's caches key this set's results by."""
+        return (self.root, self.index)
 
 
 def load_eval_set(ds: Campus3D, index: int, name: str = "") -> EvalSetData:
@@ -251,7 +257,7 @@ def load_eval_set(ds: Campus3D, index: int, name: str = "") -> EvalSetData:
     d = np.stack([Campus3D.load(r) for r in es.database]) if es.database else np.zeros((0, 4096, 3), np.float32)
     q_xy = np.array([[r.easting, r.northing] for r in es.queries], np.float64).reshape(-1, 2)
     d_xy = np.array([[r.easting, r.northing] for r in es.database], np.float64).reshape(-1, 2)
-    return EvalSetData(index, name, q, d, q_xy, d_xy)
+    return EvalSetData(index, name, q, d, q_xy, d_xy, str(ds.root))
 
 
 def _normalise(x: np.ndarray) -> np.ndarray:
@@ -482,14 +488,15 @@ def _dataset(data_root: str | Path, cache: dict[Any, Any]) -> Campus3D:
 
 def _eval_set(data_root: str | Path, idx: int, cache: dict[Any, Any]) -> EvalSetData:
     ds = _dataset(data_root, cache)
-    if ("set", idx) not in cache:
-        cache[("set", idx)] = load_eval_set(ds, idx, set_names(data_root, len(ds.eval_sets))[idx])
-    return cache[("set", idx)]
+    key = ("set", str(data_root), idx)
+    if key not in cache:
+        cache[key] = load_eval_set(ds, idx, set_names(data_root, len(ds.eval_sets))[idx])
+    return cache[key]
 
 
 def _database_descriptors(embedder: Any, data: EvalSetData, cache: dict[Any, Any]) -> np.ndarray:
     """``(M, C)`` normalised descriptors of a set's database (cached per embedder and set)."""
-    key = ("db", getattr(embedder, "model_hash", id(embedder)), data.index)
+    key = ("db", getattr(embedder, "model_hash", id(embedder)), data.key)
     if key not in cache:
         cache[key] = _normalise(embed_points(embedder, data.database))
     return cache[key]
@@ -497,7 +504,7 @@ def _database_descriptors(embedder: Any, data: EvalSetData, cache: dict[Any, Any
 
 def _query_descriptors(embedder: Any, data: EvalSetData, rotate: bool, seed: int, cache: dict[Any, Any]) -> np.ndarray:
     """``(Q, C)`` normalised descriptors of a set's queries, rotated by the seeded yaws or aligned (cached)."""
-    key = ("fq", getattr(embedder, "model_hash", id(embedder)), data.index, bool(rotate), int(seed))
+    key = ("fq", getattr(embedder, "model_hash", id(embedder)), data.key, bool(rotate), int(seed))
     if key not in cache:
         cache[key] = _normalise(embed_points(embedder, _query_points(data, rotate, seed, cache)))
     return cache[key]
@@ -509,7 +516,7 @@ def _query_points(data: EvalSetData, rotate: bool, seed: int, cache: dict[Any, A
         return data.queries
     from model.train import rotate_batch
 
-    qkey = ("qrot", data.index, seed)
+    qkey = ("qrot", data.key, seed)
     if qkey not in cache:
         cache[qkey] = rotate_batch(data.queries, seed)[0]
     return cache[qkey]
@@ -519,7 +526,7 @@ def _query_rotations(embedder: Any, data: EvalSetData, rotate: bool, seed: int, 
                      cache: dict[Any, Any], batch: int = 32) -> np.ndarray:
     """``(Q, R, C)`` descriptors of a set's queries (rotated by the seeded yaws or aligned) under the ``yaw_tta``
     test-time rotations (:func:`model.pipeline.embed_rotations`, ``batch`` queries at a time; cached)."""
-    key = ("fq_rot", getattr(embedder, "model_hash", id(embedder)), data.index, bool(rotate), int(seed), int(yaw_tta))
+    key = ("fq_rot", getattr(embedder, "model_hash", id(embedder)), data.key, bool(rotate), int(seed), int(yaw_tta))
     if key not in cache:
         pts = _query_points(data, rotate, seed, cache)
         dim = int(embedder.descriptor_dim)
@@ -543,7 +550,7 @@ def _database_graph(embedder: Any, data: EvalSetData, fd: np.ndarray, k: int, ca
     """The ER database graph of a set's database (``k_max = max(64, k)``, cached)."""
     from model.rerank import build_database_graph
 
-    key = ("graph", getattr(embedder, "model_hash", id(embedder)), data.index, int(k))
+    key = ("graph", getattr(embedder, "model_hash", id(embedder)), data.key, int(k))
     if key not in cache:
         cache[key] = build_database_graph(fd, k_max=max(DEFAULT_K_MAX, int(k)), k_default=int(k))
     return cache[key]

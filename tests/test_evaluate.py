@@ -91,6 +91,26 @@ def test_evaluate_estimates_with_the_pipeline_rerank(tiny_root: Path) -> None:
     assert pipeline_rerank(EvalConfig(rerank="alpha_qe"), Card()) == "alpha_qe"
 
 
+def test_one_cache_serves_two_data_sets(tiny_root: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from model.evaluate import evaluate
+    from model.handcrafted import HandcraftedEmbedder
+
+    other = tmp_path / "other"
+    shutil.copytree(tiny_root, other)
+    db = sorted(other.glob("umd/held_aerial/*/*.bin"))
+    for a, b in zip(db[:5], db[5:10], strict=True):  # another set 1: five database submaps replaced by others
+        shutil.copyfile(b, a)
+    alone = evaluate(HandcraftedEmbedder(), other, k=5, seed=1, baselines=False, plots=False)
+    cache: dict = {}
+    first = evaluate(HandcraftedEmbedder(), tiny_root, k=5, seed=1, baselines=False, plots=False, cache=cache)
+    shared = evaluate(HandcraftedEmbedder(), other, k=5, seed=1, baselines=False, plots=False, cache=cache)
+    assert shared["methods"]["initial"] == alone["methods"]["initial"]  # the second root's own submaps
+    assert shared["methods"]["initial"]["first_hit"] != first["methods"]["initial"]["first_hit"] or \
+        shared["per_query"] != first["per_query"]
+
+
 def _tree_digest(root: Path) -> str:
     """sha256 over every file under ``root`` (relative path and bytes, in sorted path order)."""
     h = hashlib.sha256()
