@@ -107,8 +107,7 @@ def test_one_cache_serves_two_data_sets(tiny_root: Path, tmp_path: Path) -> None
     first = evaluate(HandcraftedEmbedder(), tiny_root, k=5, seed=1, baselines=False, plots=False, cache=cache)
     shared = evaluate(HandcraftedEmbedder(), other, k=5, seed=1, baselines=False, plots=False, cache=cache)
     assert shared["methods"]["initial"] == alone["methods"]["initial"]  # the second root's own submaps
-    assert shared["methods"]["initial"]["first_hit"] != first["methods"]["initial"]["first_hit"] or \
-        shared["per_query"] != first["per_query"]
+    assert shared["methods"]["initial"] != first["methods"]["initial"]  # the two sets do rank differently
 
 
 def _tree_digest(root: Path) -> str:
