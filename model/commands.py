@@ -57,12 +57,15 @@ def config_or_none(command: str, build: Callable[[], ConfigT], options: Mapping[
 
 # ------------------------------------------------------------------------------------------ train
 
+NETWORK_PRESETS = ("paper", "small", "tiny", "polar", "polar_spectrum")
+"""Names of ``model.network.config.CONFIGS`` (spelled out so that parsing the command line imports no torch)."""
+
 
 def configure_train(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``agloc train``."""
     parser.add_argument("data", help="CS-Campus3D-layout data set root (agloc dataset output or CS-Campus3D)")
     parser.add_argument("--out", required=True, help="run folder (checkpoint.pt, log.jsonl, final.safetensors + card)")
-    parser.add_argument("--config", default="small", choices=["paper", "small", "tiny", "polar"],
+    parser.add_argument("--config", default="small", choices=NETWORK_PRESETS,
                         help="network preset (polar: the plan-view network, trained with --no-ssl)")
     parser.add_argument("--epochs", type=int, default=10, help="epochs of the schedule (default 10)")
     parser.add_argument("--steps-per-epoch", type=int, default=None,
@@ -231,7 +234,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def configure_info(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``agloc model info``."""
-    parser.add_argument("--config", default="small", choices=["paper", "small", "tiny", "polar"],
+    parser.add_argument("--config", default="small", choices=NETWORK_PRESETS,
                         help="network preset")
     parser.add_argument("--weights", default=None, help="also show the card of a model (name or .safetensors path)")
 

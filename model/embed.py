@@ -61,8 +61,9 @@ POLAR_DESIGN_CHOICES: dict[str, str] = {
     "one channel per height threshold above the submap's ground (model.network.polar)",
     "features": "3x3 convolutions, circular along the sectors and zero-padded along the rings, BN + ReLU; "
     "max-pooling halves the rings between stages and, from the second pooling on, the sectors",
-    "invariance": "max and mean over the sectors per ring and channel: a rotation by a multiple of the sector "
-    "pooling leaves the descriptor unchanged, other rotations about so",
+    "invariance": "per ring and channel, the max over the sectors and their mean (sector_pooling max_mean) or the "
+    "magnitudes of their Fourier transform (spectrum): a rotation by a multiple of the sector pooling leaves the "
+    "descriptor unchanged, other rotations about so",
     "head": "linear to 256, L2-normalised",
     "loss": "batch-hard triplet (margin 0.3) + symmetric in-batch InfoNCE; no patch-level SSL (no patch features)",
     "optimiser": "AdamW, weight decay 1e-4, linear warm-up then cosine decay",

@@ -44,8 +44,9 @@ def test_occupancy_cells_and_channels() -> None:
     assert float(occ.sum()) == 3.0
 
 
-def test_descriptor_is_heading_invariant() -> None:
-    cfg = get_config("polar")
+@pytest.mark.parametrize("name", ["polar", "polar_spectrum"])
+def test_descriptor_is_heading_invariant(name: str) -> None:
+    cfg = get_config(name)
     torch.manual_seed(0)
     net = build_network(cfg).eval()
     assert isinstance(net, PolarNetwork)
@@ -60,6 +61,29 @@ def test_descriptor_is_heading_invariant() -> None:
             assert torch.allclose(d, dk, atol=1e-4), k
         other = net(_cloud(2))
         assert float((d * other).sum()) < float((d * net(_rotated(p, 2 * math.pi * 4 / 64))).sum())
+
+
+def test_sector_pooling_values_and_order() -> None:
+    from model.network.polar import pool_sectors
+
+    torch.manual_seed(0)
+    h = torch.rand(2, 3, 4, 8)
+    mm = pool_sectors(h, "max_mean")  # the order the shipped weights' head was trained on
+    assert torch.equal(mm, torch.cat([h.amax(dim=3), h.mean(dim=3)], dim=1).flatten(1))
+    sp = pool_sectors(h, "spectrum").view(2, 6, 3, 4)  # max, then |X_f| / S for f = 0..4
+    assert torch.equal(sp[:, 0], h.amax(dim=3))
+    assert torch.allclose(sp[:, 1], h.mean(dim=3), atol=1e-6)
+    tone = torch.cos(torch.arange(8) * 2 * math.pi * 3 / 8).expand(1, 1, 1, 8)  # frequency 3 alone
+    assert torch.allclose(pool_sectors(tone, "spectrum")[0, 1:], torch.tensor([0, 0, 0, 0.5, 0]), atol=1e-6)
+    assert torch.allclose(pool_sectors(torch.roll(h, 3, dims=3), "spectrum"), pool_sectors(h, "spectrum"), atol=1e-6)
+    with pytest.raises(ValueError, match="sector_pooling"):
+        PolarConfig(sector_pooling="median")
+
+
+def test_card_without_sector_pooling_loads_as_max_mean() -> None:
+    d = get_config("polar").to_dict()
+    del d["polar"]["sector_pooling"]  # cards written before the option existed
+    assert NetworkConfig.from_dict(d).polar.sector_pooling == "max_mean"
 
 
 def test_config_round_trip_and_grid_checks(tmp_path: Path) -> None:

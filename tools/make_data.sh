@@ -32,13 +32,27 @@ city va01 --seed 201 --size 600 --trajectory-km 1.0 --style irregular --scanner 
 # held-out: style and scanner both absent from training
 city ho_suburban_os128    --seed 301 --size 700 --trajectory-km 1.2 --style suburban   --scanner os128 --density 14
 city ho_industrial_livox  --seed 302 --size 700 --trajectory-km 1.2 --style industrial --scanner livox --density 10 --difficulty hard
-t0=$SECONDS
-"$AG" dataset --train "$CITIES"/tr0? --test "$CITIES"/va01 "$CITIES"/ho_suburban_os128 "$CITIES"/ho_industrial_livox \
-  --out "$OUT" --no-negatives --workers 2 --test-trajectories none  # every training walk trains; va01 validates
-echo "dataset: $((SECONDS - t0)) s"
+dataset() {  # output folder, then agloc dataset options; a finished set (build.json) is kept
+  local out=$1; shift
+  if [ -f "$out/build.json" ]; then echo "$out: exists"; return; fi
+  local t0=$SECONDS
+  "$AG" dataset --out "$out" --no-negatives --workers 2 --test-trajectories none "$@"  # every training walk trains
+  echo "$out: $((SECONDS - t0)) s"
+}
+dataset "$OUT" --train "$CITIES"/tr0? --test "$CITIES"/va01 "$CITIES"/ho_suburban_os128 "$CITIES"/ho_industrial_livox
 # second validation city: solid state (a 38.4 degree cone, not the held-out livox's 70), a training style
 city va02 --seed 202 --size 600 --trajectory-km 1.0 --style river --scanner mid40 --density 12
-t0=$SECONDS
-"$AG" dataset --train "$CITIES"/va01 --test "$CITIES"/va02 --out "${VA02_DATASET_DIR:-data/ds-va02}" --no-negatives \
-  --test-trajectories none  # va01 only fills the training slot; set 0 is va02
-echo "dataset va02: $((SECONDS - t0)) s"
+dataset "${VA02_DATASET_DIR:-data/ds-va02}" --train "$CITIES"/va01 --test "$CITIES"/va02  # set 0 is va02
+# eight more training cities: the same styles and scanners, other seeds, mounting heights, ranges, accumulation
+# windows, ALS densities, flight headings and overlaps, and one city in US feet
+city tr09 --seed 109 --size 600 --trajectory-km 1.2 --style irregular --scanner vlp16 --density 18 --sensor-height 1.8 --window 5
+city tr10 --seed 110 --size 600 --trajectory-km 1.2 --style hills     --scanner os64  --density 6  --flight-angle 15 --max-range 80
+city tr11 --seed 111 --size 600 --trajectory-km 1.2 --style river     --scanner hdl32 --density 22 --difficulty hard --window 0
+city tr12 --seed 112 --size 600 --trajectory-km 1.2 --style parks     --scanner vlp16 --density 12 --sensor-height 2.6 --flight-angle 75
+city tr13 --seed 113 --size 600 --trajectory-km 1.2 --style grid      --scanner van32 --density 16 --overlap 0.6 --difficulty hard
+city tr14 --seed 114 --size 600 --trajectory-km 1.2 --style mixed     --scanner hdl32 --density 5  --window 20 \
+  --crs '+proj=tmerc +lon_0=-117 +k=0.9996 +x_0=1640416.6667 +units=us-ft'
+city tr15 --seed 115 --size 600 --trajectory-km 1.2 --style irregular --scanner os64  --density 9  --difficulty hard --window 15
+city tr16 --seed 116 --size 600 --trajectory-km 1.2 --style hills     --scanner vlp16 --density 28 --max-range 70 --flight-angle 90
+# all sixteen training cities; va01 validates (set 0), so ds-plan1's evaluation sets serve both
+dataset "${PLAN2_DATASET_DIR:-data/ds-plan2}" --train "$CITIES"/tr?? --test "$CITIES"/va01

@@ -200,11 +200,21 @@ POLAR = NetworkConfig(
     },
 )
 
-CONFIGS: dict[str, NetworkConfig] = {c.name: c for c in (PAPER, SMALL, TINY, POLAR)}
+POLAR_SPECTRUM = dataclasses.replace(
+    POLAR,
+    name="polar_spectrum",
+    polar=PolarConfig(sector_pooling="spectrum"),
+    notes={
+        "sizing": "polar's grid and convolutions; the sectors pooled to their maximum and the magnitudes of their "
+        "Fourier transform (16 sectors: frequencies 0-8), a head 5,120 -> 256 (model.network.polar)"
+    },
+)
+
+CONFIGS: dict[str, NetworkConfig] = {c.name: c for c in (PAPER, SMALL, TINY, POLAR, POLAR_SPECTRUM)}
 
 
 def get_config(name: str) -> NetworkConfig:
-    """The named preset (``paper``, ``small``, ``tiny``, ``polar``); raises ``KeyError`` listing the names."""
+    """The named preset (``paper``, ``small``, ``tiny``, ``polar``, ``polar_spectrum``); raises ``KeyError`` listing the names."""
     try:
         return CONFIGS[name]
     except KeyError:
@@ -227,7 +237,7 @@ def describe(config: NetworkConfig, model: torch.nn.Module | None = None) -> str
         return "\n".join([
             f"config {config.name}: polar plan-view network, {g.rings} rings x {g.sectors} sectors, occupancy at "
             f"{list(g.heights_m)} m above ground",
-            f"  circular convolutions {list(g.channels)} (+{g.head_convs}), sector max + mean, descriptor "
+            f"  circular convolutions {list(g.channels)} (+{g.head_convs}), sector pooling {g.sector_pooling}, descriptor "
             f"{config.descriptor_dim}",
             f"  parameters (retrieval network): {count_parameters(model):,}",
         ])

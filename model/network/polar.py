@@ -13,8 +13,9 @@ around its centre:
    stage on, the sectors too. A rotation of the submap about its centre by ``k`` sectors shifts the
    features circularly along the sectors (exactly for ``k`` a multiple of the total sector pooling, about
    so in between).
-3. **Heading invariance**: per ring and channel, the maximum and the mean over the sectors, which a
-   circular shift does not change; a linear layer maps them to the descriptor, L2-normalised.
+3. **Heading invariance** (:func:`pool_sectors`): per ring and channel, the maximum and the mean over the
+   sectors, or the maximum and the magnitudes of the Fourier transform along them (``sector_pooling``), which
+   a circular shift does not change; a linear layer maps them to the descriptor, L2-normalised.
 
 Input contract as the OctFormer network's (:mod:`model.preprocess`): ``(B, N, 3)`` in ``[-1, 1]``, x, y
 from the centre, z above the centre's ground, all divided by 50 m. It has no patch features, so it trains
@@ -47,6 +48,10 @@ class PolarConfig:
     """Output channels of the convolution stages."""
     head_convs: int = 1
     """Extra convolutions of the last stage's width after the last stage."""
+    sector_pooling: str = "max_mean"
+    """How the last features become invariant to a circular shift along the sectors: ``max_mean`` (the maximum
+    and the mean over the sectors) or ``spectrum`` (the maximum and the magnitudes of the discrete Fourier
+    transform along the sectors, every frequency from 0 to ``out_sectors // 2``; frequency 0 is the mean)."""
 
     def __post_init__(self) -> None:
         pools = len(self.channels) - 1
@@ -55,11 +60,38 @@ class PolarConfig:
                              f"{2 ** max(0, pools - 1)} for {len(self.channels)} stages")
         if list(self.heights_m) != sorted(self.heights_m) or not self.heights_m:
             raise ValueError("heights_m must be a non-empty increasing sequence")
+        if self.sector_pooling not in SECTOR_POOLINGS:
+            raise ValueError(f"sector_pooling must be one of {SECTOR_POOLINGS}, not {self.sector_pooling!r}")
 
     @property
     def out_rings(self) -> int:
         """Rings left after pooling."""
         return self.rings // 2 ** (len(self.channels) - 1)
+
+    @property
+    def out_sectors(self) -> int:
+        """Sectors left after pooling."""
+        return self.sectors // 2 ** max(0, len(self.channels) - 2)
+
+    @property
+    def pooled_per_ring(self) -> int:
+        """Invariant values per ring and channel that :func:`pool_sectors` gives."""
+        return 2 if self.sector_pooling == "max_mean" else 2 + self.out_sectors // 2
+
+
+SECTOR_POOLINGS = ("max_mean", "spectrum")
+
+
+def pool_sectors(h: torch.Tensor, pooling: str) -> torch.Tensor:
+    """``(B, C, R, S)`` features -> ``(B, C * R * P)`` values that a circular shift along ``S`` leaves as they
+    are: the maximum, then the mean (``max_mean``, ``P = 2``) or the DFT magnitudes ``|X_f| / S`` for
+    ``f = 0 .. S // 2`` (``spectrum``, ``P = 2 + S // 2``; ``X_0 / S`` is the mean)."""
+    peak = h.amax(dim=3, keepdim=True)
+    if pooling == "max_mean":
+        rest = h.mean(dim=3, keepdim=True)
+    else:
+        rest = torch.fft.rfft(h.float(), dim=3).abs() / h.shape[3]
+    return torch.cat([peak, rest.to(h.dtype)], dim=3).permute(0, 3, 1, 2).flatten(1)  # (B, P, C, R) order
 
 
 def polar_occupancy(points: torch.Tensor, cfg: PolarConfig) -> torch.Tensor:
@@ -111,12 +143,11 @@ class PolarNetwork(nn.Module):
             c_in = c_out
         layers.extend(CircularConv(c_in, c_in) for _ in range(cfg.head_convs))
         self.features = nn.Sequential(*layers)
-        self.head = nn.Linear(2 * c_in * cfg.out_rings, descriptor_dim)
+        self.head = nn.Linear(cfg.pooled_per_ring * c_in * cfg.out_rings, descriptor_dim)
 
     def forward(self, points: torch.Tensor, return_patches: bool = False) -> torch.Tensor:
         """``(B, N, 3)`` float in ``[-1, 1]`` -> ``(B, descriptor_dim)`` L2-normalised descriptors."""
         if return_patches:
             raise ValueError("the polar network has no patch features (train it without SSL)")
         h = self.features(polar_occupancy(points, self.cfg))
-        pooled = torch.cat([h.amax(dim=3), h.mean(dim=3)], dim=1).flatten(1)
-        return F.normalize(self.head(pooled), dim=1)
+        return F.normalize(self.head(pool_sectors(h, self.cfg.sector_pooling)), dim=1)
