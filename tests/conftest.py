@@ -6,8 +6,9 @@ import importlib.util
 import os
 import re
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import pytest
@@ -19,15 +20,26 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _fetch_module():
-    spec = importlib.util.spec_from_file_location(
-        "_agloc_fetch_test_data", REPO / "tools" / "fetch_test_data.py"
-    )
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses need the module registered
-    spec.loader.exec_module(mod)
-    return mod
+def load_script(relative: str) -> ModuleType:
+    """The repository's script ``relative`` (e.g. ``tools/card_metrics.py``, not a package) as a module, loaded once."""
+    name = "_agloc_script_" + re.sub(r"\W", "_", relative)
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, REPO / relative)
+        assert spec is not None and spec.loader is not None
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod  # dataclasses need the module registered
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+@pytest.fixture(scope="session")
+def repo_script() -> Callable[[str], ModuleType]:
+    """:func:`load_script`, for the tests of the scripts in ``tools/`` and ``bench/``."""
+    return load_script
+
+
+def _fetch_module() -> ModuleType:
+    return load_script("tools/fetch_test_data.py")
 
 
 @pytest.fixture(scope="session")

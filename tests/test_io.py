@@ -477,16 +477,8 @@ def test_truncated_ply_and_pcd(tmp_path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def fetch_mod():
-    import importlib.util
-    import sys
-
-    path = Path(__file__).resolve().parents[1] / "tools" / "fetch_test_data.py"
-    spec = importlib.util.spec_from_file_location("_agloc_fetch_test_data_t", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+def fetch_mod(repo_script):  # noqa: ANN001, ANN201
+    return repo_script("tools/fetch_test_data.py")
 
 
 def _make_archive(tmp_path: Path, kind: str) -> Path:

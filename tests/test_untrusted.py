@@ -4,8 +4,6 @@ server fed hostile files (both reproductions of the issue, a fuzz slice); /healt
 from __future__ import annotations
 
 import functools
-import importlib.util
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,15 +23,6 @@ from service.settings import ServiceSettings
 REPO = Path(__file__).resolve().parents[1]
 CORPUS = REPO / "tests" / "regression_inputs"
 CORPUS_FILES = sorted(p for p in CORPUS.iterdir() if p.is_file() and p.suffix != ".md")
-
-
-def _load_tool(name: str, path: Path):  # noqa: ANN202
-    spec = importlib.util.spec_from_file_location(name, path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def reproductions(als_data: Path) -> dict[str, bytes]:
@@ -160,8 +149,8 @@ def test_corpus_files_through_the_sandbox(pool: SandboxPool) -> None:
             pool.run(functools.partial(read_point_cloud, name=path.name), path.read_bytes())
 
 
-def test_corpus_generator_is_up_to_date(tmp_path: Path) -> None:
-    tool = _load_tool("_agloc_corpus", REPO / "tools" / "make_regression_corpus.py")
+def test_corpus_generator_is_up_to_date(tmp_path: Path, repo_script) -> None:  # noqa: ANN001
+    tool = repo_script("tools/make_regression_corpus.py")
     assert tool.main(["--out", str(tmp_path)]) == 0
     for p in tmp_path.iterdir():
         assert (CORPUS / p.name).read_bytes() == p.read_bytes(), f"{p.name}: rerun tools/make_regression_corpus.py"
@@ -228,9 +217,9 @@ def test_live_sandbox_limits_map_to_413_and_422(shared_resources: Resources, mon
 
 
 @pytest.mark.slow
-def test_fuzz_slice_against_live_server(server: LiveServer, als_data: Path) -> None:
+def test_fuzz_slice_against_live_server(server: LiveServer, als_data: Path, repo_script) -> None:  # noqa: ANN001
     """300 seeded mutations of every seed format: no 5xx, no dropped connection, /healthz 200 throughout."""
-    fuzz = _load_tool("_agloc_fuzz", REPO / "bench" / "fuzz_uploads.py")
+    fuzz = repo_script("bench/fuzz_uploads.py")
     report = fuzz.run_fuzz(server.url, fuzz.all_seeds(als_data), count=300, seed=13, health_every=20)
     assert report.uploads == 300
     assert report.ok, report.summary() + "\n" + "\n".join(map(str, report.failures))

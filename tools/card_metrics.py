@@ -7,6 +7,9 @@ chance level; the other keys of the card are kept.
 
     .venv/bin/python tools/card_metrics.py model/weights/polar.json runs/eval-polar-0 runs/eval-polar-1 ... \
         --note "agloc eval polar --data data/ds-plan1 --eval-set {0,1,2} --er-k 10"
+
+With ``--ablation NAME`` the runs evaluate another model (one model for all of them, not the card's): its
+figures go to ``card["ablation"][NAME]`` with its model hash and the note, and ``metrics`` stays as it was.
 """
 
 from __future__ import annotations
@@ -39,19 +42,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("card", type=Path, help="model card (JSON beside the weights)")
     ap.add_argument("runs", nargs="+", type=Path, help="agloc eval --out folders (results.json in each)")
     ap.add_argument("--note", required=True, help="how the figures were made (the commands)")
+    ap.add_argument("--ablation", default=None, metavar="NAME",
+                    help="the runs evaluate another model: write its figures to the card's ablation[NAME]")
     args = ap.parse_args(argv)
     card = json.loads(args.card.read_text())
     metrics: dict[str, Any] = {"note": args.note}
+    hashes = set()
     for folder in args.runs:
         results = json.loads((folder / "results.json").read_text())
-        if results["model_hash"] != card["model_hash"]:
-            raise SystemExit(f"{folder}: evaluated model {results['model_hash'][:12]}, the card is "
-                             f"{card['model_hash'][:12]}")
+        hashes.add(results["model_hash"])
         key, m = set_metrics(results)
         metrics[key] = m
-    card["metrics"] = metrics
+    if args.ablation is None and hashes != {card["model_hash"]}:
+        raise SystemExit(f"the runs evaluated {sorted(h[:12] for h in hashes)}, the card is {card['model_hash'][:12]}")
+    if args.ablation is not None and (len(hashes) != 1 or card["model_hash"] in hashes):
+        raise SystemExit(f"an ablation's runs evaluate one model other than the card's, not {sorted(h[:12] for h in hashes)}")
+    if args.ablation is None:
+        card["metrics"] = metrics
+    else:
+        note = metrics.pop("note")
+        card.setdefault("ablation", {})[args.ablation] = {"metrics": metrics, "model_hash": hashes.pop(), "note": note}
     args.card.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
-    print(f"{args.card}: metrics of {len(args.runs)} sets ({', '.join(k for k in metrics if k != 'note')})")
+    where = "metrics" if args.ablation is None else f"ablation[{args.ablation!r}]"
+    print(f"{args.card}: {where} of {len(args.runs)} sets ({', '.join(k for k in metrics if k != 'note')})")
     return 0
 
 
