@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Data-set plan of data_plan.md: 8 training cities (5 styles x 4 scanners x ALS 4-30 pts/m2, half 'hard'),
+# Data-set plan of data_plan.md. Plan 1: 8 training cities (5 styles x 4 scanners x ALS 4-30 pts/m2, half 'hard'),
 # 1 validation city, 2 held-out cities whose town style AND ground scanner are both absent from training,
-# then the CS-Campus3D-layout set. All cities in the default CRS (EPSG:32611, UTM metres).
+# then the CS-Campus3D-layout set, in the default CRS (EPSG:32611, UTM metres). Plan 2 (data/ds-plan2, what the
+# shipped polar trains on): 8 more training cities, one of them in US feet, and the same evaluation sets.
 # A second validation city with a solid-state scanner (mid40, another pattern than the held-out livox) gets a
 # data set of its own (VA02_DATASET_DIR, default data/ds-va02), so the sets of DATASET_DIR keep their indices.
 # Usage: tools/make_data.sh [CITIES_DIR] [DATASET_DIR]   (defaults data/cities/plan1, data/ds-plan1)
@@ -54,5 +55,6 @@ city tr14 --seed 114 --size 600 --trajectory-km 1.2 --style mixed     --scanner 
   --crs '+proj=tmerc +lon_0=-117 +k=0.9996 +x_0=1640416.6667 +units=us-ft'
 city tr15 --seed 115 --size 600 --trajectory-km 1.2 --style irregular --scanner os64  --density 9  --difficulty hard --window 15
 city tr16 --seed 116 --size 600 --trajectory-km 1.2 --style hills     --scanner vlp16 --density 28 --max-range 70 --flight-angle 90
-# all sixteen training cities; va01 validates (set 0), so ds-plan1's evaluation sets serve both
-dataset "${PLAN2_DATASET_DIR:-data/ds-plan2}" --train "$CITIES"/tr?? --test "$CITIES"/va01
+# all sixteen training cities; its evaluation sets are ds-plan1's (0 va01, 1 suburban, 2 livox), the same builds
+dataset "${PLAN2_DATASET_DIR:-data/ds-plan2}" --train "$CITIES"/tr?? \
+  --test "$CITIES"/va01 "$CITIES"/ho_suburban_os128 "$CITIES"/ho_industrial_livox
