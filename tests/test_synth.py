@@ -321,7 +321,7 @@ def tiny_ground() -> tuple:
     return RayCaster(build_scene(plan, "ground")), pos, yaw[5:6]
 
 
-@pytest.mark.parametrize("name", ["vlp16", "hdl32", "os128", "van32", "livox", "mid40"])
+@pytest.mark.parametrize("name", ["vlp16", "hdl32", "os128", "van32", "livox", "mid40", "horizon"])
 def test_scanner_profiles_beams_fov_points(tiny_ground: tuple, name: str) -> None:
     from synth.city.config import scanner_profile
     from synth.city.ground import simulate_frames
@@ -340,6 +340,10 @@ def test_scanner_profiles_beams_fov_points(tiny_ground: tuple, name: str) -> Non
         fwd = xyz @ np.array([math.cos(yaw[0]), math.sin(yaw[0]), 0.0]) / np.linalg.norm(xyz, axis=1)
         assert np.degrees(np.arccos(fwd.clip(-1, 1))).max() <= p.cone_deg / 2 + 0.05
         assert len(np.unique(np.round(el, 1))) > 200 and len(xyz) <= p.rays_per_frame
+        az = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0])) - math.degrees(yaw[0])
+        az = (az + 180.0) % 360.0 - 180.0
+        tall = p.cone_deg if p.cone_vertical_deg is None else p.cone_vertical_deg
+        assert np.ptp(az) > 0.8 * p.cone_deg and np.ptp(el) < tall + 0.1  # an elliptical field is flatter
 
 
 def test_scanner_profiles_differ_in_output_statistics(tiny_ground: tuple) -> None:

@@ -2,7 +2,8 @@
 # Data-set plan of data_plan.md. Plan 1: 8 training cities (5 styles x 4 scanners x ALS 4-30 pts/m2, half 'hard'),
 # 1 validation city, 2 held-out cities whose town style AND ground scanner are both absent from training,
 # then the CS-Campus3D-layout set, in the default CRS (EPSG:32611, UTM metres). Plan 2 (data/ds-plan2, what the
-# shipped polar trains on): 8 more training cities, one of them in US feet, and the same evaluation sets.
+# polar of plan 2 trained on): 8 more training cities, one of them in US feet, and the same evaluation sets. Plan 3
+# (data/ds-plan3): 8 more, three of them with a solid-state scanner of their own (horizon), the same evaluation sets.
 # A second validation city with a solid-state scanner (mid40, another pattern than the held-out livox) gets a
 # data set of its own (VA02_DATASET_DIR, default data/ds-va02), so the sets of DATASET_DIR keep their indices.
 # Usage: tools/make_data.sh [CITIES_DIR] [DATASET_DIR]   (defaults data/cities/plan1, data/ds-plan1)
@@ -57,4 +58,17 @@ city tr15 --seed 115 --size 600 --trajectory-km 1.2 --style irregular --scanner 
 city tr16 --seed 116 --size 600 --trajectory-km 1.2 --style hills     --scanner vlp16 --density 28 --max-range 70 --flight-angle 90
 # all sixteen training cities; its evaluation sets are ds-plan1's (0 va01, 1 suburban, 2 livox), the same builds
 dataset "${PLAN2_DATASET_DIR:-data/ds-plan2}" --train "$CITIES"/tr?? \
+  --test "$CITIES"/va01 "$CITIES"/ho_suburban_os128 "$CITIES"/ho_industrial_livox
+# plan 3: eight more training cities (tr17-tr24); three carry a solid-state scanner of their own (horizon, an
+# 81.7 x 25.1 degree field: neither the held-out livox nor the validation mid40)
+city tr17 --seed 117 --size 600 --trajectory-km 1.2 --style grid      --scanner horizon --density 10 --window 10
+city tr18 --seed 118 --size 600 --trajectory-km 1.2 --style hills     --scanner horizon --density 20 --difficulty hard --window 20
+city tr19 --seed 119 --size 600 --trajectory-km 1.2 --style irregular --scanner van32   --density 7  --difficulty hard --flight-angle 20
+city tr20 --seed 120 --size 600 --trajectory-km 1.2 --style parks     --scanner os64    --density 24 --window 0 --sensor-height 1.7
+city tr21 --seed 121 --size 600 --trajectory-km 1.2 --style river     --scanner hdl32   --density 13 --overlap 0.5 --max-range 90
+city tr22 --seed 122 --size 600 --trajectory-km 1.2 --style mixed     --scanner vlp16   --density 9  --difficulty hard --flight-angle 70
+city tr23 --seed 123 --size 600 --trajectory-km 1.2 --style grid      --scanner hdl32   --density 26 --window 15
+city tr24 --seed 124 --size 600 --trajectory-km 1.2 --style irregular --scanner horizon --density 16 --window 5 --difficulty hard
+# all twenty-four training cities, the same evaluation sets in the same order
+dataset "${PLAN3_DATASET_DIR:-data/ds-plan3}" --train "$CITIES"/tr?? \
   --test "$CITIES"/va01 "$CITIES"/ho_suburban_os128 "$CITIES"/ho_industrial_livox

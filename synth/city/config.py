@@ -94,6 +94,9 @@ SCANNER_PROFILES: dict[str, GroundParams] = {
     # Livox Mid-40 on a car roof: solid state, rosette in a narrow 38.4° cone facing forward, 90 m
     "mid40": GroundParams(pattern="solid_state", cone_deg=38.4, rays_per_frame=10_000, max_range_m=90.0,
                           sensor_height_m=2.2, elev_min_deg=-19.2, elev_max_deg=19.2),
+    # Livox Horizon on a car roof: solid state, an 81.7° wide and 25.1° tall field facing forward, 100 m
+    "horizon": GroundParams(pattern="solid_state", cone_deg=81.7, cone_vertical_deg=25.1, rays_per_frame=24_000,
+                            max_range_m=100.0, sensor_height_m=2.1, elev_min_deg=-12.55, elev_max_deg=12.55),
     # Hesai-like 32 beams on a mapping-van roof, tilted down (+5°…−40°), 60 m
     "van32": GroundParams(n_beams=32, elev_min_deg=-40.0, elev_max_deg=5.0, az_step_deg=0.2,
                           max_range_m=60.0, sensor_height_m=3.0),

@@ -6,7 +6,9 @@ Sensor (default: the ``vlp16`` profile of :data:`synth.city.config.SCANNER_PROFI
 ``elev_min_deg < −elev_max_deg``), ``az_step_deg`` azimuth steps (0.2°: 1800 per turn, 28 800 rays
 per frame), random azimuth phase per frame. ``pattern="solid_state"``: a Livox-like non-repetitive
 pattern: ``rays_per_frame`` rays in a cone of ``cone_deg`` around the heading, denser at the centre
-(off-axis angle uniform, a 2-D low-discrepancy sequence with a random offset per frame).
+(off-axis angle uniform, a 2-D low-discrepancy sequence with a random offset per frame); with
+``cone_vertical_deg`` set, the field is an ellipse ``cone_deg`` wide and ``cone_vertical_deg`` tall
+(a Livox Horizon's 81.7° × 25.1°).
 ``max_range_m`` (100 m) maximum and 1 m minimum range, N(0, 3 cm) range noise, carried
 ``sensor_height_m`` (2 m) above the terrain (backpack ≈ 1.6–2 m, car roof ≈ 2.3–3 m), level (no
 roll/pitch), x forward along the walking direction. Rays are cast with occlusion against the *ground
@@ -51,6 +53,7 @@ class GroundParams:
     az_step_deg: float = 0.2
     pattern: str = "rotating"
     cone_deg: float = 70.0
+    cone_vertical_deg: float | None = None
     rays_per_frame: int = 24_000
     max_range_m: float = 100.0
     min_range_m: float = 1.0
@@ -106,7 +109,11 @@ def solid_state_directions(p: GroundParams, rng: np.random.Generator) -> np.ndar
     v = (off[1] + i / g**2) % 1.0
     rho = math.radians(p.cone_deg) / 2 * u
     phi = 2 * np.pi * v
-    return np.stack([np.cos(rho), np.sin(rho) * np.cos(phi), np.sin(rho) * np.sin(phi)], axis=-1)
+    if p.cone_vertical_deg is None:
+        return np.stack([np.cos(rho), np.sin(rho) * np.cos(phi), np.sin(rho) * np.sin(phi)], axis=-1)
+    az = rho * np.cos(phi)  # elliptical field: azimuth and elevation scaled apart
+    el = rho * np.sin(phi) * (p.cone_vertical_deg / p.cone_deg)
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
 
 
 def _rot(yaw: np.ndarray) -> np.ndarray:
