@@ -123,9 +123,9 @@ def test_shipped_polar_card() -> None:
     sets = {"va01_heldout", "va02_heldout", "ho_suburban_os128_heldout", "ho_industrial_livox_heldout",
             "ho_large_suburban_os128_heldout"}
     assert sets <= set(card["metrics"])
-    # data plan 2: sixteen training cities, and no city the card reports figures for among them
+    # data plan 3: twenty-four training cities, and no city the card reports figures for among them
     trained = {name for name, c in card["training"]["cities"].items() if c["role"] == "train"}
-    assert trained == {f"tr{i:02d}" for i in range(1, 17)}
+    assert trained == {f"tr{i:02d}" for i in range(1, 25)}
     assert not trained & {card["metrics"][s]["eval_set"].split()[0] for s in sets}
     cal = Calibration.from_mapping(card["calibration"], "card")
     assert cal.max_density_ratio == card["calibration"]["max_density_ratio"]
