@@ -57,7 +57,7 @@ city tr14 --seed 114 --size 600 --trajectory-km 1.2 --style mixed     --scanner 
 city tr15 --seed 115 --size 600 --trajectory-km 1.2 --style irregular --scanner os64  --density 9  --difficulty hard --window 15
 city tr16 --seed 116 --size 600 --trajectory-km 1.2 --style hills     --scanner vlp16 --density 28 --max-range 70 --flight-angle 90
 # all sixteen training cities; its evaluation sets are ds-plan1's (0 va01, 1 suburban, 2 livox), the same builds
-dataset "${PLAN2_DATASET_DIR:-data/ds-plan2}" --train "$CITIES"/tr?? \
+dataset "${PLAN2_DATASET_DIR:-data/ds-plan2}" --train "$CITIES"/tr0? "$CITIES"/tr1[0-6] \
   --test "$CITIES"/va01 "$CITIES"/ho_suburban_os128 "$CITIES"/ho_industrial_livox
 # plan 3: eight more training cities (tr17-tr24); three carry a solid-state scanner of their own (horizon, an
 # 81.7 x 25.1 degree field: neither the held-out livox nor the validation mid40)
@@ -70,5 +70,5 @@ city tr22 --seed 122 --size 600 --trajectory-km 1.2 --style mixed     --scanner 
 city tr23 --seed 123 --size 600 --trajectory-km 1.2 --style grid      --scanner hdl32   --density 26 --window 15
 city tr24 --seed 124 --size 600 --trajectory-km 1.2 --style irregular --scanner horizon --density 16 --window 5 --difficulty hard
 # all twenty-four training cities, the same evaluation sets in the same order
-dataset "${PLAN3_DATASET_DIR:-data/ds-plan3}" --train "$CITIES"/tr?? \
+dataset "${PLAN3_DATASET_DIR:-data/ds-plan3}" --train "$CITIES"/tr0? "$CITIES"/tr1? "$CITIES"/tr2[0-4] \
   --test "$CITIES"/va01 "$CITIES"/ho_suburban_os128 "$CITIES"/ho_industrial_livox
