@@ -57,7 +57,7 @@ def config_or_none(command: str, build: Callable[[], ConfigT], options: Mapping[
 
 # ------------------------------------------------------------------------------------------ train
 
-NETWORK_PRESETS = ("paper", "small", "tiny", "polar", "polar_spectrum")
+NETWORK_PRESETS = ("paper", "small", "tiny", "polar", "polar_spectrum", "polar_rings8")
 """Names of ``model.network.config.CONFIGS`` (spelled out so that parsing the command line imports no torch)."""
 
 
@@ -168,6 +168,10 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
                              "held-out); --k is the older spelling")
     parser.add_argument("--er-k-grid", "--k-grid", dest="er_k_grid", default="5,10,20,30",
                         help="comma-separated candidates for --er-k auto")
+    parser.add_argument("--er-k-on", dest="er_k_on", action="append", default=[], metavar="DATA[:SET]",
+                        help="with --er-k auto: a validation set that chooses k (a data-set root, then a set index, "
+                             "'heldout' or 'within'; default heldout); repeat it for several, scored by their mean "
+                             "(default: the first within-city set of --data)")
     parser.add_argument("--aligned", action="store_true",
                         help="queries in the east/north frame of the data set (default: random seeded yaw)")
     parser.add_argument("--both", action="store_true", help="report unknown-heading and aligned queries")
@@ -193,8 +197,8 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
 
 
 # EvalConfig field -> the ``agloc eval`` option that sets it (the others are ``--<field with dashes>``)
-_EVAL_OPTION = {"er_k": "--er-k", "er_k_grid": "--er-k-grid", "rotate": "--aligned", "baselines": "--no-baselines",
-                "handcrafted": "--no-handcrafted", "outside_margin_m": "--outside-margin"}
+_EVAL_OPTION = {"er_k": "--er-k", "er_k_grid": "--er-k-grid", "er_k_on": "--er-k-on", "rotate": "--aligned",
+                "baselines": "--no-baselines", "handcrafted": "--no-handcrafted", "outside_margin_m": "--outside-margin"}
 
 
 def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
@@ -203,9 +207,9 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
     from model.evaluate import EvalConfig
 
     margin = {} if args.outside_margin is None else {"outside_margin_m": args.outside_margin}
-    return EvalConfig(eval_set=args.eval_set, er_k=args.er_k, er_k_grid=args.er_k_grid, rotate=not args.aligned,
-                      both=args.both, seed=args.seed, yaw_tta=args.yaw_tta, baselines=not args.no_baselines,
-                      handcrafted=not args.no_handcrafted, also_within=args.also_within,
+    return EvalConfig(eval_set=args.eval_set, er_k=args.er_k, er_k_grid=args.er_k_grid, er_k_on=tuple(args.er_k_on),
+                      rotate=not args.aligned, both=args.both, seed=args.seed, yaw_tta=args.yaw_tta,
+                      baselines=not args.no_baselines, handcrafted=not args.no_handcrafted, also_within=args.also_within,
                       write_card=args.write_card, rerank=args.rerank, **margin)
 
 

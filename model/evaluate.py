@@ -29,7 +29,8 @@ city's aerial submaps) and one embedder (a trained model or the hand-crafted bas
   their first true match: 1, ≤5, ≤10, ≤15, ≤20, ≤25, >25) for initial vs ER, as the paper's figures.
 
 :func:`run_full_eval` is the CLI (what it measures: an :class:`EvalConfig`, recorded in results.json; threads
-and device are run controls): k chosen on the within-city set (never the held-out city), the
+and device are run controls): k chosen on the sets ``er_k_on`` names (validation sets of any data sets,
+``agloc eval --er-k auto --er-k-on DATA:SET ...``), else on the within-city set (never the held-out city), the
 held-out city as the headline (unknown heading, and aligned with ``both``), the hand-crafted embedder
 on the same queries, the within-city set(s), the out-of-area tests (:func:`out_of_area_split`: the
 held-out city with half of its database indexed, scans from the other half; and, with the within-city
@@ -58,6 +59,7 @@ from pydantic import (
     ValidationInfo,
     ValidatorFunctionWrapHandler,
     field_validator,
+    model_validator,
 )
 from pydantic_core import PydanticCustomError
 
@@ -142,10 +144,14 @@ class EvalConfig(BaseModel):
         "'within' (the first within-city set) or a set index (a digit string is read as one)")
     er_k: Literal["auto"] | Annotated[int, Field(ge=1)] = Field(
         "auto", description="ER neighbourhood size k (database submaps), or 'auto': the best of er_k_grid on the "
-        "first within-city set (never the held-out city)")
+        "sets of er_k_on, else on the first within-city set (never the held-out city)")
     er_k_grid: tuple[Annotated[int, Field(ge=1)], ...] = Field(
         (5, 10, 20, 30), min_length=1, description="candidate k for er_k='auto' (database submaps; a "
         "comma-separated string is accepted)")
+    er_k_on: tuple[str, ...] = Field(
+        (), description="with er_k='auto': the validation sets that choose k, each 'DATA[:SET]' (a data-set root, "
+        "then a set index, 'heldout' or 'within'; default 'heldout'), scored by the mean of select_k's criterion "
+        "over them; empty: the first within-city set of the evaluated data set")
     rotate: bool = Field(True, description="queries rotated about z by seeded random yaws (unknown heading); "
                          "False: left in the data set's east/north frame (aligned)")
     both: bool = Field(False, description="the held-out set with unknown heading and aligned (the k choice and "
@@ -191,6 +197,13 @@ class EvalConfig(BaseModel):
     def _grid_from_text(cls, v: Any) -> Any:
         """Accept ``"5,10,20"`` (the CLI's spelling) as well as a sequence."""
         return [x.strip() for x in v.split(",") if x.strip()] if isinstance(v, str) else v
+
+    @model_validator(mode="after")
+    def _k_sets_need_auto(self) -> EvalConfig:
+        """``er_k_on`` names the sets that choose k, so it goes with ``er_k='auto'`` only."""
+        if self.er_k_on and self.er_k != "auto":
+            raise ValueError("the sets that choose ER's k (er_k_on, --er-k-on) need er_k 'auto' (--er-k auto)")
+        return self
 
     def recorded(self) -> dict[str, Any]:
         """The ``config`` block of ``results.json``: ``{"format": EVAL_CONFIG_FORMAT, **fields}`` (JSON types)."""
@@ -833,20 +846,25 @@ def area_test_text(area: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def select_k(embedder: Any, data_root: str | Path, ks: list[int], *, eval_set: str | int = "within",
-             rotate_queries: bool = True, seed: int = 0, cache: dict[Any, Any] | None = None,
-             yaw_tta: int = 1) -> tuple[int, list[dict]]:
-    """Choose ER's k on a within-city set (never the held-out city): the k maximising AR@1 + mAP of
-    single-query ER (the service's re-ranker); returns ``(k, table)``."""
+def select_k(embedder: Any, sets: list[tuple[str | Path, int]], ks: list[int], *, rotate_queries: bool = True,
+             seed: int = 0, cache: dict[Any, Any] | None = None, yaw_tta: int = 1) -> tuple[int, list[dict]]:
+    """Choose ER's k on validation sets (never a held-out city), ``sets`` as ``(data-set root, set index)``:
+    the k of ``ks`` with the highest mean over the sets of AR@1 + mAP of single-query ER (the service's
+    re-ranker), the smaller k on a tie; returns ``(k, table)``, a row per k: ``{"k", "score", "sets": [{"data",
+    "eval_set", "initial", "er_single", "er_joint"}]}`` (AR@1, AR@5, mAP as fractions)."""
+    cache = {} if cache is None else cache
     table = []
     for k in ks:
-        r = evaluate(embedder, data_root, eval_set=eval_set, k=k, rotate_queries=rotate_queries, seed=seed,
-                     baselines=False, cache=cache, plots=False, yaw_tta=yaw_tta)
-        row = {"k": k, "eval_set": r["eval_set_name"]}
-        for m in ("initial", "er_single", "er_joint"):
-            row[m] = {x: round(r["methods"][m][x], 4) for x in ("AR@1", "AR@5", "mAP")}
+        row: dict[str, Any] = {"k": k, "sets": []}
+        for root, idx in sets:
+            r = evaluate(embedder, root, eval_set=idx, k=k, rotate_queries=rotate_queries, seed=seed,
+                         baselines=False, cache=cache, plots=False, yaw_tta=yaw_tta)
+            row["sets"].append({"data": str(root), "eval_set": r["eval_set_name"]} | {
+                m: {x: round(r["methods"][m][x], 4) for x in ("AR@1", "AR@5", "mAP")}
+                for m in ("initial", "er_single", "er_joint")})
+        row["score"] = round(float(np.mean([t["er_single"]["AR@1"] + t["er_single"]["mAP"] for t in row["sets"]])), 4)
         table.append(row)
-    best = max(table, key=lambda t: (t["er_single"]["AR@1"] + t["er_single"]["mAP"], -t["k"]))
+    best = max(table, key=lambda t: (t["score"], -t["k"]))
     return int(best["k"]), table
 
 
@@ -990,9 +1008,9 @@ def resolve_sets(data_root: str | Path, config: EvalConfig) -> tuple[Campus3D, i
         raise ConfigDataError("eval_set", str(exc)) from None
     names = set_names(data_root, n)
     within = [i for i, nm in enumerate(names) if "within-city" in nm and i != test_idx]
-    if config.er_k == "auto" and not within:
+    if config.er_k == "auto" and not within and not config.er_k_on:
         raise ConfigDataError("er_k", "'auto' needs a within-city evaluation set besides the held-out one "
-                              "(give k)")
+                              "(give k, or the sets that choose it)")
     return ds, test_idx, names, within
 
 
@@ -1003,6 +1021,7 @@ def _full_eval(model: str, data_root: str | Path, out: Path, config: EvalConfig,
 
     c = config
     ds, test_idx, names, within = resolve_sets(data_root, c)
+    k_on = k_sets(data_root, c, within) if c.er_k == "auto" else []
     cache: dict[Any, Any] = {("ds", str(data_root)): ds}
     emb = load_any(model, device=device)
     out.mkdir(parents=True, exist_ok=True)
@@ -1011,8 +1030,7 @@ def _full_eval(model: str, data_root: str | Path, out: Path, config: EvalConfig,
                                "yaw_tta": c.yaw_tta}
     t_all = time.time()
     if c.er_k == "auto":
-        summary["k_selection"] = _select_k_on_within(emb, data_root, names, within, list(c.er_k_grid), c.rotate,
-                                                     c.seed, cache, c.yaw_tta)
+        summary["k_selection"] = _select_k(emb, k_on, list(c.er_k_grid), c.rotate, c.seed, cache, c.yaw_tta)
         k_val = summary["k_selection"]["k"]
     else:
         k_val = int(c.er_k)
@@ -1059,20 +1077,38 @@ def pipeline_rerank(config: EvalConfig, embedder: Any) -> str:
     return str(card) if card in RERANKERS else RERANK_ER
 
 
-def _select_k_on_within(emb: Any, data_root: str | Path, names: list[str], within: list[int],
-                        k_grid: list[int] | None, rotate: bool, seed: int, cache: dict[Any, Any],
-                        yaw_tta: int = 1) -> dict[str, Any]:
-    """``--er-k auto``: the ER ``k`` chosen on the first within-city set (never the held-out city); prints
-    the grid and returns the summary's ``k_selection`` (set, criterion, ``k``, table)."""
-    if not within:
-        raise ValueError("--er-k auto needs a within-city evaluation set (pass --er-k)")
-    k_val, k_table = select_k(emb, data_root, k_grid or [5, 10, 20, 30], eval_set=within[0],
-                              rotate_queries=rotate, seed=seed, cache=cache, yaw_tta=yaw_tta)
-    print(f"k chosen on {names[within[0]]}: {k_val}")
+def k_sets(data_root: str | Path, config: EvalConfig, within: list[int]) -> list[tuple[str | Path, int]]:
+    """The ``(data-set root, set index)`` pairs that choose ER's k for ``config.er_k='auto'``: ``config.er_k_on``
+    (each ``DATA[:SET]``), else the first within-city set of ``data_root``; :class:`ConfigDataError` naming
+    ``er_k_on`` for a root that is no data set or a set it lacks."""
+    if not config.er_k_on:
+        return [(data_root, within[0])]
+    pairs: list[tuple[str | Path, int]] = []
+    for spec in config.er_k_on:
+        root, _, which = spec.rpartition(":")
+        if not root or not (which.isdigit() or which in ("heldout", "within", *EVAL_SET_ALIASES)):
+            root, which = spec, "heldout"
+        try:
+            n_sets = len(Campus3D(root).eval_sets)
+            pairs.append((root, resolve_eval_set(root, EVAL_SET_ALIASES.get(which, which), n_sets)))
+        except (ValueError, OSError) as exc:
+            raise ConfigDataError("er_k_on", f"{spec}: {exc}") from None
+    return pairs
+
+
+def _select_k(emb: Any, sets: list[tuple[str | Path, int]], k_grid: list[int], rotate: bool, seed: int,
+              cache: dict[Any, Any], yaw_tta: int = 1) -> dict[str, Any]:
+    """``--er-k auto``: the ER ``k`` chosen on ``sets`` (:func:`select_k`); prints the grid and returns the
+    summary's ``k_selection`` (``set``: the sets' names joined by "; ", criterion, ``k``, table)."""
+    k_val, k_table = select_k(emb, sets, k_grid, rotate_queries=rotate, seed=seed, cache=cache, yaw_tta=yaw_tta)
+    names = "; ".join(t["eval_set"] for t in k_table[0]["sets"])
+    print(f"k chosen on {names}: {k_val}")
     for row in k_table:
-        print(f"  k={row['k']:>3}: " + "  ".join(f"{m} AR@1 {100 * row[m]['AR@1']:.1f} mAP {100 * row[m]['mAP']:.1f}"
-                                                for m in ("initial", "er_single", "er_joint")))
-    return {"set": names[within[0]], "criterion": "max AR@1 + mAP of single-query ER", "k": k_val, "table": k_table}
+        print(f"  k={row['k']:>3}: score {100 * row['score']:.1f}  " + "  ".join(
+            f"[{t['eval_set']}] " + " ".join(f"{m} AR@1 {100 * t[m]['AR@1']:.1f} mAP {100 * t[m]['mAP']:.1f}"
+                                            for m in ("initial", "er_single", "er_joint")) for t in row["sets"]))
+    return {"set": names, "criterion": "max mean over the sets of AR@1 + mAP of single-query ER", "k": k_val,
+            "table": k_table}
 
 
 def _heldout_runs(emb: Any, data_root: str | Path, set_name: str, test_idx: int, k_val: int, variants: list[bool],
@@ -1179,6 +1215,8 @@ def _write_card_metrics(model: str, runs: dict[str, Any], summary: dict[str, Any
     kept = {key: v for key, v in (card.get("calibration") or {}).items() if key in CARD_POSE_KEYS}
     card["calibration"] = summary["calibration"] | kept  # the registration's thresholds are agloc eval-pose's
     if "k_selection" in summary:
-        card["er_k"] = {"k": summary["k"], "chosen_on": summary["k_selection"]["set"]}
+        sel = summary["k_selection"]
+        card["er_k"] = {"k": summary["k"], "chosen_on": sel["set"], "criterion": sel["criterion"],
+                        "scores": {str(t["k"]): t["score"] for t in sel["table"]}}
     card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
     print(f"wrote metrics and calibration into {card_path}")

@@ -146,7 +146,7 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    network: str = Field("small", description="network preset (model.network.config.CONFIGS: paper, small, tiny, polar, polar_spectrum)")
+    network: str = Field("small", description="network preset (model.network.config.CONFIGS: paper, small, tiny, polar, polar_spectrum, polar_rings8)")
     epochs: int = Field(10, ge=1, description="epochs of the schedule (learning-rate decay and SSL teacher warm-up)")
     max_steps_per_epoch: int | None = Field(None, ge=1, description="cap on steps per epoch (None: one pass over "
                                             "the ground queries with an aerial positive)")

@@ -286,6 +286,9 @@ def test_run_full_eval_writes_card(tiny_root: Path, tmp_path: Path) -> None:
     # the card's re-ranker was the pipeline's and is recorded again; the registration's thresholds are kept
     assert cal["rerank"] == s["rerank"] == s["runs"]["heldout_unknown_heading"]["rerank"] == "none"
     assert cal["pose"] == pose and cal["radius_m_90"] != 1.0
+    scores = {str(t["k"]): t["score"] for t in s["k_selection"]["table"]}
+    assert card["er_k"] == {"k": s["k"], "chosen_on": s["k_selection"]["set"], "criterion": s["k_selection"]["criterion"],
+                            "scores": scores} and set(scores) == {"3", "5"}
     assert "heldout_unknown_heading" in card["metrics"] and "out_of_area" in s
     # the out-of-area test: calibrated on the held-out city, measured on its split and the other city
     area = s["out_of_area"]
@@ -357,6 +360,35 @@ def _eval_args(*argv: str) -> object:
     return p.parse_args(["small", "--data", "DATA", "--out", "OUT", *argv])
 
 
+def test_select_k_scores_the_mean_over_its_sets(tiny_root: Path) -> None:
+    from model.evaluate import select_k
+    from model.handcrafted import HandcraftedEmbedder
+
+    emb, cache, ks = HandcraftedEmbedder(), {}, [2, 3, 5]
+    k, table = select_k(emb, [(tiny_root, 0), (tiny_root, 1)], ks, seed=1, cache=cache)
+    alone = [select_k(emb, [(tiny_root, i)], ks, seed=1, cache=cache)[1] for i in (0, 1)]
+    for row, r0, r1 in zip(table, *alone, strict=True):
+        assert row["k"] == r0["k"] == r1["k"] and row["sets"] == r0["sets"] + r1["sets"]
+        assert [t["eval_set"] for t in row["sets"]] == ["tiny (within-city: traj1)", "held (held-out city)"]
+        for one in (r0, r1):  # one set's score is its single-query ER AR@1 + mAP; two sets' is their mean
+            er = one["sets"][0]["er_single"]
+            assert one["score"] == pytest.approx(er["AR@1"] + er["mAP"], abs=1e-4)
+        assert row["score"] == pytest.approx((r0["score"] + r1["score"]) / 2, abs=1e-4)
+    best = max(t["score"] for t in table)
+    assert k == min(t["k"] for t in table if t["score"] == best)  # the highest mean; the smaller k on a tie
+
+
+def test_eval_chooses_k_on_the_sets_it_is_given(tiny_root: Path, tmp_path: Path) -> None:
+    from model.evaluate import EvalConfig, run_full_eval
+
+    config = EvalConfig(er_k="auto", er_k_grid=(2, 5), er_k_on=(f"{tiny_root}:within", str(tiny_root)),
+                        baselines=False, handcrafted=False)
+    s = run_full_eval("scancontext", tiny_root, tmp_path / "ev", config, threads=1)
+    sel = s["k_selection"]
+    assert sel["set"] == "tiny (within-city: traj1); held (held-out city)" and s["k"] == sel["k"] in (2, 5)
+    assert [len(t["sets"]) for t in sel["table"]] == [2, 2]
+
+
 def test_eval_cli_builds_the_api_config() -> None:
     from model.commands import eval_config_from_args
     from model.evaluate import EvalConfig
@@ -368,6 +400,8 @@ def test_eval_cli_builds_the_api_config() -> None:
     want = EvalConfig(eval_set=2, er_k=10, er_k_grid=(3, 7), rotate=False, both=True, seed=4, yaw_tta=8,
                       baselines=False, handcrafted=False, also_within=True, outside_margin_m=120.0, write_card=True)
     assert eval_config_from_args(args) == want
+    on = eval_config_from_args(_eval_args("--er-k-on", "data/a:0", "--er-k-on", "data/b"))
+    assert on == EvalConfig(er_k="auto", er_k_on=("data/a:0", "data/b"))
     for bad in (["--threads", "0"], ["--seed", "x"], ["--yaw-tta", "two"]):  # argparse rejects these itself
         with pytest.raises(SystemExit):
             _eval_args(*bad)
@@ -384,12 +418,16 @@ def test_eval_cli_builds_the_api_config() -> None:
     # these fit the config but not the data set: run_full_eval refuses them before writing anything
     (["--eval-set", "9"], "--eval-set: evaluation set 9 does not exist (2 sets)"),
     (["--eval-set", "within", "--k", "auto"], "--er-k: 'auto' needs a within-city evaluation set"),
+    (["--er-k", "5", "--er-k-on", "{data}:0"], "the sets that choose ER's k (er_k_on, --er-k-on) need er_k 'auto'"),
+    (["--er-k-on", "{data}:5"], "--er-k-on: {data}:5: evaluation set 5 does not exist (2 sets)"),
+    (["--er-k-on", "{data}/none:0"], "--er-k-on: {data}/none:0: {data}/none: no such data-set folder"),
 ])
 def test_eval_cli_rejects_invalid_options(argv: list[str], message: str, tiny_root: Path, tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
     from model.commands import run_eval
 
-    args = _eval_args(*argv)
+    args = _eval_args(*(a.format(data=tiny_root) for a in argv))
+    message = message.format(data=tiny_root)
     args.data, args.out = str(tiny_root), str(tmp_path / "ev")
     before = torch.get_num_threads()
     args.threads = 1 if before != 1 else 2

@@ -44,7 +44,7 @@ def test_occupancy_cells_and_channels() -> None:
     assert float(occ.sum()) == 3.0
 
 
-@pytest.mark.parametrize("name", ["polar", "polar_spectrum"])
+@pytest.mark.parametrize("name", ["polar", "polar_spectrum", "polar_rings8"])
 def test_descriptor_is_heading_invariant(name: str) -> None:
     cfg = get_config(name)
     torch.manual_seed(0)
@@ -61,6 +61,22 @@ def test_descriptor_is_heading_invariant(name: str) -> None:
             assert torch.allclose(d, dk, atol=1e-4), k
         other = net(_cloud(2))
         assert float((d * other).sum()) < float((d * net(_rotated(p, 2 * math.pi * 4 / 64))).sum())
+
+
+def test_ring_pools_keep_rings_for_the_sector_pooling() -> None:
+    every, two = PolarConfig(), PolarConfig(ring_pools=2)
+    assert (every.out_rings, every.out_sectors, two.out_rings, two.out_sectors) == (4, 16, 8, 16)
+    assert [two.pool_size(i) for i in (1, 2, 3)] == [(2, 1), (2, 2), (1, 2)]
+    assert [every.pool_size(i) for i in (1, 2, 3)] == [(2, 1), (2, 2), (2, 2)]
+    net = PolarNetwork(two, 64).eval()
+    with torch.inference_mode():
+        h = net.features(polar_occupancy(_cloud(3), two))
+    assert h.shape == (1, 128, 8, 16) and net.head.in_features == 2 * 128 * 8
+    for bad in (4, -1):
+        with pytest.raises(ValueError, match="ring_pools"):
+            PolarConfig(ring_pools=bad)
+    with pytest.raises(ValueError, match="must divide by 4"):
+        PolarConfig(rings=6, ring_pools=2)
 
 
 def test_sector_pooling_values_and_order() -> None:

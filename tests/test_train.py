@@ -313,7 +313,7 @@ def test_cli_rejects_invalid_options(argv: list[str], message: str, capsys: pyte
     ("val_database", 0, "greater than or equal to 1"),
     ("max_steps_per_epoch", 0, "greater than or equal to 1"),
     ("epochs", 2.5, "fractional part"),
-    ("network", "huge", "unknown network preset 'huge'; known: paper, polar, polar_spectrum, small, tiny"),
+    ("network", "huge", "unknown network preset 'huge'; known: paper, polar, polar_rings8, polar_spectrum, small, tiny"),
     ("global_loss", "arcface", "'triplet' or 'ms'"),
     ("augmentation", {"dropout_max": 1.0}, "less than 1"),
     ("augmentation", {"jiter_sigma": 0.0}, "Extra inputs are not permitted"),

@@ -210,11 +210,22 @@ POLAR_SPECTRUM = dataclasses.replace(
     },
 )
 
-CONFIGS: dict[str, NetworkConfig] = {c.name: c for c in (PAPER, SMALL, TINY, POLAR, POLAR_SPECTRUM)}
+POLAR_RINGS8 = dataclasses.replace(
+    POLAR,
+    name="polar_rings8",
+    polar=PolarConfig(ring_pools=2),
+    notes={
+        "sizing": "polar's grid and convolutions; the rings halved by the first two poolings only, so 8 rings of "
+        "6.25 m (not 4 of 12.5 m) reach the sector pooling, a head 2,048 -> 256; 0.77 M parameters "
+        "(model.network.polar)"
+    },
+)
+
+CONFIGS: dict[str, NetworkConfig] = {c.name: c for c in (PAPER, SMALL, TINY, POLAR, POLAR_SPECTRUM, POLAR_RINGS8)}
 
 
 def get_config(name: str) -> NetworkConfig:
-    """The named preset (``paper``, ``small``, ``tiny``, ``polar``, ``polar_spectrum``); raises ``KeyError`` listing the names."""
+    """The named preset (``paper``, ``small``, ``tiny``, ``polar``, ``polar_spectrum``, ``polar_rings8``); raises ``KeyError`` listing the names."""
     try:
         return CONFIGS[name]
     except KeyError:

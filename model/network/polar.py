@@ -9,8 +9,8 @@ around its centre:
    the ``[-1, 1]`` submap, 50 m); channel ``c`` is 1 where some point stands at least ``heights_m[c]`` above
    the submap's ground (occupancy, not counts, so the scanner's density does not matter).
 2. **Features**: 3 x 3 convolutions, circular along the sectors and zero-padded along the rings, each with
-   BatchNorm and ReLU; max-pooling halves the rings after every stage but the last and, from the second
-   stage on, the sectors too. A rotation of the submap about its centre by ``k`` sectors shifts the
+   BatchNorm and ReLU; max-pooling halves the rings after every stage but the last (or the first
+   ``ring_pools`` of them) and, from the second stage on, the sectors too. A rotation of the submap about its centre by ``k`` sectors shifts the
    features circularly along the sectors (exactly for ``k`` a multiple of the total sector pooling, about
    so in between).
 3. **Heading invariance** (:func:`pool_sectors`): per ring and channel, the maximum and the mean over the
@@ -48,6 +48,9 @@ class PolarConfig:
     """Output channels of the convolution stages."""
     head_convs: int = 1
     """Extra convolutions of the last stage's width after the last stage."""
+    ring_pools: int | None = None
+    """How many of the poolings between stages halve the rings (the first ones); None: all of them. Fewer keep
+    more rings, a finer radial layout, to the sector pooling (``out_rings``)."""
     sector_pooling: str = "max_mean"
     """How the last features become invariant to a circular shift along the sectors: ``max_mean`` (the maximum
     and the mean over the sectors) or ``spectrum`` (the maximum and the magnitudes of the discrete Fourier
@@ -55,18 +58,30 @@ class PolarConfig:
 
     def __post_init__(self) -> None:
         pools = len(self.channels) - 1
-        if self.rings % (2**pools) or self.sectors % (2 ** max(0, pools - 1)):
-            raise ValueError(f"rings ({self.rings}) must divide by {2**pools} and sectors ({self.sectors}) by "
-                             f"{2 ** max(0, pools - 1)} for {len(self.channels)} stages")
+        if self.ring_pools is not None and not 0 <= self.ring_pools <= pools:
+            raise ValueError(f"ring_pools ({self.ring_pools}) must lie in 0..{pools} for {len(self.channels)} stages")
+        if self.rings % (2**self.halved_rings) or self.sectors % (2 ** max(0, pools - 1)):
+            raise ValueError(f"rings ({self.rings}) must divide by {2**self.halved_rings} and sectors "
+                             f"({self.sectors}) by {2 ** max(0, pools - 1)} for {len(self.channels)} stages")
         if list(self.heights_m) != sorted(self.heights_m) or not self.heights_m:
             raise ValueError("heights_m must be a non-empty increasing sequence")
         if self.sector_pooling not in SECTOR_POOLINGS:
             raise ValueError(f"sector_pooling must be one of {SECTOR_POOLINGS}, not {self.sector_pooling!r}")
 
     @property
+    def halved_rings(self) -> int:
+        """Poolings that halve the rings: ``ring_pools``, else every one between the stages."""
+        return len(self.channels) - 1 if self.ring_pools is None else self.ring_pools
+
+    def pool_size(self, stage: int) -> tuple[int, int]:
+        """``(rings, sectors)`` factor of the max-pooling before ``stage`` (1 ..): the rings halve for the first
+        :attr:`halved_rings`, the sectors from the second on."""
+        return (2 if stage <= self.halved_rings else 1), (1 if stage == 1 else 2)
+
+    @property
     def out_rings(self) -> int:
         """Rings left after pooling."""
-        return self.rings // 2 ** (len(self.channels) - 1)
+        return self.rings // 2**self.halved_rings
 
     @property
     def out_sectors(self) -> int:
@@ -138,7 +153,7 @@ class PolarNetwork(nn.Module):
         c_in = len(cfg.heights_m)
         for i, c_out in enumerate(cfg.channels):
             if i:
-                layers.append(nn.MaxPool2d((2, 1) if i == 1 else (2, 2)))
+                layers.append(nn.MaxPool2d(cfg.pool_size(i)))
             layers.append(CircularConv(c_in, c_out))
             c_in = c_out
         layers.extend(CircularConv(c_in, c_in) for _ in range(cfg.head_convs))
