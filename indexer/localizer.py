@@ -189,9 +189,10 @@ class Localizer:
         return int(self._config(top_k, rerank, er_k).er_k or 1)
 
     def _config(self, top_k: int, rerank: str | None, er_k: int | None, verify: bool = QueryConfig.verify,
-                verify_top: int = QueryConfig.verify_top, yaw_tta: int = QueryConfig.yaw_tta) -> QueryConfig:
+                verify_top: int = QueryConfig.verify_top, yaw_tta: int = QueryConfig.yaw_tta,
+                joint: bool = False) -> QueryConfig:
         return self.pipeline.resolve(top_k=int(top_k), rerank=rerank, er_k=er_k, verify=bool(verify),
-                                     verify_top=int(verify_top), yaw_tta=int(yaw_tta))
+                                     verify_top=int(verify_top), yaw_tta=int(yaw_tta), joint=joint)
 
     def localize(self, cloud: Any, *, top_k: int = QueryConfig.top_k, rerank: str | None = QueryConfig.rerank,
                  er_k: int | None = None, prior: GeoPrior | None = None, name: str = "query",
@@ -215,7 +216,7 @@ class Localizer:
         """Localise several scans; ER re-ranks them jointly (S = all queries ∪ database) over each scan's
         shortlist from the store's search. Each result's timing_ms holds its own preprocess time and an
         equal share of the batch's other stages. A bad scan raises InvalidPointCloud naming it."""
-        cfg = self._config(top_k, rerank, er_k, verify, verify_top, yaw_tta)
+        cfg = self._config(top_k, rerank, er_k, verify, verify_top, yaw_tta, joint=True)
         names = list(names) if names is not None else [f"query {i}" for i in range(len(clouds))]
         queries = [Query(xyz=c.xyz, name=n) for c, n in zip(clouds, names, strict=True)]
         return [self._result(r, add_to_total=False) for r in self.pipeline.run_batch(queries, cfg, prior)]

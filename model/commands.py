@@ -168,6 +168,9 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
                              "held-out); --k is the older spelling")
     parser.add_argument("--er-k-grid", "--k-grid", dest="er_k_grid", default="5,10,20,30",
                         help="comma-separated candidates for --er-k auto")
+    parser.add_argument("--er-k-joint", dest="er_k_joint", type=int, default=None, metavar="K",
+                        help="ER's k of joint ER, the batch endpoint's (default: chosen apart from --er-k on the same "
+                             "sets with --er-k auto, else --er-k); --write-card records it as calibration.joint_er_k")
     parser.add_argument("--er-k-on", dest="er_k_on", action="append", default=[], metavar="DATA[:SET]",
                         help="with --er-k auto: a validation set that chooses k (a data-set root, then a set index, "
                              "'heldout' or 'within'; default heldout); repeat it for several, scored by their mean "
@@ -208,7 +211,8 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
 
     margin = {} if args.outside_margin is None else {"outside_margin_m": args.outside_margin}
     return EvalConfig(eval_set=args.eval_set, er_k=args.er_k, er_k_grid=args.er_k_grid, er_k_on=tuple(args.er_k_on),
-                      rotate=not args.aligned, both=args.both, seed=args.seed, yaw_tta=args.yaw_tta,
+                      er_k_joint=args.er_k_joint, rotate=not args.aligned, both=args.both, seed=args.seed,
+                      yaw_tta=args.yaw_tta,
                       baselines=not args.no_baselines, handcrafted=not args.no_handcrafted, also_within=args.also_within,
                       write_card=args.write_card, rerank=args.rerank, **margin)
 

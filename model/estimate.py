@@ -203,7 +203,9 @@ class Calibration:
     confidence at half of ``low_confidence`` (None: no out-of-area test). density_k: the ratio's k.
     source: where these came from. pose: the registration's :class:`PoseCalibration` (key ``calibration.pose``).
     rerank: the re-ranker these were measured with, which the pipeline runs when a query names none (key
-    ``calibration.rerank``; None: Expanded Reciprocal).
+    ``calibration.rerank``; None: Expanded Reciprocal). joint_er_k: ER's k of joint re-ranking over a batch, which
+    the eval chooses apart from the single-query k (key ``calibration.joint_er_k``; None: the database's
+    ``default_k``, as for one query).
     """
 
     radius_m_90: float = POSITIVE_RADIUS_M
@@ -214,6 +216,7 @@ class Calibration:
     source: str = "default"
     pose: PoseCalibration = field(default_factory=PoseCalibration)
     rerank: str | None = None
+    joint_er_k: int | None = None
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any] | None, source: str) -> Calibration | None:
@@ -229,6 +232,7 @@ class Calibration:
             source=source,
             pose=PoseCalibration.from_mapping(data.get("pose"), source),
             rerank=None if data.get("rerank") is None else str(data["rerank"]),
+            joint_er_k=None if data.get("joint_er_k") is None else int(data["joint_er_k"]),
         )
 
     @classmethod

@@ -12,7 +12,7 @@ city's aerial submaps) and one embedder (a trained model or the hand-crafted bas
   :class:`model.pipeline.Pipeline` over an :class:`model.pipeline.InMemoryDatabase`, the code
   ``/localize`` runs: the ``shortlist`` = 100 nearest by cosine re-ranked by d_final, the rest
   after them in the initial order), ``er_joint`` (joint ER over all test queries, S = Q ∪ D, computed
-  from scratch: what the paper and the batch endpoint do) and the baselines ``kr`` (k-reciprocal, k1 20, k2 6, lambda 0.3), ``alpha_qe`` (k 2, alpha 3),
+  from scratch at its own k, ``joint_k``: what the paper and the batch endpoint do) and the baselines ``kr`` (k-reciprocal, k1 20, k2 6, lambda 0.3), ``alpha_qe`` (k 2, alpha 3),
   ``superglobal`` (M 400, K 9, beta 0.15) and ``ecn`` (t 3, q 8);
 * metrics (:mod:`model.metrics`): AR@1, AR@5, AR@10, AR@25, AR@1% and mAP with true matches within
   100 m, AR@1 within 25 m and 50 m, the AR@N curve N = 1..25;
@@ -29,7 +29,7 @@ city's aerial submaps) and one embedder (a trained model or the hand-crafted bas
   their first true match: 1, ≤5, ≤10, ≤15, ≤20, ≤25, >25) for initial vs ER, as the paper's figures.
 
 :func:`run_full_eval` is the CLI (what it measures: an :class:`EvalConfig`, recorded in results.json; threads
-and device are run controls): k chosen on the sets ``er_k_on`` names (validation sets of any data sets,
+and device are run controls): k (single-query ER's, and apart from it joint ER's) chosen on the sets ``er_k_on`` names (validation sets of any data sets,
 ``agloc eval --er-k auto --er-k-on DATA:SET ...``), else on the within-city set (never the held-out city), the
 held-out city as the headline (unknown heading, and aligned with ``both``), the hand-crafted embedder
 on the same queries, the within-city set(s), the out-of-area tests (:func:`out_of_area_split`: the
@@ -148,6 +148,9 @@ class EvalConfig(BaseModel):
     er_k_grid: tuple[Annotated[int, Field(ge=1)], ...] = Field(
         (5, 10, 20, 30), min_length=1, description="candidate k for er_k='auto' (database submaps; a "
         "comma-separated string is accepted)")
+    er_k_joint: Annotated[int, Field(ge=1)] | None = Field(
+        None, description="ER's k of joint ER (the batch endpoint, recorded as calibration.joint_er_k with "
+        "write_card); None: chosen apart from er_k on the same sets with er_k='auto', else er_k")
     er_k_on: tuple[str, ...] = Field(
         (), description="with er_k='auto': the validation sets that choose k, each 'DATA[:SET]' (a data-set root, "
         "then a set index, 'heldout' or 'within'; default 'heldout'), scored by the mean of select_k's criterion "
@@ -314,10 +317,11 @@ def er_single_distances(fq: np.ndarray, fd: np.ndarray, k: int, shortlist: int =
 
 
 def method_distances(fq: np.ndarray, fd: np.ndarray, k: int, *, baselines: bool = True, shortlist: int = SHORTLIST,
-                     graph: Any = None, centers: np.ndarray | None = None, rerank: str = RERANK_ER
-                     ) -> tuple[dict[str, np.ndarray], dict[str, float], list[Answer]]:
+                     graph: Any = None, centers: np.ndarray | None = None, rerank: str = RERANK_ER,
+                     joint_k: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, float], list[Answer]]:
     """``{method: (Q, M) distances}``, ``{method: seconds}`` for every ranking of the module docstring,
-    and the pipeline's single-query answers under ``rerank`` (database centres ``centers (M, 2)`` metres)."""
+    and the pipeline's single-query answers under ``rerank`` (database centres ``centers (M, 2)`` metres).
+    ``k``: ER's k of single-query ER; ``joint_k``: of joint ER (None: ``k``)."""
     from model.rerank import expanded_reciprocal
 
     fq, fd = _normalise(fq), _normalise(fd)
@@ -338,7 +342,7 @@ def method_distances(fq: np.ndarray, fd: np.ndarray, k: int, *, baselines: bool 
     timed("er_single", single)
     # ER entry 1 from scratch (the paper's protocol); the batch endpoint's joint stage
     # (model.pipeline.joint_distances, entry 2 on the graph) agrees to ~1e-7, which flips near-ties
-    timed("er_joint", lambda: expanded_reciprocal(fq, fd, int(k)))
+    timed("er_joint", lambda: expanded_reciprocal(fq, fd, int(joint_k or k)))
     if baselines:
         from model.rerank import baselines as bl
 
@@ -635,9 +639,11 @@ def evaluate(
     tag: str | None = None,
     yaw_tta: int = 1,
     rerank: str = RERANK_ER,
+    joint_k: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``embedder`` on one evaluation set; returns the results dict (see the module docstring).
     ``rerank``: the pipeline's re-ranker, whose answers give the position estimate and its confidences.
+    ``k``: ER's k of single-query ER (and of every answer of the pipeline); ``joint_k``: of joint ER (None: ``k``).
 
     ``cache``: a dict reused across calls (loaded sets, database descriptors and graphs per embedder).
     Writes ``<tag>.json``, ``<tag>_recall_curve.png`` and ``<tag>_recall_map.png`` into ``out_dir``.
@@ -655,7 +661,7 @@ def evaluate(
     t_q = time.time() - t0
     graph = _database_graph(embedder, data, fd, k, cache)
     dists, secs, answers = method_distances(fq, fd, k, baselines=baselines, shortlist=shortlist, graph=graph,
-                                            centers=data.d_xy, rerank=rerank)
+                                            centers=data.d_xy, rerank=rerank, joint_k=joint_k)
     methods = {m: rank_metrics(d, data.q_xy, data.d_xy) for m, d in dists.items()}
     est = answer_estimates(answers, data.d_xy, data.q_xy)
     est_init = position_estimates(dists["initial"], data.d_xy, data.q_xy, shortlist=shortlist)
@@ -668,6 +674,7 @@ def evaluate(
         "eval_set_name": data.name,
         "heading": "unknown (random seeded yaw)" if rotate_queries else "aligned (east/north frame)",
         "rotate_queries": bool(rotate_queries), "seed": int(seed), "yaw_tta": int(yaw_tta), "k": int(k),
+        "joint_k": int(joint_k or k),
         "shortlist": int(shortlist), "rerank": rerank, "n_queries": len(fq), "n_database": len(fd), "baseline_params": BASELINES if baselines else {},
         "seconds": {"embed_database": round(t_db, 2), "embed_queries": round(t_q, 2), **secs},
         "methods": methods,
@@ -846,11 +853,21 @@ def area_test_text(area: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+@dataclass(frozen=True)
+class KChoice:
+    """ER's k per re-ranking: ``single`` for single-query ER (``/localize``), ``joint`` for joint ER over a
+    batch (``/localize/batch``); database submaps."""
+
+    single: int
+    joint: int
+
+
 def select_k(embedder: Any, sets: list[tuple[str | Path, int]], ks: list[int], *, rotate_queries: bool = True,
-             seed: int = 0, cache: dict[Any, Any] | None = None, yaw_tta: int = 1) -> tuple[int, list[dict]]:
+             seed: int = 0, cache: dict[Any, Any] | None = None, yaw_tta: int = 1) -> tuple[KChoice, list[dict]]:
     """Choose ER's k on validation sets (never a held-out city), ``sets`` as ``(data-set root, set index)``:
-    the k of ``ks`` with the highest mean over the sets of AR@1 + mAP of single-query ER (the service's
-    re-ranker), the smaller k on a tie; returns ``(k, table)``, a row per k: ``{"k", "score", "sets": [{"data",
+    the k of ``ks`` with the highest mean over the sets of AR@1 + mAP of single-query ER (``/localize``), and
+    apart from it the k of joint ER (``/localize/batch``) by the same criterion on joint ER; the smaller k
+    on a tie. Returns ``(KChoice, table)``, a row per k: ``{"k", "score", "joint_score", "sets": [{"data",
     "eval_set", "initial", "er_single", "er_joint"}]}`` (AR@1, AR@5, mAP as fractions)."""
     cache = {} if cache is None else cache
     table = []
@@ -862,10 +879,11 @@ def select_k(embedder: Any, sets: list[tuple[str | Path, int]], ks: list[int], *
             row["sets"].append({"data": str(root), "eval_set": r["eval_set_name"]} | {
                 m: {x: round(r["methods"][m][x], 4) for x in ("AR@1", "AR@5", "mAP")}
                 for m in ("initial", "er_single", "er_joint")})
-        row["score"] = round(float(np.mean([t["er_single"]["AR@1"] + t["er_single"]["mAP"] for t in row["sets"]])), 4)
+        for key, m in (("score", "er_single"), ("joint_score", "er_joint")):
+            row[key] = round(float(np.mean([t[m]["AR@1"] + t[m]["mAP"] for t in row["sets"]])), 4)
         table.append(row)
-    best = max(table, key=lambda t: (t["score"], -t["k"]))
-    return int(best["k"]), table
+    best, best_joint = (max(table, key=lambda t, key=key: (t[key], -t["k"])) for key in ("score", "joint_score"))
+    return KChoice(single=int(best["k"]), joint=int(best_joint["k"])), table
 
 
 # -------------------------------------------------------------------------------------- figures
@@ -1031,26 +1049,27 @@ def _full_eval(model: str, data_root: str | Path, out: Path, config: EvalConfig,
     t_all = time.time()
     if c.er_k == "auto":
         summary["k_selection"] = _select_k(emb, k_on, list(c.er_k_grid), c.rotate, c.seed, cache, c.yaw_tta)
-        k_val = summary["k_selection"]["k"]
+        chosen = KChoice(summary["k_selection"]["k"], summary["k_selection"]["joint_k"])
     else:
-        k_val = int(c.er_k)
-    summary["k"] = k_val
+        chosen = KChoice(int(c.er_k), int(c.er_k))
+    ks = KChoice(chosen.single, int(c.er_k_joint or chosen.joint))
+    summary["k"], summary["joint_k"] = ks.single, ks.joint
     summary["rerank"] = rerank = pipeline_rerank(c, emb)
     variants = [c.rotate] if not c.both else [True, False]
-    runs, tables = _heldout_runs(emb, data_root, names[test_idx], test_idx, k_val, variants, seed=c.seed, out=out,
+    runs, tables = _heldout_runs(emb, data_root, names[test_idx], test_idx, ks, variants, seed=c.seed, out=out,
                                  baselines=c.baselines, handcrafted=c.handcrafted, cache=cache, yaw_tta=c.yaw_tta,
                                  rerank=rerank)
     if c.also_within:
         for i in within:
-            r = evaluate(emb, data_root, eval_set=i, k=k_val, rotate_queries=c.rotate, seed=c.seed, out_dir=out,
+            r = evaluate(emb, data_root, eval_set=i, k=ks.single, rotate_queries=c.rotate, seed=c.seed, out_dir=out,
                          baselines=c.baselines, cache=cache,
                          tag=f"within{i}_{'unknown_heading' if c.rotate else 'aligned'}", yaw_tta=c.yaw_tta,
-                         rerank=rerank)
+                         rerank=rerank, joint_k=ks.joint)
             runs[f"within{i}"] = r
-            tables.append(_run_table(names[i], r, k_val, result_rows(r)))
+            tables.append(_run_table(names[i], r, result_rows(r)))
     head = runs[f"heldout_{'unknown_heading' if variants[0] else 'aligned'}"]
     summary["out_of_area"], summary["calibration"] = _calibrate(
-        emb, data_root, test_idx, runs, head, k=k_val, seed=c.seed, cache=cache, out=out,
+        emb, data_root, test_idx, runs, head, k=ks.single, joint_k=ks.joint, seed=c.seed, cache=cache, out=out,
         other_city=within[0] if c.also_within and within else None, yaw_tta=c.yaw_tta,
         margin_m=c.outside_margin_m)
     summary["runs"] = {name: _compact(r) for name, r in runs.items()}
@@ -1099,59 +1118,64 @@ def k_sets(data_root: str | Path, config: EvalConfig, within: list[int]) -> list
 def _select_k(emb: Any, sets: list[tuple[str | Path, int]], k_grid: list[int], rotate: bool, seed: int,
               cache: dict[Any, Any], yaw_tta: int = 1) -> dict[str, Any]:
     """``--er-k auto``: the ER ``k`` chosen on ``sets`` (:func:`select_k`); prints the grid and returns the
-    summary's ``k_selection`` (``set``: the sets' names joined by "; ", criterion, ``k``, table)."""
-    k_val, k_table = select_k(emb, sets, k_grid, rotate_queries=rotate, seed=seed, cache=cache, yaw_tta=yaw_tta)
+    summary's ``k_selection`` (``set``: the sets' names joined by "; ", criterion, ``k``, joint_criterion,
+    ``joint_k``, table)."""
+    chosen, k_table = select_k(emb, sets, k_grid, rotate_queries=rotate, seed=seed, cache=cache, yaw_tta=yaw_tta)
     names = "; ".join(t["eval_set"] for t in k_table[0]["sets"])
-    print(f"k chosen on {names}: {k_val}")
+    print(f"k chosen on {names}: {chosen.single} (single-query ER), {chosen.joint} (joint ER)")
     for row in k_table:
-        print(f"  k={row['k']:>3}: score {100 * row['score']:.1f}  " + "  ".join(
+        print(f"  k={row['k']:>3}: score {100 * row['score']:.1f} joint {100 * row['joint_score']:.1f}  " + "  ".join(
             f"[{t['eval_set']}] " + " ".join(f"{m} AR@1 {100 * t[m]['AR@1']:.1f} mAP {100 * t[m]['mAP']:.1f}"
                                             for m in ("initial", "er_single", "er_joint")) for t in row["sets"]))
-    return {"set": names, "criterion": "max mean over the sets of AR@1 + mAP of single-query ER", "k": k_val,
+    return {"set": names, "criterion": "max mean over the sets of AR@1 + mAP of single-query ER", "k": chosen.single,
+            "joint_criterion": "max mean over the sets of AR@1 + mAP of joint ER", "joint_k": chosen.joint,
             "table": k_table}
 
 
-def _heldout_runs(emb: Any, data_root: str | Path, set_name: str, test_idx: int, k_val: int, variants: list[bool],
+def _heldout_runs(emb: Any, data_root: str | Path, set_name: str, test_idx: int, ks: KChoice, variants: list[bool],
                   *, seed: int, out: Path, baselines: bool, handcrafted: bool,
                   cache: dict[Any, Any], yaw_tta: int = 1, rerank: str = RERANK_ER) -> tuple[dict[str, Any], list[str]]:
     """:func:`evaluate` on the held-out set per heading variant (``True`` = unknown heading), beside the
-    hand-crafted embedder when ``handcrafted`` (both answered by the pipeline under ``rerank``); returns
-    ``(runs by tag, printed tables)``."""
+    hand-crafted embedder when ``handcrafted`` (both answered by the pipeline under ``rerank``), ER's k per
+    re-ranking ``ks``; returns ``(runs by tag, printed tables)``."""
     from model.handcrafted import HandcraftedEmbedder
 
     runs: dict[str, Any] = {}
     tables = []
     for rot in variants:
         vname = "unknown_heading" if rot else "aligned"
-        r = evaluate(emb, data_root, eval_set=test_idx, k=k_val, rotate_queries=rot, seed=seed, out_dir=out,
-                     baselines=baselines, cache=cache, tag=f"heldout_{vname}", yaw_tta=yaw_tta, rerank=rerank)
+        r = evaluate(emb, data_root, eval_set=test_idx, k=ks.single, rotate_queries=rot, seed=seed, out_dir=out,
+                     baselines=baselines, cache=cache, tag=f"heldout_{vname}", yaw_tta=yaw_tta, rerank=rerank,
+                     joint_k=ks.joint)
         runs[f"heldout_{vname}"] = r
         rows = result_rows(r)
         if handcrafted and not isinstance(emb, HandcraftedEmbedder):
             hc = HandcraftedEmbedder()
-            rh = evaluate(hc, data_root, eval_set=test_idx, k=k_val, rotate_queries=rot, seed=seed, out_dir=out,
+            rh = evaluate(hc, data_root, eval_set=test_idx, k=ks.single, rotate_queries=rot, seed=seed, out_dir=out,
                           baselines=False, cache=cache, tag=f"heldout_{vname}_handcrafted", yaw_tta=yaw_tta,
-                          rerank=rerank)
+                          rerank=rerank, joint_k=ks.joint)
             runs[f"heldout_{vname}_handcrafted"] = rh
             rows += result_rows(rh, prefix="hand-crafted: ")
-        tables.append(_run_table(set_name, r, k_val, rows))
+        tables.append(_run_table(set_name, r, rows))
     return runs, tables
 
 
-def _run_table(set_name: str, r: dict[str, Any], k_val: int, rows: list[tuple[str, dict[str, Any]]]) -> str:
+def _run_table(set_name: str, r: dict[str, Any], rows: list[tuple[str, dict[str, Any]]]) -> str:
     """One evaluated set's printed block: a title line, the methods table, the chance line."""
     tta = f", yaw TTA {r['yaw_tta']}" if int(r.get("yaw_tta", 1)) > 1 else ""
-    return (f"== {set_name}, {r['heading']}{tta}, k={k_val}, {r['n_queries']} queries x "
+    joint = f", joint k={r['joint_k']}" if r["joint_k"] != r["k"] else ""
+    return (f"== {set_name}, {r['heading']}{tta}, k={r['k']}{joint}, {r['n_queries']} queries x "
             f"{r['n_database']} db ==\n" + format_table(rows) + "\n" + chance_line(r))
 
 
 def _calibrate(emb: Any, data_root: str | Path, test_idx: int, runs: dict[str, Any], head: dict[str, Any], *,
-               k: int, seed: int, cache: dict[Any, Any], out: Path,
+               k: int, joint_k: int, seed: int, cache: dict[Any, Any], out: Path,
                other_city: int | None, yaw_tta: int = 1,
                margin_m: float = OUTSIDE_MARGIN_M) -> tuple[dict[str, Any], dict[str, Any]]:
     """Area test calibrated on ``head`` (the first held-out run) and applied to the embedder's runs (their
     ``<tag>.json`` rewritten), the out-of-area figures (split margin ``margin_m``, m) and the radius
-    calibration (with a within-city cross-check when a within run exists); returns ``(out_of_area, calibration)``."""
+    calibration (with a within-city cross-check when a within run exists) with ``joint_er_k``, the ER k of
+    joint re-ranking that the batch endpoint uses; returns ``(out_of_area, calibration)``."""
     est = head["estimate"]
     max_ratio = calibrate_area_test(_per_query_ratios(head), np.asarray(head["per_query"]["rank1_correct"], bool))
     for name, r in runs.items():
@@ -1162,7 +1186,7 @@ def _calibrate(emb: Any, data_root: str | Path, test_idx: int, runs: dict[str, A
     calibration: dict[str, Any] = {
         "radius_m_90": round(float(est["radius_m_90"]), 2), "coverage": est["coverage_at_radius"],
         "n_queries": head["n_queries"], "eval_set": head["eval_set_name"], "heading": head["heading"],
-        "estimator": est["method"], "rerank": str(head.get("rerank", RERANK_ER)), "separation_ref": DEFAULT_SEPARATION_REF, "low_confidence": DEFAULT_LOW_CONFIDENCE,
+        "estimator": est["method"], "rerank": str(head.get("rerank", RERANK_ER)), "joint_er_k": int(joint_k), "separation_ref": DEFAULT_SEPARATION_REF, "low_confidence": DEFAULT_LOW_CONFIDENCE,
         "max_density_ratio": max_ratio, "density_k": DEFAULT_DENSITY_K, "area_test_keep": AREA_TEST_KEEP,
         "median_error_m": est["median_error_m"],
         "confidence_auroc_rank1_correct": est["confidence_auroc_rank1_correct"],
@@ -1217,6 +1241,8 @@ def _write_card_metrics(model: str, runs: dict[str, Any], summary: dict[str, Any
     if "k_selection" in summary:
         sel = summary["k_selection"]
         card["er_k"] = {"k": summary["k"], "chosen_on": sel["set"], "criterion": sel["criterion"],
-                        "scores": {str(t["k"]): t["score"] for t in sel["table"]}}
+                        "scores": {str(t["k"]): t["score"] for t in sel["table"]},
+                        "joint_k": sel["joint_k"], "joint_criterion": sel["joint_criterion"],
+                        "joint_scores": {str(t["k"]): t["joint_score"] for t in sel["table"]}}
     card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
     print(f"wrote metrics and calibration into {card_path}")

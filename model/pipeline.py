@@ -726,9 +726,10 @@ class Pipeline:
                 return str(name)
         return RERANK_NONE
 
-    def resolve(self, config: QueryConfig | None = None, **overrides: Any) -> QueryConfig:
+    def resolve(self, config: QueryConfig | None = None, *, joint: bool = False, **overrides: Any) -> QueryConfig:
         """``config`` (default: the pipeline's) with ``overrides``, validated, ``rerank`` and ``er_k`` filled
-        in. Raises :class:`LocalizeParameterError`."""
+        in (``joint``: for a batch re-ranked jointly, whose default k is the calibration's ``joint_er_k``,
+        else the database's ``default_k``). Raises :class:`LocalizeParameterError`."""
         cfg = replace(config or self.config, **overrides)
         if cfg.rerank is None:
             cfg = replace(cfg, rerank=self.default_rerank())
@@ -744,7 +745,8 @@ class Pipeline:
         k_max = int(self.db.k_max)
         if k_max <= 0:
             return replace(cfg, er_k=int(cfg.er_k or 1))
-        er_k = int(min(self.db.default_k, k_max) if cfg.er_k is None else cfg.er_k)
+        default_k = self.calibration.joint_er_k if joint and self.calibration.joint_er_k else self.db.default_k
+        er_k = int(min(default_k, k_max) if cfg.er_k is None else cfg.er_k)
         if not 1 <= er_k <= k_max:
             raise LocalizeParameterError(f"k must be between 1 and the store graph's K_max={k_max}, got {er_k}")
         return replace(cfg, er_k=er_k)
@@ -807,7 +809,7 @@ class Pipeline:
         timing holds its own preprocess time and an equal share of the batch's other stages; ``total`` is
         their sum, ``batch_total`` the whole call."""
         t_total = time.perf_counter()
-        cfg = self.resolve(config)
+        cfg = self.resolve(config, joint=True)
         map_threads(preprocess, queries)
         if not queries:
             return []

@@ -109,7 +109,8 @@ def localize_params(
     rerank: RerankMethod | None = Query(None, description="re-ranking method (default: the one the model card was"
                                         " calibrated with, /readyz default_rerank; er when the card names none)"),
     k: int | None = Query(None, ge=1, le=10000, description="ER's k, the Expanded Reciprocal neighbourhood size (er_k;"
-                          " not top_k; default: the store's; at most its graph's K_max)"),
+                          " not top_k; default: the store's, and for /localize/batch the calibration's joint_er_k"
+                          " when it has one; at most its graph's K_max)"),
     prior_lat: float | None = Query(None, ge=-90, le=90, description="prior latitude, WGS84 degrees"),
     prior_lon: float | None = Query(None, ge=-180, le=180, description="prior longitude, WGS84 degrees"),
     prior_radius_m: float | None = Query(None, gt=0, le=1e6, description="prior radius, metres; up to"

@@ -287,8 +287,13 @@ def test_run_full_eval_writes_card(tiny_root: Path, tmp_path: Path) -> None:
     assert cal["rerank"] == s["rerank"] == s["runs"]["heldout_unknown_heading"]["rerank"] == "none"
     assert cal["pose"] == pose and cal["radius_m_90"] != 1.0
     scores = {str(t["k"]): t["score"] for t in s["k_selection"]["table"]}
+    joint_scores = {str(t["k"]): t["joint_score"] for t in s["k_selection"]["table"]}
     assert card["er_k"] == {"k": s["k"], "chosen_on": s["k_selection"]["set"], "criterion": s["k_selection"]["criterion"],
-                            "scores": scores} and set(scores) == {"3", "5"}
+                            "scores": scores, "joint_k": s["joint_k"], "joint_criterion": s["k_selection"]["joint_criterion"],
+                            "joint_scores": joint_scores} and set(scores) == set(joint_scores) == {"3", "5"}
+    # joint ER's k is chosen apart, measured at it, and the batch endpoint reads it from the calibration
+    assert s["joint_k"] == s["k_selection"]["joint_k"] == cal["joint_er_k"] in (3, 5)
+    assert s["runs"]["heldout_unknown_heading"]["joint_k"] == s["joint_k"]
     assert "heldout_unknown_heading" in card["metrics"] and "out_of_area" in s
     # the out-of-area test: calibrated on the held-out city, measured on its split and the other city
     area = s["out_of_area"]
@@ -365,17 +370,32 @@ def test_select_k_scores_the_mean_over_its_sets(tiny_root: Path) -> None:
     from model.handcrafted import HandcraftedEmbedder
 
     emb, cache, ks = HandcraftedEmbedder(), {}, [2, 3, 5]
-    k, table = select_k(emb, [(tiny_root, 0), (tiny_root, 1)], ks, seed=1, cache=cache)
+    chosen, table = select_k(emb, [(tiny_root, 0), (tiny_root, 1)], ks, seed=1, cache=cache)
     alone = [select_k(emb, [(tiny_root, i)], ks, seed=1, cache=cache)[1] for i in (0, 1)]
     for row, r0, r1 in zip(table, *alone, strict=True):
         assert row["k"] == r0["k"] == r1["k"] and row["sets"] == r0["sets"] + r1["sets"]
         assert [t["eval_set"] for t in row["sets"]] == ["tiny (within-city: traj1)", "held (held-out city)"]
-        for one in (r0, r1):  # one set's score is its single-query ER AR@1 + mAP; two sets' is their mean
-            er = one["sets"][0]["er_single"]
-            assert one["score"] == pytest.approx(er["AR@1"] + er["mAP"], abs=1e-4)
-        assert row["score"] == pytest.approx((r0["score"] + r1["score"]) / 2, abs=1e-4)
-    best = max(t["score"] for t in table)
-    assert k == min(t["k"] for t in table if t["score"] == best)  # the highest mean; the smaller k on a tie
+        for key, method in (("score", "er_single"), ("joint_score", "er_joint")):
+            for one in (r0, r1):  # one set's score is its ER AR@1 + mAP; two sets' is their mean
+                er = one["sets"][0][method]
+                assert one[key] == pytest.approx(er["AR@1"] + er["mAP"], abs=1e-4)
+            assert row[key] == pytest.approx((r0[key] + r1[key]) / 2, abs=1e-4)
+    for key, k in (("score", chosen.single), ("joint_score", chosen.joint)):  # each k by its own re-ranking
+        best = max(t[key] for t in table)
+        assert k == min(t["k"] for t in table if t[key] == best)  # the highest mean; the smaller k on a tie
+
+
+def test_joint_er_is_measured_at_its_own_k(tiny_root: Path) -> None:
+    from model.evaluate import evaluate
+    from model.handcrafted import HandcraftedEmbedder
+
+    emb, cache = HandcraftedEmbedder(), {}
+    run = {k: evaluate(emb, tiny_root, eval_set=1, k=k, baselines=False, cache=cache, plots=False) for k in (2, 5)}
+    both = evaluate(emb, tiny_root, eval_set=1, k=2, joint_k=5, baselines=False, cache=cache, plots=False)
+    assert run[2]["methods"]["er_joint"]["first_hit"] != run[5]["methods"]["er_joint"]["first_hit"]  # k matters here
+    assert both["methods"]["er_joint"] == run[5]["methods"]["er_joint"]
+    assert both["methods"]["er_single"] == run[2]["methods"]["er_single"]
+    assert (both["k"], both["joint_k"], run[2]["joint_k"]) == (2, 5, 2)
 
 
 def test_eval_chooses_k_on_the_sets_it_is_given(tiny_root: Path, tmp_path: Path) -> None:
@@ -402,6 +422,7 @@ def test_eval_cli_builds_the_api_config() -> None:
     assert eval_config_from_args(args) == want
     on = eval_config_from_args(_eval_args("--er-k-on", "data/a:0", "--er-k-on", "data/b"))
     assert on == EvalConfig(er_k="auto", er_k_on=("data/a:0", "data/b"))
+    assert eval_config_from_args(_eval_args("--er-k", "2", "--er-k-joint", "10")) == EvalConfig(er_k=2, er_k_joint=10)
     for bad in (["--threads", "0"], ["--seed", "x"], ["--yaw-tta", "two"]):  # argparse rejects these itself
         with pytest.raises(SystemExit):
             _eval_args(*bad)
@@ -415,6 +436,7 @@ def test_eval_cli_builds_the_api_config() -> None:
     (["--yaw-tta", "17"], "--yaw-tta: Input should be less than or equal to 16"),
     (["--seed=-1"], "--seed: Input should be greater than or equal to 0"),
     (["--outside-margin", "0"], "--outside-margin: Input should be greater than 0"),
+    (["--er-k-joint", "0"], "--er-k-joint: Input should be greater than or equal to 1"),
     # these fit the config but not the data set: run_full_eval refuses them before writing anything
     (["--eval-set", "9"], "--eval-set: evaluation set 9 does not exist (2 sets)"),
     (["--eval-set", "within", "--k", "auto"], "--er-k: 'auto' needs a within-city evaluation set"),

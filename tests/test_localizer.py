@@ -195,6 +195,22 @@ def test_batch_er_reranks_the_database_search_shortlists(loc: tuple[Localizer, A
                                                                 abs=1e-5)
 
 
+def test_a_batch_defaults_to_the_calibrations_joint_k(loc: tuple[Localizer, Any]) -> None:
+    from dataclasses import replace
+
+    lz, world = loc
+    clouds = [_cloud(world, i) for i in (4, 11)]
+    joint = Localizer(lz.store, lz.embedder, calibration=replace(lz.calibration, joint_er_k=5))
+    batch = joint.localize_batch(clouds, top_k=6, rerank="er")
+    assert [r.er_k for r in batch] == [5, 5]  # the calibration's joint k, not the store's default of 8
+    assert [m.distance for m in batch[0].matches] == [m.distance for m in
+                                                      lz.localize_batch(clouds, top_k=6, rerank="er", er_k=5)[0].matches]
+    assert joint.localize(clouds[0], top_k=6, rerank="er").er_k == 8  # one query keeps the store's default
+    assert joint.localize_batch(clouds, top_k=6, rerank="er", er_k=3)[0].er_k == 3  # a request's k wins
+    assert lz.localize_batch(clouds, top_k=6, rerank="er")[0].er_k == 8  # no joint k calibrated: the store's
+    assert Calibration.from_mapping({"radius_m_90": 30.0, "joint_er_k": 10}, "card").joint_er_k == 10
+
+
 def test_dense_search_pads_and_filters() -> None:
     sims = np.array([[0.1, 0.9, 0.5, 0.9], [0.2, 0.3, 0.4, 0.0]], np.float32)
     dist, rows = dense_search(sims, 3)
