@@ -146,6 +146,9 @@ def test_shipped_polar_card() -> None:
     cal = Calibration.from_mapping(card["calibration"], "card")
     assert cal.max_density_ratio == card["calibration"]["max_density_ratio"]
     assert cal.pose.min_score == card["calibration"]["pose"]["min_score"]
+    # ER's ks: chosen by the eval for each re-ranking, the ones the card's figures were measured at
+    assert (cal.joint_er_k, cal.rerank) == (card["er_k"]["joint_k"], "none")
+    assert {(card["metrics"][s]["k"], card["metrics"][s]["joint_k"]) for s in sets} == {(card["er_k"]["k"], cal.joint_er_k)}
     p = _cloud(5).numpy()
     p[..., :2] *= 0.7  # inside the unit square under any rotation
     yawed = _rotated(torch.from_numpy(p), 2 * math.pi * 12 / 64).numpy()
