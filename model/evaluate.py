@@ -1069,7 +1069,7 @@ def _full_eval(model: str, data_root: str | Path, out: Path, config: EvalConfig,
             tables.append(_run_table(names[i], r, result_rows(r)))
     head = runs[f"heldout_{'unknown_heading' if variants[0] else 'aligned'}"]
     summary["out_of_area"], summary["calibration"] = _calibrate(
-        emb, data_root, test_idx, runs, head, k=ks.single, joint_k=ks.joint, seed=c.seed, cache=cache, out=out,
+        emb, data_root, test_idx, runs, head, k=ks.single, seed=c.seed, cache=cache, out=out,
         other_city=within[0] if c.also_within and within else None, yaw_tta=c.yaw_tta,
         margin_m=c.outside_margin_m)
     summary["runs"] = {name: _compact(r) for name, r in runs.items()}
@@ -1169,13 +1169,13 @@ def _run_table(set_name: str, r: dict[str, Any], rows: list[tuple[str, dict[str,
 
 
 def _calibrate(emb: Any, data_root: str | Path, test_idx: int, runs: dict[str, Any], head: dict[str, Any], *,
-               k: int, joint_k: int, seed: int, cache: dict[Any, Any], out: Path,
+               k: int, seed: int, cache: dict[Any, Any], out: Path,
                other_city: int | None, yaw_tta: int = 1,
                margin_m: float = OUTSIDE_MARGIN_M) -> tuple[dict[str, Any], dict[str, Any]]:
     """Area test calibrated on ``head`` (the first held-out run) and applied to the embedder's runs (their
     ``<tag>.json`` rewritten), the out-of-area figures (split margin ``margin_m``, m) and the radius
-    calibration (with a within-city cross-check when a within run exists) with ``joint_er_k``, the ER k of
-    joint re-ranking that the batch endpoint uses; returns ``(out_of_area, calibration)``."""
+    calibration (with a within-city cross-check when a within run exists) with ``joint_er_k``, ``head``'s k of
+    joint ER, which the batch endpoint uses; returns ``(out_of_area, calibration)``."""
     est = head["estimate"]
     max_ratio = calibrate_area_test(_per_query_ratios(head), np.asarray(head["per_query"]["rank1_correct"], bool))
     for name, r in runs.items():
@@ -1186,7 +1186,7 @@ def _calibrate(emb: Any, data_root: str | Path, test_idx: int, runs: dict[str, A
     calibration: dict[str, Any] = {
         "radius_m_90": round(float(est["radius_m_90"]), 2), "coverage": est["coverage_at_radius"],
         "n_queries": head["n_queries"], "eval_set": head["eval_set_name"], "heading": head["heading"],
-        "estimator": est["method"], "rerank": str(head.get("rerank", RERANK_ER)), "joint_er_k": int(joint_k), "separation_ref": DEFAULT_SEPARATION_REF, "low_confidence": DEFAULT_LOW_CONFIDENCE,
+        "estimator": est["method"], "rerank": str(head.get("rerank", RERANK_ER)), "joint_er_k": int(head["joint_k"]), "separation_ref": DEFAULT_SEPARATION_REF, "low_confidence": DEFAULT_LOW_CONFIDENCE,
         "max_density_ratio": max_ratio, "density_k": DEFAULT_DENSITY_K, "area_test_keep": AREA_TEST_KEEP,
         "median_error_m": est["median_error_m"],
         "confidence_auroc_rank1_correct": est["confidence_auroc_rank1_correct"],
