@@ -212,8 +212,8 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
     margin = {} if args.outside_margin is None else {"outside_margin_m": args.outside_margin}
     return EvalConfig(eval_set=args.eval_set, er_k=args.er_k, er_k_grid=args.er_k_grid, er_k_on=tuple(args.er_k_on),
                       er_k_joint=args.er_k_joint, rotate=not args.aligned, both=args.both, seed=args.seed,
-                      yaw_tta=args.yaw_tta,
-                      baselines=not args.no_baselines, handcrafted=not args.no_handcrafted, also_within=args.also_within,
+                      yaw_tta=args.yaw_tta, baselines=not args.no_baselines, handcrafted=not args.no_handcrafted,
+                      also_within=args.also_within,
                       write_card=args.write_card, rerank=args.rerank, **margin)
 
 

@@ -46,7 +46,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -649,6 +649,7 @@ def evaluate(
     Writes ``<tag>.json``, ``<tag>_recall_curve.png`` and ``<tag>_recall_map.png`` into ``out_dir``.
     """
     cache = {} if cache is None else cache
+    joint_k = int(joint_k or k)
     ds = _dataset(data_root, cache)
     idx = resolve_eval_set(data_root, eval_set, len(ds.eval_sets))
     data = _eval_set(data_root, idx, cache)
@@ -674,7 +675,7 @@ def evaluate(
         "eval_set_name": data.name,
         "heading": "unknown (random seeded yaw)" if rotate_queries else "aligned (east/north frame)",
         "rotate_queries": bool(rotate_queries), "seed": int(seed), "yaw_tta": int(yaw_tta), "k": int(k),
-        "joint_k": int(joint_k or k),
+        "joint_k": joint_k,
         "shortlist": int(shortlist), "rerank": rerank, "n_queries": len(fq), "n_database": len(fd), "baseline_params": BASELINES if baselines else {},
         "seconds": {"embed_database": round(t_db, 2), "embed_queries": round(t_q, 2), **secs},
         "methods": methods,
@@ -1052,7 +1053,7 @@ def _full_eval(model: str, data_root: str | Path, out: Path, config: EvalConfig,
         chosen = KChoice(summary["k_selection"]["k"], summary["k_selection"]["joint_k"])
     else:
         chosen = KChoice(int(c.er_k), int(c.er_k))
-    ks = KChoice(chosen.single, int(c.er_k_joint or chosen.joint))
+    ks = replace(chosen, joint=c.er_k_joint) if c.er_k_joint else chosen
     summary["k"], summary["joint_k"] = ks.single, ks.joint
     summary["rerank"] = rerank = pipeline_rerank(c, emb)
     variants = [c.rotate] if not c.both else [True, False]

@@ -10,9 +10,9 @@ around its centre:
    the submap's ground (occupancy, not counts, so the scanner's density does not matter).
 2. **Features**: 3 x 3 convolutions, circular along the sectors and zero-padded along the rings, each with
    BatchNorm and ReLU; max-pooling halves the rings after every stage but the last (or the first
-   ``ring_pools`` of them) and, from the second stage on, the sectors too. A rotation of the submap about its centre by ``k`` sectors shifts the
-   features circularly along the sectors (exactly for ``k`` a multiple of the total sector pooling, about
-   so in between).
+   ``ring_pools`` of them) and, from the second stage on, the sectors too. A rotation of the submap about
+   its centre by ``k`` sectors shifts the features circularly along the sectors (exactly for ``k`` a
+   multiple of the total sector pooling, about so in between).
 3. **Heading invariance** (:func:`pool_sectors`): per ring and channel, the maximum and the mean over the
    sectors, or the maximum and the magnitudes of the Fourier transform along them (``sector_pooling``), which
    a circular shift does not change; a linear layer maps them to the descriptor, L2-normalised.
