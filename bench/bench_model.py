@@ -9,6 +9,7 @@ because the CPUs may be shared.
     .venv/bin/python bench/bench_model.py                  # small (targets: p50 <= 30 ms, >= 60 submaps/s)
     .venv/bin/python bench/bench_model.py --configs small paper
     .venv/bin/python bench/bench_model.py --configs small polar --no-ops  # the plan-view network beside small
+    .venv/bin/python bench/bench_model.py --configs polar --models polar_ensemble --no-ops  # a saved model too
     .venv/bin/python bench/bench_model.py --threads 1 --train-variants   # agloc-train step variants, bf16
     .venv/bin/python bench/bench_model.py --threads 1 --erank small --data data/ds-plan1 --sets 0 1 2
     .venv/bin/python bench/bench_model.py --threads 1 --yaw-tta 1 4 8    # batch-1 query cost of heading TTA
@@ -90,11 +91,8 @@ def bench_plain_step(name: str, model: torch.nn.Module, reps: int, device: torch
           f"median {statistics.median(tt) * 1e3:.0f} ms {cpu_note()}")
 
 
-def bench_config(name: str, reps1: int, reps32: int, reps_train: int, device: torch.device) -> None:
-    """Print the figures for one config."""
-    torch.manual_seed(0)
-    cfg = get_config(name)
-    model = build_network(cfg).to(device).eval()
+def bench_inference(name: str, model: torch.nn.Module, reps1: int, reps32: int, device: torch.device) -> torch.Tensor:
+    """Print the batch-1 latency and the batch-32 throughput of ``model`` (eval mode); returns the 32 submaps."""
     print(f"[{name}] parameters: {count_parameters(model):,}")
     pts = torch.from_numpy(synthetic_submaps(32, 4096, seed=0)).to(device)
     with torch.inference_mode():
@@ -103,6 +101,23 @@ def bench_config(name: str, reps1: int, reps32: int, reps_train: int, device: to
         print(f"[{name}] batch 1: p50 {pct(t1, 0.5):.1f} ms, p95 {pct(t1, 0.95):.1f} ms ({reps1} runs) {cpu_note()}")
         t32 = timeit(lambda: model(pts), reps32, warmup=1)
         print(f"[{name}] batch 32: {32 / statistics.median(t32):.1f} submaps/s (median of {reps32}) {cpu_note(32)}")
+    return pts
+
+
+def bench_saved_model(name: str, reps1: int, device: torch.device) -> None:
+    """Print :func:`bench_inference`'s figures for a saved model (a shipped name or a weights path)."""
+    from model.embed import Embedder
+
+    bench_inference(name, Embedder.load(name, device=device).model, reps1, 3, device)
+
+
+def bench_config(name: str, reps1: int, reps32: int, reps_train: int, device: torch.device) -> None:
+    """Print the figures for one config."""
+    torch.manual_seed(0)
+    cfg = get_config(name)
+    model = build_network(cfg).to(device).eval()
+    pts = bench_inference(name, model, reps1, reps32, device)
+    with torch.inference_mode():
         if cfg.polar is None:
             ob = OctreeBatch.from_points(pts, cfg.octree_depth, cfg.full_depth)
             print(f"[{name}] non-empty nodes per submap by depth: "
@@ -307,6 +322,8 @@ def main() -> None:
     """CLI."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--configs", nargs="+", default=["small"])
+    ap.add_argument("--models", nargs="+", default=(), metavar="MODEL",
+                    help="also the batch-1 and batch-32 figures of these saved models (shipped names or paths)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=40, help="batch-1 runs (paper: a quarter)")
     ap.add_argument("--device", default="cpu")
@@ -343,6 +360,8 @@ def main() -> None:
     for name in args.configs:
         big = name == "paper"
         bench_config(name, max(3, args.reps // 4) if big else args.reps, 1 if big else 3, 1 if big else 3, device)
+    for name in args.models:
+        bench_saved_model(name, args.reps, device)
     if not args.no_ops:
         bench_ops()
         bench_handcrafted()

@@ -13,7 +13,7 @@ import sys
 
 def configure_index(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``agloc index ALS_FILE... --out STORE ...``."""
-    from model.contract import MIN_POINTS, STRIDE_M, TILE_SIZE_M
+    from model.contract import DEFAULT_MODEL, MIN_POINTS, STRIDE_M, TILE_SIZE_M
 
     parser.add_argument("als_files", nargs="+", metavar="ALS_FILE",
                         help="ALS files (LAS/LAZ/COPC; any CRS, feet or metres), globs or directories of them")
@@ -30,7 +30,7 @@ def configure_index(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stride", type=float, default=STRIDE_M, help=f"grid stride, m (default {STRIDE_M:g})")
     parser.add_argument("--min-points", type=int, default=MIN_POINTS,
                         help=f"minimum points per tile, before and after ground removal (default {MIN_POINTS})")
-    parser.add_argument("--model", default="polar", help="shipped model name or weights path (default: polar)")
+    parser.add_argument("--model", default=DEFAULT_MODEL, help=f"shipped model name or weights path (default: {DEFAULT_MODEL})")
     parser.add_argument("--batch-size", type=int, default=32, help="tiles per embedding batch and checkpoint")
     parser.add_argument("--workers", type=int, default=1, help="processes for ground removal/preprocessing")
     parser.add_argument("--ground", default="auto", choices=("auto", "classification", "csf", "fast"),

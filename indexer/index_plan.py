@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from model.contract import MIN_POINTS, STRIDE_M, TILE_SIZE_M
+from model.contract import DEFAULT_MODEL, MIN_POINTS, STRIDE_M, TILE_SIZE_M
 
 if TYPE_CHECKING:
     from indexer.manifest import SourceRecord
@@ -65,7 +65,7 @@ class IndexConfig(BaseModel):
     tile_size: float = Field(TILE_SIZE_M, gt=0)
     stride: float = Field(STRIDE_M, gt=0)
     min_points: int = Field(MIN_POINTS, ge=1)
-    model: str = "polar"
+    model: str = DEFAULT_MODEL
     batch_size: int = Field(32, ge=1)
     workers: int = Field(1, ge=1)
     resume: bool = False

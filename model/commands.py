@@ -1,4 +1,4 @@
-"""CLI of the model side: ``agloc train``, ``agloc eval``, ``agloc model info``.
+"""CLI of the model side: ``agloc train``, ``agloc eval``, ``agloc model info``, ``agloc model ensemble``.
 
 Each command is a ``configure_<name>(parser)`` (arguments only; imports nothing heavy) and
 ``run_<name>(args) -> int`` pair, wired by ``service/cli.py``; ``agloc`` is the only entry point
@@ -247,6 +247,15 @@ def configure_info(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", default=None, help="also show the card of a model (name or .safetensors path)")
 
 
+def _trained(card: dict) -> str:
+    """How a model card says its network was trained (an ensemble: its members, one line)."""
+    if "members" in card:
+        return "ensemble of " + ", ".join(f"{m.get('name')} (seed {(m.get('training') or {}).get('train_seed')}, "
+                                          f"{(m.get('training') or {}).get('epochs')} epochs)" for m in card["members"])
+    t = card.get("training", {})
+    return f"trained {t.get('epochs')} epochs / {t.get('steps')} steps, ssl {t.get('ssl')}"
+
+
 def run_info(args: argparse.Namespace) -> int:
     """Print the architecture summary with the parameter count (and a model card's headline)."""
     _passive_omp()
@@ -258,11 +267,52 @@ def run_info(args: argparse.Namespace) -> int:
 
         e = Embedder.load(args.weights, device="cpu")
         card = e.card
-        print(f"model {e.name}: hash {e.model_hash[:16]}, parameters {card.get('parameters')}, "
-              f"trained {card.get('training', {}).get('epochs')} epochs / {card.get('training', {}).get('steps')} "
-              f"steps, ssl {card.get('training', {}).get('ssl')}")
+        print(f"model {e.name}: hash {e.model_hash[:16]}, parameters {card.get('parameters')}, " + _trained(card))
+        if e.config.members:
+            print(describe(e.config))
         if card.get("metrics"):
             print(json.dumps(card["metrics"], indent=2)[:4000])
+    return 0
+
+
+# --------------------------------------------------------------------------------- model ensemble
+
+
+def configure_ensemble(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``agloc model ensemble``: the members, the data set, ``--out`` and
+    :class:`model.ensemble.EnsembleConfig`'s fields."""
+    parser.add_argument("members", nargs="+", help="trained models (shipped names or .safetensors paths), 2 or more")
+    parser.add_argument("--data", required=True, help="data set whose training submaps the projection is fitted on")
+    parser.add_argument("--out", required=True, help="weights path to write (.safetensors; its card beside it)")
+    parser.add_argument("--name", default=None, help="the model's name (default polar_ensemble)")
+    parser.add_argument("--sample", type=int, default=None, help="training submaps of each kind (default 3000)")
+    parser.add_argument("--seed", type=int, default=None, help="seed of the sample and the headings (default 0)")
+    parser.add_argument("--descriptor-dim", type=int, default=None, help="descriptor size (default 256)")
+    parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
+
+
+def run_ensemble(args: argparse.Namespace) -> int:
+    """Build the ensemble; prints its card's ``ensemble`` block. Bad options or members: a message, exit code 2."""
+    import sys
+
+    _passive_omp()
+    import torch
+
+    from model.ensemble import EnsembleConfig, build_ensemble
+
+    fields = {k: getattr(args, k) for k in ("name", "sample", "seed", "descriptor_dim") if getattr(args, k) is not None}
+    config = config_or_none("model ensemble", lambda: EnsembleConfig(**fields), {})
+    if config is None:
+        return 2
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    command = "agloc model ensemble " + " ".join(sys.argv[3:]) if sys.argv[1:3] == ["model", "ensemble"] else ""
+    try:
+        block = build_ensemble(args.members, args.data, args.out, config, command=command)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"agloc model ensemble: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(block, indent=2))
     return 0
 
 

@@ -29,5 +29,9 @@ GROUND_CLASS: int = 2
 POSITIVE_RADIUS_M: float = 100.0
 """A database submap is a true match of a query when their centres are closer than this."""
 
+DEFAULT_MODEL: str = "polar_ensemble"
+"""The shipped model (``model/weights/<name>.safetensors``) that ``agloc index`` and the demo embed tiles with
+unless told otherwise."""
+
 MAX_YAW_TTA: int = 16
 """Most heading rotations one query may be embedded under (``QueryConfig.yaw_tta``, ``/localize?yaw_tta``)."""

@@ -21,6 +21,7 @@ from safetensors.torch import load_file, save_file
 from model.files import sha256_file
 from model.handcrafted import HandcraftedEmbedder, validate_points
 from model.network.config import NetworkConfig, count_parameters
+from model.network.ensemble import EnsembleNetwork
 from model.network.model import RetrievalModel, build_network
 from model.network.polar import PolarNetwork
 
@@ -70,6 +71,15 @@ POLAR_DESIGN_CHOICES: dict[str, str] = {
 }
 """The ``design`` entry of a polar network's card (:data:`DESIGN_CHOICES` is the OctFormer network's)."""
 
+ENSEMBLE_DESIGN_CHOICES: dict[str, str] = {
+    "members": "trained networks (card: members), each embedding the submap; their L2-normalised descriptors "
+    "concatenated and divided by sqrt(n), so that the inner product is the mean of the members' cosines",
+    "projection": "a fixed linear map to 256 with orthonormal rows: the leading principal directions of the "
+    "concatenated descriptors of training submaps (card: ensemble), then L2-normalised (model.network.ensemble)",
+    "training": "none as a whole: each member trained alone (its run's config, seed and time in the card's members)",
+}
+"""The ``design`` entry of an ensemble's card."""
+
 
 def _canonical_header(path: Path) -> None:
     """Rewrite a ``.safetensors`` file's JSON header with sorted keys, so that the same tensors and
@@ -88,7 +98,8 @@ def _canonical_header(path: Path) -> None:
     os.replace(tmp, path)
 
 
-def save_model(model: RetrievalModel | PolarNetwork, config: NetworkConfig, path: str | Path, card: dict[str, Any] | None = None) -> str:
+def save_model(model: RetrievalModel | PolarNetwork | EnsembleNetwork, config: NetworkConfig, path: str | Path,
+               card: dict[str, Any] | None = None) -> str:
     """Write ``path`` (``.safetensors``) and its JSON model card beside it; returns the model hash.
 
     The card holds ``card`` plus: name, format, config, model_hash, parameters, descriptor_dim, design.
@@ -113,7 +124,8 @@ def save_model(model: RetrievalModel | PolarNetwork, config: NetworkConfig, path
             "descriptor_dim": config.descriptor_dim,
         }
     )
-    full.setdefault("design", POLAR_DESIGN_CHOICES if config.polar is not None else DESIGN_CHOICES)
+    full.setdefault("design", ENSEMBLE_DESIGN_CHOICES if config.members else
+                    POLAR_DESIGN_CHOICES if config.polar is not None else DESIGN_CHOICES)
     path.with_suffix(".json").write_text(json.dumps(full, indent=2, sort_keys=True) + "\n")
     return digest
 
@@ -132,11 +144,12 @@ def default_device() -> torch.device:
 
 
 class Embedder:
-    """Wraps a :class:`RetrievalModel` or a :class:`PolarNetwork` for inference: ``embed(points) -> (B, 256)`` float32."""
+    """Wraps a :class:`RetrievalModel`, a :class:`PolarNetwork` or an :class:`EnsembleNetwork` for inference:
+    ``embed(points) -> (B, 256)`` float32."""
 
     def __init__(
         self,
-        model: RetrievalModel | PolarNetwork,
+        model: RetrievalModel | PolarNetwork | EnsembleNetwork,
         config: NetworkConfig,
         name: str,
         model_hash: str | None = None,

@@ -31,6 +31,8 @@ COMMANDS: list[tuple[tuple[str, ...], str, str, str, str]] = [
      "metric-pose figures of the service's pipeline on a synthetic city's ground scans"),
     (("model", "info"), "model.commands", "configure_info", "run_info",
      "print a network configuration and its parameter count"),
+    (("model", "ensemble"), "model.commands", "configure_ensemble", "run_ensemble",
+     "build an ensemble model from trained networks (projection fitted on a data set's training submaps)"),
     (("index",), "indexer.index_commands", "configure_index", "run_index",
      "cut ALS files (LAS/LAZ/COPC) into tiles and index them into a geo-tagged store"),
     (("verify",), "indexer.index_commands", "configure_verify", "run_verify",

@@ -15,7 +15,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 import torch
-from test_train import make_tiny_dataset
+from tiny_dataset import make_tiny_dataset
 
 
 @pytest.fixture(scope="module")

@@ -125,12 +125,11 @@ def test_config_round_trip_and_grid_checks(tmp_path: Path) -> None:
 
 
 def test_shipped_polar_card() -> None:
-    """The shipped default model loads by name, matches its card and carries what the service and the docs read."""
-    from indexer.index_plan import IndexConfig
+    """The shipped polar (the default ensemble's first member, and a model of its own) loads by name, matches its
+    card and carries what the service and the docs read."""
     from model.embed import Embedder
     from model.estimate import Calibration
 
-    assert IndexConfig(inputs=["x.laz"], out=Path("s")).model == "polar"
     emb = Embedder.load("polar", device="cpu")
     card = emb.card
     assert emb.config.polar is not None and card["model_hash"] == emb.model_hash

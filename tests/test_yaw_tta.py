@@ -254,7 +254,7 @@ def test_eval_records_and_measures_yaw_tta(tmp_path: Any) -> None:
     import json
 
     import torch
-    from test_train import make_tiny_dataset
+    from tiny_dataset import make_tiny_dataset
 
     from model.embed import Embedder, save_model
     from model.evaluate import EvalConfig, _database_descriptors, _eval_set, evaluate, run_full_eval

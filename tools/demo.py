@@ -25,7 +25,7 @@ from pathlib import Path
 import httpx
 
 from indexer.store import indexed_with
-from model.contract import POSITIVE_RADIUS_M
+from model.contract import DEFAULT_MODEL, POSITIVE_RADIUS_M
 from model.registration import compass_heading_deg
 
 AGLOC = [sys.executable, "-m", "service.cli"]
@@ -79,7 +79,7 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=2024, help="demo city seed (not a training/eval seed)")
     ap.add_argument("--size", type=float, default=500.0, help="city edge, m")
     ap.add_argument("--scans", type=int, default=20, help="ground scans to localize")
-    ap.add_argument("--model", default="polar", help="shipped model name or weights path")
+    ap.add_argument("--model", default=DEFAULT_MODEL, help=f"shipped model name or weights path (default {DEFAULT_MODEL})")
     ap.add_argument("--top-k", type=int, default=25)
     return ap.parse_args(argv)
 

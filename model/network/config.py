@@ -86,6 +86,9 @@ class NetworkConfig:
     aerial submaps as in-batch negatives), i.e. 2 * batch_queries clouds per step."""
     polar: PolarConfig | None = None
     """Set: the network is :class:`model.network.polar.PolarNetwork` with this grid (octree fields unused)."""
+    members: tuple[NetworkConfig, ...] = ()
+    """Set: the network is a :class:`model.network.ensemble.EnsembleNetwork` of these (octree and polar fields
+    unused); built from trained members by ``agloc model ensemble``, never trained as a whole."""
     notes: dict[str, str] = field(default_factory=dict, compare=False)
 
     @property
@@ -106,6 +109,7 @@ class NetworkConfig:
         d["feature_depths"] = tuple(d["feature_depths"])
         if d.get("polar") is not None:
             d["polar"] = PolarConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["polar"].items()})
+        d["members"] = tuple(NetworkConfig.from_dict(m) for m in d.get("members", ()))
         known = {f.name for f in dataclasses.fields(NetworkConfig)}
         return NetworkConfig(**{k: v for k, v in d.items() if k in known})
 
@@ -243,6 +247,11 @@ def describe(config: NetworkConfig, model: torch.nn.Module | None = None) -> str
         from model.network.model import build_network
 
         model = build_network(config)
+    if config.members:
+        return "\n".join([f"config {config.name}: ensemble of {len(config.members)} networks, descriptors concatenated "
+                          f"and projected to {config.descriptor_dim}"]
+                         + [f"  member {i}: " + describe(m).splitlines()[0] for i, m in enumerate(config.members)]
+                         + [f"  parameters (retrieval network): {count_parameters(model):,}"])
     if config.polar is not None:
         g = config.polar
         return "\n".join([

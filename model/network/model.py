@@ -10,6 +10,7 @@ from torch import nn
 from model.network.aggregator import MultiScaleAggregator
 from model.network.backbone import Backbone
 from model.network.config import NetworkConfig, count_parameters
+from model.network.ensemble import EnsembleNetwork
 from model.network.octree_input import OctreeBatch
 from model.network.polar import PolarNetwork
 
@@ -73,9 +74,14 @@ class RetrievalModel(nn.Module):
         return parts
 
 
-def build_network(config: NetworkConfig) -> RetrievalModel | PolarNetwork:
+def build_network(config: NetworkConfig) -> RetrievalModel | PolarNetwork | EnsembleNetwork:
     """The retrieval network of ``config``: :class:`PolarNetwork` when ``config.polar`` is set, else the
-    paper's :class:`RetrievalModel`."""
+    paper's :class:`RetrievalModel`; an :class:`EnsembleNetwork` of those when ``config.members`` is set."""
+    if config.members:
+        if any(m.members for m in config.members):
+            raise ValueError(f"{config.name}: an ensemble's members cannot be ensembles")
+        return EnsembleNetwork([build_network(m) for m in config.members],
+                               [m.descriptor_dim for m in config.members], config.descriptor_dim)
     if config.polar is not None:
         return PolarNetwork(config.polar, config.descriptor_dim)
     return RetrievalModel(config)

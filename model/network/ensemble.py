@@ -1,0 +1,68 @@
+"""A seed ensemble of trained retrieval networks, one descriptor of the usual size.
+
+Retrieval networks trained with different seeds (or close architectures) on the same data disagree on
+many of their mistakes: over the plan-3 runs of ``polar`` the seed alone moves AR@1 by 3-5 points on
+every evaluation set. An ensemble embeds the submap with each member and combines the descriptors:
+
+1. ``x = [f_1, ..., f_n] / sqrt(n)``: the members' L2-normalised descriptors concatenated, so that
+   ``<x, x'>`` is the mean of the members' cosine similarities (``(n * D,)``, unit norm);
+2. ``y = P x``, ``P (descriptor_dim, n * D)`` a fixed projection with orthonormal rows: the leading
+   principal directions of ``x`` over training submaps (:func:`fit_projection`, fitted once when the
+   ensemble is built, ``model.ensemble``), so the descriptor keeps the contract's size
+   (:data:`model.contract.DESCRIPTOR_DIM`) and the store its layout;
+3. ``y / |y|``.
+
+Members are any networks :func:`model.network.model.build_network` builds (not ensembles); a polar
+member keeps its heading invariance, and so does an ensemble of polar members.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class EnsembleNetwork(nn.Module):
+    """Members -> concatenated unit descriptors / sqrt(n) -> fixed projection -> L2 (module docstring)."""
+
+    def __init__(self, members: list[nn.Module], member_dims: list[int], descriptor_dim: int) -> None:
+        super().__init__()
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least 2 members, got {len(members)}")
+        width = int(sum(member_dims))
+        if descriptor_dim > width:
+            raise ValueError(f"descriptor_dim {descriptor_dim} exceeds the members' {width} concatenated values")
+        self.members = nn.ModuleList(members)
+        self.register_buffer("projection", torch.zeros(descriptor_dim, width))
+
+    def concatenated(self, points: torch.Tensor) -> torch.Tensor:
+        """``(B, N, 3)`` in ``[-1, 1]`` -> ``(B, n * D)``: the members' descriptors side by side, divided by ``sqrt(n)``."""
+        parts = [F.normalize(m(points), dim=1) for m in self.members]
+        return torch.cat(parts, dim=1) / math.sqrt(len(parts))
+
+    def forward(self, points: torch.Tensor, return_patches: bool = False) -> torch.Tensor:
+        """``(B, N, 3)`` float in ``[-1, 1]`` -> ``(B, descriptor_dim)`` L2-normalised descriptors."""
+        if return_patches:
+            raise ValueError("an ensemble has no patch features; train its members, then build it")
+        x = self.concatenated(points)
+        return F.normalize(x @ self.projection.to(x.dtype).T, dim=1)
+
+
+def fit_projection(concatenated: np.ndarray, descriptor_dim: int) -> tuple[np.ndarray, float]:
+    """The projection of an ensemble from ``(K, W)`` concatenated training descriptors: its ``descriptor_dim``
+    leading principal directions (rows, orthonormal, ``(descriptor_dim, W)`` float32; each signed so that its
+    largest entry is positive, for a deterministic result), and the share of the centred variance they hold."""
+    x = np.asarray(concatenated, np.float64)
+    if x.ndim != 2 or len(x) < descriptor_dim:
+        raise ValueError(f"need at least {descriptor_dim} training descriptors (K, W) to fit the projection, got {x.shape}")
+    if descriptor_dim > x.shape[1]:
+        raise ValueError(f"descriptor_dim {descriptor_dim} exceeds the {x.shape[1]} concatenated values")
+    _, s, vt = np.linalg.svd(x - x.mean(0), full_matrices=False)
+    p = vt[:descriptor_dim]
+    p *= np.sign(p[np.arange(len(p)), np.abs(p).argmax(1)])[:, None]
+    share = float((s[:descriptor_dim] ** 2).sum() / max((s**2).sum(), 1e-30))
+    return p.astype(np.float32), share
