@@ -55,6 +55,8 @@ def test_concatenation_averages_the_members_cosines() -> None:
         xa, xb = net.concatenated(a), net.concatenated(b)
         cos = [float(F.cosine_similarity(m(a), m(b))[0]) for m in net.members]
         assert xa.shape == (2, 24)
+        own = torch.cat([F.normalize(m(a), dim=1) for m in net.members], 1) / math.sqrt(2)  # own occupancies
+        assert torch.equal(xa, own)
         np.testing.assert_allclose(xa.norm(dim=1).numpy(), 1.0, atol=1e-6)
         assert float((xa[0] * xb[0]).sum()) == pytest.approx(sum(cos) / 2, abs=1e-5)
         d = net(a)

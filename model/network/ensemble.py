@@ -25,6 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from model.network.polar import PolarNetwork, polar_occupancy
+
 
 class EnsembleNetwork(nn.Module):
     """Members -> concatenated unit descriptors / sqrt(n) -> fixed projection -> L2 (module docstring)."""
@@ -40,8 +42,18 @@ class EnsembleNetwork(nn.Module):
         self.register_buffer("projection", torch.zeros(descriptor_dim, width))
 
     def concatenated(self, points: torch.Tensor) -> torch.Tensor:
-        """``(B, N, 3)`` in ``[-1, 1]`` -> ``(B, n * D)``: the members' descriptors side by side, divided by ``sqrt(n)``."""
-        parts = [F.normalize(m(points), dim=1) for m in self.members]
+        """``(B, N, 3)`` in ``[-1, 1]`` -> ``(B, n * D)``: the members' descriptors side by side, divided by ``sqrt(n)``.
+        Polar members on the same grid share one occupancy (the same values as each computing its own)."""
+        occupancy: dict[tuple[int, int, tuple[float, ...]], torch.Tensor] = {}
+        parts = []
+        for m in self.members:
+            if isinstance(m, PolarNetwork):
+                if m.cfg.grid not in occupancy:
+                    occupancy[m.cfg.grid] = polar_occupancy(points, m.cfg)
+                part = m.embed_occupancy(occupancy[m.cfg.grid])
+            else:
+                part = m(points)
+            parts.append(F.normalize(part, dim=1))
         return torch.cat(parts, dim=1) / math.sqrt(len(parts))
 
     def forward(self, points: torch.Tensor, return_patches: bool = False) -> torch.Tensor:

@@ -69,6 +69,12 @@ class PolarConfig:
             raise ValueError(f"sector_pooling must be one of {SECTOR_POOLINGS}, not {self.sector_pooling!r}")
 
     @property
+    def grid(self) -> tuple[int, int, tuple[float, ...]]:
+        """``(rings, sectors, heights_m)``: what :func:`polar_occupancy` depends on (networks that share it can share
+        the occupancy)."""
+        return self.rings, self.sectors, tuple(self.heights_m)
+
+    @property
     def halved_rings(self) -> int:
         """Poolings that halve the rings: ``ring_pools``, else every one between the stages."""
         return len(self.channels) - 1 if self.ring_pools is None else self.ring_pools
@@ -164,5 +170,9 @@ class PolarNetwork(nn.Module):
         """``(B, N, 3)`` float in ``[-1, 1]`` -> ``(B, descriptor_dim)`` L2-normalised descriptors."""
         if return_patches:
             raise ValueError("the polar network has no patch features (train it without SSL)")
-        h = self.features(polar_occupancy(points, self.cfg))
+        return self.embed_occupancy(polar_occupancy(points, self.cfg))
+
+    def embed_occupancy(self, occupancy: torch.Tensor) -> torch.Tensor:
+        """``(B, C, rings, sectors)`` :func:`polar_occupancy` -> ``(B, descriptor_dim)`` L2-normalised descriptors."""
+        h = self.features(occupancy)
         return F.normalize(self.head(pool_sectors(h, self.cfg.sector_pooling)), dim=1)
