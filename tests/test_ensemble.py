@@ -69,8 +69,8 @@ def test_concatenation_averages_the_members_cosines() -> None:
 def test_fit_projection_keeps_the_leading_directions() -> None:
     rng = np.random.default_rng(0)
     basis = np.linalg.qr(rng.normal(size=(10, 3)))[0].T  # (3, 10) orthonormal
-    coords = np.linalg.qr(rng.normal(size=(200, 3)) - rng.normal(size=(200, 3)).mean(0))[0]
-    coords = np.linalg.qr(coords - coords.mean(0))[0] * [5.0, 2.0, 1.0]  # uncorrelated, mean 0, variances 25:4:1
+    raw = rng.normal(size=(200, 3))
+    coords = np.linalg.qr(raw - raw.mean(0))[0] * [5.0, 2.0, 1.0]  # uncorrelated, mean 0, variances 25:4:1
     x = coords @ basis + rng.normal(size=10) * 3  # 3-dim data, shifted
     p, share = fit_projection(x, 3)
     assert p.shape == (3, 10) and p.dtype == np.float32

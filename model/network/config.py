@@ -250,7 +250,8 @@ def describe(config: NetworkConfig, model: torch.nn.Module | None = None) -> str
     if config.members:
         return "\n".join([f"config {config.name}: ensemble of {len(config.members)} networks, descriptors concatenated "
                           f"and projected to {config.descriptor_dim}"]
-                         + [f"  member {i}: " + describe(m).splitlines()[0] for i, m in enumerate(config.members)]
+                         + [f"  member {i}: " + describe(m, sub).splitlines()[0]
+                            for i, (m, sub) in enumerate(zip(config.members, model.members, strict=True))]
                          + [f"  parameters (retrieval network): {count_parameters(model):,}"])
     if config.polar is not None:
         g = config.polar
