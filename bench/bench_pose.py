@@ -35,6 +35,7 @@ sys.path.insert(0, str(REPO / "bench"))
 from bench_service import _percentiles, start_server, stop_server, wait_ready  # noqa: E402
 
 from indexer.store import indexed_with  # noqa: E402
+from model.contract import DEFAULT_MODEL  # noqa: E402
 from model.registration import compass_heading_deg  # noqa: E402
 
 AGLOC = [sys.executable, "-m", "service.cli"]
@@ -48,7 +49,7 @@ def _default_store() -> tuple[Path, Path]:
     if not (city / "ground" / "poses.csv").exists():
         subprocess.run([*AGLOC, "synth", str(city), "--seed", "31", "--size", "500", "--trajectory-km", "0.4",
                         "--difficulty", "hard", "--max-scan-points", "300000", "--no-progress"], check=True, cwd=REPO)
-    if (store / "manifest.json").exists() and not indexed_with(store, "small"):
+    if (store / "manifest.json").exists() and not indexed_with(store, DEFAULT_MODEL):
         shutil.rmtree(store)  # made with older weights: the service would refuse it
     if not (store / "manifest.json").exists():
         subprocess.run([*AGLOC, "index", str(city / "als"), "--out", str(store), "--city", "bench",

@@ -6,7 +6,8 @@ city, see :mod:`synth.city.categories`; ``all`` when the city has none): AR@1 be
 (the retrieval's rank-1 tile centre within :data:`model.contract.POSITIVE_RADIUS_M` of the truth)
 and after it (the re-ranked rank 1), position error median / p90, heading error, success within
 1/2/5 m and 2 m with 2°/3°/5°, the verified share and the verified-but-wrong rate
-(:func:`model.metrics.pose_figures`), and — with ``--outside-city``, scans of another city that the
+(:func:`model.metrics.pose_figures`), the scans the service would refuse with a 422 (``refused``; counted
+as failures, not left out), and — with ``--outside-city``, scans of another city that the
 store does not cover — the out-of-area false-verify rate.
 
 ``--write-calibration CARD`` fits the verification thresholds and the 90 % radius / heading
@@ -28,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from model.contract import POSITIVE_RADIUS_M
+from model.errors import InvalidPointCloud
 
 
 @dataclass(frozen=True)
@@ -57,23 +59,29 @@ def load_cases(city: str | Path, limit: int | None = None, seed: int = 0) -> lis
 
 
 def run_case(localizer: Any, case: ScanCase, **params: Any) -> dict[str, Any]:
-    """Localize one scan; returns its row of figures (errors in metres / degrees, inf without a pose)."""
+    """Localize one scan; returns its row of figures (errors in metres / degrees, inf without a pose). A scan
+    the pipeline refuses (:class:`model.errors.InvalidPointCloud`, e.g. too few points above the ground) is a
+    row without a pose whose ``refused`` holds the message; it counts as a failure."""
     from indexer.io import read_point_cloud
     from model.metrics import heading_error_deg
     from model.registration import compass_heading_deg
 
     cloud = read_point_cloud(case.path)
+    row: dict[str, Any] = {
+        "scan_id": case.scan_id, "category": case.category, "ms": 0.0, "ar1_before": False, "ar1_after": False,
+        "pos_err_m": math.inf, "heading_err_deg": 180.0, "verified": False, "score": -1.0, "peak_ratio": 0.0,
+        "cells": 0, "refused": None,
+    }
     t0 = time.perf_counter()
-    res = localizer.localize(cloud, name=case.scan_id, **params)
-    ms = (time.perf_counter() - t0) * 1000.0
+    try:
+        res = localizer.localize(cloud, name=case.scan_id, **params)
+    except InvalidPointCloud as exc:  # what the service answers with a 422: no pose for this scan
+        row.update(ms=(time.perf_counter() - t0) * 1000.0, refused=str(exc))
+        return row
+    row["ms"] = (time.perf_counter() - t0) * 1000.0
     true_heading = compass_heading_deg(case.yaw_rad)
     first_retrieved = min(res.matches, key=lambda m: m.initial_rank) if res.matches else None
-    row: dict[str, Any] = {
-        "scan_id": case.scan_id, "category": case.category, "ms": ms,
-        "ar1_before": _near(first_retrieved, case), "ar1_after": _near(res.matches[0] if res.matches else None, case),
-        "pos_err_m": math.inf, "heading_err_deg": 180.0, "verified": False, "score": -1.0, "peak_ratio": 0.0,
-        "cells": 0,
-    }
+    row.update(ar1_before=_near(first_retrieved, case), ar1_after=_near(res.matches[0] if res.matches else None, case))
     pose = res.pose
     if pose is not None:
         row.update(pos_err_m=math.hypot(pose.easting - case.easting, pose.northing - case.northing),
@@ -98,6 +106,7 @@ def summarize(rows: list[dict[str, Any]], outside: list[dict[str, Any]] | None =
         out["ar1_before"] = float(np.mean([r["ar1_before"] for r in rs]))
         out["ar1_after"] = float(np.mean([r["ar1_after"] for r in rs]))
         out["ms_p50"] = float(np.median([r["ms"] for r in rs]))
+        out["refused"] = sum(r.get("refused") is not None for r in rs)
         return out
 
     report: dict[str, Any] = {"all": figs(rows)} if rows else {}
@@ -113,7 +122,7 @@ def format_report(report: dict[str, Any]) -> str:
     cols = [("n", "{:d}"), ("ar1_before", "{:.1%}"), ("ar1_after", "{:.1%}"), ("median_m", "{:.2f}"),
             ("p90_m", "{:.1f}"), ("median_heading_deg", "{:.2f}"), ("within_1m", "{:.1%}"), ("within_2m", "{:.1%}"),
             ("within_5m", "{:.1%}"), ("within_2m_3deg", "{:.1%}"), ("verified", "{:.1%}"),
-            ("verified_wrong", "{:.1%}"), ("ms_p50", "{:.0f}")]
+            ("verified_wrong", "{:.1%}"), ("refused", "{:d}"), ("ms_p50", "{:.0f}")]
     lines = ["set        " + " ".join(f"{c:>10.10}" for c, _ in cols)]
     for name, f in report.items():
         if name == "outside":

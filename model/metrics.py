@@ -18,6 +18,8 @@ Rankings order by ascending distance, ties by the lower database index.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -121,6 +123,14 @@ def heading_error_deg(a_deg: np.ndarray, b_deg: np.ndarray) -> np.ndarray:
     return np.abs(d)
 
 
+def _percentile(x: np.ndarray, q: float) -> float:
+    """``np.percentile(x, q)`` of values that may be inf (no answer): inf wherever the interpolation touches
+    one, instead of numpy's inf - inf = NaN."""
+    big = np.finfo(np.float64).max
+    v = float(np.percentile(np.where(np.isinf(x), big, x), q))
+    return math.inf if v >= big / 2 else v
+
+
 def pose_figures(pos_err_m: np.ndarray, heading_err_deg: np.ndarray, verified: np.ndarray,
                  wrong_m: float = WRONG_M) -> dict[str, float | int]:
     """Figures of a set of pose answers: ``pos_err_m (Q,)`` metres (inf: no pose), ``heading_err_deg (Q,)``,
@@ -135,8 +145,8 @@ def pose_figures(pos_err_m: np.ndarray, heading_err_deg: np.ndarray, verified: n
     share = lambda m: float(np.mean(m))  # noqa: E731
     return {
         "n": int(q),
-        "median_m": float(np.median(e)),
-        "p90_m": float(np.percentile(e, 90)),
+        "median_m": _percentile(e, 50),
+        "p90_m": _percentile(e, 90),
         "median_heading_deg": float(np.median(np.where(finite, h, 180.0))),
         "within_1m": share(e <= 1.0), "within_2m": share(e <= 2.0), "within_5m": share(e <= 5.0),
         "within_2m_2deg": share((e <= 2.0) & (h <= 2.0)), "within_2m_3deg": share((e <= 2.0) & (h <= 3.0)),

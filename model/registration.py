@@ -35,7 +35,8 @@ the **edges** of everything that stands above the ground. Registration aligns th
 
 Scores (:class:`Registration`): ``score`` is the coarse ZNCC of the chosen place; ``peak_ratio`` is
 that over the coarse ZNCC of the best other place at least ``exclusion_m`` away (any yaw) within the
-same search — 1 means an equally good second place (ambiguous), larger is more distinctive.
+same search, and, when the places were searched again on the ``rescore_res_m`` grid, no more than the same
+ratio there — 1 means an equally good second place (ambiguous), larger is more distinctive.
 Whether a pose is trusted (``verified``) is a threshold on both, calibrated on held-out data by the
 eval; this module only measures.
 
@@ -117,8 +118,8 @@ class RegistrationConfig:
     fine_yaw_span_deg: float = 4.0
     fine_shift_m: float = 4.0
     exclusion_m: float = 10.0
-    rescore_top: int = 6
-    rescore_below_ratio: float = 1.1
+    rescore_top: int = 30
+    rescore_below_ratio: float = 1.2
     rescore_res_m: float = 1.0
     rescore_yaw_step_deg: float = 2.0
 
@@ -132,7 +133,8 @@ class Registration:
 
     easting/northing: metres UTM; yaw_rad: counter-clockwise from east; score: the coarse ZNCC of the
     chosen place in [-1, 1]; peak_ratio: that over the coarse ZNCC of the best other place ≥ ``exclusion_m``
-    away (below 1 when the fine search chose a place other than the coarse best, see
+    away — when the places were searched again on the ``rescore_res_m`` grid, the smaller of that and the
+    same ratio on that grid, and below 1 when that search chose a place other than the coarse best (see
     :meth:`Registrar.best`); fine_score: the fine ZNCC at the refined pose; n_structure:
     structure cells of the scan used.
     """
@@ -393,14 +395,17 @@ def _peaks(zmax: np.ndarray, allowed: np.ndarray, count: int, radius_cells: floa
     """Up to ``count`` (p, q) maxima of ``zmax`` (H, W) inside ``allowed`` (H, W) bool, at least
     ``radius_cells`` apart (greedy non-maximum suppression)."""
     score = np.where(allowed, zmax, -np.inf)
-    pp, qq = np.ogrid[0 : score.shape[0], 0 : score.shape[1]]
+    h, w = score.shape
+    r = int(math.floor(radius_cells))  # no cell further than this along an axis is within the radius
+    pp, qq = np.ogrid[0:h, 0:w]
     out: list[tuple[int, int]] = []
     for _ in range(count):
-        p, q = divmod(int(np.argmax(score)), score.shape[1])
+        p, q = divmod(int(np.argmax(score)), w)
         if not np.isfinite(score[p, q]):
             break
         out.append((p, q))
-        score[(pp - p) ** 2 + (qq - q) ** 2 <= radius_cells**2] = -np.inf
+        rows, cols = slice(max(0, p - r), p + r + 1), slice(max(0, q - r), q + r + 1)
+        score[rows, cols][(pp[rows] - p) ** 2 + (qq[:, cols] - q) ** 2 <= radius_cells**2] = -np.inf
     return out
 
 
@@ -648,13 +653,17 @@ class Registrar:
         search. ``score``: the chosen place's coarse ZNCC; ``peak_ratio``: that over the best other
         peak's (1.0 when there is none: nothing shows the place is distinct).
 
-        The coarse best is chosen unless it is ambiguous (ratio under ``rescore_below_ratio``, so never a
-        place that could be verified); then the first ``rescore_top`` places are searched on the
-        ``rescore_res_m`` grid (:meth:`rescore`) and the highest ZNCC wins, its ratio below 1 when it is
-        not the coarse best. Measured by ``agloc eval-pose`` on the hard synthetic city of the README
-        (seed 77, 200 scans): within 2 m and 3° 90.5 % with the coarse best alone, 97.0 % with this
-        rescoring, verified answers unchanged. (The rule came from a one-off look at the 19 failures there:
-        the truth was among the first six places of 12, and the finer fit scored it highest in each.)"""
+        The coarse best is chosen unless it is ambiguous (ratio under ``rescore_below_ratio``); then the
+        first ``rescore_top`` places are searched on the ``rescore_res_m`` grid (:meth:`rescore`) and the
+        highest ZNCC wins, its ratio below 1 (so never verified) when it is not the coarse best; when it is,
+        its ratio is the smaller of the coarse one and its 1 m ZNCC over the best other's. In towns of
+        repeated blocks the true place often lies far down the coarse list behind look-alikes that score up
+        to about 1.2 times higher at 3 m; the 1 m fit tells them apart. Measured by ``agloc eval-pose``
+        (150-200 scans per city, same stores; see the README's *Metric pose*): within 2 m and 3° on the
+        hard city of seed 77 97.0 -> 100 %, on the repeated-block bench city 56.7 -> 74.0 %, on the
+        solid-state industrial town 22.0 -> 31.3 % with the first 30 places under 1.2 against the first 6
+        under 1.1; verified answers only ever lose (a rescored coarse best that loses is unverified).
+        """
         if not peaks:
             return None
         cfg = self.cfg
@@ -664,6 +673,9 @@ class Registrar:
         if ratio < cfg.rescore_below_ratio and len(peaks) > 1:
             scores = [self.rescore(p) for p in peaks[: cfg.rescore_top]]
             i = max(range(len(scores)), key=lambda j: (scores[j], -j))
+            second_fine = max(scores[1:]) if i == 0 else 0.0
+            if second_fine > 1e-6:  # the coarse best kept: as distinct as it is on both grids
+                ratio = min(ratio, scores[0] / second_fine)
         if i > 0:
             ratio = peaks[i].zncc / peaks[0].zncc
         e, n, yaw, fine = self.refine(peaks[i])
@@ -726,12 +738,15 @@ def array_reader(values: np.ndarray, x_min: float, y_max: float, res: float) -> 
     return read
 
 
-def _merge_peaks(lists: list[list[Peak]], exclusion_m: float) -> list[Peak]:
-    """All peaks best first, dropping any within ``exclusion_m`` of a better one."""
+def _merge_peaks(lists: list[list[Peak]], exclusion_m: float, limit: int) -> list[Peak]:
+    """The best ``limit`` peaks of all lists, best first, dropping any within ``exclusion_m`` of a better one
+    (the first ``limit`` of the whole greedy merge: :meth:`Registrar.best` looks at no more)."""
     out: list[Peak] = []
     for pk in sorted((p for ps in lists for p in ps), key=lambda p: -p.zncc):
         if all(math.hypot(pk.easting - o.easting, pk.northing - o.northing) >= exclusion_m for o in out):
             out.append(pk)
+            if len(out) == limit:
+                break
     return out
 
 
@@ -764,7 +779,8 @@ def register_candidates(reg: Registrar, centers: np.ndarray, half_size: float, *
     whole = 0 < len(blocks) <= max_blocks
     if not whole:
         blocks = list(dict.fromkeys(b for sq in _squares(centers, half_size) for b in reg.blocks_of(sq)))[:max_blocks]
-    peaks = _merge_peaks([reg.coarse_peaks(b, reg.cfg.rescore_top) for b in blocks], reg.cfg.exclusion_m)
+    top = max(2, reg.cfg.rescore_top)  # the ratio needs a second place
+    peaks = _merge_peaks([reg.coarse_peaks(b, top) for b in blocks], reg.cfg.exclusion_m, top)
     return fits, reg.best(peaks), whole
 
 

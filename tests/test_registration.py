@@ -187,6 +187,35 @@ def test_ambiguous_coarse_places_are_chosen_by_the_fine_fit():
     assert kept.peak_ratio == pytest.approx(1.3)
 
 
+def test_the_fine_fit_searches_deep_into_an_ambiguous_coarse_list():
+    """Repeated blocks: the true place can sit far down the coarse list behind look-alikes scoring up to
+    ``rescore_below_ratio`` times higher; every one of the first ``rescore_top`` is searched again."""
+    ndsm, boxes = town(16)
+    sensor = (ORIGIN[0] + 200, ORIGIN[1] + 210)
+    reg = Registrar(scan_structure(wall_scan(boxes, sensor, 0.9, seed=17)), EdgeMap(town_reader(ndsm)))
+    cfg = reg.cfg
+    assert cfg.rescore_top >= 20 and cfg.rescore_below_ratio > 1.1
+    true = next(p for p in reg.coarse_peaks((sensor[0] - 5, sensor[1] - 5, sensor[0] + 5, sensor[1] + 5), 1))
+    lead = (1 + cfg.rescore_below_ratio) / 2  # above the old 1.1, under the threshold
+    wrong = [Peak(ORIGIN[0] + 60 + 11 * i, ORIGIN[1] + 330 - 7 * i, true.yaw + 0.3 * i, true.zncc * (lead - 0.002 * i))
+             for i in range(cfg.rescore_top)]
+    picked = reg.best([*wrong[:-1], true])
+    assert picked is not None and math.hypot(picked.easting - sensor[0], picked.northing - sensor[1]) < 0.5
+    assert picked.peak_ratio == pytest.approx(1 / lead)
+    # one place further down than rescore_top is not searched again
+    missed = reg.best([*wrong, true])
+    assert missed is not None and math.hypot(missed.easting - sensor[0], missed.northing - sensor[1]) > 50
+    # the coarse best kept after the search: its ratio is the smaller of the coarse one and the 1 m one
+    look_alike = Peak(wrong[0].easting, wrong[0].northing, wrong[0].yaw, true.zncc / 1.15)
+    kept = reg.best([true, look_alike])
+    assert kept is not None and math.hypot(kept.easting - sensor[0], kept.northing - sensor[1]) < 0.5
+    fine_ratio = reg.rescore(true) / reg.rescore(look_alike)
+    assert fine_ratio > 1 and kept.peak_ratio == pytest.approx(min(1.15, fine_ratio))
+    # a second place that fits as well on the 1 m grid (here: the same place listed twice) leaves ratio 1
+    twin = reg.best([true, Peak(true.easting, true.northing, true.yaw, true.zncc / 1.15)])
+    assert twin is not None and twin.peak_ratio == pytest.approx(1.0)
+
+
 def test_register_prior_searches_a_circle():
     ndsm, boxes = town(14)
     sensor = (ORIGIN[0] + 150, ORIGIN[1] + 260)

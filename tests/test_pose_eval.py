@@ -1,0 +1,42 @@
+"""``agloc eval-pose``'s rows and figures: a scan the pipeline refuses is a failure, not an abort."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from indexer.pose_eval import ScanCase, format_report, run_case, summarize
+from model.errors import TooSparse
+
+
+class _RefusingLocalizer:
+    """Refuses every scan the way the pipeline refuses a scan with too little above its ground."""
+
+    def localize(self, cloud: Any, **params: Any) -> Any:
+        raise TooSparse(f"{params['name']}: 881 non-ground points (of {len(cloud.xyz)} input); at least 1000 needed")
+
+
+def _ply(path: Path, n: int = 50) -> Path:
+    xyz = np.random.default_rng(0).uniform(-5, 5, (n, 3)).astype(np.float32)
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    path.write_bytes(header.encode() + xyz.tobytes())
+    return path
+
+
+def test_a_refused_scan_is_a_failed_row(tmp_path: Path) -> None:
+    case = ScanCase("s1", _ply(tmp_path / "s1.ply"), 500000.0, 5000000.0, 0.3, "all")
+    row = run_case(_RefusingLocalizer(), case, verify_top=20, prior=None)
+    assert row["refused"] is not None and "881 non-ground points" in row["refused"]
+    assert row["pos_err_m"] == math.inf and not row["verified"] and not row["ar1_after"]
+    good = dict(row, scan_id="s2", refused=None, pos_err_m=0.2, heading_err_deg=0.4, verified=True, ar1_before=True,
+                ar1_after=True)
+    figures = summarize([row, good], outside=[dict(row, scan_id="o1")])
+    assert figures["all"]["n"] == 2 and figures["all"]["refused"] == 1
+    assert figures["all"]["within_2m_3deg"] == 0.5 and figures["all"]["verified"] == 0.5
+    assert figures["all"]["p90_m"] == math.inf and figures["all"]["median_m"] == math.inf  # no NaN from inf - inf
+    assert figures["outside"] == {"n": 1, "verified": 0.0}
+    report = format_report(figures)
+    assert "refused" in report.splitlines()[0] and report.splitlines()[1].split()[-2] == "1"
