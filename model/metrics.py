@@ -126,9 +126,11 @@ def heading_error_deg(a_deg: np.ndarray, b_deg: np.ndarray) -> np.ndarray:
 def _percentile(x: np.ndarray, q: float) -> float:
     """``np.percentile(x, q)`` of values that may be inf (no answer): inf wherever the interpolation touches
     one, instead of numpy's inf - inf = NaN."""
-    big = np.finfo(np.float64).max
-    v = float(np.percentile(np.where(np.isinf(x), big, x), q))
-    return math.inf if v >= big / 2 else v
+    finite = np.isfinite(x)
+    if not finite.any():
+        return math.inf
+    v = float(np.percentile(np.where(finite, x, np.finfo(np.float64).max), q))
+    return math.inf if v > float(x[finite].max()) else v  # past every finite value: it touched an inf
 
 
 def pose_figures(pos_err_m: np.ndarray, heading_err_deg: np.ndarray, verified: np.ndarray,

@@ -7,9 +7,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from indexer.pose_eval import ScanCase, format_report, run_case, summarize
 from model.errors import TooSparse
+from model.metrics import pose_figures
 
 
 class _RefusingLocalizer:
@@ -40,3 +42,13 @@ def test_a_refused_scan_is_a_failed_row(tmp_path: Path) -> None:
     assert figures["outside"] == {"n": 1, "verified": 0.0}
     report = format_report(figures)
     assert "refused" in report.splitlines()[0] and report.splitlines()[1].split()[-2] == "1"
+
+
+def test_pose_percentiles_over_answers_without_a_pose() -> None:
+    """Percentiles that touch an inf (no pose), however little, are inf; the others are numpy's."""
+    e = np.array([0.3, 1.0, math.inf])
+    f = pose_figures(e, np.zeros(3), np.zeros(3, bool))
+    assert f["median_m"] == 1.0 and f["p90_m"] == math.inf
+    big = np.array([0.1 * i for i in range(100)] + [math.inf])  # p90 at rank 90 exactly: finite
+    assert pose_figures(big, np.zeros(101), np.zeros(101, bool))["p90_m"] == pytest.approx(9.0)
+    assert pose_figures(np.full(4, math.inf), np.zeros(4), np.zeros(4, bool))["median_m"] == math.inf
