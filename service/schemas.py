@@ -59,7 +59,8 @@ class PoseOut(BaseModel):
 
     score: ZNCC in [-1, 1] of the scan's structure cells with the ALS outline band at the pose (0 = no
     better than a random placement); peak_ratio: the best place's coarse ZNCC over that of the best
-    other place at least 10 m away (1 = ambiguous). verified: both above thresholds calibrated on a
+    other place at least 10 m away, and no more than the same ratio on the 1 m grid when the places were
+    compared again there (1 = ambiguous; below 1 when that comparison chose another place). verified: both above thresholds calibrated on a
     held-out synthetic city (model card ``calibration.pose``) so that wrong and out-of-area answers are
     rarely verified, and the scan showed enough structure (``structure_cells``, at least the card's
     ``min_cells``). radius_m / heading_sigma_deg: 90 % of verified held-out answers lie within them;
