@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from service_fixtures import ply_bytes
 
 from indexer.pose_eval import ScanCase, format_report, run_case, summarize
 from model.errors import TooSparse
@@ -21,15 +22,10 @@ class _RefusingLocalizer:
         raise TooSparse(f"{params['name']}: 881 non-ground points (of {len(cloud.xyz)} input); at least 1000 needed")
 
 
-def _ply(path: Path, n: int = 50) -> Path:
-    xyz = np.random.default_rng(0).uniform(-5, 5, (n, 3)).astype(np.float32)
-    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
-    path.write_bytes(header.encode() + xyz.tobytes())
-    return path
-
-
 def test_a_refused_scan_is_a_failed_row(tmp_path: Path) -> None:
-    case = ScanCase("s1", _ply(tmp_path / "s1.ply"), 500000.0, 5000000.0, 0.3, "all")
+    scan = tmp_path / "s1.ply"
+    scan.write_bytes(ply_bytes(np.random.default_rng(0).uniform(-5, 5, (50, 3))))
+    case = ScanCase("s1", scan, 500000.0, 5000000.0, 0.3, "all")
     row = run_case(_RefusingLocalizer(), case, verify_top=20, prior=None)
     assert row["refused"] is not None and "881 non-ground points" in row["refused"]
     assert row["pos_err_m"] == math.inf and not row["verified"] and not row["ar1_after"]

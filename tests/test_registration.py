@@ -205,13 +205,13 @@ def test_the_fine_fit_searches_deep_into_an_ambiguous_coarse_list():
     # one place further down than rescore_top is not searched again
     missed = reg.best([*wrong, true])
     assert missed is not None and math.hypot(missed.easting - sensor[0], missed.northing - sensor[1]) > 50
-    # the coarse best kept after the search: its ratio is the smaller of the coarse one and the 1 m one
+    # the coarse best kept after the search: its ratio is the smaller of the coarse one and the 1 m one —
+    # here the coarse one, as the look-alike fits far worse on the 1 m grid ...
     look_alike = Peak(wrong[0].easting, wrong[0].northing, wrong[0].yaw, true.zncc / 1.15)
     kept = reg.best([true, look_alike])
     assert kept is not None and math.hypot(kept.easting - sensor[0], kept.northing - sensor[1]) < 0.5
-    fine_ratio = reg.rescore(true) / reg.rescore(look_alike)
-    assert fine_ratio > 1 and kept.peak_ratio == pytest.approx(min(1.15, fine_ratio))
-    # a second place that fits as well on the 1 m grid (here: the same place listed twice) leaves ratio 1
+    assert reg.rescore(true) / reg.rescore(look_alike) > 1.15 and kept.peak_ratio == pytest.approx(1.15)
+    # ... and the 1 m one when a second place fits as well there (the same place listed twice): ratio 1
     twin = reg.best([true, Peak(true.easting, true.northing, true.yaw, true.zncc / 1.15)])
     assert twin is not None and twin.peak_ratio == pytest.approx(1.0)
 
