@@ -99,29 +99,50 @@ ReadWindow = Callable[[Bounds, float], MapWindow]
 
 @dataclass(frozen=True)
 class RegistrationConfig:
-    """Parameters of :func:`register` (metres and degrees)."""
+    """Parameters of :func:`register` (metres and degrees); the module doc says how each step uses them."""
 
     structure_min_m: float = 1.5
+    """Scan points at least this high above the scan's own ground are structure."""
     structure_max_m: float = 40.0
+    """... and at most this high above it."""
     map_structure_m: float = 2.5
+    """nDSM cells above this height stand; their outline is the map's band."""
     unknown_m: float = 8.0
+    """Map cells farther than this from any ALS cell with data are unknown (outside the survey)."""
     roof_hole_neighbours: int = 5
+    """A no-data map cell with at least this many of its 8 neighbours standing is roof."""
     inward_band_m: float = 3.0
+    """Width of the band inside a standing outline (façades under eaves and overhangs)."""
     min_coverage: float = 0.5
+    """Fraction of a placement's square that must be known for it to be scored."""
     scan_radius_m: float = 60.0
+    """Scan structure within this distance of the sensor is used (the template's half side)."""
     min_structure_cells: int = 40
+    """Fewer structure cells than this: too little to register."""
     band_m: float = 0.5
+    """Width of the band outside a standing outline."""
     coarse_res_m: float = 3.0
+    """Cell of the coarse search over the whole region."""
     coarse_yaw_step_deg: float = 7.5
+    """Yaw step of the coarse search (full circle)."""
     fine_res_m: float = 0.5
+    """Cell of the fine search, of the map band and of the scan's structure cells."""
     fine_yaw_step_deg: float = 1.0
+    """Yaw step of the fine search."""
     fine_yaw_span_deg: float = 4.0
+    """The fine (and the rescore) search covers the coarse yaw ± this."""
     fine_shift_m: float = 4.0
+    """The fine (and the rescore) search covers the coarse position ± this, east and north."""
     exclusion_m: float = 10.0
-    rescore_top: int = 30
+    """Distinct places are at least this far apart (peak ratios compare distinct places)."""
+    rescore_top: int = 60
+    """How many coarse places an ambiguous search looks at again on the ``rescore_res_m`` grid."""
     rescore_below_ratio: float = 1.2
+    """The coarse search is ambiguous when its best place scores under this times the next."""
     rescore_res_m: float = 1.0
+    """Cell of the rescore search."""
     rescore_yaw_step_deg: float = 2.0
+    """Yaw step of the rescore search."""
 
 
 DEFAULT_REGISTRATION = RegistrationConfig()
@@ -129,23 +150,24 @@ DEFAULT_REGISTRATION = RegistrationConfig()
 
 @dataclass(frozen=True)
 class Registration:
-    """One registration result: the sensor's pose in UTM and how well it fits.
-
-    easting/northing: metres UTM; yaw_rad: counter-clockwise from east; score: the coarse ZNCC of the
-    chosen place in [-1, 1]; peak_ratio: that over the coarse ZNCC of the best other place ≥ ``exclusion_m``
-    away — when the places were searched again on the ``rescore_res_m`` grid, the smaller of that and the
-    same ratio on that grid, and below 1 when that search chose a place other than the coarse best (see
-    :meth:`Registrar.best`); fine_score: the fine ZNCC at the refined pose; n_structure:
-    structure cells of the scan used.
-    """
+    """One registration result: the sensor's pose in UTM and how well it fits."""
 
     easting: float
+    """Sensor easting, metres UTM."""
     northing: float
+    """Sensor northing, metres UTM."""
     yaw_rad: float
+    """Heading of the sensor's +x axis, radians counter-clockwise from east."""
     score: float
+    """The coarse ZNCC of the chosen place, in [-1, 1]."""
     peak_ratio: float
+    """``score`` over the coarse ZNCC of the best other place ≥ ``exclusion_m`` away; when the places were
+    searched again on the ``rescore_res_m`` grid, the smaller of that and the same ratio on that grid, and
+    below 1 when that search chose a place other than the coarse best (see :meth:`Registrar.best`)."""
     fine_score: float
+    """The fine ZNCC at the refined pose."""
     n_structure: int
+    """Structure cells of the scan used."""
 
     @property
     def heading_deg(self) -> float:
@@ -207,6 +229,15 @@ def map_band(ndsm: np.ndarray, res: float, cfg: RegistrationConfig = DEFAULT_REG
     if k_in > 0:
         edge |= tall & ~_erode_cross(tall, k_in)
     return edge.astype(np.float32), _known(nan, cfg.unknown_m / res).astype(np.float32)
+
+
+def band_margin_cells(cfg: RegistrationConfig, res: float) -> int:
+    """How far (cells of ``res``) a cell's :func:`map_band` values depend on the nDSM around it, plus one:
+    two roof-hole passes, the outline (one erosion) widened by ``band_m``, the inward band, and the
+    known radius ``unknown_m``."""
+    outline = 2 + 1 + int(round(cfg.band_m / res))
+    inward = 2 + int(round(cfg.inward_band_m / res))
+    return max(outline, inward, int(math.ceil(cfg.unknown_m / res))) + 1
 
 
 def _shifted(a: np.ndarray, fill: bool) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -452,53 +483,116 @@ def _padded(a: np.ndarray, size: int) -> np.ndarray:
     return out
 
 
+class _BuildCache:
+    """A thread-safe LRU of at most ``max_items`` values computed by ``build(key)``: callers asking for a key
+    being built wait for that one computation."""
+
+    def __init__(self, build: Callable[..., object], max_items: int) -> None:
+        from collections import OrderedDict
+
+        self.build, self.max_items = build, int(max_items)
+        self._items: OrderedDict[tuple[int, int], object] = OrderedDict()
+        self._building: dict[tuple[int, int], threading.Lock] = {}
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple[int, int]) -> object:
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
+            building = self._building.setdefault(key, threading.Lock())
+        with building:
+            with self._lock:
+                if key in self._items:
+                    return self._items[key]
+            out = self.build(*key)
+            with self._lock:
+                self._items[key] = out
+                self._building.pop(key, None)
+                while len(self._items) > self.max_items:
+                    self._items.popitem(last=False)
+        return out
+
+
+@dataclass(frozen=True)
+class BandChunk:
+    """One chunk of the map side on the ``fine_res_m`` grid, bit-packed (:func:`numpy.packbits`) band and known
+    cells of its ``CHUNK × CHUNK`` square (``known`` None when all are known)."""
+
+    band: np.ndarray
+    known: np.ndarray | None
+
+
 class EdgeMap:
-    """The map side of the registration: edge bands read through ``read_window``, with the coarse
-    blocks' FFTs and box counts cached (they do not depend on the scan). Thread-safe; one per raster
-    source, shared by all queries. ``max_blocks``: cached coarse blocks (LRU), each about
-    ``BLOCK_FFT² × 8`` bytes (130 KB; twice that for a block at the survey's edge; 256 blocks, 33 MB,
-    cover 17 km² at the default 3 m).
+    """The map side of the registration, read through ``read_window`` and cached (it does not depend on the
+    scan); thread-safe, one per raster source, shared by all queries.
+
+    - Coarse blocks (:meth:`coarse_block`): their band's FFTs and box counts, at most ``max_blocks`` (LRU),
+      each about ``BLOCK_FFT² × 8`` bytes (130 KB; twice that at the survey's edge; 256 blocks, 33 MB, cover
+      17 km² at the default 3 m).
+    - Fine chunks (:meth:`band`): the band and known cells on the ``fine_res_m`` grid in squares of ``CHUNK``
+      cells aligned to UTM multiples, each computed from a window ``chunk_margin`` cells wider on every side
+      — farther than any cell's band or known value depends on — so a window assembled from chunks equals
+      :func:`map_band` of the whole raster, without the artefacts of a window's own edges. At most
+      ``max_chunks`` (LRU), 4 KB each bit-packed (4,096 chunks, 16 MB, cover 17 km² at 0.5 m).
     """
 
     BLOCK_FFT: int = 128
     """FFT edge (cells) of a coarse block: its sensor positions plus the template's margins."""
+    CHUNK: int = 128
+    """Edge (cells of ``fine_res_m``) of a fine chunk: 64 m at 0.5 m."""
 
     def __init__(self, read_window: ReadWindow, cfg: RegistrationConfig = DEFAULT_REGISTRATION,
-                 max_blocks: int = 256) -> None:
-        from collections import OrderedDict
-
-        self.read_window, self.cfg, self.max_blocks = read_window, cfg, int(max_blocks)
+                 max_blocks: int = 256, max_chunks: int = 4096) -> None:
+        self.read_window, self.cfg = read_window, cfg
         self.half = int(math.ceil(cfg.scan_radius_m / cfg.coarse_res_m))
         self.block = self.BLOCK_FFT - 2 * self.half
-        self._cache: OrderedDict[tuple[int, int], CoarseBlock] = OrderedDict()
-        self._building: dict[tuple[int, int], threading.Lock] = {}
-        self._lock = threading.Lock()
+        self.chunk_margin = band_margin_cells(cfg, cfg.fine_res_m)
+        self._blocks = _BuildCache(self._compute_block, max_blocks)
+        self._chunks = _BuildCache(self._compute_chunk, max_chunks)
 
     def band(self, bounds: Bounds, res: float) -> BandWindow:
-        """The map side covering ``bounds`` on the ``res`` grid (a multiple of ``fine_res_m``)."""
-        return _band_window(self.read_window, bounds, res, self.cfg)
+        """The map side covering ``bounds`` (snapped outward to multiples of ``fine_res_m``) on the ``res``
+        grid (a multiple of ``fine_res_m``, max-pooled: a cell is edge, or known, when any of its fine
+        cells is), assembled from cached fine chunks."""
+        fr, c = self.cfg.fine_res_m, self.CHUNK
+        u0, u1 = math.floor(bounds[0] / fr + 1e-9), math.ceil(bounds[2] / fr - 1e-9)
+        v0, v1 = math.floor(bounds[1] / fr + 1e-9), math.ceil(bounds[3] / fr - 1e-9)
+        cu, cv = range(u0 // c, (u1 - 1) // c + 1), range((v1 - 1) // c, v0 // c - 1, -1)  # rows north first
+        band = np.zeros((len(cv) * c, len(cu) * c), bool)
+        known = np.ones(band.shape, bool)
+        for i, bi in enumerate(cv):
+            for j, bj in enumerate(cu):
+                ch = self._chunks.get((bi, bj))
+                band[i * c:(i + 1) * c, j * c:(j + 1) * c] = _unpacked(ch.band, c)
+                if ch.known is not None:
+                    known[i * c:(i + 1) * c, j * c:(j + 1) * c] = _unpacked(ch.known, c)
+        r0, c0 = (cv[0] + 1) * c - v1, u0 - cu[0] * c  # mosaic row 0 holds fine row v = (cv[0] + 1) c - 1
+        window = np.s_[r0:r0 + v1 - v0, c0:c0 + u1 - u0]
+        f = max(1, int(round(res / fr)))
+        known = _block_max(known[window].astype(np.float32), f)
+        return BandWindow(MapWindow(_block_max(band[window].astype(np.float32), f), u0 * fr, v1 * fr, fr * f),
+                          None if known.all() else known)
+
+    def _compute_chunk(self, bi: int, bj: int) -> BandChunk:
+        """Fine chunk (bi, bj): the cells u in [bj C, (bj + 1) C), v in [bi C, (bi + 1) C) of the global
+        ``fine_res_m`` grid whose cell (u, v) covers [u res, (u + 1) res) × [v res, (v + 1) res) UTM."""
+        fr, c, m = self.cfg.fine_res_m, self.CHUNK, self.chunk_margin
+        win = self.read_window(((bj * c - m) * fr, (bi * c - m) * fr, ((bj + 1) * c + m) * fr,
+                                ((bi + 1) * c + m) * fr), fr)
+        if win.shape != (c + 2 * m, c + 2 * m) or abs(win.x_min / fr - (bj * c - m)) > 1e-6:
+            raise ValueError(f"read_window gave a {win.shape} window at x {win.x_min}, not the "
+                             f"{c + 2 * m}-cell square at {(bj * c - m) * fr} asked for")
+        band, known = map_band(win.values, fr, self.cfg)
+        inner = np.s_[m:m + c, m:m + c]
+        k = known[inner] > 0
+        return BandChunk(np.packbits(band[inner] > 0), None if k.all() else np.packbits(k))
 
     def coarse_block(self, bi: int, bj: int) -> CoarseBlock:
         """Block (bi, bj) of the coarse grid (row 0 north). Block (bi, bj) holds the sensor cells u in
         [bj B, (bj + 1) B), v in [bi B, (bi + 1) B) of the global grid whose cell (u, v) is centred at
         ((u + 0.5) res, (v + 0.5) res) UTM."""
-        key = (bi, bj)
-        with self._lock:
-            if key in self._cache:
-                self._cache.move_to_end(key)
-                return self._cache[key]
-            building = self._building.setdefault(key, threading.Lock())
-        with building:  # scans registered at the same time wait for one computation of a block
-            with self._lock:
-                if key in self._cache:
-                    return self._cache[key]
-            out = self._compute_block(bi, bj)
-            with self._lock:
-                self._cache[key] = out
-                self._building.pop(key, None)
-                while len(self._cache) > self.max_blocks:
-                    self._cache.popitem(last=False)
-        return out
+        return self._blocks.get((bi, bj))
 
     def _compute_block(self, bi: int, bj: int) -> CoarseBlock:
         """Block (bi, bj) of :meth:`coarse_block`, computed."""
@@ -514,6 +608,11 @@ class EdgeMap:
             known_ft=None if k is None else sfft.rfft2(k, workers=-1).astype(np.complex64),
             n_known=(np.full((b, b), float(n * n)) if k is None else _box_sum(k, n)[:b, :b]).astype(np.float32),
             b_known=_box_sum(v, n)[:b, :b].astype(np.float32))
+
+
+def _unpacked(bits: np.ndarray, c: int) -> np.ndarray:
+    """(c, c) bool from :func:`numpy.packbits` of a (c, c) bool."""
+    return np.unpackbits(bits, count=c * c).reshape(c, c).view(bool)
 
 
 class Registrar:
@@ -660,9 +759,10 @@ class Registrar:
         repeated blocks the true place often lies far down the coarse list behind look-alikes that score up
         to about 1.2 times higher at 3 m; the 1 m fit tells them apart. Measured by ``agloc eval-pose``
         (150-200 scans per city, same stores; see the README's *Metric pose*): within 2 m and 3° on the
-        hard city of seed 77 97.0 -> 100 %, on the repeated-block bench city 56.7 -> 74.0 %, on the
-        solid-state industrial town 22.0 -> 31.3 % with the first 30 places under 1.2 against the first 6
-        under 1.1; verified answers only ever lose (a rescored coarse best that loses is unverified).
+        hard city of seed 77 97.0 -> 100 %, on the repeated-block bench city 56.7 -> 74.0 -> 82.0 %, on the
+        solid-state industrial town 22.0 -> 31.3 -> 32.0 % with the first 6 places under 1.1, the first 30
+        and the first 60 under 1.2; verified answers only ever lose (a rescored coarse best that loses is
+        unverified), and did not here.
         """
         if not peaks:
             return None

@@ -28,6 +28,7 @@ from model.registration import (
     Registrar,
     Registration,
     _block_max,
+    _BuildCache,
     _dilate_cross,
     _erode_cross,
     _inverse_corner,
@@ -148,6 +149,59 @@ def test_blocks_shared_between_regions_give_the_same_map():
     np.testing.assert_array_equal(a, b)
 
 
+def test_band_from_chunks_is_the_whole_map_band():
+    """A window assembled from cached fine chunks equals map_band of the whole raster (here with a no-data
+    hole and 40 m of no data around it), cropped and max-pooled: no artefacts of the window's own edges,
+    whatever was read before."""
+    ndsm, _ = town(12)
+    ndsm[300:380, 500:640] = np.nan  # a hole in the survey, wider than unknown_m
+    pad = 80  # cells of 0.5 m of no data around the survey, past every window below
+    full = np.pad(ndsm, pad, constant_values=np.nan)
+    x_min, y_max = ORIGIN[0] - pad * 0.5, ORIGIN[1] + SIZE_M + pad * 0.5
+    band, known = map_band(full, 0.5)
+    edges = EdgeMap(town_reader(ndsm))
+    assert edges.chunk_margin == 17  # unknown_m 8 m = 16 cells, the farthest reach, plus one
+    rng = np.random.default_rng(4)
+    for _ in range(12):
+        x0 = ORIGIN[0] + rng.uniform(-30, SIZE_M - 60)
+        y0 = ORIGIN[1] + rng.uniform(-30, SIZE_M - 60)
+        size, res = rng.uniform(20, 90), float(rng.choice([0.5, 1.0]))
+        win = edges.band((x0, y0, x0 + size, y0 + size), res)
+        c0 = round((win.band.x_min - x_min) / 0.5)
+        r0 = round((y_max - win.band.y_max) / 0.5)
+        h, w = (v * round(res / 0.5) for v in win.band.shape)
+        f = round(res / 0.5)
+        np.testing.assert_array_equal(win.band.values, _block_max(band[r0:r0 + h, c0:c0 + w], f))
+        k = _block_max(known[r0:r0 + h, c0:c0 + w], f)
+        np.testing.assert_array_equal(np.ones_like(k) if win.known is None else win.known, k)
+        assert win.band.x_min <= x0 and win.band.bounds[2] >= x0 + size and win.band.res == res
+    hole = edges.band((ORIGIN[0] + 240, ORIGIN[1] + 200, ORIGIN[0] + 330, ORIGIN[1] + 260), 1.0)
+    assert hole.known is not None and 0 < hole.known.mean() < 1
+
+
+def test_build_cache_builds_each_key_once_and_evicts_the_least_recent():
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    calls = []
+
+    def build(i: int, j: int) -> tuple[int, int]:
+        calls.append((i, j))
+        time.sleep(0.02)  # long enough for the other threads to ask while it is being built
+        return (i, j)
+
+    cache = _BuildCache(build, max_items=2)
+    with ThreadPoolExecutor(4) as pool:
+        assert list(pool.map(lambda _: cache.get((0, 0)), range(8))) == [(0, 0)] * 8
+    assert calls == [(0, 0)]
+    for key in ((0, 1), (0, 0), (1, 1)):  # (0, 1) is now the least recently used: evicted by (1, 1)
+        cache.get(key)
+    cache.get((0, 0))
+    assert calls == [(0, 0), (0, 1), (1, 1)]
+    cache.get((0, 1))
+    assert calls[-1] == (0, 1)
+
+
 def test_array_reader_windows_and_pooling():
     nd = np.arange(16, dtype=np.float32).reshape(4, 4)
     read = array_reader(nd, 0.0, 4.0, 1.0)
@@ -197,8 +251,11 @@ def test_the_fine_fit_searches_deep_into_an_ambiguous_coarse_list():
     assert cfg.rescore_top >= 20 and cfg.rescore_below_ratio > 1.1
     true = next(p for p in reg.coarse_peaks((sensor[0] - 5, sensor[1] - 5, sensor[0] + 5, sensor[1] + 5), 1))
     lead = (1 + cfg.rescore_below_ratio) / 2  # above the old 1.1, under the threshold
-    wrong = [Peak(ORIGIN[0] + 60 + 11 * i, ORIGIN[1] + 330 - 7 * i, true.yaw + 0.3 * i, true.zncc * (lead - 0.002 * i))
-             for i in range(cfg.rescore_top)]
+    grid = [(ORIGIN[0] + 15 + 30 * (i % 13), ORIGIN[1] + 15 + 30 * (i // 13)) for i in range(169)]
+    away = [xy for xy in grid if math.hypot(xy[0] - sensor[0], xy[1] - sensor[1]) > 60][: cfg.rescore_top]
+    step = (lead - 1.0) / (2 * cfg.rescore_top)  # all of them still above the true place
+    wrong = [Peak(x, y, true.yaw + 0.3 * i, true.zncc * (lead - step * i)) for i, (x, y) in enumerate(away)]
+    assert len(wrong) == cfg.rescore_top
     picked = reg.best([*wrong[:-1], true])
     assert picked is not None and math.hypot(picked.easting - sensor[0], picked.northing - sensor[1]) < 0.5
     assert picked.peak_ratio == pytest.approx(1 / lead)
