@@ -1316,6 +1316,18 @@ def write_las(
     las.write(str(path), do_compress=compress, laz_backend=_LAZ if compress else None)
 
 
+def _point_columns(xyz: np.ndarray, intensity: np.ndarray | None, double: bool) -> list[tuple[str, np.ndarray]]:
+    """The named columns a PLY or PCD writer stores: x, y, z (N,) float32 (``double``: float64) and, when given,
+    intensity (N,) float32."""
+    xyz = _check_xyz(xyz)
+    ftype = np.float64 if double else np.float32
+    columns = [(axis, xyz[:, i].astype(ftype)) for i, axis in enumerate("xyz")]
+    inten = _check_len(intensity, len(xyz), "intensity")
+    if inten is not None:
+        columns.append(("intensity", inten.astype(np.float32)))
+    return columns
+
+
 def write_ply(
     path: str | os.PathLike,
     xyz: np.ndarray,
@@ -1329,16 +1341,10 @@ def write_ply(
 
     ``binary=False`` writes ASCII; ``big_endian`` picks binary_big_endian.
     """
-    xyz = _check_xyz(xyz)
-    inten = _check_len(intensity, len(xyz), "intensity")
-    ftype = "f8" if double else "f4"
-    dtype = [("x", ftype), ("y", ftype), ("z", ftype)]
-    if inten is not None:
-        dtype.append(("intensity", "f4"))
-    arr = np.empty(len(xyz), dtype=dtype)
-    arr["x"], arr["y"], arr["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    if inten is not None:
-        arr["intensity"] = inten
+    columns = _point_columns(xyz, intensity, double)
+    arr = np.empty(len(xyz), dtype=[(name, a.dtype) for name, a in columns])
+    for name, a in columns:
+        arr[name] = a
     el = plyfile.PlyElement.describe(arr, "vertex")
     order = ">" if big_endian else "<"
     plyfile.PlyData([el], text=not binary, byte_order=order).write(str(path))
@@ -1356,16 +1362,8 @@ def write_pcd(
 
     ``binary=False`` writes ASCII.
     """
-    xyz = _check_xyz(xyz)
-    inten = _check_len(intensity, len(xyz), "intensity")
-    ftype = np.float64 if double else np.float32
-    arrays = [xyz[:, 0].astype(ftype), xyz[:, 1].astype(ftype), xyz[:, 2].astype(ftype)]
-    fields = ["x", "y", "z"]
-    types: list[type] = [ftype, ftype, ftype]
-    if inten is not None:
-        arrays.append(inten.astype(np.float32))
-        fields.append("intensity")
-        types.append(np.float32)
-    pcd = pypcd4.PointCloud.from_points(arrays, fields, types)
+    columns = _point_columns(xyz, intensity, double)
+    pcd = pypcd4.PointCloud.from_points([a for _, a in columns], [name for name, _ in columns],
+                                        [a.dtype.type for _, a in columns])
     enc = pypcd4.Encoding.BINARY if binary else pypcd4.Encoding.ASCII
     pcd.save(Path(path), encoding=enc)

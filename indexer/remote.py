@@ -38,15 +38,16 @@ import json
 import os
 import posixpath
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from indexer.store import MANIFEST, StoreError
 from model.files import atomic_bytes, sha256_file
 
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+T = TypeVar("T")
 SHARDS_PREFIX = "shards"
 """Where a pushed catalog keeps its shard stores, relative to the catalog's URL."""
 PULL_MARK = ".agloc-pull"
@@ -93,11 +94,7 @@ class Remote:
 
     def read(self, rel: str) -> bytes | None:
         """The bytes of ``rel``, None when it does not exist."""
-        try:
-            with self._guard("read", rel):
-                return bytes(self.fs.cat_file(self.path(rel)))
-        except FileNotFoundError:
-            return None
+        return self._unless_missing("read", rel, lambda: bytes(self.fs.cat_file(self.path(rel))))
 
     def write(self, rel: str, data: bytes) -> None:
         with self._guard("write", rel):
@@ -111,11 +108,7 @@ class Remote:
 
     def delete(self, rel: str) -> None:
         """Remove ``rel`` if it exists."""
-        try:
-            with self._guard("delete", rel):
-                self.fs.rm_file(self.path(rel))
-        except FileNotFoundError:
-            pass
+        self._unless_missing("delete", rel, lambda: self.fs.rm_file(self.path(rel)))
 
     def download(self, rel: str, local: Path) -> None:
         try:
@@ -126,16 +119,20 @@ class Remote:
 
     def size(self, rel: str) -> int | None:
         """Bytes of ``rel``, None when it does not exist."""
-        try:
-            with self._guard("stat", rel):
-                return int(self.fs.size(self.path(rel)))
-        except FileNotFoundError:
-            return None
+        return self._unless_missing("stat", rel, lambda: int(self.fs.size(self.path(rel))))
 
     def _parent(self, rel: str) -> None:
         parent = posixpath.dirname(self.path(rel))
         if parent:
             self.fs.makedirs(parent, exist_ok=True)
+
+    def _unless_missing(self, what: str, rel: str, call: Callable[[], T]) -> T | None:
+        """``call()`` under :meth:`_guard`; None when ``rel`` does not exist."""
+        try:
+            with self._guard(what, rel):
+                return call()
+        except FileNotFoundError:
+            return None
 
     @contextlib.contextmanager
     def _guard(self, what: str, rel: str) -> Iterator[None]:

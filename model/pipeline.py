@@ -100,35 +100,36 @@ class LocalizeParameterError(ValueError):
 
 @dataclass(frozen=True)
 class QueryConfig:
-    """Every default of a query, in one place.
-
-    top_k: matches returned (1..:data:`MAX_TOP_K`). rerank: a name of :data:`RERANKERS` (None: the
-    calibration's ``rerank``, the one the model card was calibrated with, else ER when the database has its
-    graph, else none; see :meth:`Pipeline.resolve`). er_k: ER
-    neighbourhood k (None: the database's ``default_k``; at most its ``k_max``). shortlist: rows
-    retrieved by the first-stage search and re-ranked per query (at least ``top_k``). estimate_top_n:
-    top candidates fused into the position. verify: run the registration stage (when the database has
-    rasters). verify_top: matches registered (1..:data:`MAX_VERIFY_TOP`); each is searched over a square
-    of ``verify_window_m`` metres around its centre, and the pose over the whole map when it spans at
-    most ``verify_max_blocks`` coarse registration blocks (about 7 km² by default; else over the
-    blocks the matches touch, see :func:`model.registration.register_candidates`, and then the pose is
-    never verified: mode ``"shortlist"``). max_prior_radius_m: largest prior radius registered
-    directly over the prior circle (larger priors only restrict the retrieval). yaw_tta: heading test-time
-    augmentation, 1..:data:`MAX_YAW_TTA` rotations of the query embedded, the best-matching one kept
-    (:func:`embed_query`; 1 = off).
-    """
+    """Every default of a query, in one place."""
 
     top_k: int = 10
+    """Matches returned (1..:data:`MAX_TOP_K`)."""
     rerank: str | None = None
+    """A name of :data:`RERANKERS`; None: the calibration's ``rerank`` (the one the model card was calibrated
+    with), else ER when the database has its graph, else none (see :meth:`Pipeline.resolve`)."""
     er_k: int | None = None
+    """ER neighbourhood k; None: the database's ``default_k`` (at most its ``k_max``)."""
     shortlist: int = 100
+    """Rows retrieved by the first-stage search and re-ranked per query (at least ``top_k``)."""
     estimate_top_n: int = DEFAULT_TOP_N
+    """Top candidates fused into the position."""
     verify: bool = True
+    """Run the registration stage (when the database has rasters)."""
     verify_top: int = 20
+    """Matches registered (1..:data:`MAX_VERIFY_TOP`), each over a square of ``verify_window_m`` around its
+    centre."""
     verify_window_m: float = TILE_SIZE_M
+    """Side of the square registered around each match, metres."""
     verify_max_blocks: int = 100
+    """The pose is searched over the whole map when it spans at most this many coarse registration blocks
+    (about 7 km²); else over the blocks the matches touch (:func:`model.registration.register_candidates`),
+    and then it is never verified (mode ``"shortlist"``)."""
     max_prior_radius_m: float = 500.0
+    """Largest prior radius registered directly over the prior circle, metres (larger priors only restrict
+    the retrieval)."""
     yaw_tta: int = 1
+    """Heading test-time augmentation: 1..:data:`MAX_YAW_TTA` rotations of the query embedded, the
+    best-matching one kept (:func:`embed_query`; 1 = off)."""
 
     @property
     def n_short(self) -> int:

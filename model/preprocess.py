@@ -73,18 +73,20 @@ class FastGroundParams:
 
 @dataclass(frozen=True)
 class CSFParams:
-    """Parameters passed to ``CSF.CSF().params`` (see the cloth-simulation-filter docs).
-
-    cloth_resolution (m), rigidness (1 steep, 2 relief, 3 flat), slope_smooth (post-processing of
-    steep slopes), class_threshold (m, distance to the cloth for ground), iterations, time_step.
-    """
+    """Parameters passed to ``CSF.CSF().params`` (see the cloth-simulation-filter docs)."""
 
     cloth_resolution: float = 1.0
+    """Cloth grid cell, metres."""
     rigidness: int = 2
+    """Cloth rigidness: 1 steep terrain, 2 relief, 3 flat."""
     slope_smooth: bool = True
+    """Post-process the cloth on steep slopes."""
     class_threshold: float = 0.5
+    """Points within this distance of the cloth are ground, metres."""
     iterations: int = 500
+    """Simulation steps at most."""
     time_step: float = 0.65
+    """Simulation time step."""
 
 
 @dataclass

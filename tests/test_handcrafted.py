@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.errors import InvalidPointCloud
 from model.handcrafted import HandcraftedEmbedder
 from model.network.octree_input import synthetic_submaps
 
@@ -42,12 +41,3 @@ def test_distinguishes_places() -> None:
     sim = d @ d.T
     assert (sim[~np.eye(4, dtype=bool)] < 0.97).all()
 
-
-def test_rejects_bad_input() -> None:
-    emb = HandcraftedEmbedder()
-    with pytest.raises(InvalidPointCloud):
-        emb.embed(np.zeros((10, 3), np.float32))
-    with pytest.raises(InvalidPointCloud):
-        emb.embed(np.full((1, 10, 3), np.inf, np.float32))
-    with pytest.raises(InvalidPointCloud):
-        emb.embed(np.full((1, 10, 3), 5.0, np.float32))

@@ -225,17 +225,29 @@ def test_saved_weights_bytes_do_not_depend_on_header_key_order(tmp_path: Path) -
     assert Embedder.load(path, device="cpu").config == cfg
 
 
-def test_embedder_rejects_bad_input_and_tampered_weights(tmp_path: Path) -> None:
+@pytest.mark.parametrize("kind", ["handcrafted", "network"])
+@pytest.mark.parametrize("cloud", [np.zeros((4096, 3), np.float32), np.full((1, 16, 3), np.nan, np.float32),
+                                   np.full((1, 16, 3), np.inf, np.float32), np.full((1, 16, 3), 5.0, np.float32),
+                                   np.full((1, 16, 3), 30.0, np.float32)], ids=["2d", "nan", "inf", "x5", "x30"])
+def test_embedders_refuse_clouds_outside_the_contract(kind: str, cloud: np.ndarray, tmp_path: Path) -> None:
+    """Both embedders refuse what :mod:`model.contract` does not allow: (N, 3) without a batch axis,
+    non-finite coordinates, coordinates outside [-1, 1]."""
+    from model.handcrafted import HandcraftedEmbedder
+
+    if kind == "handcrafted":
+        emb = HandcraftedEmbedder()
+    else:
+        cfg = get_config("tiny")
+        save_model(RetrievalModel(cfg), cfg, tmp_path / "m.safetensors", {})
+        emb = Embedder.load(str(tmp_path / "m.safetensors"), device="cpu")
+    with pytest.raises(InvalidPointCloud):
+        emb.embed(cloud)
+
+
+def test_embedder_refuses_tampered_weights(tmp_path: Path) -> None:
     cfg = get_config("tiny")
     torch.manual_seed(0)
     save_model(RetrievalModel(cfg), cfg, tmp_path / "m.safetensors", {})
-    emb = Embedder.load(str(tmp_path / "m.safetensors"), device="cpu")
-    with pytest.raises(InvalidPointCloud):
-        emb.embed(np.zeros((4096, 3), np.float32))
-    with pytest.raises(InvalidPointCloud):
-        emb.embed(np.full((1, 16, 3), np.nan, np.float32))
-    with pytest.raises(InvalidPointCloud):
-        emb.embed(np.full((1, 16, 3), 30.0, np.float32))
     raw = bytearray((tmp_path / "m.safetensors").read_bytes())
     raw[-1] ^= 0xFF
     (tmp_path / "m.safetensors").write_bytes(bytes(raw))

@@ -15,36 +15,50 @@ from model.network.octree_input import OctreeBatch
 from model.network.ops import octree_conv, octree_downsample
 
 
-class OctreeConvBN(nn.Module):
-    """3x3x3 octree conv on non-empty nodes (ocnn weight layout ``(27, Cin, Cout)``) + BN + ReLU."""
+class _OctreeKernelBN(nn.Module):
+    """A learned octree kernel ``weight (K, Cin, Cout)`` (ocnn layout), then BN (and ReLU when ``relu``);
+    subclasses say which nodes the kernel reads (:meth:`apply_kernel`)."""
+
+    KERNEL: int
+
+    def __init__(self, cin: int, cout: int, relu: bool) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(self.KERNEL, cin, cout))
+        nn.init.xavier_uniform_(self.weight.view(self.KERNEL * cin, cout))
+        self.bn = nn.BatchNorm1d(cout)
+        self.relu = relu
+
+    def apply_kernel(self, x: torch.Tensor, batch: OctreeBatch, depth: int) -> torch.Tensor:
+        raise NotImplementedError
+
+    def forward(self, x: torch.Tensor, batch: OctreeBatch, depth: int) -> torch.Tensor:
+        x = self.bn(self.apply_kernel(x, batch, depth))
+        return F.relu(x) if self.relu else x
+
+
+class OctreeConvBN(_OctreeKernelBN):
+    """3x3x3 octree conv on non-empty nodes + BN + ReLU: ``(N_depth, Cin) -> (N_depth, Cout)``."""
+
+    KERNEL = 27
 
     def __init__(self, cin: int, cout: int, relu: bool = True) -> None:
-        super().__init__()
-        self.weight = nn.Parameter(torch.empty(27, cin, cout))
-        nn.init.xavier_uniform_(self.weight.view(27 * cin, cout))
-        self.bn = nn.BatchNorm1d(cout)
-        self.relu = relu
+        super().__init__(cin, cout, relu)
 
-    def forward(self, x: torch.Tensor, batch: OctreeBatch, depth: int) -> torch.Tensor:
-        """``(N_depth, Cin) -> (N_depth, Cout)``."""
-        x = self.bn(octree_conv(x, batch.neighbours_padded(depth), self.weight))
-        return F.relu(x) if self.relu else x
+    def apply_kernel(self, x: torch.Tensor, batch: OctreeBatch, depth: int) -> torch.Tensor:
+        return octree_conv(x, batch.neighbours_padded(depth), self.weight)
 
 
-class Downsample(nn.Module):
-    """Kernel-2 stride-2 octree conv (depth d -> d-1, OctFormer's ``Downsample``) + BN (+ ReLU)."""
+class Downsample(_OctreeKernelBN):
+    """Kernel-2 stride-2 octree conv (depth d -> d-1, OctFormer's ``Downsample``) + BN (+ ReLU):
+    ``(N_depth, Cin) -> (N_{depth-1}, Cout)``."""
+
+    KERNEL = 8
 
     def __init__(self, cin: int, cout: int, relu: bool = False) -> None:
-        super().__init__()
-        self.weight = nn.Parameter(torch.empty(8, cin, cout))
-        nn.init.xavier_uniform_(self.weight.view(8 * cin, cout))
-        self.bn = nn.BatchNorm1d(cout)
-        self.relu = relu
+        super().__init__(cin, cout, relu)
 
-    def forward(self, x: torch.Tensor, batch: OctreeBatch, depth: int) -> torch.Tensor:
-        """``(N_depth, Cin) -> (N_{depth-1}, Cout)``."""
-        x = self.bn(octree_downsample(x, batch.children_padded(depth), self.weight))
-        return F.relu(x) if self.relu else x
+    def apply_kernel(self, x: torch.Tensor, batch: OctreeBatch, depth: int) -> torch.Tensor:
+        return octree_downsample(x, batch.children_padded(depth), self.weight)
 
 
 class Stem(nn.Module):

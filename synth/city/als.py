@@ -55,16 +55,31 @@ class AlsParams:
     """ALS simulation settings (metres, degrees, seconds, pts/m²)."""
 
     density: float = 14.0
+    """Mean pulse density over the city, pts/m² (pulses; overlap strips get more, split pulses give 2 points)."""
     flight_angle_deg: float = 0.0
+    """Heading of the flight lines, degrees clockwise from north (0: north–south); the lines then cover the
+    rotated bounding square of the city."""
     altitude_m: float = 1000.0
+    """Flying height above the city datum (city-frame z = 0), metres; with ``max_scan_deg`` it sets the swath."""
     max_scan_deg: float = 20.0
+    """Largest scan angle off nadir across track, degrees: the swath spans ±this,
+    ``2 · altitude_m · tan(max_scan_deg)`` wide."""
     overlap: float = 0.3
+    """Side overlap of adjacent swaths, fraction in [0, 0.95): lines are ``(1 − overlap) · swath`` apart."""
     speed_mps: float = 60.0
+    """Aircraft speed along the lines, m/s; it sets the GPS time of each pulse (and the line durations)."""
     sigma_xy_m: float = 0.2
+    """Standard deviation of the Gaussian noise added to each horizontal coordinate of a point, metres."""
     sigma_z_m: float = 0.1
+    """Standard deviation of the Gaussian noise added to the height of a point, metres."""
     split_min_m: float = 1.5
+    """A pulse gives a first and a last return when the surface where it stops lies more than this far beyond
+    its first hit along the ray, metres; otherwise a single return."""
     tile_m: float = 500.0
+    """Edge of the square ALS files (aligned to multiples of it in UTM, named by their SW corner), metres."""
     chunk_rays: int = 1_000_000
+    """Pulses ray-cast per batch (count; bounds memory); each batch covers its own along-track slice, so
+    another value changes the random draws."""
 
 
 @dataclass

@@ -6,7 +6,8 @@ the difficulty options (:class:`Difficulty`, preset :data:`DIFFICULTY_PRESETS`) 
 (:data:`STYLES`). Every default reproduces the city that ``agloc synth`` made before these options
 existed, bit for bit (same seed → same files).
 
-Difficulty options (issue 11, item 5), all off by default:
+Difficulty options; the defaults are those of the original city (no georeferencing error or drift; one new
+building, ``car_change`` 0.2, ``tree_removed`` 0.15, ``park_share`` 0.08, 6 m of relief):
 
 - **georeferencing**: the ALS is displaced against the world in which the ground scans are taken by
   a rigid motion: a horizontal offset of ``georef_offset_m`` in a random direction, ``georef_dz_m``
@@ -50,21 +51,42 @@ class Difficulty:
     """What makes registration hard in reality (metres, degrees, fractions in [0, 1])."""
 
     georef_offset_m: float = 0.0
+    """Horizontal offset of the ALS against the ground world, metres, in a random direction."""
     georef_dz_m: float = 0.0
+    """Vertical offset of the ALS against the ground world, metres, with a random sign."""
     georef_rot_deg: float = 0.0
+    """Rotation of the ALS about the city centre against the ground world, degrees, with a random sign."""
     mls_drift_m: float = 0.0
+    """Amplitude of the smooth MLS position error along each walk, metres (:class:`Drift`); 0: none."""
     mls_drift_deg: float = 0.0
+    """Amplitude of the smooth MLS heading error along each walk, degrees (:class:`Drift`); 0: none."""
     buildings_new: int = 1
+    """Buildings near the walks present only in the ground epoch (count, at most; the first is the one nearest
+    the middle of the first walk)."""
     buildings_removed: int = 0
+    """Buildings near the walks present only in the ALS epoch, i.e. demolished since (count, at most)."""
     car_change: float = 0.2
+    """Fraction in [0, 1] of the cars within 60 m of a walk (of all cars when under 5 are) removed from the ground
+    epoch (at least one when > 0), and as many others moved 6.5–13 m along the street."""
     cars_added: float = 0.0
+    """Fraction in [0, 1] of the empty parking slots within 60 m of a walk that get a ground-epoch-only car."""
     tree_removed: float = 0.15
+    """Fraction in [0, 1] of the trees within 60 m of a walk that are gone in the ground epoch (ALS only)."""
     crown_scale_ground: float = 1.0
+    """Factor on every tree crown's radii in the ground epoch (< 1: leaf-off season); ALS crowns are unscaled."""
     crown_stop_ground: float = 0.45
+    """Probability in [0, 1] that a ground ray hitting a crown surface stops there (else it passes through);
+    the ALS uses 0.45."""
     park_share: float = 0.08
+    """Probability in [0, 1] that a city block is a park (trees only); the ``parks`` style uses at least 0.35."""
     square_share: float = 0.0
+    """Probability in [0, 1] that a city block is an open paved square (nothing inside, no street trees along it)."""
     terrain_relief_m: float = 6.0
+    """Relief of the long-wavelength terrain (4 sinusoids, 300–1200 m), metres: their amplitudes sum to
+    0.5–1 × this; the ``hills`` style uses at least 40."""
     overhang_share: float = 0.0
+    """Probability in [0, 1] that a building gets a canopy slab 1.5–3 m beyond its façades, 3–4.5 m up (lower on
+    short buildings), and, when taller than 8 m, balconies on the upper floors."""
 
 
 DIFFICULTY_PRESETS: dict[str, Difficulty] = {

@@ -48,23 +48,45 @@ class GroundParams:
     """Ground-sensor and submap settings (metres, degrees)."""
 
     n_beams: int = 16
+    """Beams of a rotating scanner (count), at elevations evenly spaced over [``elev_min_deg``, ``elev_max_deg``]."""
     elev_min_deg: float = -15.0
+    """Elevation of the lowest beam of a rotating scanner, degrees above the horizontal (negative: down)."""
     elev_max_deg: float = 15.0
+    """Elevation of the highest beam of a rotating scanner, degrees above the horizontal."""
     az_step_deg: float = 0.2
+    """Azimuth step of a rotating scanner, degrees (360 / step columns per frame; random phase per frame)."""
     pattern: str = "rotating"
+    """Scan pattern: ``rotating`` (beams × azimuth steps, one turn per frame) or ``solid_state`` (a non-repetitive
+    forward pattern of ``rays_per_frame`` rays in ``cone_deg``)."""
     cone_deg: float = 70.0
+    """Full angle of the solid-state field around the heading (x forward), degrees; its width when
+    ``cone_vertical_deg`` is set."""
     cone_vertical_deg: float | None = None
+    """Full height of an elliptical solid-state field, degrees; None: a circular cone of ``cone_deg``."""
     rays_per_frame: int = 24_000
+    """Rays of one solid-state frame (count); a rotating frame has ``n_beams · 360 / az_step_deg``."""
     max_range_m: float = 100.0
+    """Maximum range, metres: rays are cast this far and noisy ranges beyond it are dropped."""
     min_range_m: float = 1.0
+    """Minimum range, metres: returns nearer than this (after the range noise) are dropped."""
     sigma_range_m: float = 0.03
+    """Standard deviation of the Gaussian noise added to each range along its ray, metres."""
     sensor_height_m: float = 2.0
+    """Height of the sensor above the terrain under the walk, metres (backpack ≈ 1.6–2, car roof ≈ 2.3–3)."""
     frame_spacing_m: float = 1.0
+    """Arc length along the walk between simulated frames (sensor poses), metres."""
     scan_spacing_m: float = 2.0
+    """Arc length along the walk between ground scans (submaps), metres, rounded to a whole number of frames."""
     window_m: float = 30.0
+    """Half-length of path whose frames are accumulated into a scan: frames within ±this of the scan point,
+    metres (0: a single frame)."""
     radius_m: float = 100.0
+    """Horizontal radius of the crop around the scan's sensor, metres."""
     max_points: int = 50_000
+    """Cap on the points of one scan (count; a random subset beyond it, each frame pre-thinned to about its share)."""
     frames_per_batch: int = 24
+    """Frames ray-cast per batch (count; bounds memory); the random draws are seeded per batch, so another
+    value changes them."""
 
 
 @dataclass
@@ -72,7 +94,10 @@ class Drift:
     """Smooth MLS pose error along a walk: amplitudes in metres (x, y) and degrees (heading)."""
 
     m: float = 0.0
+    """Amplitude of the position error, metres: dx and dy are each ``m`` times a mean of three sinusoids of arc
+    length (wavelengths 80–250 m, random phases), so ``|dx|, |dy| ≤ m``; 0: none."""
     deg: float = 0.0
+    """Amplitude of the heading error, degrees (``deg`` times another such mean, ``|dyaw| ≤ deg``); 0: none."""
 
     @property
     def active(self) -> bool:
