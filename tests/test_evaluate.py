@@ -61,8 +61,10 @@ def test_evaluate_handcrafted(tiny_root: Path, tmp_path: Path) -> None:
     # differs in the heading label only
     r2 = evaluate(HandcraftedEmbedder(), tiny_root, eval_set="heldout", k=5, seed=1, baselines=False)
     # both calls must have read the same bytes: a data set changed under the test is a different failure
-    # from a nondeterministic evaluation (issue 13's flip moved er_joint's mAP by 0.01; on these inputs no
-    # rounding, tie or thread-count difference of this pipeline moves it at all, different inputs do)
+    # from a nondeterministic evaluation. A first run on a fresh machine once moved er_joint's mAP by 0.01:
+    # MKL documents bitwise-reproducible GEMM only for inputs aligned to 64 bytes on AVX-512 machines, and
+    # numpy's arrays are 16-byte aligned wherever the heap puts them, so the re-rankers multiply
+    # torch-allocated copies (model.rerank.knn.aligned; tests/test_rerank.py pins it)
     assert _tree_digest(tiny_root) == data_before, "the data set's files changed during the test"
     assert r2["methods"]["er_joint"]["mAP"] == r["methods"]["er_joint"]["mAP"], _differences(r, r2)
     assert not _differences(r, r2), _differences(r, r2)

@@ -183,3 +183,33 @@ def test_input_validation():
         expanded_reciprocal(np.zeros((2, 3), np.float32), np.zeros((4, 5), np.float32), 2)
     with pytest.raises(ValueError):
         expanded_reciprocal(np.ones((2, 3), np.float32), np.ones((4, 3), np.float32), 0)
+
+
+def _at_offset(a: np.ndarray, offset: int) -> np.ndarray:
+    """A copy of float32 ``a`` starting ``offset`` bytes past a 64-byte boundary."""
+    buf = np.zeros(a.nbytes + 128, np.uint8)
+    start = (-buf.ctypes.data) % 64 + offset
+    out = np.frombuffer(buf[start:start + a.nbytes].data, np.float32).reshape(a.shape)
+    out[...] = a
+    return out
+
+
+@pytest.mark.parametrize("shape", [(7, 1000, 33), (20, 49, 256), (69, 69, 256)])
+def test_similarities_do_not_depend_on_memory_alignment(shape: tuple[int, int, int]) -> None:
+    """The GEMMs of the re-rankers read torch-allocated copies: the same inputs placed anywhere give the same
+    bits (raw MKL products on numpy memory need not; see model.rerank.knn.aligned)."""
+    from model.rerank.knn import gemm_nt, knn_self
+    from model.runtime import threads
+
+    n_a, n_b, c = shape
+    rng = np.random.default_rng(5)
+    a, b = rng.standard_normal((n_a, c)).astype(np.float32), rng.standard_normal((n_b, c)).astype(np.float32)
+    with threads(2):
+        ref, (ref_i, ref_v) = gemm_nt(a, b), knn_self(b, 5)
+        for offset in (4, 8, 12, 16, 32):
+            aa, bb = _at_offset(a, offset), _at_offset(b, offset)
+            assert aa.ctypes.data % 64 == offset % 64
+            np.testing.assert_array_equal(gemm_nt(aa, bb), ref)
+            i, v = knn_self(bb, 5)
+            np.testing.assert_array_equal(i, ref_i)
+            np.testing.assert_array_equal(v, ref_v)

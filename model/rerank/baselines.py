@@ -30,7 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .knn import knn_self, l2_normalize, topk_exact_rows
+from .knn import aligned, gemm_nt, knn_self, l2_normalize, topk_exact_rows
 
 
 def _prep(query: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -41,11 +41,6 @@ def _prep(query: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, np.ndarr
     if q.ndim != 2 or d.ndim != 2 or q.shape[1] != d.shape[1]:
         raise ValueError(f"query (Q, C) and database (M, C) expected, got {q.shape}, {d.shape}")
     return l2_normalize(q), l2_normalize(d)
-
-
-def _gemm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return (torch.from_numpy(np.ascontiguousarray(a, np.float32))
-            @ torch.from_numpy(np.ascontiguousarray(b, np.float32)).T).numpy()
 
 
 def _lists_csr(lists: np.ndarray, n: int) -> sp.csr_matrix:
@@ -77,7 +72,7 @@ def k_reciprocal(query: np.ndarray, database: np.ndarray, k1: int = 20, k2: int 
     nb, _ = knn_self(f, kmax, block=block)
     ranks = np.concatenate([np.arange(n)[:, None], nb], 1)  # self first, as argsort of d (d(i,i)=0)
     # row maxima of d^2 over S, blocked (never S x S)
-    tf = torch.from_numpy(f)
+    tf = aligned(f)
     smin = np.empty(n, np.float32)
     for a0 in range(0, n, block):
         smin[a0:a0 + block] = (tf[a0:a0 + block] @ tf.T).min(1).values.numpy()
@@ -133,7 +128,7 @@ def k_reciprocal(query: np.ndarray, database: np.ndarray, k1: int = 20, k2: int 
         else:
             tm = np.zeros(n - nq)
         jac[i] = 1.0 - tm / (2.0 - tm)
-    dqd = np.maximum(1.0 - _gemm(fq, fd).astype(np.float64), 0.0)
+    dqd = np.maximum(1.0 - gemm_nt(fq, fd).astype(np.float64), 0.0)
     orig_qd = dqd ** 2 / rowmax[:nq, None]
     return (jac * (1.0 - lambda_value) + orig_qd * lambda_value).astype(np.float32)
 
@@ -174,12 +169,12 @@ def alpha_qe(query: np.ndarray, database: np.ndarray, k: int = 2, alpha: float =
     fq, fd = _prep(query, database)
     if use_dba:
         fd = dba(fd, k, alpha)
-    s = _gemm(fq, fd)
+    s = gemm_nt(fq, fd)
     kk = min(k, len(fd))
     nb, sv = topk_exact_rows(s, kk)
     w = np.maximum(sv.astype(np.float64), 0.0) ** alpha
     qe = l2_normalize(fq.astype(np.float64) + np.einsum("nk,nkc->nc", w, _gather(fd, nb)))
-    return (1.0 - _gemm(qe, fd)).astype(np.float32)
+    return (1.0 - gemm_nt(qe, fd)).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -199,11 +194,12 @@ def superglobal(query: np.ndarray, database: np.ndarray, m: int = 400, k: int = 
     fq, fd = _prep(query, database)
     mm = min(m, len(fd))
     kk = min(k + 1, mm)
-    s = _gemm(fq, fd)
+    s = gemm_nt(fq, fd)
     top, _ = topk_exact_rows(s, mm)
     offset = 4.0 + np.sqrt(kk)
     out = (offset + 1.0 - s).astype(np.float32)
-    tfd = torch.from_numpy(fd)
+    tfd = aligned(fd)
+    tfq = aligned(fq)
     for b0 in range(0, len(fq), batch):
         tb = torch.from_numpy(top[b0:b0 + batch])
         x = tfd[tb]  # (B, mm, C)
@@ -214,7 +210,7 @@ def superglobal(query: np.ndarray, database: np.ndarray, m: int = 400, k: int = 
         val[:, :, 0] = 1.0
         bidx = torch.arange(len(tb))[:, None, None]
         xd = (val.unsqueeze(-1) * x[bidx, nb]).sum(2) / val.sum(2, keepdim=True)  # (B, mm, C)
-        tq = torch.from_numpy(fq[b0:b0 + batch])
+        tq = tfq[b0:b0 + batch]
         s1 = torch.einsum("bmc,bc->bm", xd, tq)
         _, o = torch.sort(s1, dim=1, descending=True, stable=True)
         qstar = torch.gather(xd, 1, o[:, :kk, None].expand(-1, -1, xd.shape[-1])).max(1).values
@@ -247,6 +243,6 @@ def ecn(query: np.ndarray, database: np.ndarray, t: int = 3, q: int = 8, block: 
     cnt = sp.csr_matrix((np.ones(expn.size), (np.repeat(np.arange(n), size), expn.ravel())), shape=(n, n))
     sumf = np.asarray(cnt @ f.astype(np.float64))  # Σ_{x∈N(i)} f_x with multiplicity, (n, C)
     # Σ_x d(x, g) = |N| - <Σ_x f_x, f_g>
-    term1 = size - _gemm(sumf[:nq], fd)
-    term2 = size - _gemm(fq, sumf[nq:])
+    term1 = size - gemm_nt(sumf[:nq], fd)
+    term2 = size - gemm_nt(fq, sumf[nq:])
     return ((term1 + term2) / (2.0 * size)).astype(np.float32)

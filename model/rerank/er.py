@@ -54,7 +54,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .knn import knn_self, l2_normalize, sims_dedup, topk_exact_rows, unique_rows
+from .knn import aligned, knn_self, l2_normalize, sims_dedup, topk_exact_rows, unique_rows
 
 GRAPH_FORMAT = "agloc-er-graph"
 GRAPH_VERSION = 1
@@ -119,8 +119,7 @@ def _final(hq: np.ndarray, gq: np.ndarray, cq: np.ndarray, gd: np.ndarray, hd: n
     One ``(Q, 2C) x (2C, M)`` GEMM, then ``1 - dot / (|E(q)| + |E(m)|)`` in place, in row chunks
     (torch, so both the GEMM and the elementwise pass use every thread; no second ``(Q, M)``).
     """
-    a = torch.from_numpy(np.ascontiguousarray(np.concatenate([hq, gq], 1), dtype=np.float32))
-    b = torch.from_numpy(np.ascontiguousarray(np.concatenate([gd, hd], 1), dtype=np.float32))
+    a, b = aligned(np.concatenate([hq, gq], 1)), aligned(np.concatenate([gd, hd], 1))
     out = a @ b.T
     cqf = torch.from_numpy(cq.astype(np.float32))
     cdf = torch.from_numpy(cd.astype(np.float32))

@@ -6,7 +6,9 @@ Shared by Expanded Reciprocal (entries 1-3) and the baselines. Conventions:
   ``d = 1 - s``; "nearest" means largest similarity, ties broken by the lower index;
 - exact duplicates (bitwise-equal normalised rows) must get bitwise-equal similarities so that ties
   are real ties: similarities are computed between *unique* rows and gathered
-  (:func:`unique_rows`), so a duplicate's column is a copy, not a second GEMM result.
+  (:func:`unique_rows`), so a duplicate's column is a copy, not a second GEMM result;
+- every GEMM reads its inputs from memory torch allocated (:func:`aligned`), so the last bits of a
+  similarity, and with them the order of near-ties, do not depend on where the heap put an array.
 """
 
 from __future__ import annotations
@@ -15,6 +17,24 @@ import numpy as np
 import torch
 
 _EPS = 1e-12
+
+
+def aligned(a: np.ndarray) -> torch.Tensor:
+    """``a`` copied into a float32 C-contiguous tensor of torch's own (64-byte aligned) memory.
+
+    MKL, torch's BLAS, documents bitwise-reproducible GEMM results only for inputs aligned to 16, 32 or 64
+    bytes (SSE, AVX2, AVX-512 machines); numpy's arrays are 16-byte aligned, so on an AVX-512 machine the same
+    product could round differently from one process to the next (on this project's 2-core AMD EPYC machine an
+    offset of 4 bytes changes the bits of a ``(7, 33) x (33, 1000)`` product on 2 threads).
+    """
+    out = torch.empty(np.shape(a), dtype=torch.float32)
+    out.numpy()[...] = a
+    return out
+
+
+def gemm_nt(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a (A, C) x b (B, C) -> (A, B) float32`` products ``a @ b.T`` of :func:`aligned` copies."""
+    return (aligned(a) @ aligned(b).T).numpy()
 
 
 def l2_normalize(x: np.ndarray) -> np.ndarray:
@@ -113,8 +133,7 @@ def sims_dedup(a: np.ndarray, b: np.ndarray, dedup_a: bool = True, dedup_b: bool
         b_u = b[fb] if len(fb) != len(b) else b
     else:
         fb, ib, b_u = None, None, b
-    s = (torch.from_numpy(np.ascontiguousarray(a_u, np.float32))
-         @ torch.from_numpy(np.ascontiguousarray(b_u, np.float32)).T).numpy()
+    s = gemm_nt(a_u, b_u)
     if fa is not None and len(fa) != len(a):
         s = s[ia]
     if fb is not None and len(fb) != len(b):
@@ -206,7 +225,7 @@ def knn_self(x: np.ndarray, k: int, block: int = 2048) -> tuple[np.ndarray, np.n
         return np.zeros((n, 0), np.int64), np.zeros((n, 0), np.float32)
     first, inv = unique_rows(x)
     u = len(first)
-    ux = torch.from_numpy(np.ascontiguousarray(x[first]))
+    ux = aligned(x[first])
     t = min(k + 2, u)
     starts = list(range(0, u, block))
     top = _RunningTopK(u, t)
