@@ -285,10 +285,11 @@ def bench_yaw_tta(model: str, rs: list[int], reps: int, data: str, eval_set: int
     embedded in one batch, each searched top-1): ``reps`` real held-out queries of ``data``'s ``eval_set``
     (seeded yaws) against ``rows`` random unit descriptors (a flat search of that size); the R values are
     interleaved per query so that load drift hits them alike. Prints wall p50/p95, CPU median, the ratio to
-    the first R and the embed-only share."""
+    the first R and the embed-only share. A model that needs rotations (``query_rotations``) gets at least
+    those whatever R says."""
     from model.campus3d import Campus3D
     from model.embed import Embedder
-    from model.pipeline import InMemoryDatabase, embed, embed_query, yaw_copies
+    from model.pipeline import InMemoryDatabase, embed, embed_query, embed_rotations, query_rotations
     from model.train import rotate_batch
 
     emb = Embedder.load(model, device="cpu")
@@ -307,9 +308,9 @@ def bench_yaw_tta(model: str, rs: list[int], reps: int, data: str, eval_set: int
             embed_query(emb, db, q[None], r)
             wall[r].append(time.perf_counter() - t)
             cpu[r].append(time.process_time() - c)
-            copies = yaw_copies(q[None], r).reshape(r, *q.shape)
+            n_rot = query_rotations(emb, r)
             t = time.perf_counter()
-            embed(emb, copies)
+            embed_rotations(emb, q[None], n_rot) if n_rot > 1 else embed(emb, q[None])
             emb_only[r].append(time.perf_counter() - t)
     base = statistics.median(wall[rs[0]])
     for r in rs:

@@ -57,7 +57,7 @@ def config_or_none(command: str, build: Callable[[], ConfigT], options: Mapping[
 
 # ------------------------------------------------------------------------------------------ train
 
-NETWORK_PRESETS = ("paper", "small", "tiny", "polar", "polar_spectrum", "polar_rings8")
+NETWORK_PRESETS = ("paper", "small", "tiny", "polar", "polar_spectrum", "polar_rings8", "polar_oriented")
 """Names of ``model.network.config.CONFIGS`` (spelled out so that parsing the command line imports no torch)."""
 
 
@@ -93,6 +93,10 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--field-of-view", type=float, default=0.0,
                         help="probability that a ground submap keeps only a forward-looking scanner's view: a "
                         "random 40-240 degree cone, its apex 0-40 m behind the centre (default 0)")
+    parser.add_argument("--yaw-span", type=float, default=360.0, metavar="DEG",
+                        help="the random training yaw of every submap is uniform over this span centred on 0 "
+                        "(default 360: any heading; e.g. 22.5 for polar_oriented, whose queries are turned "
+                        "onto the sector grid by yaw_tta 16)")
     parser.add_argument("--init", default=None,
                         help="start from these weights (shipped name or .safetensors of the same config)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:1, ...")
@@ -118,7 +122,7 @@ def _positive_int(text: str) -> int:
 # TrainConfig field -> the ``agloc train`` option that sets it (the others are ``--<field with dashes>``)
 _TRAIN_OPTION = {"network": "--config", "max_steps_per_epoch": "--steps-per-epoch", "global_loss": "--loss",
                  "ssl": "--no-ssl", "positive_radius_m": "--positive-radius", "negative_radius_m": "--negative-radius",
-                 "augmentation": "--occlusion"}
+                 "augmentation": "--occlusion", "yaw_span_deg": "--yaw-span"}
 
 
 def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
@@ -131,7 +135,8 @@ def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
                        nce_weight=args.nce_weight, nce_temperature=args.nce_temperature, global_loss=args.loss,
                        hard_negatives=args.hard_negatives, init=args.init, positive_radius_m=args.positive_radius,
                        negative_radius_m=args.negative_radius, augmentation=Augmentation(occlusion=args.occlusion,
-                                                                             field_of_view=args.field_of_view))
+                                                                             field_of_view=args.field_of_view,
+                                                                             yaw_span_deg=args.yaw_span))
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -288,6 +293,9 @@ def configure_ensemble(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sample", type=int, default=None, help="training submaps of each kind (default 3000)")
     parser.add_argument("--seed", type=int, default=None, help="seed of the sample and the headings (default 0)")
     parser.add_argument("--descriptor-dim", type=int, default=None, help="descriptor size (default 256)")
+    parser.add_argument("--member-weights", default=None, metavar="W,W,...",
+                        help="one weight per member, in order: the inner product is the weighted mean of the "
+                        "members' cosines (default: all equal)")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
 
 
@@ -301,7 +309,9 @@ def run_ensemble(args: argparse.Namespace) -> int:
     from model.ensemble import EnsembleConfig, build_ensemble
 
     fields = {k: getattr(args, k) for k in ("name", "sample", "seed", "descriptor_dim") if getattr(args, k) is not None}
-    config = config_or_none("model ensemble", lambda: EnsembleConfig(**fields), {})
+    if args.member_weights is not None:
+        fields["member_weights"] = tuple(w.strip() for w in args.member_weights.split(","))
+    config = config_or_none("model ensemble", lambda: EnsembleConfig(**fields), {"member_weights": "--member-weights"})
     if config is None:
         return 2
     if args.threads:

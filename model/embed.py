@@ -217,6 +217,28 @@ class Embedder:
                 out[i : i + batch_size] = self.model(x).float().cpu().numpy()
         return out
 
+    @property
+    def query_rotations(self) -> int:
+        """Test-time rotations a query at an unknown heading needs (:attr:`NetworkConfig.query_rotations`)."""
+        return self.config.query_rotations
+
+    def embed_copies(self, copies: np.ndarray, batch_size: int = 32) -> np.ndarray:
+        """``(B, R, N, 3)`` rotated copies of each cloud (copy 0 the cloud itself, ``model.pipeline.yaw_copies``)
+        -> ``(B, R, descriptor_dim)``. An ensemble of invariant and oriented members embeds copy 0 alone with the
+        invariant ones (:meth:`EnsembleNetwork.embed_copies`); any other network embeds every copy."""
+        b, r = copies.shape[:2]
+        oriented = [m.query_rotations > 1 for m in self.config.members]
+        if not isinstance(self.model, EnsembleNetwork) or all(oriented) or not any(oriented):
+            return self.embed(copies.reshape(b * r, *copies.shape[2:]), batch_size).reshape(b, r, -1)
+        pts = validate_points(copies.reshape(b * r, *copies.shape[2:])).reshape(copies.shape)
+        out = np.empty((b, r, self.config.descriptor_dim), np.float32)
+        step = max(1, batch_size // r)
+        with torch.inference_mode():
+            for i in range(0, b, step):
+                x = torch.from_numpy(pts[i : i + step]).to(self.device)
+                out[i : i + step] = self.model.embed_copies(x, oriented).float().cpu().numpy()
+        return out
+
 
 def load_any(name_or_path: str | Path, device: str | torch.device | None = None) -> Embedder | HandcraftedEmbedder:
     """``"scancontext"`` -> the hand-crafted baseline; anything else -> :meth:`Embedder.load`."""

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat
 
 from model.campus3d import Campus3D, SubmapRecord
 from model.contract import DESCRIPTOR_DIM
@@ -41,6 +41,20 @@ class EnsembleConfig(BaseModel):
                         "is fitted on (fewer when the data set has fewer)")
     seed: int = Field(0, ge=0, description="seed of the sample and of the ground submaps' headings")
     descriptor_dim: int = Field(DESCRIPTOR_DIM, ge=1, description="size of the ensemble's descriptor")
+    member_weights: tuple[PositiveFloat, ...] | None = Field(None, description="one weight per member (the inner "
+                                                             "product is the weighted mean of the members' cosines); "
+                                                             "None: all equal")
+
+
+def block_scales(weights: tuple[float, ...] | None, member_dims: list[int]) -> np.ndarray:
+    """``(sum(member_dims),)`` float32 factors that turn :meth:`EnsembleNetwork.concatenated` (each member
+    ``f_i / sqrt(n)``) into the weighted concatenation ``sqrt(w_i n / W) f_i / sqrt(n)``, ``W = sum(w)``: its
+    inner product is ``sum(w_i cos_i) / W``. All ones for equal (or no) weights."""
+    n = len(member_dims)
+    w = np.ones(n) if weights is None else np.asarray(weights, np.float64)
+    if len(w) != n:
+        raise ValueError(f"{len(w)} member weights for {n} members")
+    return np.repeat(np.sqrt(w * n / w.sum()), member_dims).astype(np.float32)
 
 
 def training_sample(data_root: str | Path, n: int, seed: int) -> tuple[np.ndarray, int, int]:
@@ -92,9 +106,10 @@ def build_ensemble(members: list[str | Path], data_root: str | Path, out: str | 
     embedders = _load_members(members)
     net = EnsembleNetwork([e.model for e in embedders], [e.descriptor_dim for e in embedders],
                           config.descriptor_dim).eval()
+    scales = block_scales(config.member_weights, [e.descriptor_dim for e in embedders])
     points, n_aerial, n_ground = training_sample(data_root, config.sample, config.seed)
-    projection, share = fit_projection(concatenated_descriptors(net, points), config.descriptor_dim)
-    net.projection.copy_(torch.from_numpy(projection))
+    projection, share = fit_projection(concatenated_descriptors(net, points) * scales, config.descriptor_dim)
+    net.projection.copy_(torch.from_numpy(projection * scales))  # P_w applied to the weighted concatenation
     network = NetworkConfig(name=config.name, octree_depth=0, full_depth=0, stem_channels=(), stages=(),
                             feature_depths=(), descriptor_dim=config.descriptor_dim,
                             members=tuple(e.config for e in embedders))
@@ -102,6 +117,10 @@ def build_ensemble(members: list[str | Path], data_root: str | Path, out: str | 
              "sample_aerial": n_aerial, "sample_ground": n_ground, "seed": config.seed,
              "projection": f"{config.descriptor_dim} leading principal directions of the concatenated descriptors",
              "variance_kept": round(share, 4), "wall_s": round(time.time() - t0, 1)}
+    if config.member_weights is not None:
+        block["member_weights"] = [float(w) for w in config.member_weights]
+    if network.query_rotations > 1:
+        block["query_rotations"] = network.query_rotations
     card: dict[str, Any] = {"name": config.name, "ensemble": block,
                             "members": [{k: e.card.get(k) for k in MEMBER_CARD_KEYS} | {"source": str(m)}
                                         for m, e in zip(members, embedders, strict=True)]}

@@ -5,9 +5,11 @@ city's aerial submaps) and one embedder (a trained model or the hand-crafted bas
 
 * queries are rotated about z by seeded random yaws (``rotate_queries``; "unknown heading": the
   service receives scans in the sensor frame) or left in the data set's east/north frame ("aligned");
-  with ``yaw_tta`` = R > 1 each query is then embedded under R rotations and the best-matching one kept,
-  against the database it is evaluated on (:func:`model.pipeline.embed_rotations` and
-  :func:`model.pipeline.pick_rotation`: what ``/localize?yaw_tta=R`` runs);
+  with ``yaw_tta`` = R > 1 (or a model that needs rotations) each query is then embedded under R rotations,
+  each tile scored by the rotation closest to it in the initial ranking and the pipeline's search, the
+  best-matching one kept for the re-rankers, against the database it is evaluated on
+  (:func:`model.pipeline.embed_rotations`, :func:`model.pipeline.pick_rotation`, :func:`cosine_distances`:
+  what ``/localize?yaw_tta=R`` runs);
 * rankings: ``initial`` (cosine), ``er_single`` (single-query ER, S = {q} ∪ D on the database graph:
   :class:`model.pipeline.Pipeline` over an :class:`model.pipeline.InMemoryDatabase`, the code
   ``/localize`` runs: the ``shortlist`` = 100 nearest by cosine re-ranked by d_final, the rest
@@ -90,6 +92,7 @@ from model.pipeline import (
     QueryConfig,
     embed_rotations,
     pick_rotation,
+    query_rotations,
 )
 from model.rerank.er import DEFAULT_K_MAX
 from model.runtime import threads as thread_scope
@@ -284,11 +287,22 @@ def _normalise(x: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------- rankings
 
 
+def cosine_distances(fq: np.ndarray, fd: np.ndarray, turns: np.ndarray | None = None) -> np.ndarray:
+    """``(Q, M)`` cosine distances of normalised ``fq (Q, C)`` to ``fd (M, C)``; with ``turns (Q, R, C)`` (the
+    queries' rotations) each row's distance to the best of them, as :func:`model.pipeline.search` scores it."""
+    if turns is None or turns.shape[1] <= 1:
+        return 1.0 - fq @ fd.T
+    q, r, c = turns.shape
+    return 1.0 - (turns.reshape(q * r, c) @ fd.T).reshape(q, r, -1).max(axis=1)
+
+
 def single_query_answers(fq: np.ndarray, fd: np.ndarray, k: int, shortlist: int = SHORTLIST, graph: Any = None,
-                         centers: np.ndarray | None = None, rerank: str = RERANK_ER) -> list[Answer]:
+                         centers: np.ndarray | None = None, rerank: str = RERANK_ER,
+                         turns: np.ndarray | None = None) -> list[Answer]:
     """The pipeline's single-query answers (what ``/localize`` runs; ``rerank`` one of
-    :data:`model.pipeline.RERANKERS`, default ER) of ``fq (Q, C)`` against the in-memory database ``fd (M, C)``
-    (centres ``(M, 2)`` metres; None: estimates at the origin)."""
+    :data:`model.pipeline.RERANKERS`, default ER) of ``fq (Q, C)`` (and their rotations ``turns``, when the
+    queries were embedded under several) against the in-memory database ``fd (M, C)`` (centres ``(M, 2)``
+    metres; None: estimates at the origin)."""
     from model.rerank import build_database_graph
 
     fq, fd = _normalise(fq), _normalise(fd)
@@ -296,7 +310,7 @@ def single_query_answers(fq: np.ndarray, fd: np.ndarray, k: int, shortlist: int 
         graph = build_database_graph(fd, k_max=max(DEFAULT_K_MAX, int(k)), k_default=int(k))
     pipe = Pipeline(InMemoryDatabase(fd, centers, graph), config=QueryConfig(top_k=1, er_k=int(k), rerank=rerank,
                                                                              shortlist=int(shortlist)))
-    return pipe.locate(fq, pipe.resolve())
+    return pipe.locate(fq, pipe.resolve(), turns=turns)
 
 
 def answers_distances(answers: list[Answer], n_database: int) -> np.ndarray:
@@ -318,10 +332,13 @@ def er_single_distances(fq: np.ndarray, fd: np.ndarray, k: int, shortlist: int =
 
 def method_distances(fq: np.ndarray, fd: np.ndarray, k: int, *, baselines: bool = True, shortlist: int = SHORTLIST,
                      graph: Any = None, centers: np.ndarray | None = None, rerank: str = RERANK_ER,
-                     joint_k: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, float], list[Answer]]:
+                     joint_k: int | None = None, turns: np.ndarray | None = None
+                     ) -> tuple[dict[str, np.ndarray], dict[str, float], list[Answer]]:
     """``{method: (Q, M) distances}``, ``{method: seconds}`` for every ranking of the module docstring,
     and the pipeline's single-query answers under ``rerank`` (database centres ``centers (M, 2)`` metres).
-    ``k``: ER's k of single-query ER; ``joint_k``: of joint ER (None: ``k``)."""
+    ``k``: ER's k of single-query ER; ``joint_k``: of joint ER (None: ``k``). With the queries' rotations
+    ``turns`` the initial ranking and the pipeline's search score each row by the best rotation
+    (:func:`cosine_distances`); the re-rankers use ``fq``, the rotation kept."""
     from model.rerank import expanded_reciprocal
 
     fq, fd = _normalise(fq), _normalise(fd)
@@ -335,10 +352,10 @@ def method_distances(fq: np.ndarray, fd: np.ndarray, k: int, *, baselines: bool 
         secs[name] = round(time.time() - t, 3)
 
     def single() -> np.ndarray:
-        answers.extend(single_query_answers(fq, fd, k, shortlist, graph, centers))
+        answers.extend(single_query_answers(fq, fd, k, shortlist, graph, centers, turns=turns))
         return answers_distances(answers, len(fd))
 
-    timed("initial", lambda: 1.0 - fq @ fd.T)
+    timed("initial", lambda: cosine_distances(fq, fd, turns))
     timed("er_single", single)
     # ER entry 1 from scratch (the paper's protocol); the batch endpoint's joint stage
     # (model.pipeline.joint_distances, entry 2 on the graph) agrees to ~1e-7, which flips near-ties
@@ -351,7 +368,7 @@ def method_distances(fq: np.ndarray, fd: np.ndarray, k: int, *, baselines: bool 
         timed("superglobal", lambda: bl.superglobal(fq, fd, **BASELINES["superglobal"]))
         timed("ecn", lambda: bl.ecn(fq, fd, **BASELINES["ecn"]))
     if rerank != RERANK_ER:
-        answers = single_query_answers(fq, fd, k, shortlist, graph, centers, rerank)
+        answers = single_query_answers(fq, fd, k, shortlist, graph, centers, rerank, turns)
     return dists, secs, answers
 
 
@@ -553,14 +570,18 @@ def _query_rotations(embedder: Any, data: EvalSetData, rotate: bool, seed: int, 
 
 
 def _queries_against(embedder: Any, data: EvalSetData, rotate: bool, seed: int, yaw_tta: int, fd: np.ndarray,
-                     cache: dict[Any, Any]) -> np.ndarray:
-    """``(Q, C)`` normalised query descriptors as the pipeline sees them against the database ``fd (M, C)``:
-    :func:`_query_descriptors` for ``yaw_tta`` 1, else each query's best rotation against ``fd``
-    (:func:`model.pipeline.pick_rotation`)."""
-    if int(yaw_tta) <= 1:
-        return _query_descriptors(embedder, data, rotate, seed, cache)
+                     cache: dict[Any, Any]) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(Q, C)`` normalised query descriptors as the pipeline sees them against the database ``fd (M, C)``, and
+    their rotations ``(Q, R, C)`` (normalised; None without): :func:`_query_descriptors` for ``yaw_tta`` 1 (and
+    an embedder that needs no rotations, :func:`model.pipeline.query_rotations`), else each query's best rotation
+    against ``fd`` (:func:`model.pipeline.pick_rotation`) and all of them."""
+    yaw_tta = query_rotations(embedder, yaw_tta)
+    if yaw_tta <= 1:
+        return _query_descriptors(embedder, data, rotate, seed, cache), None
     rot = _query_rotations(embedder, data, rotate, seed, yaw_tta, cache)
-    return _normalise(pick_rotation(InMemoryDatabase(fd), rot)[0]) if len(rot) else _normalise(rot[:, 0])
+    turns = rot / np.maximum(np.linalg.norm(rot, axis=2, keepdims=True), 1e-12)
+    fq = _normalise(pick_rotation(InMemoryDatabase(fd), rot)[0]) if len(rot) else _normalise(rot[:, 0])
+    return fq, turns.astype(np.float32)
 
 
 def _database_graph(embedder: Any, data: EvalSetData, fd: np.ndarray, k: int, cache: dict[Any, Any]) -> Any:
@@ -650,6 +671,7 @@ def evaluate(
     """
     cache = {} if cache is None else cache
     joint_k = int(joint_k or k)
+    yaw_tta = query_rotations(embedder, yaw_tta)
     ds = _dataset(data_root, cache)
     idx = resolve_eval_set(data_root, eval_set, len(ds.eval_sets))
     data = _eval_set(data_root, idx, cache)
@@ -658,11 +680,11 @@ def evaluate(
     fd = _database_descriptors(embedder, data, cache)
     t_db = time.time() - t0
     t0 = time.time()
-    fq = _queries_against(embedder, data, rotate_queries, seed, yaw_tta, fd, cache)
+    fq, turns = _queries_against(embedder, data, rotate_queries, seed, yaw_tta, fd, cache)
     t_q = time.time() - t0
     graph = _database_graph(embedder, data, fd, k, cache)
     dists, secs, answers = method_distances(fq, fd, k, baselines=baselines, shortlist=shortlist, graph=graph,
-                                            centers=data.d_xy, rerank=rerank, joint_k=joint_k)
+                                            centers=data.d_xy, rerank=rerank, joint_k=joint_k, turns=turns)
     methods = {m: rank_metrics(d, data.q_xy, data.d_xy) for m, d in dists.items()}
     est = answer_estimates(answers, data.d_xy, data.q_xy)
     est_init = position_estimates(dists["initial"], data.d_xy, data.q_xy, shortlist=shortlist)
@@ -705,12 +727,14 @@ def apply_area_test(result: dict[str, Any], max_ratio: float | None, out_dir: st
 
 
 def _confidence_inputs(fq: np.ndarray, fd: np.ndarray, d_xy: np.ndarray, q_xy: np.ndarray, graph: Any,
-                       k: int, rerank: str = RERANK_ER) -> dict[str, np.ndarray]:
-    """Per query of ``fq (Q, C)`` against ``fd (M, C)`` (centres ``d_xy (M, 2)``, truth ``q_xy (Q, 2)``, m):
-    the pipeline's fusion confidence (single-query shortlist re-ranked by ``rerank``), density ratio and
-    whether the rank-1 centre lies within the true-match radius."""
-    est = answer_estimates(single_query_answers(fq, fd, k, graph=graph, centers=d_xy, rerank=rerank), d_xy, q_xy)
-    return {"confidence": est["confidence"], "density_ratio": density_ratios(1.0 - fq @ fd.T, graph),
+                       k: int, rerank: str = RERANK_ER, turns: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Per query of ``fq (Q, C)`` (rotations ``turns``, when embedded under several) against ``fd (M, C)``
+    (centres ``d_xy (M, 2)``, truth ``q_xy (Q, 2)``, m): the pipeline's fusion confidence (single-query
+    shortlist re-ranked by ``rerank``), density ratio and whether the rank-1 centre lies within the true-match
+    radius."""
+    est = answer_estimates(single_query_answers(fq, fd, k, graph=graph, centers=d_xy, rerank=rerank, turns=turns),
+                           d_xy, q_xy)
+    return {"confidence": est["confidence"], "density_ratio": density_ratios(cosine_distances(fq, fd, turns), graph),
             "rank1_ok": est["rank1_error_m"] < POSITIVE_RADIUS_M}
 
 
@@ -740,9 +764,10 @@ def out_of_area_split(embedder: Any, data_root: str | Path, eval_set: int, *, k:
         if not q_in.any() or not q_out.any():
             continue
         graph = build_database_graph(fd[keep], k_max=max(DEFAULT_K_MAX, int(k)), k_default=int(k))
-        fq = _queries_against(embedder, data, True, seed, yaw_tta, fd[keep], cache)
+        fq, turns = _queries_against(embedder, data, True, seed, yaw_tta, fd[keep], cache)
         for sel, acc in ((q_in, inside), (q_out, outside)):
-            acc.append(_confidence_inputs(fq[sel], fd[keep], data.d_xy[keep], data.q_xy[sel], graph, k, rerank))
+            acc.append(_confidence_inputs(fq[sel], fd[keep], data.d_xy[keep], data.q_xy[sel], graph, k, rerank,
+                                          None if turns is None else turns[sel]))
         folds.append({"indexed": label, "n_database": int(keep.sum()), "n_inside": int(q_in.sum()),
                       "n_outside": int(q_out.sum())})
 
@@ -763,9 +788,9 @@ def ood_confidence(embedder: Any, data_root: str | Path, query_set: int, databas
     cache = {} if cache is None else cache
     qdata, ddata = _eval_set(data_root, query_set, cache), _eval_set(data_root, database_set, cache)
     fd = _database_descriptors(embedder, ddata, cache)
-    fq = _queries_against(embedder, qdata, True, seed, yaw_tta, fd, cache)
+    fq, turns = _queries_against(embedder, qdata, True, seed, yaw_tta, fd, cache)
     graph = _database_graph(embedder, ddata, fd, k, cache)
-    inp = _confidence_inputs(fq, fd, ddata.d_xy, np.zeros((len(fq), 2)), graph, k, rerank)
+    inp = _confidence_inputs(fq, fd, ddata.d_xy, np.zeros((len(fq), 2)), graph, k, rerank, turns)
     return {"query_set": qdata.name, "database_set": ddata.name, "n_queries": len(fq),
             "confidence": inp["confidence"], "density_ratio": inp["density_ratio"]}
 

@@ -15,15 +15,18 @@ Stages, each a function over numpy and the database protocol:
    preprocessed cloud is rotated about z by 2πr/R, r = 0..R-1 (:func:`yaw_copies`), the R copies are
    embedded in one batch and each is searched (the database's own search, top 1, inside the prior when
    there is one); the copy whose best cosine similarity is highest is kept (ties: the smallest r, so the
-   scan as uploaded) and its descriptor is the query's for every later stage. "Keep the best" rather
+   scan as uploaded) and its descriptor is the query's for the re-rankers. "Keep the best" rather
    than a mean of the R descriptors: the network is not rotation invariant, so a mean blurs the one
-   heading that matches the map with R - 1 that do not; a max over the shortlists would mix R
-   different rankings and break ER's single-query graph. R = 1 is the plain path, unchanged. The
-   searches of the R copies count in the ``embed`` timing.
+   heading that matches the map with R - 1 that do not. A network that is not heading invariant at all
+   (``embedder.query_rotations`` > 1, e.g. an ensemble with a ``polar_oriented`` member) always gets at
+   least its own R (:func:`query_rotations`). R = 1 is the plain path, unchanged. The searches of the R
+   copies count in the ``embed`` timing.
 3. :func:`search` — the database's own first-stage search (FAISS flat or IVF-PQ for a store, an
    exact product for an in-memory set), optionally restricted to allowed rows (a geo prior), for a
-   shortlist of ``max(shortlist, top_k)`` rows per query; also the out-of-area density ratio
-   (:func:`model.estimate.density_ratio`) from those cosine distances.
+   shortlist of ``max(shortlist, top_k)`` rows per query; with R rotations each row is scored by the
+   rotation closest to it (the copies' searches merged; the kept rotation alone would lose every tile whose
+   heading it misses); also the out-of-area density ratio (:func:`model.estimate.density_ratio`) from
+   those cosine distances.
 4. :func:`rerank` — ``"er"``: single-query Expanded Reciprocal re-ranking on the database graph
    (:func:`model.rerank.er_single`); ``"none"``: the cosine order; ``"alpha_qe"`` /
    ``"superglobal"``: the shortlist baselines. :func:`rerank_joint` re-ranks a batch jointly
@@ -50,7 +53,7 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -476,10 +479,19 @@ def yaw_copies(points: np.ndarray, n_rot: int) -> np.ndarray:
 
 
 def embed_rotations(embedder: Any, points: np.ndarray, n_rot: int) -> np.ndarray:
-    """``points (B, N, 3)`` -> ``(B, R, C)``: the :func:`yaw_copies` of every cloud, embedded in one batch."""
+    """``points (B, N, 3)`` -> ``(B, R, C)``: the :func:`yaw_copies` of every cloud, embedded in one batch (by the
+    embedder's ``embed_copies`` when it has one: an ensemble turns only its members that are not invariant)."""
     b, n_rot = len(points), int(n_rot)
-    copies = yaw_copies(points, n_rot).reshape(b * n_rot, *np.shape(points)[1:])
-    return embed(embedder, copies).reshape(b, n_rot, -1)
+    copies = yaw_copies(points, n_rot)
+    if hasattr(embedder, "embed_copies"):
+        return np.ascontiguousarray(embedder.embed_copies(copies), dtype=np.float32)
+    return embed(embedder, copies.reshape(b * n_rot, *np.shape(points)[1:])).reshape(b, n_rot, -1)
+
+
+def query_rotations(embedder: Any, yaw_tta: int) -> int:
+    """The rotations a query is embedded under: ``yaw_tta``, but at least what the embedder needs at an unknown
+    heading (``embedder.query_rotations``: 16 for a network that keeps its sectors, else 1)."""
+    return max(int(yaw_tta), int(getattr(embedder, "query_rotations", 1)))
 
 
 def best_cosine_distance(db: QueryDatabase, desc: np.ndarray, rows_allowed: np.ndarray | None = None) -> np.ndarray:
@@ -502,34 +514,73 @@ def pick_rotation(db: QueryDatabase, desc: np.ndarray, rows_allowed: np.ndarray 
     return np.ascontiguousarray(desc[np.arange(b), pick]), pick
 
 
+class QueryEmbedding(NamedTuple):
+    """Stage 2's output for ``B`` queries: ``descriptors (B, C)`` (each query's kept rotation), ``rotation (B,)``
+    the r kept (of 2πr/R), ``turns (B, R, C)`` every rotation's descriptor (None without rotations): the search
+    scores each row by the best of them (:func:`search`)."""
+
+    descriptors: np.ndarray
+    rotation: np.ndarray
+    turns: np.ndarray | None
+
+
 def embed_query(embedder: Any, db: QueryDatabase, points: np.ndarray, yaw_tta: int = 1,
-                rows_allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Stage 2 with heading test-time augmentation: ``points (B, N, 3)`` -> ``(B, C)`` descriptors and ``(B,)``
-    the rotation kept (r of 2πr/R). ``yaw_tta`` 1: :func:`embed` (r = 0); R > 1: :func:`embed_rotations`,
-    then :func:`pick_rotation` over ``rows_allowed``."""
-    if int(yaw_tta) <= 1:
-        return embed(embedder, points), np.zeros(len(points), np.int64)
-    return pick_rotation(db, embed_rotations(embedder, points, int(yaw_tta)), rows_allowed)
+                rows_allowed: np.ndarray | None = None) -> QueryEmbedding:
+    """Stage 2 with heading test-time augmentation: ``points (B, N, 3)`` -> :class:`QueryEmbedding`. R =
+    :func:`query_rotations` (``yaw_tta``, at least what the embedder needs); R = 1: :func:`embed` (r = 0); R > 1:
+    :func:`embed_rotations`, the rotation kept by :func:`pick_rotation` over ``rows_allowed``."""
+    n_rot = query_rotations(embedder, yaw_tta)
+    if n_rot <= 1:
+        return QueryEmbedding(embed(embedder, points), np.zeros(len(points), np.int64), None)
+    turns = embed_rotations(embedder, points, n_rot)
+    return QueryEmbedding(*pick_rotation(db, turns, rows_allowed), turns)
 
 
 def search(db: QueryDatabase, desc: np.ndarray, n_short: int, rows_allowed: np.ndarray | None = None, *,
-           density_k: int = 20) -> list[Candidates]:
+           density_k: int = 20, turns: np.ndarray | None = None) -> list[Candidates]:
     """Stage 3: the database's first-stage search for ``desc (Q, C)``, ``n_short`` rows per query.
 
     A :class:`DenseDatabase` is scored once for the batch and each query keeps its ``(M,)`` similarities
     (ER's threshold test reuses them); any other database answers through its ``search`` (IVF-PQ
     honoured). ``distance`` starts as the cosine distance; ``area_ratio`` is
     :func:`model.estimate.density_ratio` of the shortlist (``density_k`` nearest) on the database graph.
+    With ``turns (Q, R, C)`` (:class:`QueryEmbedding`) a row's cosine is that of the query's best rotation for
+    it (the similarities kept for ER stay those of ``desc``, the rotation kept).
     """
     desc = np.atleast_2d(np.asarray(desc, np.float32))
     if rows_allowed is not None and len(rows_allowed) == 0:
         return [_candidates(db, np.zeros(0), np.zeros(0, np.int64), None, density_k) for _ in desc]
+    if turns is not None and turns.shape[1] > 1:
+        return _search_turns(db, desc, np.asarray(turns, np.float32), n_short, rows_allowed, density_k)
     if isinstance(db, DenseDatabase):
         sims = db.similarities(desc)
         dist, rows = dense_search(sims, n_short, rows_allowed)
         return [_candidates(db, dist[i], rows[i], sims[i], density_k) for i in range(len(desc))]
     dist, rows = db.search(desc, n_short, rows_allowed=rows_allowed)
     return [_candidates(db, dist[i], rows[i], None, density_k) for i in range(len(desc))]
+
+
+def _search_turns(db: QueryDatabase, desc: np.ndarray, turns: np.ndarray, n_short: int,
+                  rows_allowed: np.ndarray | None, density_k: int) -> list[Candidates]:
+    """:func:`search` scoring each row by the best of the ``turns (Q, R, C)``: a dense database maximises the
+    ``(Q, R, M)`` similarities; any other searches every rotation and keeps each row's smallest distance."""
+    q, r, c = turns.shape
+    if isinstance(db, DenseDatabase):
+        best = db.similarities(turns.reshape(q * r, c)).reshape(q, r, -1).max(axis=1)
+        dist, rows = dense_search(best, n_short, rows_allowed)
+        own = db.similarities(desc)
+        return [_candidates(db, dist[i], rows[i], own[i], density_k) for i in range(q)]
+    dist, rows = db.search(turns.reshape(q * r, c), n_short, rows_allowed=rows_allowed)
+    dist, rows = dist.reshape(q, r * dist.shape[1]), rows.reshape(q, r * rows.shape[1])
+    out = []
+    for i in range(q):
+        ok = rows[i] >= 0
+        d, w = dist[i][ok], rows[i][ok]
+        order = np.lexsort((w, d))  # distance, then row
+        _, first = np.unique(w[order], return_index=True)
+        keep = order[np.sort(first)][:n_short]  # each row once, at its smallest distance
+        out.append(_candidates(db, d[keep], w[keep], None, density_k))
+    return out
 
 
 def _candidates(db: QueryDatabase, dist: np.ndarray, rows: np.ndarray, sims: np.ndarray | None,
@@ -760,14 +811,15 @@ class Pipeline:
 
     def locate(self, desc: np.ndarray, config: QueryConfig, rows_allowed: np.ndarray | None = None, *,
                joint: bool = False, queries: Sequence[Query] | None = None, prior: GeoPrior | None = None,
-               timing: dict[str, float] | None = None) -> list[tuple[Candidates, Estimate | None]]:
-        """Stages 3-6 for ``desc (Q, C)`` under a resolved ``config``: search, re-rank (jointly over the
-        batch when ``joint`` and ``config.rerank`` is ER), estimate, verify (when set, ``config.verify``
-        and ``queries`` are given). ``timing`` receives the batch's search / rerank / estimate / [verify]
-        milliseconds."""
+               timing: dict[str, float] | None = None, turns: np.ndarray | None = None
+               ) -> list[tuple[Candidates, Estimate | None]]:
+        """Stages 3-6 for ``desc (Q, C)`` under a resolved ``config``: search (by the best of ``turns``, the
+        queries' rotations, when given), re-rank (jointly over the batch when ``joint`` and ``config.rerank`` is
+        ER), estimate, verify (when set, ``config.verify`` and ``queries`` are given). ``timing`` receives the
+        batch's search / rerank / estimate / [verify] milliseconds."""
         timing = {} if timing is None else timing
         t0 = time.perf_counter()
-        cands = search(self.db, desc, config.n_short, rows_allowed, density_k=self.calibration.density_k)
+        cands = search(self.db, desc, config.n_short, rows_allowed, density_k=self.calibration.density_k, turns=turns)
         timing["search"] = _ms(t0)
         t0 = time.perf_counter()
         if joint and config.rerank == RERANK_ER and any(len(c.rows) for c in cands):
@@ -796,10 +848,11 @@ class Pipeline:
         allowed = self.allowed_rows(prior)
         t_allowed = _ms(t0)
         t0 = time.perf_counter()
-        query.descriptor = embed_query(self.embedder, self.db, query.points[None], int(cfg.yaw_tta), allowed)[0][0]
+        emb = embed_query(self.embedder, self.db, query.points[None], int(cfg.yaw_tta), allowed)
+        query.descriptor = emb.descriptors[0]
         query.timing_ms["embed"] = _ms(t0)
-        [(cand, est)] = self.locate(query.descriptor[None], cfg, allowed, queries=[query], prior=prior,
-                                    timing=query.timing_ms)
+        [(cand, est)] = self.locate(emb.descriptors, cfg, allowed, queries=[query], prior=prior,
+                                    timing=query.timing_ms, turns=emb.turns)
         query.timing_ms["search"] += t_allowed
         query.timing_ms["total"] = _ms(t_total)
         return QueryResult(query, cand, cand.order()[: cfg.top_k], est, cfg)
@@ -819,11 +872,12 @@ class Pipeline:
         allowed = self.allowed_rows(prior)
         t_allowed = _ms(t0)
         t0 = time.perf_counter()
-        desc, _ = embed_query(self.embedder, self.db, np.stack([q.points for q in queries]), int(cfg.yaw_tta), allowed)
+        desc, _, turns = embed_query(self.embedder, self.db, np.stack([q.points for q in queries]), int(cfg.yaw_tta),
+                                     allowed)
         shared["embed"] = _ms(t0)
         for q, d in zip(queries, desc, strict=True):
             q.descriptor = d
-        answers = self.locate(desc, cfg, allowed, joint=True, queries=queries, prior=prior, timing=shared)
+        answers = self.locate(desc, cfg, allowed, joint=True, queries=queries, prior=prior, timing=shared, turns=turns)
         shared["search"] += t_allowed
         results = []
         for q, (cand, est) in zip(queries, answers, strict=True):

@@ -27,7 +27,8 @@ its query and database descriptors.
 
 Augmentation (ground and aerial, independently): rotation about z by a uniform random yaw (the
 service receives scans in the sensor frame with unknown heading, so the model must be heading
-invariant); after the rotation the square's corners leave ``[-1, 1]^2`` and are replaced by copies
+invariant; a network that is not, ``polar_oriented``, draws it within ``augmentation.yaw_span_deg`` of
+north and is queried under test-time rotations); after the rotation the square's corners leave ``[-1, 1]^2`` and are replaced by copies
 of the points inside, i.e. a square crop in the rotated frame, as the service crops a scan in its
 sensor frame; Gaussian jitter (sigma 0.005 = 0.25 m, clipped at 0.02); point dropout (a random
 fraction up to 20 % of the points replaced by copies of the kept ones, N stays 4096); for ground
@@ -124,6 +125,10 @@ class Augmentation(BaseModel):
 
     rotate: bool = Field(True, description="rotate about z by a uniform random yaw in [0, 2 pi), then crop the "
                          "square (the corners outside [-1, 1]^2 replaced by copies of inside points)")
+    yaw_span_deg: float = Field(360.0, gt=0, le=360, description="with rotate: the yaw is uniform over this span "
+                                "centred on 0, degrees (360: the full circle; less for a network that is not "
+                                "heading invariant, whose queries the test-time rotations bring within half a "
+                                "step of north)")
     jitter_sigma: float = Field(0.005, ge=0, description="Gaussian jitter sigma, normalised units (0.005 = 0.25 m; "
                                 "0 = none)")
     jitter_clip: float = Field(0.02, ge=0, description="jitter clipped at +-this, normalised units (0.02 = 1 m)")
@@ -146,7 +151,7 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    network: str = Field("small", description="network preset (model.network.config.CONFIGS: paper, small, tiny, polar, polar_spectrum, polar_rings8)")
+    network: str = Field("small", description="network preset (model.network.config.CONFIGS: paper, small, tiny, polar, polar_spectrum, polar_rings8, polar_oriented)")
     epochs: int = Field(10, ge=1, description="epochs of the schedule (learning-rate decay and SSL teacher warm-up)")
     max_steps_per_epoch: int | None = Field(None, ge=1, description="cap on steps per epoch (None: one pass over "
                                             "the ground queries with an aerial positive)")
@@ -434,7 +439,7 @@ def pick_hard_negatives(bank: np.ndarray, seen: np.ndarray, anchors: np.ndarray,
 
 def augment(points: np.ndarray, rng: np.random.Generator, *, rotate: bool = True, jitter_sigma: float = 0.005,
             jitter_clip: float = 0.02, dropout_max: float = 0.2, occlusion: float = 0.0,
-            field_of_view: float = 0.0) -> np.ndarray:
+            field_of_view: float = 0.0, yaw_span_deg: float = 360.0) -> np.ndarray:
     """Training augmentation of one ``(N, 3)`` float32 submap in ``[-1, 1]`` (see the module docstring)."""
     p = points
     if occlusion > 0 and rng.random() < occlusion:
@@ -442,7 +447,9 @@ def augment(points: np.ndarray, rng: np.random.Generator, *, rotate: bool = True
     if field_of_view > 0 and rng.random() < field_of_view:
         p = restrict_field_of_view(p, rng)
     if rotate:
-        p = rotate_z(p, float(rng.uniform(0.0, 2.0 * math.pi)), rng)
+        half = math.radians(yaw_span_deg) / 2.0
+        yaw = rng.uniform(0.0, 2.0 * math.pi) if yaw_span_deg >= 360.0 else rng.uniform(-half, half)
+        p = rotate_z(p, float(yaw), rng)
     if jitter_sigma > 0:
         noise = np.clip(rng.normal(0.0, jitter_sigma, p.shape), -jitter_clip, jitter_clip)
         p = p + noise.astype(np.float32)

@@ -119,8 +119,10 @@ def localize_params(
                          " pose; false: retrieval only (the matches in ER order, no pose)"),
     verify_top: int = Query(20, ge=1, le=50, description="matches registered and re-ranked by their fit"),
     yaw_tta: int | None = Query(None, ge=1, le=MAX_YAW_TTA, description="heading test-time augmentation: the scan"
-                                " embedded under this many rotations about z (360°/R apart), the one closest to a"
-                                " tile kept; 1 = off (default: AGLOC_YAW_TTA); the embedding costs about R times"),
+                                " embedded under this many rotations about z (360°/R apart), each tile scored by the"
+                                " rotation closest to it; 1 = off (default: AGLOC_YAW_TTA); a model that is not"
+                                " heading invariant always gets at least its own (16 for polar_ensemble_oriented);"
+                                " the embedding costs about R times"),
     res: Any = Depends(get_resources),
 ) -> dict[str, Any]:
     """The query parameters /localize and /localize/batch share, checked against the loaded store."""

@@ -62,7 +62,8 @@ class ServiceSettings(BaseSettings):
     model: str | None = Field(None, description="model name or path; default: the store manifest's")
     shortlist: int = Field(100, ge=1, le=10000)
     yaw_tta: int = Field(1, ge=1, le=MAX_YAW_TTA, description="default heading test-time augmentation of /localize: rotations"
-                         " of the scan embedded, the best kept (1 = off; at most model.pipeline.MAX_YAW_TTA)")
+                         " of the scan embedded, each tile scored by the best (1 = off; at most"
+                         " model.pipeline.MAX_YAW_TTA; a model that needs more gets its own)")
     linger_s: float = Field(5.0, ge=0, description="max seconds discarding an oversized upload after 413")
     parse_memory_mb: int = Field(2048, ge=256, description="address-space cap of an upload-decoding process, MiB")
     parse_timeout_s: float = Field(20.0, gt=0, le=3600, description="wall-clock seconds to decode one upload")

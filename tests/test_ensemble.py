@@ -222,3 +222,124 @@ def test_shipped_ensemble_card() -> None:
     c, s = math.cos(yaw), math.sin(yaw)
     yawed = p @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], np.float32).T
     np.testing.assert_allclose(emb.embed(p), emb.embed(yawed), atol=1e-4)
+
+
+def test_member_weights_fold_into_the_projection(members: list[Path], tmp_path: Path) -> None:
+    """Weights scale each member's block: the weighted concatenation's inner product is the weighted mean of the
+    members' cosines; the build fits the projection on it and stores it multiplied by the block scales, so the
+    unchanged forward pass gives the weighted ensemble. Equal weights are the unweighted ensemble, bit for bit."""
+    from model.embed import Embedder
+    from model.ensemble import (
+        EnsembleConfig,
+        block_scales,
+        build_ensemble,
+        concatenated_descriptors,
+        training_sample,
+    )
+
+    scales = block_scales((1.0, 3.0), [3, 2])
+    np.testing.assert_allclose(scales, np.repeat(np.sqrt([0.5, 1.5]), [3, 2]), rtol=1e-6)
+    rng = np.random.default_rng(0)
+    f = [F.normalize(torch.from_numpy(rng.standard_normal((2, d))), dim=1).numpy() for d in (3, 2)]
+    x = np.concatenate(f, 1) / math.sqrt(2) * scales
+    cos = [float(m[0] @ m[1]) for m in f]
+    assert float(x[0] @ x[1]) == pytest.approx((cos[0] + 3 * cos[1]) / 4, abs=1e-6)
+    assert np.array_equal(block_scales(None, [3, 2]), np.ones(5, np.float32))
+    assert np.array_equal(block_scales((2.0, 2.0), [3, 2]), np.ones(5, np.float32))
+    with pytest.raises(ValueError, match="3 member weights for 2 members"):
+        block_scales((1.0, 1.0, 1.0), [3, 2])
+
+    root = make_tiny_dataset(tmp_path / "ds")
+    cfg = EnsembleConfig(name="w_ens", sample=10, seed=2, descriptor_dim=16)
+    plain = build_ensemble(members, root, tmp_path / "plain", cfg)
+    equal = build_ensemble(members, root, tmp_path / "equal", cfg.model_copy(update={"member_weights": (2.0, 2.0)}))
+    assert equal["model_hash"] == plain["model_hash"] and equal["member_weights"] == [2.0, 2.0]
+    w = cfg.model_copy(update={"member_weights": (1.0, 3.0)})
+    block = build_ensemble(members, root, tmp_path / "weighted", w)
+    emb = Embedder.load(tmp_path / "weighted.safetensors", device="cpu")
+    assert emb.card["ensemble"]["member_weights"] == [1.0, 3.0] and block["model_hash"] != plain["model_hash"]
+    pts, _, _ = training_sample(root, 10, 2)
+    s = block_scales((1.0, 3.0), [16, 16])
+    want, _ = fit_projection(concatenated_descriptors(emb.model, pts) * s, 16)
+    np.testing.assert_allclose(emb.model.projection.numpy(), want * s, atol=1e-6)
+    with pytest.raises(ValueError, match="member weights"):
+        build_ensemble(members, root, tmp_path / "bad", cfg.model_copy(update={"member_weights": (1.0,)}))
+
+
+def test_an_oriented_member_turns_alone_under_test_time_rotations(tmp_path: Path) -> None:
+    """A member that keeps its sectors needs test-time rotations (``query_rotations``) and so does its ensemble;
+    :meth:`EnsembleNetwork.embed_copies` gives it every rotated copy and the invariant member copy 0 only, and
+    :func:`model.pipeline.embed_query` embeds an unknown-heading query under those rotations even with
+    ``yaw_tta`` 1."""
+    from model.embed import Embedder, save_model
+    from model.pipeline import InMemoryDatabase, embed_query, embed_rotations, yaw_copies
+
+    inv, ori = _member("inv"), _member("ori", sector_pooling="none")
+    assert (inv.query_rotations, ori.query_rotations, get_config("polar_oriented").query_rotations) == (1, 8, 16)
+    cfg = NetworkConfig(name="mixed", octree_depth=0, full_depth=0, stem_channels=(), stages=(), feature_depths=(),
+                        descriptor_dim=8, members=(inv, ori))
+    assert cfg.query_rotations == 8 and _ensemble_config().query_rotations == 1
+    torch.manual_seed(0)
+    net = build_network(cfg).eval()
+    with torch.no_grad():
+        net.projection.copy_(torch.linalg.qr(torch.randn(24, 8))[0].T)
+    save_model(net, cfg, tmp_path / "mixed.safetensors", {})
+    emb = Embedder.load(tmp_path / "mixed.safetensors", device="cpu")
+    pts = _cloud(5).numpy()
+    copies = yaw_copies(pts, 8)
+    got = embed_rotations(emb, pts, 8)
+    with torch.inference_mode():
+        a = F.normalize(net.members[0](torch.from_numpy(copies[:, 0])), dim=1)
+        for r in range(8):
+            b = F.normalize(net.members[1](torch.from_numpy(copies[:, r])), dim=1)
+            want = F.normalize((torch.cat([a, b], 1) / math.sqrt(2)) @ net.projection.T, dim=1)
+            np.testing.assert_allclose(got[:, r], want.numpy(), atol=1e-5)
+    assert not np.allclose(got[:, 0], got[:, 1], atol=1e-3)  # the oriented member turns
+    db = InMemoryDatabase(got[:, 2].copy())  # a database holding the queries' own third rotation
+    desc, pick, turns = embed_query(emb, db, pts, yaw_tta=1)
+    assert pick.tolist() == [2, 2]
+    np.testing.assert_allclose(desc, got[:, 2], atol=1e-6)
+
+
+def test_cli_member_weights(members: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from service.cli import main
+
+    root = make_tiny_dataset(tmp_path / "ds")
+    base = ["model", "ensemble", *map(str, members), "--data", str(root), "--sample", "8", "--descriptor-dim", "16"]
+    assert main([*base, "--out", str(tmp_path / "w.safetensors"), "--member-weights", "1, 3"]) == 0
+    assert json.loads(capsys.readouterr().out)["member_weights"] == [1.0, 3.0]
+    for bad, message in (("1,x", "--member-weights"), ("1,0", "--member-weights"), ("1,2,3", "3 member weights")):
+        assert main([*base, "--out", str(tmp_path / "bad"), "--member-weights", bad]) == 2
+        assert message in capsys.readouterr().err
+
+
+def test_shipped_oriented_ensemble_card() -> None:
+    """``polar_ensemble_oriented``: the default ensemble's eight members and one ``polar_oriented`` run weighted 4,
+    queried under 16 rotations (the oriented member alone turns), its projection fitted on training cities only,
+    its figures measured under those rotations on cities none of its members trained on."""
+    from model.embed import Embedder
+    from model.estimate import Calibration
+    from model.pipeline import embed_rotations
+
+    emb, base = Embedder.load("polar_ensemble_oriented", device="cpu"), Embedder.load("polar_ensemble", device="cpu")
+    card = emb.card
+    assert card["model_hash"] == emb.model_hash and emb.descriptor_dim == 256 and emb.query_rotations == 16
+    assert [m["model_hash"] for m in card["members"][:8]] == [m["model_hash"] for m in base.card["members"]]
+    last = card["members"][8]["training"]["train_config"]
+    assert last["network"] == "polar_oriented" and last["augmentation"]["yaw_span_deg"] == 22.5
+    assert card["ensemble"]["member_weights"] == [1.0] * 8 + [4.0] and card["ensemble"]["query_rotations"] == 16
+    assert card["ensemble"]["data"] == "data/ds-plan3" and card["ensemble"]["variance_kept"] > 0.9
+    sets = {"va01_heldout", "va02_heldout", "ho_suburban_os128_heldout", "ho_industrial_livox_heldout",
+            "ho_large_suburban_os128_heldout"}
+    assert sets <= set(card["metrics"]) and all(card["metrics"][s]["yaw_tta"] == 16 for s in sets)
+    trained = {name for m in card["members"] for name, c in m["training"]["cities"].items() if c["role"] == "train"}
+    assert not trained & {card["metrics"][s]["eval_set"].split()[0] for s in sets}
+    cal = Calibration.from_mapping(card["calibration"], "card")
+    assert {(card["metrics"][s]["k"], card["metrics"][s]["joint_k"]) for s in sets} == {(card["er_k"]["k"], cal.joint_er_k)}
+    p = _cloud(5).numpy()[:1]
+    yaw = 2 * math.pi * 3 / 16  # three steps of the test-time rotations: the same set of descriptors, shifted
+    c, s = math.cos(yaw), math.sin(yaw)
+    yawed = p @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], np.float32).T
+    turns, turned = embed_rotations(emb, p, 16)[0], embed_rotations(emb, yawed, 16)[0]
+    np.testing.assert_allclose(np.roll(turned, 3, axis=0), turns, atol=2e-3)
+    assert float(turns[0] @ turns[8]) < 0.999  # the oriented member does turn

@@ -96,6 +96,28 @@ def test_sector_pooling_values_and_order() -> None:
         PolarConfig(sector_pooling="median")
 
 
+def test_oriented_descriptor_turns_with_the_heading() -> None:
+    """``sector_pooling="none"`` keeps the sectors: a rotation by whole sectors of the last stage (22.5 degrees)
+    permutes the head's input exactly, and the descriptor changes; rotated back by yaw TTA's step it is the same."""
+    from model.network.polar import pool_sectors
+
+    torch.manual_seed(0)
+    h = torch.rand(2, 3, 4, 8)
+    kept = pool_sectors(h, "none").view(2, 8, 3, 4)  # (B, S, C, R): sector-major
+    assert torch.equal(kept, h.permute(0, 3, 1, 2))
+    assert torch.equal(pool_sectors(torch.roll(h, 1, dims=3), "none").view(2, 8, 3, 4), torch.roll(kept, 1, dims=1))
+    cfg = get_config("polar_oriented")
+    net = build_network(cfg).eval()
+    assert cfg.polar.pooled_per_ring == cfg.polar.out_sectors == 16 and net.head.in_features == 16 * 128 * 4
+    p = _cloud(1)
+    step = 2 * math.pi / cfg.polar.out_sectors
+    with torch.inference_mode():
+        d, turned = net(p), net(_rotated(p, step))
+        assert float((d * turned).sum()) < 0.999
+        occ = polar_occupancy(p, cfg.polar)
+        assert torch.equal(polar_occupancy(_rotated(p, step), cfg.polar), torch.roll(occ, 4, dims=3))
+
+
 def test_card_without_sector_pooling_loads_as_max_mean() -> None:
     d = get_config("polar").to_dict()
     del d["polar"]["sector_pooling"]  # cards written before the option existed

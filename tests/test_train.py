@@ -49,6 +49,22 @@ def test_augment_keeps_shape_and_range() -> None:
     assert np.allclose(q[:, 0], -p[:, 1], atol=1e-6) and np.allclose(q[:, 1], p[:, 0], atol=1e-6)
 
 
+def test_yaw_span_limits_the_training_rotation() -> None:
+    """``yaw_span_deg`` 360 draws the yaw as before (uniform over the circle, the same random stream); a smaller
+    span keeps it within ±span/2 of north."""
+    from model.train import augment, rotate_z
+
+    p = np.random.default_rng(0).uniform(-0.5, 0.5, (512, 3)).astype(np.float32)
+    off = dict(jitter_sigma=0, dropout_max=0)
+    full = augment(p, np.random.default_rng(3), **off)
+    rng = np.random.default_rng(3)
+    assert np.array_equal(full, np.clip(rotate_z(p, float(rng.uniform(0.0, 2.0 * np.pi)), rng), -1, 1))
+    for seed in range(20):
+        q = augment(p, np.random.default_rng(seed), yaw_span_deg=22.5, **off)
+        yaw = np.arctan2(q[0, 1], q[0, 0]) - np.arctan2(p[0, 1], p[0, 0])
+        assert abs(np.degrees(np.angle(np.exp(1j * yaw)))) <= 11.25 + 1e-4
+
+
 def test_pair_masks() -> None:
     from model.train import pair_masks
 
@@ -188,6 +204,7 @@ def test_cli_builds_the_api_config() -> None:
     (["--lr", "nan"], "--lr: Input should be a finite number"),
     (["--occlusion", "1.5"], "--occlusion: Input should be less than or equal to 1"),
     (["--field-of-view=-0.1"], "--field-of-view: Input should be greater than or equal to 0"),
+    (["--yaw-span", "0"], "--yaw-span: Input should be greater than 0"),
     (["--config", "polar"], "error: Value error, the polar network has no patch features"),
     (["--positive-radius", "60", "--negative-radius", "30"], "error: Value error, negative_radius_m is less"),
 ])
@@ -215,7 +232,7 @@ def test_cli_rejects_invalid_options(argv: list[str], message: str, capsys: pyte
     ("val_database", 0, "greater than or equal to 1"),
     ("max_steps_per_epoch", 0, "greater than or equal to 1"),
     ("epochs", 2.5, "fractional part"),
-    ("network", "huge", "unknown network preset 'huge'; known: paper, polar, polar_rings8, polar_spectrum, small, tiny"),
+    ("network", "huge", "unknown network preset 'huge'; known: paper, polar, polar_oriented, polar_rings8, polar_spectrum, small, tiny"),
     ("global_loss", "arcface", "'triplet' or 'ms'"),
     ("augmentation", {"dropout_max": 1.0}, "less than 1"),
     ("augmentation", {"jiter_sigma": 0.0}, "Extra inputs are not permitted"),

@@ -134,7 +134,7 @@ def test_tta_recovers_turned_scans(grid_world: tuple[Any, np.ndarray, Pipeline])
     assert r1[0] <= 2 and r1[1] <= 2
     assert r4 == (len(centers), len(centers))
     pts = np.stack([preprocess(q).points for q in _turned(world, centers)])
-    _, pick = embed_query(pipe.embedder, pipe.db, pts, 4)
+    _, pick, _ = embed_query(pipe.embedder, pipe.db, pts, 4)
     assert pick.tolist() == [1] * len(centers)  # the +90 degree copy undoes the sensor's -90 degree frame
     res = pipe.run_batch(_turned(world, centers[:3]), QueryConfig(top_k=3, yaw_tta=4))  # joint ER runs too
     assert len(res) == 3 and all(len(r.rows) == 3 for r in res)
@@ -144,9 +144,9 @@ def test_tta_honours_the_allowed_rows(grid_world: tuple[Any, np.ndarray, Pipelin
     """The rotation is chosen against the rows the query may search: with none, r = 0 (the scan as sent)."""
     world, centers, pipe = grid_world
     pts = preprocess(_turned(world, centers[:1])[0]).points[None]
-    _, pick = embed_query(pipe.embedder, pipe.db, pts, 4, rows_allowed=np.zeros(0, np.int64))
+    _, pick, _ = embed_query(pipe.embedder, pipe.db, pts, 4, rows_allowed=np.zeros(0, np.int64))
     assert pick.tolist() == [0]
-    _, pick = embed_query(pipe.embedder, pipe.db, pts, 4, rows_allowed=np.array([0]))
+    _, pick, _ = embed_query(pipe.embedder, pipe.db, pts, 4, rows_allowed=np.array([0]))
     assert pick.tolist() == [1]
 
 
@@ -275,7 +275,7 @@ def test_eval_records_and_measures_yaw_tta(tmp_path: Any) -> None:
     assert four["yaw_tta"] == 4 and four["n_queries"] == plain["n_queries"]
     data = _eval_set(root, four["eval_set"], cache)
     fd = _database_descriptors(emb, data, cache)
-    want, pick = embed_query(emb, InMemoryDatabase(fd), rotate_batch(data.queries, 1)[0], 4)
+    want, pick, _ = embed_query(emb, InMemoryDatabase(fd), rotate_batch(data.queries, 1)[0], 4)
     assert pick.any()  # a random network is not rotation invariant: some query keeps another rotation
     got = [v for key, v in cache.items() if key[0] == "fq_rot"]
     assert len(got) == 1 and np.allclose(got[0][np.arange(len(pick)), pick], want, atol=1e-6)
@@ -285,3 +285,33 @@ def test_eval_records_and_measures_yaw_tta(tmp_path: Any) -> None:
     assert s["yaw_tta"] == saved["yaw_tta"] == 2
     assert saved["runs"]["heldout_unknown_heading"]["yaw_tta"] == 2
     assert "yaw TTA 2" in (tmp_path / "ev" / "table.txt").read_text()
+
+
+def test_search_scores_each_row_by_the_best_rotation() -> None:
+    """With the queries' rotations (``turns``) a row's cosine is that of the rotation that fits it best, for a
+    dense database and, merged from one search per rotation, for any other; ER keeps the kept rotation's."""
+    from model.pipeline import search
+
+    rng = np.random.default_rng(3)
+    fd = rng.standard_normal((40, 16)).astype(np.float32)
+    fd /= np.linalg.norm(fd, axis=1, keepdims=True)
+    turns = np.stack([fd[5] + 0.3 * fd[9], fd[20] + 0.1 * fd[5], rng.standard_normal(16)]).astype(np.float32)[None]
+    turns /= np.linalg.norm(turns, axis=2, keepdims=True)
+    dense = InMemoryDatabase(fd)
+
+    class Searched:  # the same rows behind a top-n search only (a store's FAISS index)
+        descriptors, graph, normalised = fd, None, fd
+
+        def search(self, q: np.ndarray, n: int, *, rows_allowed: np.ndarray | None = None):
+            return dense.search(q, n, rows_allowed=rows_allowed)
+
+    want = 1.0 - (turns[0] @ fd.T).max(axis=0)
+    order = np.argsort(want, kind="stable")[:6]
+    for db in (dense, Searched()):
+        (c,) = search(db, turns[:, 0], 6, turns=turns)
+        assert c.rows.tolist() == order.tolist() and c.rows[0] == 20
+        np.testing.assert_allclose(c.cosine, want[order], atol=1e-6)
+    (c,) = search(dense, turns[:, 0], 6, turns=turns)
+    np.testing.assert_allclose(c.sims, turns[0, 0] @ fd.T, atol=1e-6)  # ER's: the kept rotation's
+    (plain,) = search(dense, turns[:, 0], 6)
+    assert plain.rows[0] == 5  # without the turns only the kept rotation counts

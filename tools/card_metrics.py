@@ -2,8 +2,8 @@
 
 ``agloc eval --write-card`` writes one evaluation set's figures (and the calibration); a card reports every
 set of the data plan apart. This reads each run's ``results.json`` and sets ``card["metrics"][<set>]`` to its
-AR@1, AR@5, AR@20, AR@1 %, mAP (fractions) per ranking, with the set's name, heading, ER ``k``, sizes and the
-chance level (``k``: single-query ER's, ``joint_k``: joint ER's); the other keys of the card are kept.
+AR@1, AR@5, AR@20, AR@1 %, mAP (fractions) per ranking, with the set's name, heading (and the test-time rotations,
+``yaw_tta``, when more than one), ER ``k``, sizes and the chance level (``k``: single-query ER's, ``joint_k``: joint ER's); the other keys of the card are kept.
 
     .venv/bin/python tools/card_metrics.py model/weights/polar.json runs/eval-polar-0 runs/eval-polar-1 ... \
         --note "agloc eval polar --data data/ds-plan1 --eval-set {0,1,2} --er-k 10"
@@ -30,6 +30,8 @@ def set_metrics(results: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     key = re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_").replace("_held_out_city", "_heldout")
     out: dict[str, Any] = {"eval_set": name, "heading": run["heading"], "k": run["k"], "joint_k": run["joint_k"],
                            "n_queries": run["n_queries"], "n_database": run["n_database"]}
+    if int(run.get("yaw_tta", 1)) > 1:
+        out["yaw_tta"] = int(run["yaw_tta"])
     for method, m in run["methods"].items():
         out[method] = {f: round(float(m[f]), 4) for f in FIGURES} | {"AR@20": round(float(m["curve"][19]), 4)}
     first = next(iter(run["methods"].values()))

@@ -92,6 +92,17 @@ class NetworkConfig:
     notes: dict[str, str] = field(default_factory=dict, compare=False)
 
     @property
+    def query_rotations(self) -> int:
+        """Test-time rotations a query at an unknown heading needs (``yaw_tta``): 1 for a heading-invariant network,
+        a polar network's ``out_sectors`` when it keeps its sectors (``sector_pooling="none"``), an ensemble's
+        largest member's."""
+        if self.members:
+            return max(m.query_rotations for m in self.members)
+        if self.polar is not None and self.polar.sector_pooling == "none":
+            return self.polar.out_sectors
+        return 1
+
+    @property
     def input_channels(self) -> int:
         """Per-node input features: global xyz in [-1, 1] (3) + offset of the mean point in its voxel (3)."""
         return 6
@@ -225,11 +236,24 @@ POLAR_RINGS8 = dataclasses.replace(
     },
 )
 
-CONFIGS: dict[str, NetworkConfig] = {c.name: c for c in (PAPER, SMALL, TINY, POLAR, POLAR_SPECTRUM, POLAR_RINGS8)}
+POLAR_ORIENTED = dataclasses.replace(
+    POLAR,
+    name="polar_oriented",
+    polar=PolarConfig(sector_pooling="none"),
+    notes={
+        "sizing": "polar's grid and convolutions; the 16 sectors of the last stage kept (not heading invariant: "
+        "train with --yaw-span, query with yaw_tta 16), a head 8,192 -> 256; 2.34 M parameters "
+        "(model.network.polar)"
+    },
+)
+
+CONFIGS: dict[str, NetworkConfig] = {c.name: c for c in (PAPER, SMALL, TINY, POLAR, POLAR_SPECTRUM, POLAR_RINGS8,
+                                                        POLAR_ORIENTED)}
 
 
 def get_config(name: str) -> NetworkConfig:
-    """The named preset (``paper``, ``small``, ``tiny``, ``polar``, ``polar_spectrum``, ``polar_rings8``); raises ``KeyError`` listing the names."""
+    """The named preset (``paper``, ``small``, ``tiny``, ``polar``, ``polar_spectrum``, ``polar_rings8``,
+    ``polar_oriented``); raises ``KeyError`` listing the names."""
     try:
         return CONFIGS[name]
     except KeyError:

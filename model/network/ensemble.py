@@ -13,7 +13,12 @@ every evaluation set. An ensemble embeds the submap with each member and combine
 3. ``y / |y|``.
 
 Members are any networks :func:`model.network.model.build_network` builds (not ensembles); a polar
-member keeps its heading invariance, and so does an ensemble of polar members.
+member keeps its heading invariance, and so does an ensemble of polar members. A member that is not heading
+invariant (a polar network that keeps its sectors) is queried under test-time rotations
+(:meth:`EnsembleNetwork.embed_copies`: the rotated copies go to it alone, the invariant members embed the
+cloud once). Member weights are folded into the projection (``model.ensemble``): for weights ``w``, ``P`` is
+fitted on ``[sqrt(w_1 n / W) f_1, ...] / sqrt(n)`` (``W = sum(w)``, inner product ``sum(w_i cos_i) / W``) and
+stored multiplied by those block scales, so the forward pass above is unchanged.
 """
 
 from __future__ import annotations
@@ -55,6 +60,27 @@ class EnsembleNetwork(nn.Module):
                 part = m(points)
             parts.append(F.normalize(part, dim=1))
         return torch.cat(parts, dim=1) / math.sqrt(len(parts))
+
+    def embed_copies(self, copies: torch.Tensor, oriented: list[bool]) -> torch.Tensor:
+        """``(B, R, N, 3)`` rotated copies of each cloud (copy 0 the cloud itself) -> ``(B, R, descriptor_dim)``:
+        members flagged in ``oriented`` embed every copy, the others copy 0 only (their descriptor does not turn
+        with the heading), so a batch costs the invariant members one pass and the oriented ones R."""
+        b, r = copies.shape[:2]
+        flat = copies.reshape(b * r, *copies.shape[2:])
+        occupancy: dict[tuple[tuple[int, int, tuple[float, ...]], bool], torch.Tensor] = {}
+        parts = []
+        for m, turns in zip(self.members, oriented, strict=True):
+            pts = flat if turns else copies[:, 0]
+            if isinstance(m, PolarNetwork):
+                key = (m.cfg.grid, turns)
+                if key not in occupancy:
+                    occupancy[key] = polar_occupancy(pts, m.cfg)
+                part = F.normalize(m.embed_occupancy(occupancy[key]), dim=1)
+            else:
+                part = F.normalize(m(pts), dim=1)
+            parts.append(part.view(b, r, -1) if turns else part[:, None].expand(b, r, part.shape[1]))
+        x = torch.cat(parts, dim=2) / math.sqrt(len(parts))
+        return F.normalize(x @ self.projection.to(x.dtype).T, dim=2)
 
     def forward(self, points: torch.Tensor, return_patches: bool = False) -> torch.Tensor:
         """``(B, N, 3)`` float in ``[-1, 1]`` -> ``(B, descriptor_dim)`` L2-normalised descriptors."""

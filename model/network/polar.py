@@ -15,7 +15,9 @@ around its centre:
    multiple of the total sector pooling, about so in between).
 3. **Heading invariance** (:func:`pool_sectors`): per ring and channel, the maximum and the mean over the
    sectors, or the maximum and the magnitudes of the Fourier transform along them (``sector_pooling``), which
-   a circular shift does not change; a linear layer maps them to the descriptor, L2-normalised.
+   a circular shift does not change; a linear layer maps them to the descriptor, L2-normalised. The one
+   exception, ``sector_pooling="none"`` (preset ``polar_oriented``), keeps the sectors: that descriptor turns
+   with the heading and is queried under test-time rotations (``yaw_tta``).
 
 Input contract as the OctFormer network's (:mod:`model.preprocess`): ``(B, N, 3)`` in ``[-1, 1]``, x, y
 from the centre, z above the centre's ground, all divided by 50 m. It has no patch features, so it trains
@@ -54,7 +56,10 @@ class PolarConfig:
     sector_pooling: str = "max_mean"
     """How the last features become invariant to a circular shift along the sectors: ``max_mean`` (the maximum
     and the mean over the sectors) or ``spectrum`` (the maximum and the magnitudes of the discrete Fourier
-    transform along the sectors, every frequency from 0 to ``out_sectors // 2``; frequency 0 is the mean)."""
+    transform along the sectors, every frequency from 0 to ``out_sectors // 2``; frequency 0 is the mean); or
+    ``none``: the sectors kept, so the descriptor is *not* heading invariant (it keeps where things stand
+    around the centre, not only how far) and a query at an unknown heading needs test-time rotations
+    (``yaw_tta`` with ``out_sectors`` rotations turns the query onto the sector grid within half a sector)."""
 
     def __post_init__(self) -> None:
         pools = len(self.channels) - 1
@@ -96,17 +101,22 @@ class PolarConfig:
 
     @property
     def pooled_per_ring(self) -> int:
-        """Invariant values per ring and channel that :func:`pool_sectors` gives."""
+        """Values per ring and channel that :func:`pool_sectors` gives."""
+        if self.sector_pooling == "none":
+            return self.out_sectors
         return 2 if self.sector_pooling == "max_mean" else 2 + self.out_sectors // 2
 
 
-SECTOR_POOLINGS = ("max_mean", "spectrum")
+SECTOR_POOLINGS = ("max_mean", "spectrum", "none")
 
 
 def pool_sectors(h: torch.Tensor, pooling: str) -> torch.Tensor:
     """``(B, C, R, S)`` features -> ``(B, C * R * P)`` values that a circular shift along ``S`` leaves as they
     are: the maximum, then the mean (``max_mean``, ``P = 2``) or the DFT magnitudes ``|X_f| / S`` for
-    ``f = 0 .. S // 2`` (``spectrum``, ``P = 2 + S // 2``; ``X_0 / S`` is the mean)."""
+    ``f = 0 .. S // 2`` (``spectrum``, ``P = 2 + S // 2``; ``X_0 / S`` is the mean); or, ``none``, the
+    features as they are (``P = S``): a shift permutes them, the descriptor turns with the heading."""
+    if pooling == "none":
+        return h.permute(0, 3, 1, 2).flatten(1)
     peak = h.amax(dim=3, keepdim=True)
     if pooling == "max_mean":
         rest = h.mean(dim=3, keepdim=True)
