@@ -215,37 +215,28 @@ POLAR = NetworkConfig(
     },
 )
 
-POLAR_SPECTRUM = dataclasses.replace(
-    POLAR,
-    name="polar_spectrum",
-    polar=PolarConfig(sector_pooling="spectrum"),
-    notes={
-        "sizing": "polar's grid and convolutions; the sectors pooled to their maximum and the magnitudes of their "
-        "Fourier transform (16 sectors: frequencies 0-8), a head 5,120 -> 256 (model.network.polar)"
-    },
-)
 
-POLAR_RINGS8 = dataclasses.replace(
-    POLAR,
-    name="polar_rings8",
-    polar=PolarConfig(ring_pools=2),
-    notes={
-        "sizing": "polar's grid and convolutions; the rings halved by the first two poolings only, so 8 rings of "
-        "6.25 m (not 4 of 12.5 m) reach the sector pooling, a head 2,048 -> 256; 0.77 M parameters "
-        "(model.network.polar)"
-    },
-)
+def _polar_variant(name: str, polar: PolarConfig, sizing: str) -> NetworkConfig:
+    """``polar`` with another grid or pooling (``polar``), named ``name``; ``sizing`` its card note."""
+    return dataclasses.replace(POLAR, name=name, polar=polar, notes={"sizing": sizing})
 
-POLAR_ORIENTED = dataclasses.replace(
-    POLAR,
-    name="polar_oriented",
-    polar=PolarConfig(sector_pooling="none"),
-    notes={
-        "sizing": "polar's grid and convolutions; the 16 sectors of the last stage kept (not heading invariant: "
-        "train with --yaw-span, query with yaw_tta 16), a head 8,192 -> 256; 2.34 M parameters "
-        "(model.network.polar)"
-    },
-)
+
+POLAR_SPECTRUM = _polar_variant(
+    "polar_spectrum", PolarConfig(sector_pooling="spectrum"),
+    "polar's grid and convolutions; the sectors pooled to their maximum and the magnitudes of their "
+    "Fourier transform (16 sectors: frequencies 0-8), a head 5,120 -> 256 (model.network.polar)")
+
+POLAR_RINGS8 = _polar_variant(
+    "polar_rings8", PolarConfig(ring_pools=2),
+    "polar's grid and convolutions; the rings halved by the first two poolings only, so 8 rings of "
+    "6.25 m (not 4 of 12.5 m) reach the sector pooling, a head 2,048 -> 256; 0.77 M parameters "
+    "(model.network.polar)")
+
+POLAR_ORIENTED = _polar_variant(
+    "polar_oriented", PolarConfig(sector_pooling="none"),
+    "polar's grid and convolutions; the 16 sectors of the last stage kept (not heading invariant: "
+    "train with --yaw-span; queried under its 16 rotations), a head 8,192 -> 256; 2.34 M parameters "
+    "(model.network.polar)")
 
 CONFIGS: dict[str, NetworkConfig] = {c.name: c for c in (PAPER, SMALL, TINY, POLAR, POLAR_SPECTRUM, POLAR_RINGS8,
                                                         POLAR_ORIENTED)}
