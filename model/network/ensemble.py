@@ -46,19 +46,26 @@ class EnsembleNetwork(nn.Module):
         self.members = nn.ModuleList(members)
         self.register_buffer("projection", torch.zeros(descriptor_dim, width))
 
-    def concatenated(self, points: torch.Tensor) -> torch.Tensor:
-        """``(B, N, 3)`` in ``[-1, 1]`` -> ``(B, n * D)``: the members' descriptors side by side, divided by ``sqrt(n)``.
-        Polar members on the same grid share one occupancy (the same values as each computing its own)."""
-        occupancy: dict[tuple[int, int, tuple[float, ...]], torch.Tensor] = {}
+    def _member_parts(self, inputs: list[torch.Tensor]) -> list[torch.Tensor]:
+        """Each member's L2-normalised descriptors of its own input ``(K, N, 3)`` (``inputs[i]`` for member ``i``).
+        Polar members on the same grid given the same tensor share one occupancy (the same values as each
+        computing its own)."""
+        occupancy: dict[tuple[int, tuple[int, int, tuple[float, ...]]], torch.Tensor] = {}
         parts = []
-        for m in self.members:
+        for m, pts in zip(self.members, inputs, strict=True):
             if isinstance(m, PolarNetwork):
-                if m.cfg.grid not in occupancy:
-                    occupancy[m.cfg.grid] = polar_occupancy(points, m.cfg)
-                part = m.embed_occupancy(occupancy[m.cfg.grid])
+                key = (id(pts), m.cfg.grid)
+                if key not in occupancy:
+                    occupancy[key] = polar_occupancy(pts, m.cfg)
+                part = m.embed_occupancy(occupancy[key])
             else:
-                part = m(points)
+                part = m(pts)
             parts.append(F.normalize(part, dim=1))
+        return parts
+
+    def concatenated(self, points: torch.Tensor) -> torch.Tensor:
+        """``(B, N, 3)`` in ``[-1, 1]`` -> ``(B, n * D)``: the members' descriptors side by side, divided by ``sqrt(n)``."""
+        parts = self._member_parts([points] * len(self.members))
         return torch.cat(parts, dim=1) / math.sqrt(len(parts))
 
     def embed_copies(self, copies: torch.Tensor, oriented: list[bool]) -> torch.Tensor:
@@ -66,19 +73,10 @@ class EnsembleNetwork(nn.Module):
         members flagged in ``oriented`` embed every copy, the others copy 0 only (their descriptor does not turn
         with the heading), so a batch costs the invariant members one pass and the oriented ones R."""
         b, r = copies.shape[:2]
-        flat = copies.reshape(b * r, *copies.shape[2:])
-        occupancy: dict[tuple[tuple[int, int, tuple[float, ...]], bool], torch.Tensor] = {}
-        parts = []
-        for m, turns in zip(self.members, oriented, strict=True):
-            pts = flat if turns else copies[:, 0]
-            if isinstance(m, PolarNetwork):
-                key = (m.cfg.grid, turns)
-                if key not in occupancy:
-                    occupancy[key] = polar_occupancy(pts, m.cfg)
-                part = F.normalize(m.embed_occupancy(occupancy[key]), dim=1)
-            else:
-                part = F.normalize(m(pts), dim=1)
-            parts.append(part.view(b, r, -1) if turns else part[:, None].expand(b, r, part.shape[1]))
+        flat, first = copies.reshape(b * r, *copies.shape[2:]), copies[:, 0]
+        parts = self._member_parts([flat if turns else first for turns in oriented])
+        parts = [p.view(b, r, -1) if turns else p[:, None].expand(b, r, p.shape[1])
+                 for p, turns in zip(parts, oriented, strict=True)]
         x = torch.cat(parts, dim=2) / math.sqrt(len(parts))
         return F.normalize(x @ self.projection.to(x.dtype).T, dim=2)
 
