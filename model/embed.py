@@ -23,7 +23,7 @@ from model.handcrafted import HandcraftedEmbedder, validate_points
 from model.network.config import NetworkConfig, count_parameters
 from model.network.ensemble import EnsembleNetwork
 from model.network.model import RetrievalModel, build_network
-from model.network.polar import PolarNetwork
+from model.network.polar import PolarNetwork, polar_occupancy
 
 WEIGHTS_DIR: Path = Path(__file__).resolve().parent / "weights"
 """Where shipped models live (``<name>.safetensors`` + ``<name>.json``)."""
@@ -222,12 +222,40 @@ class Embedder:
         """Test-time rotations a query at an unknown heading needs (:attr:`NetworkConfig.query_rotations`)."""
         return self.config.query_rotations
 
+    def _oriented(self) -> list[bool]:
+        """Per ensemble member: whether it needs test-time rotations (it keeps its sectors)."""
+        return [m.query_rotations > 1 for m in self.config.members]
+
+    def turns_by_shift(self, n_rot: int) -> bool:
+        """Whether :meth:`embed_turns` can give ``n_rot`` rotations: a polar network that keeps its sectors, or an
+        ensemble whose such members all do, with ``out_sectors`` a multiple of ``n_rot``."""
+        if isinstance(self.model, EnsembleNetwork):
+            oriented = self._oriented()
+            return any(oriented) and self.model.turns_by_shift(n_rot, oriented)
+        return isinstance(self.model, PolarNetwork) and self.model.turns_by_shift(n_rot)
+
+    def embed_turns(self, points: np.ndarray, n_rot: int, batch_size: int = 32) -> np.ndarray:
+        """``(B, N, 3)`` float32 in ``[-1, 1]`` -> ``(B, n_rot, descriptor_dim)``: each cloud turned by ``2 pi r /
+        n_rot`` from one pass (:meth:`PolarNetwork.embed_turns`; needs :meth:`turns_by_shift`); what
+        :meth:`embed_copies` of ``model.pipeline.yaw_copies`` gives but for points on a sector edge."""
+        pts = validate_points(points)
+        out = np.empty((pts.shape[0], n_rot, self.config.descriptor_dim), np.float32)
+        with torch.inference_mode():
+            for i in range(0, pts.shape[0], batch_size):
+                x = torch.from_numpy(pts[i : i + batch_size]).to(self.device)
+                if isinstance(self.model, EnsembleNetwork):
+                    y = self.model.embed_turns(x, n_rot, self._oriented())
+                else:
+                    y = self.model.embed_turns(polar_occupancy(x, self.model.cfg), n_rot)
+                out[i : i + batch_size] = y.float().cpu().numpy()
+        return out
+
     def embed_copies(self, copies: np.ndarray, batch_size: int = 32) -> np.ndarray:
         """``(B, R, N, 3)`` rotated copies of each cloud (copy 0 the cloud itself, ``model.pipeline.yaw_copies``)
         -> ``(B, R, descriptor_dim)``. An ensemble of invariant and oriented members embeds copy 0 alone with the
         invariant ones (:meth:`EnsembleNetwork.embed_copies`); any other network embeds every copy."""
         b, r = copies.shape[:2]
-        oriented = [m.query_rotations > 1 for m in self.config.members]
+        oriented = self._oriented()
         if not isinstance(self.model, EnsembleNetwork) or all(oriented) or not any(oriented):
             return self.embed(copies.reshape(b * r, *copies.shape[2:]), batch_size).reshape(b, r, -1)
         pts = validate_points(copies.reshape(b * r, *copies.shape[2:])).reshape(copies.shape)

@@ -290,6 +290,24 @@ class InMemoryDatabase:
         return self._ndsm(bounds, res) if self._ndsm is not None and band == "ndsm" else None
 
 
+def top_rows(scores: np.ndarray, n: int) -> np.ndarray:
+    """``(Q, min(n, M))`` columns of the ``n`` largest of each row of ``scores (Q, M)``, largest first, ties by
+    column: the first ``n`` of a stable descending sort, found by a partition (a row with ties at its n-th value
+    is sorted whole)."""
+    q, m = scores.shape
+    if n >= m:
+        return np.argsort(-scores, axis=1, kind="stable")
+    if n <= 0:
+        return np.zeros((q, 0), np.int64)
+    part = np.argpartition(-scores, n - 1, axis=1)[:, :n]
+    vals = np.take_along_axis(scores, part, axis=1)
+    order = np.take_along_axis(part, np.lexsort((part, -vals), axis=1), axis=1)
+    tied = np.flatnonzero((scores >= vals.min(axis=1, keepdims=True)).sum(axis=1) > n)
+    if len(tied):
+        order[tied] = np.argsort(-scores[tied], axis=1, kind="stable")[:, :n]
+    return order
+
+
 def dense_search(sims: np.ndarray, n: int, rows_allowed: np.ndarray | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Top-``n`` of ``sims (Q, M)`` (ties by row) as ``(cosine distances, rows)``, both ``(Q, n)``,
@@ -301,7 +319,7 @@ def dense_search(sims: np.ndarray, n: int, rows_allowed: np.ndarray | None = Non
         mask = np.zeros(m, bool)
         mask[np.asarray(rows_allowed, np.int64)] = True
         s = np.where(mask[None], s, -np.inf)
-    order = np.argsort(-s, axis=1, kind="stable")[:, :n]
+    order = top_rows(s, n)
     dist = np.full((q, n), np.inf, np.float32)
     rows = np.full((q, n), -1, np.int64)
     kk = order.shape[1]
@@ -480,8 +498,12 @@ def yaw_copies(points: np.ndarray, n_rot: int) -> np.ndarray:
 
 def embed_rotations(embedder: Any, points: np.ndarray, n_rot: int) -> np.ndarray:
     """``points (B, N, 3)`` -> ``(B, R, C)``: the :func:`yaw_copies` of every cloud, embedded in one batch (by the
-    embedder's ``embed_copies`` when it has one: an ensemble turns only its members that are not invariant)."""
+    embedder's ``embed_copies`` when it has one: an ensemble turns only its members that are not invariant), or,
+    where the network turns by shifting its sectors (``embedder.turns_by_shift``), from one pass of each cloud
+    (``embedder.embed_turns``: the same descriptors but for points on a sector edge)."""
     b, n_rot = len(points), int(n_rot)
+    if getattr(embedder, "turns_by_shift", lambda _: False)(n_rot):
+        return np.ascontiguousarray(embedder.embed_turns(np.asarray(points, np.float32), n_rot), dtype=np.float32)
     copies = yaw_copies(points, n_rot)
     if hasattr(embedder, "embed_copies"):
         return np.ascontiguousarray(embedder.embed_copies(copies), dtype=np.float32)

@@ -268,9 +268,10 @@ def test_member_weights_fold_into_the_projection(members: list[Path], tmp_path: 
 
 def test_an_oriented_member_turns_alone_under_test_time_rotations(tmp_path: Path) -> None:
     """A member that keeps its sectors needs test-time rotations (``query_rotations``) and so does its ensemble;
-    :meth:`EnsembleNetwork.embed_copies` gives it every rotated copy and the invariant member copy 0 only, and
-    :func:`model.pipeline.embed_query` embeds an unknown-heading query under those rotations even with
-    ``yaw_tta`` 1."""
+    :meth:`EnsembleNetwork.embed_copies` gives it every rotated copy and the invariant member copy 0 only;
+    :meth:`EnsembleNetwork.embed_turns` gives the same from one pass where the rotations are whole sectors (8 of
+    its 8), the copies serve any other count (16); :func:`model.pipeline.embed_query` embeds an unknown-heading
+    query under those rotations even with ``yaw_tta`` 1."""
     from model.embed import Embedder, save_model
     from model.pipeline import InMemoryDatabase, embed_query, embed_rotations, yaw_copies
 
@@ -287,13 +288,16 @@ def test_an_oriented_member_turns_alone_under_test_time_rotations(tmp_path: Path
     emb = Embedder.load(tmp_path / "mixed.safetensors", device="cpu")
     pts = _cloud(5).numpy()
     copies = yaw_copies(pts, 8)
-    got = embed_rotations(emb, pts, 8)
+    assert emb.turns_by_shift(8) and not emb.turns_by_shift(16)
+    got, by_copies = embed_rotations(emb, pts, 8), emb.embed_copies(copies)
     with torch.inference_mode():
         a = F.normalize(net.members[0](torch.from_numpy(copies[:, 0])), dim=1)
         for r in range(8):
             b = F.normalize(net.members[1](torch.from_numpy(copies[:, r])), dim=1)
             want = F.normalize((torch.cat([a, b], 1) / math.sqrt(2)) @ net.projection.T, dim=1)
-            np.testing.assert_allclose(got[:, r], want.numpy(), atol=1e-5)
+            np.testing.assert_allclose(by_copies[:, r], want.numpy(), atol=1e-5)
+    np.testing.assert_allclose(got, by_copies, atol=1e-5)
+    np.testing.assert_allclose(embed_rotations(emb, pts, 16), emb.embed_copies(yaw_copies(pts, 16)), atol=1e-6)
     assert not np.allclose(got[:, 0], got[:, 1], atol=1e-3)  # the oriented member turns
     db = InMemoryDatabase(got[:, 2].copy())  # a database holding the queries' own third rotation
     desc, pick, turns = embed_query(emb, db, pts, yaw_tta=1)

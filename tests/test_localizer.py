@@ -25,6 +25,7 @@ from model.pipeline import (
     dense_search,
     embed,
     preprocess,
+    top_rows,
 )
 
 
@@ -223,6 +224,19 @@ def test_dense_search_pads_and_filters() -> None:
         mem.rows_within(0.0, 0.0, 5.0)  # no coordinate reference
     near = InMemoryDatabase(mem.descriptors, mem.centers, lonlat_to_xy=lambda lon, lat: (lon, lat))
     assert near.rows_within(12.0, 0.0, 9.0).tolist() == [1, 2] and near.raster_window((0, 0, 1, 1), 1.0, "dsm") is None
+
+
+def test_top_rows_is_the_head_of_a_stable_descending_sort() -> None:
+    """:func:`top_rows` (a partition) picks what the first ``n`` of a full stable sort would, on scores with many
+    ties (ties at the n-th value included), excluded rows (-inf) and ``n`` from 0 to past the row length."""
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        q, m = int(rng.integers(1, 6)), int(rng.integers(1, 50))
+        scores = rng.integers(0, 6, size=(q, m)).astype(np.float64) if trial % 2 else rng.normal(size=(q, m))
+        if trial % 3 == 0:
+            scores[:, rng.random(m) < 0.5] = -np.inf
+        for n in (0, 1, 3, 10, m, m + 2):
+            assert np.array_equal(top_rows(scores, n), np.argsort(-scores, axis=1, kind="stable")[:, :n])
 
 
 def test_verify_stage_sees_the_full_scan(loc: tuple[Localizer, Any]) -> None:

@@ -118,6 +118,38 @@ def test_oriented_descriptor_turns_with_the_heading() -> None:
         assert torch.equal(polar_occupancy(_rotated(p, step), cfg.polar), torch.roll(occ, 4, dims=3))
 
 
+def test_oriented_turns_from_one_pass_equal_the_shifted_occupancy() -> None:
+    """:meth:`PolarNetwork.embed_turns`: rotation ``r`` of ``R`` from one pass (the last features shifted) equals the
+    network on the occupancy shifted by ``r * sectors / R``, and on the cloud itself turned by ``2 pi r / R``
+    (random points, none on a sector edge here); only shifts of whole last-stage sectors are offered."""
+    from model.embed import Embedder
+
+    cfg = get_config("polar_oriented")
+    torch.manual_seed(0)
+    net = build_network(cfg).eval()
+    p = torch.cat([_cloud(2), _cloud(3)])
+    with torch.inference_mode():
+        occ = polar_occupancy(p, cfg.polar)
+        for n_rot in (16, 4):
+            turns = net.embed_turns(occ, n_rot)
+            assert turns.shape == (2, n_rot, cfg.descriptor_dim)
+            for r in range(n_rot):
+                shifted = net.embed_occupancy(torch.roll(occ, r * cfg.polar.sectors // n_rot, dims=3))
+                torch.testing.assert_close(turns[:, r], shifted, atol=1e-6, rtol=0)
+        turned = net(_rotated(p, 2 * math.pi * 3 / 16))
+        torch.testing.assert_close(net.embed_turns(occ, 16)[:, 3], turned, atol=1e-6, rtol=0)
+        assert float((turns[0, 0] * turns[0, 1]).sum()) < 0.999
+    emb = Embedder(net, cfg, "oriented", device="cpu")
+    assert emb.turns_by_shift(16) and not emb.turns_by_shift(3)
+    with torch.inference_mode():
+        want = net.embed_turns(occ, 16).numpy()
+    np.testing.assert_allclose(emb.embed_turns(p.numpy(), 16), want, atol=1e-6)
+    assert [net.turns_by_shift(r) for r in (1, 2, 8, 16, 3, 32)] == [True, True, True, True, False, False]
+    assert not build_network(get_config("polar")).turns_by_shift(16)  # invariant: nothing to turn
+    with pytest.raises(ValueError, match="not a shift"):
+        net.embed_turns(occ, 32)
+
+
 def test_card_without_sector_pooling_loads_as_max_mean() -> None:
     d = get_config("polar").to_dict()
     del d["polar"]["sector_pooling"]  # cards written before the option existed

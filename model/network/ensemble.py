@@ -46,27 +46,33 @@ class EnsembleNetwork(nn.Module):
         self.members = nn.ModuleList(members)
         self.register_buffer("projection", torch.zeros(descriptor_dim, width))
 
-    def _member_parts(self, inputs: list[torch.Tensor]) -> list[torch.Tensor]:
-        """Each member's L2-normalised descriptors of its own input ``(K, N, 3)`` (``inputs[i]`` for member ``i``).
-        Polar members on the same grid given the same tensor share one occupancy (the same values as each
-        computing its own)."""
+    def _member_parts(self, inputs: list[torch.Tensor], turns: list[int] | None = None) -> list[torch.Tensor]:
+        """Each member's L2-normalised descriptors of its own input ``(K, N, 3)`` (``inputs[i]`` for member ``i``):
+        ``(K, D)``, or ``(K, turns[i], D)`` where ``turns[i] > 1`` (:meth:`PolarNetwork.embed_turns`). Polar members
+        on the same grid given the same tensor share one occupancy (the same values as each computing its own)."""
         occupancy: dict[tuple[int, tuple[int, int, tuple[float, ...]]], torch.Tensor] = {}
         parts = []
-        for m, pts in zip(self.members, inputs, strict=True):
+        for m, pts, n_rot in zip(self.members, inputs, turns or [1] * len(self.members), strict=True):
             if isinstance(m, PolarNetwork):
                 key = (id(pts), m.cfg.grid)
                 if key not in occupancy:
                     occupancy[key] = polar_occupancy(pts, m.cfg)
-                part = m.embed_occupancy(occupancy[key])
+                part = m.embed_turns(occupancy[key], n_rot) if n_rot > 1 else m.embed_occupancy(occupancy[key])
             else:
                 part = m(pts)
-            parts.append(F.normalize(part, dim=1))
+            parts.append(F.normalize(part, dim=-1))
         return parts
 
     def concatenated(self, points: torch.Tensor) -> torch.Tensor:
         """``(B, N, 3)`` in ``[-1, 1]`` -> ``(B, n * D)``: the members' descriptors side by side, divided by ``sqrt(n)``."""
         parts = self._member_parts([points] * len(self.members))
         return torch.cat(parts, dim=1) / math.sqrt(len(parts))
+
+    def _project_turns(self, parts: list[torch.Tensor], n_rot: int) -> torch.Tensor:
+        """Members' ``(B, R, D)`` turned descriptors or ``(B, D)`` invariant ones -> ``(B, R, descriptor_dim)``."""
+        parts = [p if p.dim() == 3 else p[:, None].expand(p.shape[0], n_rot, p.shape[1]) for p in parts]
+        x = torch.cat(parts, dim=2) / math.sqrt(len(parts))
+        return F.normalize(x @ self.projection.to(x.dtype).T, dim=2)
 
     def embed_copies(self, copies: torch.Tensor, oriented: list[bool]) -> torch.Tensor:
         """``(B, R, N, 3)`` rotated copies of each cloud (copy 0 the cloud itself) -> ``(B, R, descriptor_dim)``:
@@ -75,10 +81,20 @@ class EnsembleNetwork(nn.Module):
         b, r = copies.shape[:2]
         flat, first = copies.reshape(b * r, *copies.shape[2:]), copies[:, 0]
         parts = self._member_parts([flat if turns else first for turns in oriented])
-        parts = [p.view(b, r, -1) if turns else p[:, None].expand(b, r, p.shape[1])
-                 for p, turns in zip(parts, oriented, strict=True)]
-        x = torch.cat(parts, dim=2) / math.sqrt(len(parts))
-        return F.normalize(x @ self.projection.to(x.dtype).T, dim=2)
+        return self._project_turns([p.view(b, r, -1) if turns else p for p, turns in zip(parts, oriented, strict=True)], r)
+
+    def turns_by_shift(self, n_rot: int, oriented: list[bool]) -> bool:
+        """Whether :meth:`embed_turns` gives ``n_rot`` rotations: every member flagged in ``oriented`` is a polar
+        network whose features turn by a shift (:meth:`PolarNetwork.turns_by_shift`)."""
+        return all(isinstance(m, PolarNetwork) and m.turns_by_shift(n_rot)
+                   for m, turns in zip(self.members, oriented, strict=True) if turns)
+
+    def embed_turns(self, points: torch.Tensor, n_rot: int, oriented: list[bool]) -> torch.Tensor:
+        """``(B, N, 3)`` -> ``(B, n_rot, descriptor_dim)``: :meth:`embed_copies` of the cloud turned by ``2 pi r /
+        n_rot`` without turning it (one pass of every member; the oriented ones shift their last features,
+        :meth:`PolarNetwork.embed_turns`), the same but for points on a sector edge."""
+        parts = self._member_parts([points] * len(self.members), [n_rot if turns else 1 for turns in oriented])
+        return self._project_turns(parts, n_rot)
 
     def forward(self, points: torch.Tensor, return_patches: bool = False) -> torch.Tensor:
         """``(B, N, 3)`` float in ``[-1, 1]`` -> ``(B, descriptor_dim)`` L2-normalised descriptors."""

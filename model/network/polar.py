@@ -186,3 +186,23 @@ class PolarNetwork(nn.Module):
         """``(B, C, rings, sectors)`` :func:`polar_occupancy` -> ``(B, descriptor_dim)`` L2-normalised descriptors."""
         h = self.features(occupancy)
         return F.normalize(self.head(pool_sectors(h, self.cfg.sector_pooling)), dim=1)
+
+    def turns_by_shift(self, n_rot: int) -> bool:
+        """Whether :meth:`embed_turns` gives ``n_rot`` rotations: a network that keeps its sectors, ``out_sectors``
+        a multiple of ``n_rot``."""
+        return self.cfg.sector_pooling == "none" and n_rot >= 1 and self.cfg.out_sectors % n_rot == 0
+
+    def embed_turns(self, occupancy: torch.Tensor, n_rot: int) -> torch.Tensor:
+        """``(B, C, rings, sectors)`` occupancy -> ``(B, n_rot, descriptor_dim)``: rotation ``r`` is the submap turned
+        by ``2 pi r / n_rot`` counter-clockwise, computed from one pass as the last features shifted by ``r *
+        out_sectors / n_rot`` sectors. Every layer commutes with a circular shift along the sectors that is a
+        multiple of the pooling still to come, so this equals :meth:`embed_occupancy` of the occupancy shifted by
+        ``r * sectors / n_rot`` (the cloud itself turned gives that occupancy but for points on a sector edge)."""
+        if not self.turns_by_shift(n_rot):
+            raise ValueError(f"{n_rot} rotations are not a shift of this network's {self.cfg.out_sectors} sectors "
+                             f"(sector_pooling {self.cfg.sector_pooling!r})")
+        h = self.features(occupancy)
+        step = h.shape[3] // n_rot
+        turned = torch.stack([torch.roll(h, r * step, dims=3) for r in range(n_rot)], dim=1)  # (B, R, C, Ro, S)
+        flat = pool_sectors(turned.flatten(0, 1), "none")
+        return F.normalize(self.head(flat), dim=1).view(h.shape[0], n_rot, -1)
