@@ -281,15 +281,16 @@ def bench_erank(models: list[str], data: str, sets: list[int]) -> None:
 
 
 def bench_yaw_tta(model: str, rs: list[int], reps: int, data: str, eval_set: int, rows: int) -> None:
-    """Batch-1 cost of heading test-time augmentation (:func:`model.pipeline.embed_query`: R rotated copies
-    embedded in one batch, each searched top-1): ``reps`` real held-out queries of ``data``'s ``eval_set``
-    (seeded yaws) against ``rows`` random unit descriptors (a flat search of that size); the R values are
+    """Batch-1 cost of heading test-time augmentation (:func:`model.pipeline.embed_query`: R rotations embedded,
+    then :func:`model.pipeline.search` for a shortlist of 100 scoring each row by its closest rotation): ``reps``
+    real held-out queries of ``data``'s ``eval_set`` (seeded yaws) against ``rows`` random unit descriptors (a
+    flat search of that size); the R values are
     interleaved per query so that load drift hits them alike. Prints wall p50/p95, CPU median, the ratio to
     the first R and the embed-only share. A model that needs rotations (``query_rotations``) gets at least
     those whatever R says."""
     from model.campus3d import Campus3D
     from model.embed import Embedder
-    from model.pipeline import InMemoryDatabase, embed, embed_query, embed_rotations, query_rotations
+    from model.pipeline import InMemoryDatabase, embed, embed_query, embed_rotations, query_rotations, search
     from model.train import rotate_batch
 
     emb = Embedder.load(model, device="cpu")
@@ -301,11 +302,11 @@ def bench_yaw_tta(model: str, rs: list[int], reps: int, data: str, eval_set: int
     cpu: dict[int, list[float]] = {r: [] for r in rs}
     emb_only: dict[int, list[float]] = {r: [] for r in rs}
     for r in rs:  # warm-up
-        embed_query(emb, db, qs[:1], r)
+        search(db, embed_query(emb, qs[:1], r), 100)
     for q in qs:
         for r in rs:
             c, t = time.process_time(), time.perf_counter()
-            embed_query(emb, db, q[None], r)
+            search(db, embed_query(emb, q[None], r), 100)
             wall[r].append(time.perf_counter() - t)
             cpu[r].append(time.process_time() - c)
             n_rot = query_rotations(emb, r)

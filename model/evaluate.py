@@ -310,7 +310,7 @@ def single_query_answers(fq: np.ndarray, fd: np.ndarray, k: int, shortlist: int 
         graph = build_database_graph(fd, k_max=max(DEFAULT_K_MAX, int(k)), k_default=int(k))
     pipe = Pipeline(InMemoryDatabase(fd, centers, graph), config=QueryConfig(top_k=1, er_k=int(k), rerank=rerank,
                                                                              shortlist=int(shortlist)))
-    return pipe.locate(fq, pipe.resolve(), turns=turns)
+    return pipe.locate(fq if turns is None or turns.shape[1] <= 1 else turns, pipe.resolve())
 
 
 def answers_distances(answers: list[Answer], n_database: int) -> np.ndarray:

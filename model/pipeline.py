@@ -12,21 +12,20 @@ Stages, each a function over numpy and the database protocol:
    full-resolution scan stays in :attr:`Query.xyz` for the verification stage.
 2. :func:`embed` — ``embedder.embed((B, 4096, 3) float32) -> (B, C)`` L2-normalised descriptors.
    With heading test-time augmentation (``QueryConfig.yaw_tta`` = R > 1, :func:`embed_query`) the
-   preprocessed cloud is rotated about z by 2πr/R, r = 0..R-1 (:func:`yaw_copies`), the R copies are
-   embedded in one batch and each is searched (the database's own search, top 1, inside the prior when
-   there is one); the copy whose best cosine similarity is highest is kept (ties: the smallest r, so the
-   scan as uploaded) and its descriptor is the query's for the re-rankers. "Keep the best" rather
-   than a mean of the R descriptors: the network is not rotation invariant, so a mean blurs the one
-   heading that matches the map with R - 1 that do not. A network that is not heading invariant at all
-   (``embedder.query_rotations`` > 1, e.g. an ensemble with a ``polar_oriented`` member) always gets at
-   least its own R (:func:`query_rotations`). R = 1 is the plain path, unchanged. The searches of the R
-   copies count in the ``embed`` timing.
+   preprocessed cloud is embedded turned about z by 2πr/R, r = 0..R-1 (:func:`embed_rotations`: the R
+   copies of :func:`yaw_copies` in one batch, or one pass where the network turns by shifting its sectors).
+   A network that is not heading invariant at all (``embedder.query_rotations`` > 1, e.g. an ensemble with
+   a ``polar_oriented`` member) always gets at least its own R (:func:`query_rotations`). R = 1 is the
+   plain path, unchanged.
 3. :func:`search` — the database's own first-stage search (FAISS flat or IVF-PQ for a store, an
    exact product for an in-memory set), optionally restricted to allowed rows (a geo prior), for a
    shortlist of ``max(shortlist, top_k)`` rows per query; with R rotations each row is scored by the
-   rotation closest to it (the copies' searches merged; the kept rotation alone would lose every tile whose
-   heading it misses); also the out-of-area density ratio (:func:`model.estimate.density_ratio`) from
-   those cosine distances.
+   rotation closest to it (the rotations' searches merged; one rotation alone would lose every tile whose
+   heading it misses), and the rotation of the first-ranked row is kept (:attr:`Candidates.rotation`; ties:
+   the smallest r, so the scan as uploaded): its descriptor is the query's for the re-rankers. "Keep the
+   best" rather than a mean of the R descriptors: the network is not rotation invariant, so a mean blurs
+   the one heading that matches the map with R - 1 that do not. Also the out-of-area density ratio
+   (:func:`model.estimate.density_ratio`) from those cosine distances.
 4. :func:`rerank` — ``"er"``: single-query Expanded Reciprocal re-ranking on the database graph
    (:func:`model.rerank.er_single`); ``"none"``: the cosine order; ``"alpha_qe"`` /
    ``"superglobal"``: the shortlist baselines. :func:`rerank_joint` re-ranks a batch jointly
@@ -53,7 +52,7 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, NamedTuple, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -131,8 +130,8 @@ class QueryConfig:
     """Largest prior radius registered directly over the prior circle, metres (larger priors only restrict
     the retrieval)."""
     yaw_tta: int = 1
-    """Heading test-time augmentation: 1..:data:`MAX_YAW_TTA` rotations of the query embedded, the
-    best-matching one kept (:func:`embed_query`; 1 = off)."""
+    """Heading test-time augmentation: 1..:data:`MAX_YAW_TTA` rotations of the query embedded, each tile scored by
+    the one closest to it (:func:`embed_query`, :func:`search`; 1 = off)."""
 
     @property
     def n_short(self) -> int:
@@ -365,14 +364,16 @@ class Candidates:
     """A query's shortlist: ``rows (L,)`` int64 in the search's order (initial rank = index + 1),
     ``cosine (L,)`` float32 ascending, ``distance (L,)`` float32 after re-ranking (smaller is better),
     ``area_ratio``: the out-of-area density ratio (None without a graph), ``sims``: ``(M,)`` cosine
-    similarities to every row when the database scored them all (dense), else None; ``verification``:
-    what the verify stage found (:class:`Verification`; None without one)."""
+    similarities to every row when the database scored them all (dense), else None; ``rotation``: the query's
+    rotation kept (r of 2πr/R, :func:`search`; 0 without rotations); ``verification``: what the verify stage
+    found (:class:`Verification`; None without one)."""
 
     rows: np.ndarray
     cosine: np.ndarray
     distance: np.ndarray
     area_ratio: float | None = None
     sims: np.ndarray | None = None
+    rotation: int = 0
     verification: Verification | None = None
 
     @property
@@ -516,64 +517,59 @@ def query_rotations(embedder: Any, yaw_tta: int) -> int:
     return max(int(yaw_tta), int(getattr(embedder, "query_rotations", 1)))
 
 
-def best_cosine_distance(db: QueryDatabase, desc: np.ndarray, rows_allowed: np.ndarray | None = None) -> np.ndarray:
-    """``(K,)`` cosine distance from each of ``desc (K, C)`` to its nearest (allowed) row, by the database's
-    own first-stage search (+inf when no row may be searched)."""
-    desc = np.atleast_2d(np.asarray(desc, np.float32))
-    if len(db) == 0 or (rows_allowed is not None and len(rows_allowed) == 0):
-        return np.full(len(desc), np.inf)
-    dist, rows = db.search(desc, 1, rows_allowed=rows_allowed)
-    return np.where(rows[:, 0] >= 0, np.asarray(dist[:, 0], np.float64), np.inf)
+def kept_rotation(best: np.ndarray) -> np.ndarray:
+    """``best (B, R)`` each rotation's cosine distance to its nearest row (+inf: none) -> ``(B,)`` int64 the
+    rotation kept: the smallest distance, ties (and nothing to search) to the smallest r."""
+    return np.argmin(np.asarray(best, np.float64), axis=1).astype(np.int64)
 
 
 def pick_rotation(db: QueryDatabase, desc: np.ndarray, rows_allowed: np.ndarray | None = None
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """``desc (B, R, C)`` -> ``(B, C)`` the descriptor of each query's best rotation (smallest
-    :func:`best_cosine_distance`; ties and nothing to search: the smallest r) and ``(B,)`` its r."""
+    """``desc (B, R, C)`` -> ``(B, C)`` the descriptor of each query's kept rotation (:func:`kept_rotation` of the
+    database's own top-1 search of each: the rotation :func:`search` keeps) and ``(B,)`` its r."""
     b, n_rot = desc.shape[:2]
-    best = best_cosine_distance(db, desc.reshape(b * n_rot, -1), rows_allowed).reshape(b, n_rot)
-    pick = np.argmin(best, axis=1).astype(np.int64)
+    best = np.full((b, n_rot), np.inf)
+    if len(db) and (rows_allowed is None or len(rows_allowed)):
+        dist, rows = db.search(np.asarray(desc, np.float32).reshape(b * n_rot, -1), 1, rows_allowed=rows_allowed)
+        best = np.where(rows[:, 0] >= 0, np.asarray(dist[:, 0], np.float64), np.inf).reshape(b, n_rot)
+    pick = kept_rotation(best)
     return np.ascontiguousarray(desc[np.arange(b), pick]), pick
 
 
-class QueryEmbedding(NamedTuple):
-    """Stage 2's output for ``B`` queries: ``descriptors (B, C)`` (each query's kept rotation), ``rotation (B,)``
-    the r kept (of 2πr/R), ``turns (B, R, C)`` every rotation's descriptor (None without rotations): the search
-    scores each row by the best of them (:func:`search`)."""
-
-    descriptors: np.ndarray
-    rotation: np.ndarray
-    turns: np.ndarray | None
-
-
-def embed_query(embedder: Any, db: QueryDatabase, points: np.ndarray, yaw_tta: int = 1,
-                rows_allowed: np.ndarray | None = None) -> QueryEmbedding:
-    """Stage 2 with heading test-time augmentation: ``points (B, N, 3)`` -> :class:`QueryEmbedding`. R =
-    :func:`query_rotations` (``yaw_tta``, at least what the embedder needs); R = 1: :func:`embed` (r = 0); R > 1:
-    :func:`embed_rotations`, the rotation kept by :func:`pick_rotation` over ``rows_allowed``."""
+def embed_query(embedder: Any, points: np.ndarray, yaw_tta: int = 1) -> np.ndarray:
+    """Stage 2 with heading test-time augmentation: ``points (B, N, 3)`` -> ``(B, C)`` descriptors, or ``(B, R,
+    C)`` those of R rotations (:func:`embed_rotations`; R = :func:`query_rotations`: ``yaw_tta``, at least
+    what the embedder needs), which :func:`search` scores each row by."""
     n_rot = query_rotations(embedder, yaw_tta)
-    if n_rot <= 1:
-        return QueryEmbedding(embed(embedder, points), np.zeros(len(points), np.int64), None)
-    turns = embed_rotations(embedder, points, n_rot)
-    return QueryEmbedding(*pick_rotation(db, turns, rows_allowed), turns)
+    return embed(embedder, points) if n_rot <= 1 else embed_rotations(embedder, points, n_rot)
+
+
+def kept_descriptors(desc: np.ndarray, cands: Sequence[Candidates]) -> np.ndarray:
+    """``desc (Q, C)``, or ``(Q, R, C)`` rotations -> ``(Q, C)``: each query's rotation that :func:`search` kept."""
+    if desc.ndim == 2:
+        return desc
+    return np.ascontiguousarray(desc[np.arange(len(desc)), [c.rotation for c in cands]])
 
 
 def search(db: QueryDatabase, desc: np.ndarray, n_short: int, rows_allowed: np.ndarray | None = None, *,
-           density_k: int = 20, turns: np.ndarray | None = None) -> list[Candidates]:
+           density_k: int = 20) -> list[Candidates]:
     """Stage 3: the database's first-stage search for ``desc (Q, C)``, ``n_short`` rows per query.
 
     A :class:`DenseDatabase` is scored once for the batch and each query keeps its ``(M,)`` similarities
     (ER's threshold test reuses them); any other database answers through its ``search`` (IVF-PQ
     honoured). ``distance`` starts as the cosine distance; ``area_ratio`` is
     :func:`model.estimate.density_ratio` of the shortlist (``density_k`` nearest) on the database graph.
-    With ``turns (Q, R, C)`` (:class:`QueryEmbedding`) a row's cosine is that of the query's best rotation for
-    it (the similarities kept for ER stay those of ``desc``, the rotation kept).
+    With ``desc (Q, R, C)``, each query's R rotations (:func:`embed_query`), a row's cosine is that of the
+    rotation closest to it and the rotation of the first row is kept (:attr:`Candidates.rotation`,
+    :func:`kept_rotation`; the similarities kept for ER are that rotation's).
     """
-    desc = np.atleast_2d(np.asarray(desc, np.float32))
+    desc = np.asarray(desc, np.float32)
+    desc = desc if desc.ndim == 3 else np.atleast_2d(desc)[:, None]
     if rows_allowed is not None and len(rows_allowed) == 0:
         return [_candidates(db, np.zeros(0), np.zeros(0, np.int64), None, density_k) for _ in desc]
-    if turns is not None and turns.shape[1] > 1:
-        return _search_turns(db, desc, np.asarray(turns, np.float32), n_short, rows_allowed, density_k)
+    if desc.shape[1] > 1:
+        return _search_turns(db, desc, n_short, rows_allowed, density_k)
+    desc = desc[:, 0]
     if isinstance(db, DenseDatabase):
         sims = db.similarities(desc)
         dist, rows = dense_search(sims, n_short, rows_allowed)
@@ -582,17 +578,19 @@ def search(db: QueryDatabase, desc: np.ndarray, n_short: int, rows_allowed: np.n
     return [_candidates(db, dist[i], rows[i], None, density_k) for i in range(len(desc))]
 
 
-def _search_turns(db: QueryDatabase, desc: np.ndarray, turns: np.ndarray, n_short: int,
-                  rows_allowed: np.ndarray | None, density_k: int) -> list[Candidates]:
+def _search_turns(db: QueryDatabase, turns: np.ndarray, n_short: int, rows_allowed: np.ndarray | None,
+                  density_k: int) -> list[Candidates]:
     """:func:`search` scoring each row by the best of the ``turns (Q, R, C)``: a dense database maximises the
     ``(Q, R, M)`` similarities; any other searches every rotation and keeps each row's smallest distance."""
     q, r, c = turns.shape
     if isinstance(db, DenseDatabase):
-        best = db.similarities(turns.reshape(q * r, c)).reshape(q, r, -1).max(axis=1)
-        dist, rows = dense_search(best, n_short, rows_allowed)
-        own = db.similarities(desc)
-        return [_candidates(db, dist[i], rows[i], own[i], density_k) for i in range(q)]
+        sims = db.similarities(turns.reshape(q * r, c)).reshape(q, r, -1)
+        allowed = sims if rows_allowed is None else sims[:, :, np.asarray(rows_allowed, np.int64)]
+        pick = kept_rotation(1.0 - allowed.max(axis=2)) if allowed.shape[2] else np.zeros(q, np.int64)
+        dist, rows = dense_search(sims.max(axis=1), n_short, rows_allowed)
+        return [_candidates(db, dist[i], rows[i], sims[i, pick[i]], density_k, int(pick[i])) for i in range(q)]
     dist, rows = db.search(turns.reshape(q * r, c), n_short, rows_allowed=rows_allowed)
+    pick = kept_rotation(np.where(rows[:, 0] >= 0, dist[:, 0], np.inf).reshape(q, r))
     dist, rows = dist.reshape(q, r * dist.shape[1]), rows.reshape(q, r * rows.shape[1])
     out = []
     for i in range(q):
@@ -601,16 +599,16 @@ def _search_turns(db: QueryDatabase, desc: np.ndarray, turns: np.ndarray, n_shor
         order = np.lexsort((w, d))  # distance, then row
         _, first = np.unique(w[order], return_index=True)
         keep = order[np.sort(first)][:n_short]  # each row once, at its smallest distance
-        out.append(_candidates(db, d[keep], w[keep], None, density_k))
+        out.append(_candidates(db, d[keep], w[keep], None, density_k, int(pick[i])))
     return out
 
 
 def _candidates(db: QueryDatabase, dist: np.ndarray, rows: np.ndarray, sims: np.ndarray | None,
-                density_k: int) -> Candidates:
+                density_k: int, rotation: int = 0) -> Candidates:
     keep = rows >= 0
     rows, cos = np.asarray(rows[keep], np.int64), np.asarray(dist[keep], np.float32)
     ratio = density_ratio(cos, rows, db.graph.sims, density_k) if db.graph is not None and len(rows) else None
-    return Candidates(rows=rows, cosine=cos, distance=cos.copy(), area_ratio=ratio, sims=sims)
+    return Candidates(rows=rows, cosine=cos, distance=cos.copy(), area_ratio=ratio, sims=sims, rotation=rotation)
 
 
 def _alpha_qe(shortlist_desc: np.ndarray, query: np.ndarray) -> np.ndarray:
@@ -833,15 +831,18 @@ class Pipeline:
 
     def locate(self, desc: np.ndarray, config: QueryConfig, rows_allowed: np.ndarray | None = None, *,
                joint: bool = False, queries: Sequence[Query] | None = None, prior: GeoPrior | None = None,
-               timing: dict[str, float] | None = None, turns: np.ndarray | None = None
-               ) -> list[tuple[Candidates, Estimate | None]]:
-        """Stages 3-6 for ``desc (Q, C)`` under a resolved ``config``: search (by the best of ``turns``, the
-        queries' rotations, when given), re-rank (jointly over the batch when ``joint`` and ``config.rerank`` is
-        ER), estimate, verify (when set, ``config.verify`` and ``queries`` are given). ``timing`` receives the
-        batch's search / rerank / estimate / [verify] milliseconds."""
+               timing: dict[str, float] | None = None) -> list[tuple[Candidates, Estimate | None]]:
+        """Stages 3-6 for ``desc (Q, C)``, or ``(Q, R, C)`` the queries' rotations (:func:`embed_query`), under a
+        resolved ``config``: search, re-rank with each query's kept rotation (jointly over the batch when
+        ``joint`` and ``config.rerank`` is ER), estimate, verify (when set, ``config.verify`` and ``queries`` are
+        given; each query's ``descriptor`` becomes the one kept). ``timing`` receives the batch's search / rerank
+        / estimate / [verify] milliseconds."""
         timing = {} if timing is None else timing
         t0 = time.perf_counter()
-        cands = search(self.db, desc, config.n_short, rows_allowed, density_k=self.calibration.density_k, turns=turns)
+        cands = search(self.db, desc, config.n_short, rows_allowed, density_k=self.calibration.density_k)
+        desc = kept_descriptors(np.asarray(desc, np.float32), cands)
+        for q, d in zip(queries or [], desc, strict=False):
+            q.descriptor = d
         timing["search"] = _ms(t0)
         t0 = time.perf_counter()
         if joint and config.rerank == RERANK_ER and any(len(c.rows) for c in cands):
@@ -870,11 +871,9 @@ class Pipeline:
         allowed = self.allowed_rows(prior)
         t_allowed = _ms(t0)
         t0 = time.perf_counter()
-        emb = embed_query(self.embedder, self.db, query.points[None], int(cfg.yaw_tta), allowed)
-        query.descriptor = emb.descriptors[0]
+        desc = embed_query(self.embedder, query.points[None], int(cfg.yaw_tta))
         query.timing_ms["embed"] = _ms(t0)
-        [(cand, est)] = self.locate(emb.descriptors, cfg, allowed, queries=[query], prior=prior,
-                                    timing=query.timing_ms, turns=emb.turns)
+        [(cand, est)] = self.locate(desc, cfg, allowed, queries=[query], prior=prior, timing=query.timing_ms)
         query.timing_ms["search"] += t_allowed
         query.timing_ms["total"] = _ms(t_total)
         return QueryResult(query, cand, cand.order()[: cfg.top_k], est, cfg)
@@ -894,12 +893,9 @@ class Pipeline:
         allowed = self.allowed_rows(prior)
         t_allowed = _ms(t0)
         t0 = time.perf_counter()
-        desc, _, turns = embed_query(self.embedder, self.db, np.stack([q.points for q in queries]), int(cfg.yaw_tta),
-                                     allowed)
+        desc = embed_query(self.embedder, np.stack([q.points for q in queries]), int(cfg.yaw_tta))
         shared["embed"] = _ms(t0)
-        for q, d in zip(queries, desc, strict=True):
-            q.descriptor = d
-        answers = self.locate(desc, cfg, allowed, joint=True, queries=queries, prior=prior, timing=shared, turns=turns)
+        answers = self.locate(desc, cfg, allowed, joint=True, queries=queries, prior=prior, timing=shared)
         shared["search"] += t_allowed
         results = []
         for q, (cand, est) in zip(queries, answers, strict=True):

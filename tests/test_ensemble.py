@@ -273,7 +273,7 @@ def test_an_oriented_member_turns_alone_under_test_time_rotations(tmp_path: Path
     its 8), the copies serve any other count (16); :func:`model.pipeline.embed_query` embeds an unknown-heading
     query under those rotations even with ``yaw_tta`` 1."""
     from model.embed import Embedder, save_model
-    from model.pipeline import InMemoryDatabase, embed_query, embed_rotations, yaw_copies
+    from model.pipeline import InMemoryDatabase, embed_query, embed_rotations, search, yaw_copies
 
     inv, ori = _member("inv"), _member("ori", sector_pooling="none")
     assert (inv.query_rotations, ori.query_rotations, get_config("polar_oriented").query_rotations) == (1, 8, 16)
@@ -300,9 +300,9 @@ def test_an_oriented_member_turns_alone_under_test_time_rotations(tmp_path: Path
     np.testing.assert_allclose(embed_rotations(emb, pts, 16), emb.embed_copies(yaw_copies(pts, 16)), atol=1e-6)
     assert not np.allclose(got[:, 0], got[:, 1], atol=1e-3)  # the oriented member turns
     db = InMemoryDatabase(got[:, 2].copy())  # a database holding the queries' own third rotation
-    desc, pick, turns = embed_query(emb, db, pts, yaw_tta=1)
-    assert pick.tolist() == [2, 2]
-    np.testing.assert_allclose(desc, got[:, 2], atol=1e-6)
+    turns = embed_query(emb, pts, yaw_tta=1)
+    assert turns.shape == (2, 8, 8) and [c.rotation for c in search(db, turns, 2)] == [2, 2]
+    np.testing.assert_allclose(turns, got, atol=1e-6)
 
 
 def test_cli_member_weights(members: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

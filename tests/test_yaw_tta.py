@@ -30,7 +30,9 @@ from model.pipeline import (
     QueryConfig,
     embed,
     embed_query,
+    pick_rotation,
     preprocess,
+    search,
     yaw_copies,
 )
 from model.rerank import build_database_graph
@@ -134,8 +136,9 @@ def test_tta_recovers_turned_scans(grid_world: tuple[Any, np.ndarray, Pipeline])
     assert r1[0] <= 2 and r1[1] <= 2
     assert r4 == (len(centers), len(centers))
     pts = np.stack([preprocess(q).points for q in _turned(world, centers)])
-    _, pick, _ = embed_query(pipe.embedder, pipe.db, pts, 4)
-    assert pick.tolist() == [1] * len(centers)  # the +90 degree copy undoes the sensor's -90 degree frame
+    kept = [c.rotation for c in search(pipe.db, embed_query(pipe.embedder, pts, 4), 5)]
+    assert kept == [1] * len(centers)  # the +90 degree copy undoes the sensor's -90 degree frame
+    assert pick_rotation(pipe.db, embed_query(pipe.embedder, pts, 4))[1].tolist() == kept
     res = pipe.run_batch(_turned(world, centers[:3]), QueryConfig(top_k=3, yaw_tta=4))  # joint ER runs too
     assert len(res) == 3 and all(len(r.rows) == 3 for r in res)
 
@@ -143,11 +146,10 @@ def test_tta_recovers_turned_scans(grid_world: tuple[Any, np.ndarray, Pipeline])
 def test_tta_honours_the_allowed_rows(grid_world: tuple[Any, np.ndarray, Pipeline]) -> None:
     """The rotation is chosen against the rows the query may search: with none, r = 0 (the scan as sent)."""
     world, centers, pipe = grid_world
-    pts = preprocess(_turned(world, centers[:1])[0]).points[None]
-    _, pick, _ = embed_query(pipe.embedder, pipe.db, pts, 4, rows_allowed=np.zeros(0, np.int64))
-    assert pick.tolist() == [0]
-    _, pick, _ = embed_query(pipe.embedder, pipe.db, pts, 4, rows_allowed=np.array([0]))
-    assert pick.tolist() == [1]
+    turns = embed_query(pipe.embedder, preprocess(_turned(world, centers[:1])[0]).points[None], 4)
+    for allowed, want in ((np.zeros(0, np.int64), 0), (np.array([0]), 1)):
+        assert [c.rotation for c in search(pipe.db, turns, 5, allowed)] == [want]
+        assert pick_rotation(pipe.db, turns, allowed)[1].tolist() == [want]
 
 
 @pytest.mark.parametrize("bad", [0, -1, MAX_YAW_TTA + 1])
@@ -275,7 +277,7 @@ def test_eval_records_and_measures_yaw_tta(tmp_path: Any) -> None:
     assert four["yaw_tta"] == 4 and four["n_queries"] == plain["n_queries"]
     data = _eval_set(root, four["eval_set"], cache)
     fd = _database_descriptors(emb, data, cache)
-    want, pick, _ = embed_query(emb, InMemoryDatabase(fd), rotate_batch(data.queries, 1)[0], 4)
+    want, pick = pick_rotation(InMemoryDatabase(fd), embed_query(emb, rotate_batch(data.queries, 1)[0], 4))
     assert pick.any()  # a random network is not rotation invariant: some query keeps another rotation
     got = [v for key, v in cache.items() if key[0] == "fq_rot"]
     assert len(got) == 1 and np.allclose(got[0][np.arange(len(pick)), pick], want, atol=1e-6)
@@ -289,9 +291,8 @@ def test_eval_records_and_measures_yaw_tta(tmp_path: Any) -> None:
 
 def test_search_scores_each_row_by_the_best_rotation() -> None:
     """With the queries' rotations (``turns``) a row's cosine is that of the rotation that fits it best, for a
-    dense database and, merged from one search per rotation, for any other; ER keeps the kept rotation's."""
-    from model.pipeline import search
-
+    dense database and, merged from one search per rotation, for any other; the rotation of the first row is
+    kept (among the allowed rows) and ER gets its similarities."""
     rng = np.random.default_rng(3)
     fd = rng.standard_normal((40, 16)).astype(np.float32)
     fd /= np.linalg.norm(fd, axis=1, keepdims=True)
@@ -308,10 +309,12 @@ def test_search_scores_each_row_by_the_best_rotation() -> None:
     want = 1.0 - (turns[0] @ fd.T).max(axis=0)
     order = np.argsort(want, kind="stable")[:6]
     for db in (dense, Searched()):
-        (c,) = search(db, turns[:, 0], 6, turns=turns)
-        assert c.rows.tolist() == order.tolist() and c.rows[0] == 20
+        (c,) = search(db, turns, 6)
+        assert c.rows.tolist() == order.tolist() and c.rows[0] == 20 and c.rotation == 1
         np.testing.assert_allclose(c.cosine, want[order], atol=1e-6)
-    (c,) = search(dense, turns[:, 0], 6, turns=turns)
-    np.testing.assert_allclose(c.sims, turns[0, 0] @ fd.T, atol=1e-6)  # ER's: the kept rotation's
+        (c,) = search(db, turns, 6, rows_allowed=np.array([5, 9]))
+        assert c.rows.tolist() == [5, 9] and c.rotation == 0  # row 20 may not be searched: rotation 0 fits best
+    (c,) = search(dense, turns, 6)
+    np.testing.assert_allclose(c.sims, turns[0, 1] @ fd.T, atol=1e-6)  # ER's: the kept rotation's
     (plain,) = search(dense, turns[:, 0], 6)
-    assert plain.rows[0] == 5  # without the turns only the kept rotation counts
+    assert plain.rows[0] == 5 and plain.rotation == 0  # one rotation alone
