@@ -121,8 +121,8 @@ def localize_params(
     yaw_tta: int | None = Query(None, ge=1, le=MAX_YAW_TTA, description="heading test-time augmentation: the scan"
                                 " embedded under this many rotations about z (360°/R apart), each tile scored by the"
                                 " rotation closest to it; 1 = off (default: AGLOC_YAW_TTA); a model that is not"
-                                " heading invariant always gets at least its own (16 for polar_ensemble_oriented);"
-                                " the embedding costs about R times"),
+                                " heading invariant always gets at least its own (16 for polar_ensemble_oriented,"
+                                " which turns by shifting its sectors: one pass); other models embed R copies"),
     res: Any = Depends(get_resources),
 ) -> dict[str, Any]:
     """The query parameters /localize and /localize/batch share, checked against the loaded store."""

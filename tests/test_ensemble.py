@@ -318,9 +318,10 @@ def test_cli_member_weights(members: list[Path], tmp_path: Path, capsys: pytest.
 
 
 def test_shipped_oriented_ensemble_card() -> None:
-    """``polar_ensemble_oriented``: the default ensemble's eight members and one ``polar_oriented`` run weighted 4,
-    queried under 16 rotations (the oriented member alone turns), its projection fitted on training cities only,
-    its figures measured under those rotations on cities none of its members trained on."""
+    """``polar_ensemble_oriented``: the default ensemble's eight members weighted 5 and five ``polar_oriented`` seeds
+    weighted 4 (a third of the similarity), queried under 16 rotations (the oriented members alone turn), its
+    projection fitted on training cities only, its figures measured under those rotations on cities none of its
+    members trained on."""
     from model.embed import Embedder
     from model.estimate import Calibration
     from model.pipeline import embed_rotations
@@ -329,9 +330,10 @@ def test_shipped_oriented_ensemble_card() -> None:
     card = emb.card
     assert card["model_hash"] == emb.model_hash and emb.descriptor_dim == 256 and emb.query_rotations == 16
     assert [m["model_hash"] for m in card["members"][:8]] == [m["model_hash"] for m in base.card["members"]]
-    last = card["members"][8]["training"]["train_config"]
-    assert last["network"] == "polar_oriented" and last["augmentation"]["yaw_span_deg"] == 22.5
-    assert card["ensemble"]["member_weights"] == [1.0] * 8 + [4.0] and card["ensemble"]["query_rotations"] == 16
+    oriented = [m["training"]["train_config"] for m in card["members"][8:]]
+    assert [t["network"] for t in oriented] == ["polar_oriented"] * 5 and [t["seed"] for t in oriented] == [0, 1, 2, 3, 4]
+    assert {t["augmentation"]["yaw_span_deg"] for t in oriented} == {22.5}
+    assert card["ensemble"]["member_weights"] == [5.0] * 8 + [4.0] * 5 and card["ensemble"]["query_rotations"] == 16
     assert card["ensemble"]["data"] == "data/ds-plan3" and card["ensemble"]["variance_kept"] > 0.9
     sets = {"va01_heldout", "va02_heldout", "ho_suburban_os128_heldout", "ho_industrial_livox_heldout",
             "ho_large_suburban_os128_heldout"}
