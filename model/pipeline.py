@@ -588,7 +588,8 @@ def _search_turns(db: QueryDatabase, turns: np.ndarray, n_short: int, rows_allow
         allowed = sims if rows_allowed is None else sims[:, :, np.asarray(rows_allowed, np.int64)]
         pick = kept_rotation(1.0 - allowed.max(axis=2)) if allowed.shape[2] else np.zeros(q, np.int64)
         dist, rows = dense_search(sims.max(axis=1), n_short, rows_allowed)
-        return [_candidates(db, dist[i], rows[i], sims[i, pick[i]], density_k, int(pick[i])) for i in range(q)]
+        own = sims[np.arange(q), pick]  # (Q, M), a copy: the (Q, R, M) products are not kept
+        return [_candidates(db, dist[i], rows[i], own[i], density_k, int(pick[i])) for i in range(q)]
     dist, rows = db.search(turns.reshape(q * r, c), n_short, rows_allowed=rows_allowed)
     pick = kept_rotation(np.where(rows[:, 0] >= 0, dist[:, 0], np.inf).reshape(q, r))
     dist, rows = dist.reshape(q, r * dist.shape[1]), rows.reshape(q, r * rows.shape[1])

@@ -14,9 +14,10 @@ every evaluation set. An ensemble embeds the submap with each member and combine
 
 Members are any networks :func:`model.network.model.build_network` builds (not ensembles); a polar
 member keeps its heading invariance, and so does an ensemble of polar members. A member that is not heading
-invariant (a polar network that keeps its sectors) is queried under test-time rotations
-(:meth:`EnsembleNetwork.embed_copies`: the rotated copies go to it alone, the invariant members embed the
-cloud once). Member weights are folded into the projection (``model.ensemble``): for weights ``w``, ``P`` is
+invariant (a polar network that keeps its sectors) is queried under test-time rotations: shifts of its own
+last features where the rotations are whole sectors (:meth:`EnsembleNetwork.embed_turns`, one pass of every
+member), else rotated copies that go to it alone while the invariant members embed the cloud once
+(:meth:`EnsembleNetwork.embed_copies`). Member weights are folded into the projection (``model.ensemble``): for weights ``w``, ``P`` is
 fitted on ``[sqrt(w_1 n / W) f_1, ...] / sqrt(n)`` (``W = sum(w)``, inner product ``sum(w_i cos_i) / W``) and
 stored multiplied by those block scales, so the forward pass above is unchanged.
 """

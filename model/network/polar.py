@@ -17,7 +17,8 @@ around its centre:
    sectors, or the maximum and the magnitudes of the Fourier transform along them (``sector_pooling``), which
    a circular shift does not change; a linear layer maps them to the descriptor, L2-normalised. The one
    exception, ``sector_pooling="none"`` (preset ``polar_oriented``), keeps the sectors: that descriptor turns
-   with the heading and is queried under test-time rotations (``yaw_tta``).
+   with the heading and is queried under test-time rotations (``yaw_tta``), which for whole sectors of the
+   last stage are shifts of its last features (:meth:`PolarNetwork.embed_turns`: one pass for all of them).
 
 Input contract as the OctFormer network's (:mod:`model.preprocess`): ``(B, N, 3)`` in ``[-1, 1]``, x, y
 from the centre, z above the centre's ground, all divided by 50 m. It has no patch features, so it trains
