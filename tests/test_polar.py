@@ -150,6 +150,19 @@ def test_oriented_turns_from_one_pass_equal_the_shifted_occupancy() -> None:
         net.embed_turns(occ, 32)
 
 
+@pytest.mark.parametrize("size", [(2, 1), (2, 2), (1, 2), (1, 1)])
+def test_pair_max_pool_equals_max_pool2d(size: tuple[int, int]) -> None:
+    """:class:`PairMaxPool` gives ``nn.MaxPool2d``'s values bitwise, ties (ReLU zeros) included; other factors are
+    refused."""
+    from model.network.polar import PairMaxPool
+
+    torch.manual_seed(0)
+    x = torch.relu(torch.randn(3, 5, 8, 16))
+    assert torch.equal(PairMaxPool(size)(x), torch.nn.MaxPool2d(size)(x))
+    with pytest.raises(ValueError, match="1 or 2"):
+        PairMaxPool((3, 1))
+
+
 def test_card_without_sector_pooling_loads_as_max_mean() -> None:
     d = get_config("polar").to_dict()
     del d["polar"]["sector_pooling"]  # cards written before the option existed

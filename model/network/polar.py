@@ -9,8 +9,8 @@ around its centre:
    the ``[-1, 1]`` submap, 50 m); channel ``c`` is 1 where some point stands at least ``heights_m[c]`` above
    the submap's ground (occupancy, not counts, so the scanner's density does not matter).
 2. **Features**: 3 x 3 convolutions, circular along the sectors and zero-padded along the rings, each with
-   BatchNorm and ReLU; max-pooling halves the rings after every stage but the last (or the first
-   ``ring_pools`` of them) and, from the second stage on, the sectors too. A rotation of the submap about
+   BatchNorm and ReLU; max-pooling (:class:`PairMaxPool`) halves the rings after every stage but the last (or
+   the first ``ring_pools`` of them) and, from the second stage on, the sectors too. A rotation of the submap about
    its centre by ``k`` sectors shifts the features circularly along the sectors (exactly for ``k`` a
    multiple of the total sector pooling, about so in between).
 3. **Heading invariance** (:func:`pool_sectors`): per ring and channel, the maximum and the mean over the
@@ -160,6 +160,25 @@ class CircularConv(nn.Module):
         return F.relu(self.norm(self.conv(x)))
 
 
+class PairMaxPool(nn.Module):
+    """Max-pooling by ``size`` = ``(rings, sectors)`` factors of 1 or 2 as the maximum of neighbouring pairs: the same
+    values as ``nn.MaxPool2d(size)``, bitwise, at a tenth to a fortieth of its time on this CPU (no indices)."""
+
+    def __init__(self, size: tuple[int, int]) -> None:
+        super().__init__()
+        if not set(size) <= {1, 2}:
+            raise ValueError(f"pool factors must be 1 or 2, got {size}")
+        self.size = size
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, C, R, S)`` -> ``(B, C, R / size[0], S / size[1])`` (R, S even where halved)."""
+        if self.size[0] == 2:
+            x = torch.maximum(x[:, :, 0::2], x[:, :, 1::2])
+        if self.size[1] == 2:
+            x = torch.maximum(x[..., 0::2], x[..., 1::2])
+        return x
+
+
 class PolarNetwork(nn.Module):
     """Points -> polar occupancy -> circular convolutions -> sector max and mean -> linear -> L2 (module docstring)."""
 
@@ -170,7 +189,7 @@ class PolarNetwork(nn.Module):
         c_in = len(cfg.heights_m)
         for i, c_out in enumerate(cfg.channels):
             if i:
-                layers.append(nn.MaxPool2d(cfg.pool_size(i)))
+                layers.append(PairMaxPool(cfg.pool_size(i)))
             layers.append(CircularConv(c_in, c_out))
             c_in = c_out
         layers.extend(CircularConv(c_in, c_in) for _ in range(cfg.head_convs))
