@@ -152,13 +152,19 @@ def test_oriented_turns_from_one_pass_equal_the_shifted_occupancy() -> None:
 
 @pytest.mark.parametrize("size", [(2, 1), (2, 2), (1, 2), (1, 1)])
 def test_pair_max_pool_equals_max_pool2d(size: tuple[int, int]) -> None:
-    """:class:`PairMaxPool` gives ``nn.MaxPool2d``'s values bitwise, ties (ReLU zeros) included; other factors are
-    refused."""
+    """:class:`PairMaxPool` gives ``nn.MaxPool2d``'s values bitwise without gradients, ties (ReLU zeros) included,
+    and its gradients with them (ties too); other factors are refused."""
     from model.network.polar import PairMaxPool
 
     torch.manual_seed(0)
-    x = torch.relu(torch.randn(3, 5, 8, 16))
-    assert torch.equal(PairMaxPool(size)(x), torch.nn.MaxPool2d(size)(x))
+    x = torch.relu(torch.randn(3, 5, 8, 16)).round(decimals=1)  # many ties, at zero and above
+    with torch.inference_mode():
+        assert torch.equal(PairMaxPool(size)(x), torch.nn.MaxPool2d(size)(x))
+    a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+    w = torch.randn_like(torch.nn.MaxPool2d(size)(x))
+    (PairMaxPool(size)(a) * w).sum().backward()
+    (torch.nn.MaxPool2d(size)(b) * w).sum().backward()
+    assert torch.equal(a.grad, b.grad)
     with pytest.raises(ValueError, match="1 or 2"):
         PairMaxPool((3, 1))
 

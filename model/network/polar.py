@@ -161,8 +161,10 @@ class CircularConv(nn.Module):
 
 
 class PairMaxPool(nn.Module):
-    """Max-pooling by ``size`` = ``(rings, sectors)`` factors of 1 or 2 as the maximum of neighbouring pairs: the same
-    values as ``nn.MaxPool2d(size)``, bitwise, at a tenth to a fortieth of its time on this CPU (no indices)."""
+    """Max-pooling by ``size`` = ``(rings, sectors)`` factors of 1 or 2. Without gradients (embedding) the maximum of
+    neighbouring pairs: the same values as ``nn.MaxPool2d(size)``, bitwise, at a tenth to a fortieth of its time on
+    this CPU (no indices); with gradients ``F.max_pool2d`` itself, whose gradient goes to one of tied inputs where
+    ``torch.maximum``'s splits it, so training is what it was."""
 
     def __init__(self, size: tuple[int, int]) -> None:
         super().__init__()
@@ -172,6 +174,8 @@ class PairMaxPool(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, C, R, S)`` -> ``(B, C, R / size[0], S / size[1])`` (R, S even where halved)."""
+        if torch.is_grad_enabled() and x.requires_grad:
+            return F.max_pool2d(x, self.size)
         if self.size[0] == 2:
             x = torch.maximum(x[:, :, 0::2], x[:, :, 1::2])
         if self.size[1] == 2:
