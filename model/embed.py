@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -209,12 +210,16 @@ class Embedder:
 
     def embed(self, points: np.ndarray, batch_size: int = 32) -> np.ndarray:
         """``(B, N, 3)`` float32 in ``[-1, 1]`` -> ``(B, descriptor_dim)`` float32, L2-normalised rows."""
-        pts = validate_points(points)
-        out = np.empty((pts.shape[0], self.config.descriptor_dim), np.float32)
+        return self._in_batches(validate_points(points), batch_size, (self.config.descriptor_dim,), self.model)
+
+    def _in_batches(self, pts: np.ndarray, step: int, shape: tuple[int, ...],
+                    fn: Callable[[torch.Tensor], torch.Tensor]) -> np.ndarray:
+        """``fn`` over the clouds of ``pts`` (validated, float32), ``step`` at a time on the device without gradients,
+        into a ``(len(pts), *shape)`` float32 array."""
+        out = np.empty((len(pts), *shape), np.float32)
         with torch.inference_mode():
-            for i in range(0, pts.shape[0], batch_size):
-                x = torch.from_numpy(pts[i : i + batch_size]).to(self.device)
-                out[i : i + batch_size] = self.model(x).float().cpu().numpy()
+            for i in range(0, len(pts), step):
+                out[i : i + step] = fn(torch.from_numpy(pts[i : i + step]).to(self.device)).float().cpu().numpy()
         return out
 
     @property
@@ -238,17 +243,14 @@ class Embedder:
         """``(B, N, 3)`` float32 in ``[-1, 1]`` -> ``(B, n_rot, descriptor_dim)``: each cloud turned by ``2 pi r /
         n_rot`` from one pass (:meth:`PolarNetwork.embed_turns`; needs :meth:`turns_by_shift`); what
         :meth:`embed_copies` of ``model.pipeline.yaw_copies`` gives but for points on a sector edge."""
-        pts = validate_points(points)
-        out = np.empty((pts.shape[0], n_rot, self.config.descriptor_dim), np.float32)
-        with torch.inference_mode():
-            for i in range(0, pts.shape[0], batch_size):
-                x = torch.from_numpy(pts[i : i + batch_size]).to(self.device)
-                if isinstance(self.model, EnsembleNetwork):
-                    y = self.model.embed_turns(x, n_rot, self._oriented())
-                else:
-                    y = self.model.embed_turns(polar_occupancy(x, self.model.cfg), n_rot)
-                out[i : i + batch_size] = y.float().cpu().numpy()
-        return out
+        model, oriented = self.model, self._oriented()
+
+        def turns(x: torch.Tensor) -> torch.Tensor:
+            if isinstance(model, EnsembleNetwork):
+                return model.embed_turns(x, n_rot, oriented)
+            return model.embed_turns(polar_occupancy(x, model.cfg), n_rot)
+
+        return self._in_batches(validate_points(points), batch_size, (n_rot, self.config.descriptor_dim), turns)
 
     def embed_copies(self, copies: np.ndarray, batch_size: int = 32) -> np.ndarray:
         """``(B, R, N, 3)`` rotated copies of each cloud (copy 0 the cloud itself, ``model.pipeline.yaw_copies``)
@@ -259,13 +261,9 @@ class Embedder:
         if not isinstance(self.model, EnsembleNetwork) or all(oriented) or not any(oriented):
             return self.embed(copies.reshape(b * r, *copies.shape[2:]), batch_size).reshape(b, r, -1)
         pts = validate_points(copies.reshape(b * r, *copies.shape[2:])).reshape(copies.shape)
-        out = np.empty((b, r, self.config.descriptor_dim), np.float32)
-        step = max(1, batch_size // r)
-        with torch.inference_mode():
-            for i in range(0, b, step):
-                x = torch.from_numpy(pts[i : i + step]).to(self.device)
-                out[i : i + step] = self.model.embed_copies(x, oriented).float().cpu().numpy()
-        return out
+        model = self.model
+        return self._in_batches(pts, max(1, batch_size // r), (r, self.config.descriptor_dim),
+                                lambda x: model.embed_copies(x, oriented))
 
 
 def load_any(name_or_path: str | Path, device: str | torch.device | None = None) -> Embedder | HandcraftedEmbedder:

@@ -517,10 +517,16 @@ def query_rotations(embedder: Any, yaw_tta: int) -> int:
     return max(int(yaw_tta), int(getattr(embedder, "query_rotations", 1)))
 
 
-def kept_rotation(best: np.ndarray) -> np.ndarray:
-    """``best (B, R)`` each rotation's cosine distance to its nearest row (+inf: none) -> ``(B,)`` int64 the
+def kept_rotation(nearest: np.ndarray) -> np.ndarray:
+    """``nearest (B, R)`` each rotation's cosine distance to its nearest row (+inf: none) -> ``(B,)`` int64 the
     rotation kept: the smallest distance, ties (and nothing to search) to the smallest r."""
-    return np.argmin(np.asarray(best, np.float64), axis=1).astype(np.int64)
+    return np.argmin(np.asarray(nearest, np.float64), axis=1).astype(np.int64)
+
+
+def _first_distance(dist: np.ndarray, rows: np.ndarray, n_rot: int) -> np.ndarray:
+    """A search of ``B * R`` rotations (``(B * R, n)`` distances and rows, -1 = none) -> ``(B, R)`` each one's
+    distance to its first row (+inf: none), what :func:`kept_rotation` takes."""
+    return np.where(rows[:, 0] >= 0, np.asarray(dist[:, 0], np.float64), np.inf).reshape(-1, int(n_rot))
 
 
 def pick_rotation(db: QueryDatabase, desc: np.ndarray, rows_allowed: np.ndarray | None = None
@@ -528,11 +534,10 @@ def pick_rotation(db: QueryDatabase, desc: np.ndarray, rows_allowed: np.ndarray 
     """``desc (B, R, C)`` -> ``(B, C)`` the descriptor of each query's kept rotation (:func:`kept_rotation` of the
     database's own top-1 search of each: the rotation :func:`search` keeps) and ``(B,)`` its r."""
     b, n_rot = desc.shape[:2]
-    best = np.full((b, n_rot), np.inf)
+    pick = np.zeros(b, np.int64)
     if len(db) and (rows_allowed is None or len(rows_allowed)):
         dist, rows = db.search(np.asarray(desc, np.float32).reshape(b * n_rot, -1), 1, rows_allowed=rows_allowed)
-        best = np.where(rows[:, 0] >= 0, np.asarray(dist[:, 0], np.float64), np.inf).reshape(b, n_rot)
-    pick = kept_rotation(best)
+        pick = kept_rotation(_first_distance(dist, rows, n_rot))
     return np.ascontiguousarray(desc[np.arange(b), pick]), pick
 
 
@@ -591,7 +596,7 @@ def _search_turns(db: QueryDatabase, turns: np.ndarray, n_short: int, rows_allow
         own = sims[np.arange(q), pick]  # (Q, M), a copy: the (Q, R, M) products are not kept
         return [_candidates(db, dist[i], rows[i], own[i], density_k, int(pick[i])) for i in range(q)]
     dist, rows = db.search(turns.reshape(q * r, c), n_short, rows_allowed=rows_allowed)
-    pick = kept_rotation(np.where(rows[:, 0] >= 0, dist[:, 0], np.inf).reshape(q, r))
+    pick = kept_rotation(_first_distance(dist, rows, r))
     dist, rows = dist.reshape(q, r * dist.shape[1]), rows.reshape(q, r * rows.shape[1])
     out = []
     for i in range(q):
