@@ -20,6 +20,11 @@ member), else rotated copies that go to it alone while the invariant members emb
 (:meth:`EnsembleNetwork.embed_copies`). Member weights are folded into the projection (``model.ensemble``): for weights ``w``, ``P`` is
 fitted on ``[sqrt(w_1 n / W) f_1, ...] / sqrt(n)`` (``W = sum(w)``, inner product ``sum(w_i cos_i) / W``) and
 stored multiplied by those block scales, so the forward pass above is unchanged.
+
+Without gradients, batches of up to :data:`model.network.stacked.STACK_BATCH` submaps go through the polar
+members with the same layers as one :class:`model.network.stacked.PolarStack` (grouped convolutions, the same
+descriptors up to float rounding): at batch 1 the per-call overhead of a dozen small kernels per member is
+what costs, not the arithmetic.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from model.network.polar import PolarNetwork, polar_occupancy
+from model.network.stacked import STACK_BATCH, PolarStack, feature_key
 
 
 class EnsembleNetwork(nn.Module):
@@ -46,23 +52,55 @@ class EnsembleNetwork(nn.Module):
             raise ValueError(f"descriptor_dim {descriptor_dim} exceeds the members' {width} concatenated values")
         self.members = nn.ModuleList(members)
         self.register_buffer("projection", torch.zeros(descriptor_dim, width))
+        self._stacks: dict[tuple[int, ...], PolarStack] = {}
+        self._stacks_version: tuple = ()
 
     def _member_parts(self, inputs: list[torch.Tensor], turns: list[int] | None = None) -> list[torch.Tensor]:
         """Each member's L2-normalised descriptors of its own input ``(K, N, 3)`` (``inputs[i]`` for member ``i``):
         ``(K, D)``, or ``(K, turns[i], D)`` where ``turns[i] > 1`` (:meth:`PolarNetwork.embed_turns`). Polar members
-        on the same grid given the same tensor share one occupancy (the same values as each computing its own)."""
+        on the same grid given the same tensor share one occupancy (the same values as each computing its own); at
+        small batches without gradients those with the same layers run as one :class:`PolarStack`."""
+        turns = turns or [1] * len(self.members)
         occupancy: dict[tuple[int, tuple[int, int, tuple[float, ...]]], torch.Tensor] = {}
-        parts = []
-        for m, pts, n_rot in zip(self.members, inputs, turns or [1] * len(self.members), strict=True):
+
+        def occupancy_of(i: int) -> torch.Tensor:
+            key = (id(inputs[i]), self.members[i].cfg.grid)
+            if key not in occupancy:
+                occupancy[key] = polar_occupancy(inputs[i], self.members[i].cfg)
+            return occupancy[key]
+
+        parts: list[torch.Tensor | None] = [None] * len(self.members)
+        for idx, stack in self._stacks_for(inputs):
+            for i, part in zip(idx, stack.embed(occupancy_of(idx[0]), [turns[i] for i in idx]), strict=True):
+                parts[i] = part
+        for i, (m, pts, n_rot) in enumerate(zip(self.members, inputs, turns, strict=True)):
+            if parts[i] is not None:
+                continue
             if isinstance(m, PolarNetwork):
-                key = (id(pts), m.cfg.grid)
-                if key not in occupancy:
-                    occupancy[key] = polar_occupancy(pts, m.cfg)
-                part = m.embed_turns(occupancy[key], n_rot) if n_rot > 1 else m.embed_occupancy(occupancy[key])
+                parts[i] = m.embed_turns(occupancy_of(i), n_rot) if n_rot > 1 else m.embed_occupancy(occupancy_of(i))
             else:
-                part = m(pts)
-            parts.append(F.normalize(part, dim=-1))
-        return parts
+                parts[i] = m(pts)
+        return [F.normalize(p, dim=-1) for p in parts]
+
+    def _stacks_for(self, inputs: list[torch.Tensor]) -> list[tuple[tuple[int, ...], PolarStack]]:
+        """The :class:`PolarStack` of each set of two or more polar members with the same layers and the same input,
+        where that input holds at most :data:`STACK_BATCH` submaps and no gradient is wanted; built once from the
+        weights as they are (again whenever any member's tensors change: storage or version)."""
+        if torch.is_grad_enabled() or self.training:
+            return []
+        sets: dict[tuple, list[int]] = {}
+        for i, (m, pts) in enumerate(zip(self.members, inputs, strict=True)):
+            if isinstance(m, PolarNetwork) and len(pts) <= STACK_BATCH:
+                sets.setdefault((id(pts), feature_key(m.cfg)), []).append(i)
+        version = tuple((t.data_ptr(), t._version) for t in (*self.members.parameters(), *self.members.buffers()))
+        if self._stacks_version != version:
+            self._stacks, self._stacks_version = {}, version
+        out = []
+        for idx in (tuple(v) for v in sets.values() if len(v) > 1):
+            if idx not in self._stacks:
+                self._stacks[idx] = PolarStack([self.members[i] for i in idx])
+            out.append((idx, self._stacks[idx]))
+        return out
 
     def concatenated(self, points: torch.Tensor) -> torch.Tensor:
         """``(B, N, 3)`` in ``[-1, 1]`` -> ``(B, n * D)``: the members' descriptors side by side, divided by ``sqrt(n)``."""

@@ -208,7 +208,10 @@ class PolarNetwork(nn.Module):
 
     def embed_occupancy(self, occupancy: torch.Tensor) -> torch.Tensor:
         """``(B, C, rings, sectors)`` :func:`polar_occupancy` -> ``(B, descriptor_dim)`` L2-normalised descriptors."""
-        h = self.features(occupancy)
+        return self.describe(self.features(occupancy))
+
+    def describe(self, h: torch.Tensor) -> torch.Tensor:
+        """``(B, C, out_rings, out_sectors)`` last features -> ``(B, descriptor_dim)`` L2-normalised descriptors."""
         return F.normalize(self.head(pool_sectors(h, self.cfg.sector_pooling)), dim=1)
 
     def turns_by_shift(self, n_rot: int) -> bool:
@@ -219,14 +222,21 @@ class PolarNetwork(nn.Module):
     def embed_turns(self, occupancy: torch.Tensor, n_rot: int) -> torch.Tensor:
         """``(B, C, rings, sectors)`` occupancy -> ``(B, n_rot, descriptor_dim)``: rotation ``r`` is the submap turned
         by ``2 pi r / n_rot`` counter-clockwise, computed from one pass as the last features shifted by ``r *
-        out_sectors / n_rot`` sectors. Every layer commutes with a circular shift along the sectors that is a
-        multiple of the pooling still to come, so this equals :meth:`embed_occupancy` of the occupancy shifted by
-        ``r * sectors / n_rot`` (the cloud itself turned gives that occupancy but for points on a sector edge)."""
+        out_sectors / n_rot`` sectors (:meth:`describe_turns`). Every layer commutes with a circular shift along the
+        sectors that is a multiple of the pooling still to come, so this equals :meth:`embed_occupancy` of the
+        occupancy shifted by ``r * sectors / n_rot`` (the cloud itself turned gives that occupancy but for points on
+        a sector edge)."""
+        return self.describe_turns(self.features(occupancy), n_rot)
+
+    def describe_turns(self, h: torch.Tensor, n_rot: int) -> torch.Tensor:
+        """``(B, C, out_rings, out_sectors)`` last features -> ``(B, n_rot, descriptor_dim)``: rotation ``r`` describes
+        them shifted by ``r * out_sectors / n_rot`` sectors (needs :meth:`turns_by_shift`)."""
         if not self.turns_by_shift(n_rot):
             raise ValueError(f"{n_rot} rotations are not a shift of this network's {self.cfg.out_sectors} sectors "
                              f"(sector_pooling {self.cfg.sector_pooling!r})")
-        h = self.features(occupancy)
-        step = h.shape[3] // n_rot
-        turned = torch.stack([torch.roll(h, r * step, dims=3) for r in range(n_rot)], dim=1)  # (B, R, C, Ro, S)
-        flat = pool_sectors(turned.flatten(0, 1), "none")
-        return F.normalize(self.head(flat), dim=1).view(h.shape[0], n_rot, -1)
+        b, s = h.shape[0], h.shape[3]
+        sectors = pool_sectors(h, "none").view(b, s, -1)  # (B, S, C * Ro): each sector's values, contiguous
+        r, j = torch.arange(n_rot, device=h.device)[:, None], torch.arange(s, device=h.device)
+        order = ((j - r * (s // n_rot)) % s).flatten()  # rotation r puts sector j - r * S / n_rot at j: torch.roll
+        turned = sectors.index_select(1, order).view(b, n_rot, -1)  # (B, R, S * C * Ro)
+        return F.normalize(self.head(turned), dim=2)
