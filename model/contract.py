@@ -29,7 +29,7 @@ GROUND_CLASS: int = 2
 POSITIVE_RADIUS_M: float = 100.0
 """A database submap is a true match of a query when their centres are closer than this."""
 
-DEFAULT_MODEL: str = "polar_ensemble"
+DEFAULT_MODEL: str = "polar_ensemble_oriented"
 """The shipped model (``model/weights/<name>.safetensors``) that ``agloc index`` and the demo embed tiles with
 unless told otherwise."""
 

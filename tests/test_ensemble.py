@@ -188,16 +188,22 @@ def test_cli_model_ensemble(members: list[Path], tmp_path: Path, capsys: pytest.
     assert "--sample" in capsys.readouterr().err
 
 
-def test_shipped_ensemble_card() -> None:
-    """The default model loads by name, its members are the shipped polar and its named runs, its projection was
-    fitted on training cities only, and its card carries what the service and the docs read."""
+def test_default_model() -> None:
+    """``agloc index`` embeds with the oriented ensemble unless told otherwise."""
     from indexer.index_plan import IndexConfig
     from model.contract import DEFAULT_MODEL
+
+    assert IndexConfig(inputs=["x.laz"], out=Path("s")).model == DEFAULT_MODEL == "polar_ensemble_oriented"
+
+
+@pytest.mark.parametrize("name", ["polar_ensemble_oriented", "polar_ensemble"])
+def test_shipped_ensemble_card(name: str) -> None:
+    """A shipped ensemble loads by name, its members are the shipped polar and its named runs, its projection was
+    fitted on training cities only, and its card carries what the service and the docs read."""
     from model.embed import Embedder
     from model.estimate import Calibration
 
-    assert IndexConfig(inputs=["x.laz"], out=Path("s")).model == DEFAULT_MODEL == "polar_ensemble"
-    emb = Embedder.load(DEFAULT_MODEL, device="cpu")
+    emb = Embedder.load(name, device="cpu")
     card = emb.card
     assert card["model_hash"] == emb.model_hash and isinstance(emb.model, EnsembleNetwork)
     members = card["members"]
@@ -217,6 +223,13 @@ def test_shipped_ensemble_card() -> None:
     assert cal.rerank == card["calibration"]["rerank"] and cal.joint_er_k == card["er_k"]["joint_k"]
     assert cal.pose.min_score == card["calibration"]["pose"]["min_score"]
     assert {(card["metrics"][s]["k"], card["metrics"][s]["joint_k"]) for s in sets} == {(card["er_k"]["k"], cal.joint_er_k)}
+
+
+def test_invariant_ensemble_is_heading_invariant() -> None:
+    """``polar_ensemble``, all of whose members pool their sectors, gives a cloud and its yawed copy one descriptor."""
+    from model.embed import Embedder
+
+    emb = Embedder.load("polar_ensemble", device="cpu")
     p = _cloud(5).numpy()[:1]
     yaw = 2 * math.pi * 12 / 64  # a multiple of every member's sector pooling (4 of 64 sectors)
     c, s = math.cos(yaw), math.sin(yaw)

@@ -32,7 +32,7 @@ buildah bud --format docker --isolation chroot --layers "${vols[@]}" "${build_ar
 echo "== small store (host venv, shipped model)"
 mkdir -p "$WORK"
 if [ -f "$WORK/store/manifest.json" ] && ! "$(dirname "$VENV_AGLOC")/python" -c \
-     'import sys; from indexer.store import indexed_with; sys.exit(0 if indexed_with(sys.argv[1], "polar_ensemble") else 1)' \
+     'import sys; from indexer.store import indexed_with; sys.exit(0 if indexed_with(sys.argv[1], "polar_ensemble_oriented") else 1)' \
      "$WORK/store"; then
   echo "the cached store was indexed with other weights: indexing again"
   rm -rf "$WORK/store"
