@@ -99,8 +99,29 @@ def test_an_ensemble_stacks_small_batches_without_gradients() -> None:
     net.eval()
 
 
-def test_the_shipped_option_stacked_equals_its_members_in_turn() -> None:
-    """``polar_ensemble_oriented`` (13 members: 11 with the same layers, 2 ``polar_rings8``) at batch 2, plain and
+def test_concurrent_first_calls_share_the_stacks() -> None:
+    """The service embeds from several threads: first calls that race to build the stacks all get the members' own
+    descriptors (each call keeps the cache it checked, whichever call replaces it)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    net = _ensemble()
+    g = torch.Generator().manual_seed(3)
+    pts = (torch.rand(2, 1024, 3, generator=g) * 2 - 1) * 0.7
+    with torch.enable_grad():
+        want = net(pts).detach()
+
+    def embed(_: int) -> torch.Tensor:
+        with torch.inference_mode():
+            return net(pts)
+
+    with ThreadPoolExecutor(4) as pool:
+        for got in pool.map(embed, range(16)):
+            torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+    assert list(net._stacks) == [(0, 1)]
+
+
+def test_the_shipped_default_stacked_equals_its_members_in_turn() -> None:
+    """``polar_ensemble_oriented``, the default model (13 members: 11 with the same layers, 2 ``polar_rings8``) at batch 2, plain and
     under its 16 rotations: the stacks' descriptors are the members-in-turn ones to float rounding."""
     from model.embed import Embedder
 

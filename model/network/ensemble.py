@@ -95,11 +95,13 @@ class EnsembleNetwork(nn.Module):
         version = tuple((t.data_ptr(), t._version) for t in (*self.members.parameters(), *self.members.buffers()))
         if self._stacks_version != version:
             self._stacks, self._stacks_version = {}, version
+        stacks = self._stacks  # this call's cache, whatever a concurrent call with other weights puts in its place
         out = []
         for idx in (tuple(v) for v in sets.values() if len(v) > 1):
-            if idx not in self._stacks:
-                self._stacks[idx] = PolarStack([self.members[i] for i in idx])
-            out.append((idx, self._stacks[idx]))
+            stack = stacks.get(idx)
+            if stack is None:
+                stack = stacks[idx] = PolarStack([self.members[i] for i in idx])
+            out.append((idx, stack))
         return out
 
     def concatenated(self, points: torch.Tensor) -> torch.Tensor:
