@@ -65,7 +65,7 @@ import os
 import re
 import shutil
 import sqlite3
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -76,6 +76,7 @@ from indexer.crs import utm_to_utm, utm_zone_label
 from indexer.manifest import StoreManifest
 from indexer.store import MANIFEST, Store, StoreError, TileRecord, build_store, read_json, read_manifest
 from model.files import sha256_file
+from model.visibility import PackedOccupancy
 
 COLLECTION = "collection.json"
 ITEMS_DIR = "items"
@@ -376,6 +377,7 @@ def split_store(store_dir: str | os.PathLike[str], out_dir: str | os.PathLike[st
                 raster_dir = _crop_rasters(st, ext, out / f".rasters-b{bx}_{by}")
             try:  # the records as read (build_store derives their rows and WGS84 fields anew)
                 build_store(shard, descriptors=np.asarray(st.descriptors[rows]), tiles=sub,
+                            occupancy=None if st.occupancy is None else st.occupancy.take(rows),
                             model=model, city=st.city, utm_epsg=st.utm_epsg, tile_size=st.tile_size,
                             stride=st.stride, min_points=m.min_points, sources=sources, index=m.index.type,
                             k_max=m.graph.k_max if m.graph else 64,
@@ -524,6 +526,23 @@ class RasterMosaic:
             ly.close()
 
 
+@dataclass(frozen=True)
+class ShardOccupancy:
+    """The shards' :class:`model.visibility.PackedOccupancy` read by global row (``split``:
+    :meth:`Catalog._split_rows`)."""
+
+    parts: list[PackedOccupancy]
+    split: Callable[[np.ndarray], list[tuple[int, np.ndarray, np.ndarray]]]
+
+    def unpacked(self, rows: np.ndarray) -> np.ndarray:
+        """``(L, C, rings, sectors)`` bool of the given global rows."""
+        rows = np.asarray(rows, np.int64)
+        out = np.zeros((len(rows), *self.parts[0].shape), bool)
+        for shard, pos, local in self.split(rows):
+            out[pos] = self.parts[shard].unpacked(local)
+        return out
+
+
 class Catalog:
     """A catalog opened read-only: its shards as one store (the :class:`indexer.store.Store` API the localizer
     and the service use), rows ``offset[s] .. offset[s] + len(shard s) - 1`` for shard ``s``.
@@ -566,6 +585,10 @@ class Catalog:
         layers = [s.rasters if s.rasters is None or s.utm_epsg == self.utm_epsg else
                   ReprojectedLayer(s.rasters, s.utm_epsg, self.utm_epsg) for s in stores]
         self.rasters = RasterMosaic(layers) if all(ly is not None for ly in layers) else None
+        parts = [s.occupancy for s in stores]
+        self.occupancy = ShardOccupancy(parts, self._split_rows) if parts and all(
+            p is not None for p in parts) and len({p.grid for p in parts}) == 1 else None
+        """The shards' tile occupancy by global row (:class:`ShardOccupancy`), None unless every shard has it."""
         self._coverage: dict[str, Any] | None = None
 
     # -- opening ------------------------------------------------------------------------------------

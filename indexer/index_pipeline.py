@@ -66,6 +66,7 @@ from indexer.index_plan import (
 from indexer.index_stream import PreparedTile, TileStream, peak_rss_mib, run_in_child
 from indexer.io import gps_to_utc
 from model.files import atomic_bytes
+from model.visibility import PackedOccupancy
 
 __all__ = [
     "GROUND_CHOICES", "JOB_FORMAT", "EmbedderLike", "IndexConfig", "IndexJobError", "IndexSummary", "SourceFile",
@@ -188,16 +189,23 @@ class Shards:
                 p.unlink()
         return s
 
-    def write(self, desc: np.ndarray, recs: list[Any], skipped: list[str], consumed: int) -> None:
-        """Shard number ``count``: descriptors (B, C) float32 and FAISS ids, then its records, skips and
-        ``consumed`` (the npz first, so a shard with its json is complete)."""
+    def write(self, desc: np.ndarray, recs: list[Any], skipped: list[str], consumed: int,
+              occupancy: PackedOccupancy | None = None) -> None:
+        """Shard number ``count``: descriptors (B, C) float32, FAISS ids and the tiles' packed occupancy (when
+        given), then its records, skips, ``consumed`` and the occupancy's grid (the npz first, so a shard with its
+        json is complete)."""
         import io as _io
 
         buf = _io.BytesIO()
-        np.savez(buf, descriptors=np.asarray(desc, dtype=np.float32),
-                 faiss_ids=np.array([r.faiss_id for r in recs], dtype=np.int64))
+        arrays = {"descriptors": np.asarray(desc, dtype=np.float32),
+                  "faiss_ids": np.array([r.faiss_id for r in recs], dtype=np.int64)}
+        if occupancy is not None:
+            arrays["occupancy"] = np.asarray(occupancy.bits, np.uint8)
+        np.savez(buf, **arrays)
         atomic_bytes(self.dir / f"{self.count:06d}.npz", buf.getvalue())
-        meta = {"seq": self.count, "consumed": consumed, "records": [r.to_json() for r in recs], "skipped": skipped}
+        meta = {"seq": self.count, "consumed": consumed, "records": [r.to_json() for r in recs], "skipped": skipped,
+                "occupancy_grid": None if occupancy is None else [occupancy.grid[0], occupancy.grid[1],
+                                                                  list(occupancy.grid[2])]}
         atomic_bytes(self.dir / f"{self.count:06d}.json", json.dumps(meta, sort_keys=True).encode())
         self.count += 1
         self.embedded += len(recs)
@@ -205,23 +213,29 @@ class Shards:
         if self.on_shard is not None:
             self.on_shard(self.count)
 
-    def read(self) -> tuple[np.ndarray, list[Any], Counter[str]]:
-        """All complete shards: descriptors (M, C) float32 (``(0, 0)`` when none), tile records (M), skipped
-        tiles (reason → count)."""
+    def read(self) -> tuple[np.ndarray, PackedOccupancy | None, list[Any], Counter[str]]:
+        """All complete shards: descriptors (M, C) float32 (``(0, 0)`` when none), the tiles' occupancy (None
+        unless every shard with tiles has it), tile records (M), skipped tiles (reason → count)."""
         from indexer.store import TileRecord
 
         descs: list[np.ndarray] = []
+        occs: list[PackedOccupancy | None] = []
         recs: list[TileRecord] = []
         skipped: Counter[str] = Counter()
         for seq in range(self.count):
             meta = json.loads((self.dir / f"{seq:06d}.json").read_text())
+            grid = meta.get("occupancy_grid")
             with np.load(self.dir / f"{seq:06d}.npz") as z:
                 d = z["descriptors"]
+                if len(d):
+                    occs.append(None if grid is None else
+                                PackedOccupancy(z["occupancy"], (int(grid[0]), int(grid[1]), tuple(grid[2]))))
             if len(d):
                 descs.append(d)
             recs.extend(TileRecord.from_json(r) for r in meta["records"])
             skipped.update(meta["skipped"])
-        return (np.concatenate(descs) if descs else np.zeros((0, 0), np.float32)), recs, skipped
+        desc = np.concatenate(descs) if descs else np.zeros((0, 0), np.float32)
+        return desc, PackedOccupancy.joined(occs), recs, skipped
 
 
 def open_workdir(plan: IndexPlan, on_shard: OnShard | None = None) -> Shards:
@@ -257,17 +271,24 @@ def tile_record(t: PreparedTile, half: float) -> Any:
 
 
 def embed_batch(batch: list[PreparedTile], embedder: EmbedderLike, half: float, dim: int
-                ) -> tuple[np.ndarray, list[Any], list[str]]:
-    """One batch → (descriptors (B', C) float32 of its tiles with points, their records, the skip reasons); tiles
-    that come with their descriptor (embedded by the engine) are not embedded again."""
+                ) -> tuple[np.ndarray, PackedOccupancy | None, list[Any], list[str]]:
+    """One batch → (descriptors (B', C) float32 of its tiles with points, their packed polar occupancy when the
+    embedder reads one (else None), their records, the skip reasons); tiles that come with their descriptor (and
+    occupancy: embedded by the engine) are not embedded again."""
     ok = [t for t in batch if t.points is not None or t.descriptor is not None]
+    grid = getattr(embedder, "grid", None)
+    occ = None
     if ok and all(t.descriptor is not None for t in ok):
         d = np.stack([t.descriptor for t in ok]).astype(np.float32)  # type: ignore[misc]
+        if grid is not None and all(t.occupancy is not None for t in ok):
+            occ = PackedOccupancy(np.stack([t.occupancy for t in ok]).astype(np.uint8), grid)  # type: ignore[misc]
     elif ok:
-        d = np.asarray(embedder.embed(np.stack([t.points for t in ok]).astype(np.float32)), dtype=np.float32)
+        pts = np.stack([t.points for t in ok]).astype(np.float32)
+        d = np.asarray(embedder.embed(pts), dtype=np.float32)
+        occ = None if grid is None else PackedOccupancy.of(embedder, pts)
     else:
         d = np.zeros((0, dim or 1), dtype=np.float32)
-    return d, [tile_record(t, half) for t in ok], [t.skip for t in batch if t.skip is not None]
+    return d, occ, [tile_record(t, half) for t in ok], [t.skip for t in batch if t.skip is not None]
 
 
 def write_shards(tiles: Iterable[PreparedTile], consumed: Callable[[], int], embedder: EmbedderLike, plan: IndexPlan,
@@ -280,9 +301,9 @@ def write_shards(tiles: Iterable[PreparedTile], consumed: Callable[[], int], emb
 
     def flush(upto: int) -> None:
         t = time.perf_counter()
-        d, recs, skipped = embed_batch(batch, embedder, plan.half, plan.model.dim)
+        d, occ, recs, skipped = embed_batch(batch, embedder, plan.half, plan.model.dim)
         t1 = time.perf_counter()
-        shards.write(d, recs, skipped, upto)
+        shards.write(d, recs, skipped, upto, occ)
         secs["embed"] += t1 - t
         secs["write"] += time.perf_counter() - t1
         bar.update(len(recs))
@@ -381,20 +402,24 @@ def raster_stage(plan: IndexPlan) -> Path | None:
 # --------------------------------------------------------------------------------------------- merge, build
 
 
-def merge_tiles(plan: IndexPlan, shards: Shards) -> tuple[np.ndarray, list[Any], Counter[str], int]:
-    """Stage 6: the shards' descriptors and records, then (append) the old store's tiles outside the cells
-    computed; returns (descriptors (M, C) float32, records (M), skipped tiles, kept tiles)."""
+def merge_tiles(plan: IndexPlan, shards: Shards
+                ) -> tuple[np.ndarray, PackedOccupancy | None, list[Any], Counter[str], int]:
+    """Stage 6: the shards' descriptors, occupancy and records, then (append) the old store's tiles outside the
+    cells computed; returns (descriptors (M, C) float32, occupancy (None unless every tile has it), records (M),
+    skipped tiles, kept tiles)."""
     from indexer.store import TileRecord
     from indexer.tiling import faiss_id_to_grid
 
-    shard_desc, recs, skipped = shards.read()
+    shard_desc, shard_occ, recs, skipped = shards.read()
     all_desc = [shard_desc] if len(shard_desc) else []
+    occs = [shard_occ] if len(shard_desc) else []
     kept = 0
     if plan.old is not None:
         old, restrict = plan.old, plan.restrict or frozenset()
         keep = [r for r, fid in enumerate(np.asarray(old.faiss_ids)) if faiss_id_to_grid(int(fid))[1:] not in restrict]
         if keep:
             all_desc.append(np.asarray(old.descriptors[keep], dtype=np.float32))
+            occs.append(None if old.occupancy is None else old.occupancy.take(np.asarray(keep, np.int64)))
             recs.extend(TileRecord(tile_id=t.tile_id, faiss_id=t.faiss_id, easting=t.easting, northing=t.northing,
                                    footprint_utm=t.footprint_utm, n_points=t.n_points, n_nonground=t.n_nonground,
                                    source_files=t.source_files, acquisition_date=t.acquisition_date,
@@ -402,12 +427,12 @@ def merge_tiles(plan: IndexPlan, shards: Shards) -> tuple[np.ndarray, list[Any],
         kept = len(keep)
     dim = plan.model.dim or (all_desc[0].shape[1] if all_desc else 1)
     desc = np.concatenate(all_desc) if all_desc else np.zeros((0, dim), dtype=np.float32)
-    return desc, recs, skipped, kept
+    return desc, PackedOccupancy.joined(occs), recs, skipped, kept
 
 
-def build_and_swap(plan: IndexPlan, desc: np.ndarray, recs: list[Any], raster_dir: Path | None,
-                   secs: dict[str, float]) -> None:
-    """Stage 7: ``build_store`` into ``partial/store``, then the swap (an append moves ``STORE`` to ``STORE.prev``
+def build_and_swap(plan: IndexPlan, desc: np.ndarray, occupancy: PackedOccupancy | None, recs: list[Any],
+                   raster_dir: Path | None, secs: dict[str, float]) -> None:
+    """Stage 7: ``build_store`` (with the tiles' ``occupancy`` when every tile has it) into ``partial/store``, then the swap (an append moves ``STORE`` to ``STORE.prev``
     first) and the partial directory removed."""
     from indexer.manifest import ManifestExtra
     from indexer.store import build_store
@@ -419,7 +444,7 @@ def build_and_swap(plan: IndexPlan, desc: np.ndarray, recs: list[Any], raster_di
                 utm_epsg=plan.utm_epsg, tile_size=cfg.tile_size, stride=cfg.stride, min_points=cfg.min_points,
                 sources=[s.record() for s in plan.sources], index=cfg.index, default_k=plan.er_k,
                 extra=ManifestExtra(ground=cfg.ground, edge_policy=cfg.policy, crs=cfg.crs, batch_size=cfg.batch_size),
-                timings=timings, rasters=raster_dir, skipped_sources=plan.skipped_sources)
+                timings=timings, rasters=raster_dir, skipped_sources=plan.skipped_sources, occupancy=occupancy)
     secs["graph"] += timings.get("graph", 0.0)
     secs["write"] += time.perf_counter() - t - timings.get("graph", 0.0)
     if plan.old is not None:
@@ -501,13 +526,13 @@ def build_index(cfg: IndexConfig, embedder: EmbedderLike | None = None, *, on_sh
     secs["raster"] += time.perf_counter() - t
     rss_raster = peak_rss_mib()
     t = time.perf_counter()
-    desc, recs, skipped, kept = merge_tiles(plan, shards)
+    desc, occupancy, recs, skipped, kept = merge_tiles(plan, shards)
     secs["write"] += time.perf_counter() - t
     skipped.update(sparse)
     if not recs:
         why = ", ".join(f"{n} {r}" for r, n in sorted(skipped.items())) or "no grid centre in the data"
         raise IndexJobError(f"no tiles to write (skipped: {why}); a sparse ALS file needs a lower --min-points")
-    build_and_swap(plan, desc, recs, raster_dir, secs)
+    build_and_swap(plan, desc, occupancy, recs, raster_dir, secs)
     return IndexSummary(store=out, tiles=len(recs), embedded=shards.embedded, kept=kept, skipped=dict(skipped),
                         seconds={k: round(v, 3) for k, v in secs.items()}, total_s=time.perf_counter() - t_start,
                         peak_rss_mib=peak_rss_mib(), resumed_tiles=resumed, peak_rss_stream_mib=rss_stream,

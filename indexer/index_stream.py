@@ -75,7 +75,8 @@ class PreparedTile:
     """One tile after preprocessing: ``idx`` its 1-based place in the tiler's stream (across strips), id, FAISS
     id, centre (metres UTM), source file names, date; ``points`` (N_POINTS, 3) float32 in [-1, 1] with
     ``n_input`` / ``n_nonground`` counts, or ``skip`` the reason it was dropped (too few non-ground points);
-    ``descriptor`` (C,) float32 when an engine embedded it already (``indexer.ray_engine``)."""
+    ``descriptor`` (C,) float32 when an engine embedded it already (``indexer.ray_engine``), with ``occupancy``
+    (K,) uint8 its packed polar occupancy when the embedder reads one (``model.visibility.PackedOccupancy``)."""
 
     idx: int
     tile_id: str
@@ -89,6 +90,7 @@ class PreparedTile:
     n_nonground: int = 0
     skip: str | None = None
     descriptor: np.ndarray | None = None
+    occupancy: np.ndarray | None = None
 
 
 @dataclass

@@ -99,6 +99,12 @@ class StoreDatabase:
             return None
         return self.store.raster_window(bounds, res, band)
 
+    def occupancy(self, rows: np.ndarray) -> np.ndarray | None:
+        """The rows' polar occupancy from the store's ``occupancy.npy`` (:class:`model.visibility.PackedOccupancy`),
+        None for a store without it."""
+        packed = getattr(self.store, "occupancy", None)
+        return None if packed is None else packed.unpacked(rows)
+
 
 @dataclass
 class Match:

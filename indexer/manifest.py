@@ -107,6 +107,22 @@ class RasterSection(_Section):
     params: dict[str, Any] = Field(description="the raster builder's parameters, as recorded in the COGs")
 
 
+class OccupancySection(_Section):
+    """``occupancy.npy``: each tile's polar occupancy on the grid of the network that embedded it (the partial-view
+    stage, ``model.visibility``), bit-packed (``model.visibility.pack``) in row order."""
+
+    file: str = Field(description="file, relative to the store")
+    rings: int = Field(ge=1)
+    sectors: int = Field(ge=1)
+    heights_m: list[float] = Field(min_length=1, description="channel thresholds above the tile's ground, m")
+    bytes_per_tile: int = Field(ge=1)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """``(C, rings, sectors)`` of one tile's occupancy."""
+        return len(self.heights_m), self.rings, self.sectors
+
+
 class SourceRecord(_Section):
     """One source ALS file (``indexer.index_plan.SourceFile.record``); path, size and sha256 are required (``agloc
     verify --sources`` checks them), the rest is written when given."""
@@ -167,7 +183,8 @@ class ManifestExtra(BaseModel):
 
 class StoreManifest(_Section):
     """``manifest.json`` of a store of format :data:`FORMAT_NAME` version :data:`FORMAT_VERSION` (the module
-    docstring says what is refused). ``graph``/``rasters`` are None for a store without them."""
+    docstring says what is refused). ``graph``/``rasters`` are None for a store without them; ``occupancy`` is
+    written only for a store that has it (indexed by a network that reads the polar occupancy)."""
 
     format: Literal["agloc-store"]
     format_version: Literal[2]
@@ -184,6 +201,7 @@ class StoreManifest(_Section):
     index: IndexSection
     graph: GraphSection | None
     rasters: RasterSection | None
+    occupancy: OccupancySection | None = None
     rerank: RerankSection
     sources: list[SourceRecord]
     skipped_sources: list[SkippedSource]

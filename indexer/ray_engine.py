@@ -37,6 +37,7 @@ import numpy as np
 
 from indexer.index_plan import IndexJobError, IndexPlan
 from indexer.index_stream import PreparedTile, Strip, StripJob, StripReport, plan_strips, prepare_strip
+from model.visibility import PackedOccupancy, packed_bytes
 
 TILE, SKIP, REPORT = 0, 1, 2
 """Row kinds of the pipeline."""
@@ -88,15 +89,24 @@ class EmbedActor:
         self.dim = dim
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """(B,) rows with ``points`` (B, N, 3) → the same rows with ``descriptor`` (B, C) and without ``points``."""
+        """(B,) rows with ``points`` (B, N, 3) → the same rows with ``descriptor`` (B, C) and without ``points``; with
+        ``occupancy`` (B, K) uint8 too when the embedder reads the polar occupancy (zeros for rows that are not
+        tiles)."""
         tiles = np.flatnonzero(batch["kind"] == TILE)
         desc = np.zeros((len(batch["kind"]), self.dim), np.float32)
+        grid = getattr(self.embedder, "grid", None)
+        occ = None if grid is None else np.zeros((len(batch["kind"]), packed_bytes(grid)), np.uint8)
         if len(tiles):
-            d = np.asarray(self.embedder.embed(np.asarray(batch["points"][tiles], np.float32)), np.float32)
+            pts = np.asarray(batch["points"][tiles], np.float32)
+            d = np.asarray(self.embedder.embed(pts), np.float32)
             desc = np.zeros((len(batch["kind"]), d.shape[1]), np.float32)
             desc[tiles] = d
+            if occ is not None:
+                occ[tiles] = PackedOccupancy.of(self.embedder, pts).bits
         out = {k: v for k, v in batch.items() if k != "points"}
         out["descriptor"] = desc
+        if occ is not None:
+            out["occupancy"] = occ
         return out
 
 
@@ -153,7 +163,8 @@ def ordered_tiles(rows: Iterable[dict[str, Any]], strips: _Strips, done_through:
                            source_files=list(meta["source_files"]), acquisition_date=meta["acquisition_date"],
                            date_source=meta["date_source"], n_input=int(meta["n_input"]),
                            n_nonground=int(meta["n_nonground"]), skip=meta["skip"],
-                           descriptor=np.asarray(r["descriptor"], np.float32) if ok else None)
+                           descriptor=np.asarray(r["descriptor"], np.float32) if ok else None,
+                           occupancy=np.asarray(r["occupancy"], np.uint8) if ok and "occupancy" in r else None)
 
 
 def _init(ray: Any, address: str | None, workers: int) -> bool:

@@ -14,6 +14,10 @@ Layout of a store directory (``FORMAT_VERSION`` 2)::
                            descriptors, ids = faiss ids; or over ``IndexIVFPQ`` (``index="ivfpq"``, or
                            automatically from ``IVFPQ_AUTO_MIN_TILES`` tiles). IVF-PQ only accelerates the
                            first search; re-ranking always uses ``descriptors.npy``.
+      occupancy.npy        (M, K) uint8, each row's polar occupancy on the grid of the network that embedded it,
+                           bit-packed (``model.visibility.pack``); ``manifest["occupancy"]`` holds the grid and K.
+                           Only for a store indexed by a network that reads the polar occupancy (the partial-view
+                           stage of ``model.visibility``); absent, and no ``occupancy`` key, otherwise
       tiles.sqlite         table ``tiles`` (one row per tile, ``row`` = descriptor row) and two R*Trees on the
                            tile footprints: ``tiles_utm_rtree`` (metres, the store's UTM zone) and
                            ``tiles_wgs84_rtree`` (degrees); the R*Tree ``id`` is the row.
@@ -61,6 +65,7 @@ from indexer.manifest import (
     FORMAT_VERSION,
     FileEntry,
     ManifestExtra,
+    OccupancySection,
     SkippedSource,
     SourceRecord,
     StoreManifest,
@@ -68,9 +73,11 @@ from indexer.manifest import (
 from indexer.manifest import validation_problems as _validation_problems
 from model.files import atomic_bytes, sha256_file
 from model.rerank.er import DEFAULT_K, DEFAULT_K_MAX
+from model.visibility import PackedOccupancy
 
 MANIFEST = "manifest.json"
 DESCRIPTORS = "descriptors.npy"
+OCCUPANCY = "occupancy.npy"
 FAISS_IDS = "faiss_ids.npy"
 FAISS_INDEX = "descriptors.faiss"
 TILES_DB = "tiles.sqlite"
@@ -449,13 +456,14 @@ def _empty_out_dir(out_dir: str | os.PathLike[str]) -> Path:
     return out
 
 
-def _sorted_by_faiss_id(descriptors: np.ndarray, tiles: Sequence[TileRecord],
-                        model: ModelInfo) -> tuple[np.ndarray, np.ndarray, list[TileRecord]]:
-    """Check the descriptors against ``tiles`` and ``model`` and re-order both by FAISS id.
+def _sorted_by_faiss_id(descriptors: np.ndarray, tiles: Sequence[TileRecord], model: ModelInfo,
+                        occupancy: PackedOccupancy | None = None
+                        ) -> tuple[np.ndarray, np.ndarray, list[TileRecord], PackedOccupancy | None]:
+    """Check the descriptors (and occupancy) against ``tiles`` and ``model`` and re-order them all by FAISS id.
 
-    Returns ``(desc, ids, recs)``: (M, C) float32 C-contiguous descriptors, (M,) int64 strictly increasing FAISS
-    ids and the M records in the same order. Raises ``ValueError`` on a shape mismatch, non-finite values or a
-    duplicate id.
+    Returns ``(desc, ids, recs, occupancy)``: (M, C) float32 C-contiguous descriptors, (M,) int64 strictly
+    increasing FAISS ids, the M records and the occupancy in the same order. Raises ``ValueError`` on a shape
+    mismatch, non-finite values or a duplicate id.
     """
     desc = np.asarray(descriptors, dtype=np.float32)
     if desc.ndim != 2 or desc.shape[0] != len(tiles):
@@ -469,9 +477,11 @@ def _sorted_by_faiss_id(descriptors: np.ndarray, tiles: Sequence[TileRecord],
     ids = ids[order]
     if ids.size and np.any(np.diff(ids) == 0):
         raise ValueError("duplicate FAISS ids (the same grid cell twice)")
+    if occupancy is not None and len(occupancy) != len(tiles):
+        raise ValueError(f"occupancy of {len(occupancy)} tiles for {len(tiles)} tiles")
     desc = np.ascontiguousarray(desc[order])
     recs = [tiles[int(i)] for i in order]
-    return desc, ids, recs
+    return desc, ids, recs, None if occupancy is None else occupancy.take(order)
 
 
 def _tiles_with_wgs84(recs: Sequence[TileRecord], utm_epsg: int) -> list[TileRecord]:
@@ -524,9 +534,19 @@ def _write_vectors(out: Path, desc: np.ndarray, ids: np.ndarray, index: str) -> 
     return int(findex.ntotal), index_info  # the index and normed copy are freed before the graph build
 
 
+def _write_occupancy(out: Path, occupancy: PackedOccupancy) -> OccupancySection:
+    """Write occupancy.npy ((M, K) uint8, rows in store order) into ``out``; returns ``manifest["occupancy"]``."""
+    bits = np.ascontiguousarray(occupancy.bits, dtype=np.uint8)
+    np.save(out / OCCUPANCY, bits)
+    rings, sectors, heights = occupancy.grid
+    return OccupancySection(file=OCCUPANCY, rings=int(rings), sectors=int(sectors),
+                            heights_m=[float(h) for h in heights], bytes_per_tile=int(bits.shape[1]))
+
+
 def _manifest(out: Path, *, model: ModelInfo, dim: int, m: int, city: str, utm_epsg: int, tile_size: float,
               stride: float, min_points: int, faiss_ntotal: int, index_info: dict[str, Any],
-              graph_info: dict[str, Any] | None, raster_info: dict[str, Any] | None, default_k: int,
+              graph_info: dict[str, Any] | None, raster_info: dict[str, Any] | None,
+              occupancy_info: OccupancySection | None, default_k: int,
               sources: list[SourceRecord], skipped_sources: list[SkippedSource], extra: ManifestExtra,
               created_utc: str | None) -> StoreManifest:
     """The manifest of the store written in ``out`` (``dim``: descriptor size C, ``m``: tiles), "files" included:
@@ -551,6 +571,7 @@ def _manifest(out: Path, *, model: ModelInfo, dim: int, m: int, city: str, utm_e
         index=index_info,
         graph=graph_info,
         rasters=raster_info,
+        **({"occupancy": occupancy_info} if occupancy_info is not None else {}),
         rerank={"default_k": int(graph_info["k_default"] if graph_info else default_k),
                 "k_max": graph_info["k_max"] if graph_info else 0},
         sources=sources,
@@ -580,6 +601,7 @@ def build_store(
     timings: dict[str, float] | None = None,
     rasters: str | os.PathLike[str] | None = None,
     skipped_sources: Sequence[dict[str, Any]] = (),
+    occupancy: PackedOccupancy | None = None,
 ) -> Path:
     """Write a complete store into ``out_dir`` (created; must be empty or absent) and return its path.
 
@@ -593,7 +615,8 @@ def build_store(
     ``indexer.raster.build_rasters``; its COGs are hard-linked (else copied) into ``rasters/`` (None: no raster
     layer, ``manifest["rasters"]`` null). ``skipped_sources``: input files left out as unreadable (path, name,
     reason), recorded as given in ``manifest["skipped_sources"]``. A source or skipped record, or ``extra``, of the
-    wrong shape raises pydantic's ``ValidationError`` (a ``ValueError``) before anything is written.
+    wrong shape raises pydantic's ``ValidationError`` (a ``ValueError``) before anything is written. ``occupancy``:
+    the tiles' polar occupancy, row ``r`` of ``tiles[r]`` (written as ``occupancy.npy``; None: none).
     """
     import time
 
@@ -604,10 +627,11 @@ def build_store(
     skipped = [SkippedSource.model_validate(dict(s)) for s in skipped_sources]
     extra_sec = extra if isinstance(extra, ManifestExtra) else ManifestExtra.model_validate(dict(extra or {}))
     out = _empty_out_dir(out_dir)
-    desc, ids, recs = _sorted_by_faiss_id(descriptors, tiles, model)
+    desc, ids, recs, occ = _sorted_by_faiss_id(descriptors, tiles, model, occupancy)
     m, c = desc.shape
     full = _tiles_with_wgs84(recs, utm_epsg)
     faiss_ntotal, index_info = _write_vectors(out, desc, ids, index)
+    occupancy_info = _write_occupancy(out, occ) if occ is not None else None
     t1 = time.perf_counter()
     tm["faiss"] = t1 - t0
     _write_sqlite(out / TILES_DB, full)
@@ -620,7 +644,8 @@ def build_store(
     raster_info = _add_rasters(out, rasters, utm_epsg) if rasters is not None else None
     manifest = _manifest(out, model=model, dim=c, m=m, city=city, utm_epsg=utm_epsg, tile_size=tile_size,
                          stride=stride, min_points=min_points, faiss_ntotal=faiss_ntotal, index_info=index_info,
-                         graph_info=graph_info, raster_info=raster_info, default_k=default_k, sources=srcs,
+                         graph_info=graph_info, raster_info=raster_info, occupancy_info=occupancy_info,
+                         default_k=default_k, sources=srcs,
                          skipped_sources=skipped, extra=extra_sec, created_utc=created_utc)
     atomic_bytes(out / MANIFEST, manifest.dumps().encode("utf-8"))
     tm["checksums"] = time.perf_counter() - t3
@@ -742,6 +767,22 @@ def _open_vectors(root: Path, info: StoreManifest) -> tuple[np.ndarray, np.ndarr
     return desc, fids
 
 
+def _open_occupancy(root: Path, info: StoreManifest) -> PackedOccupancy | None:
+    """occupancy.npy ((M, K) uint8) memory-mapped and checked against the manifest; None for a store without it."""
+    sec = info.occupancy
+    if sec is None:
+        return None
+    try:
+        bits = np.load(root / sec.file, mmap_mode="r")
+    except (OSError, ValueError) as exc:
+        raise StoreError(f"{root}: unreadable {sec.file} ({exc})") from exc
+    if bits.dtype != np.uint8 or bits.shape != (info.counts.tiles, sec.bytes_per_tile) \
+            or 8 * sec.bytes_per_tile < math.prod(sec.shape):
+        raise StoreError(f"{root}: {sec.file} {bits.dtype} {bits.shape} does not match the manifest"
+                         f" ({info.counts.tiles} tiles of {sec.bytes_per_tile} bytes, grid {sec.shape})")
+    return PackedOccupancy(bits, (sec.rings, sec.sectors, tuple(sec.heights_m)))
+
+
 def _open_faiss(root: Path, info: StoreManifest) -> Any:
     """descriptors.faiss read-only (memory-mapped where FAISS allows), its size checked, the IVF ``nprobe`` set."""
     import faiss
@@ -782,12 +823,15 @@ class Store:
     the raster layer lends each reader its own GDAL handle). ``rasters``: the ``indexer.raster.RasterLayer``, or None
     for a store without rasters. ``info``: the typed manifest (:class:`indexer.manifest.StoreManifest`);
     ``manifest``: the same as the JSON dict it was read from (``info.to_json()``), for callers that pass it on.
+    ``occupancy``: the tiles' :class:`model.visibility.PackedOccupancy` (memory-mapped), None for a store without.
     """
 
     def __init__(self, path: Path, info: StoreManifest, descriptors: np.ndarray, faiss_ids: np.ndarray,
-                 index: Any, con: sqlite3.Connection, graph: Any, rasters: Any = None) -> None:
+                 index: Any, con: sqlite3.Connection, graph: Any, rasters: Any = None,
+                 occupancy: PackedOccupancy | None = None) -> None:
         self.path = path
         self.rasters = rasters
+        self.occupancy = occupancy
         self.info = info
         self.manifest: dict[str, Any] = info.to_json()
         self.descriptors = descriptors
@@ -825,6 +869,7 @@ class Store:
         _check_file_sizes(root, info)
         m = info.counts.tiles
         desc, fids = _open_vectors(root, info)
+        occupancy = _open_occupancy(root, info)
         index = _open_faiss(root, info)
         try:
             con = sqlite3.connect(f"{(root / TILES_DB).as_uri()}?mode=ro", uri=True, check_same_thread=False)
@@ -846,7 +891,7 @@ class Store:
         except StoreError:
             con.close()
             raise
-        return cls(root, info, desc, fids, index, con, graph, rasters)
+        return cls(root, info, desc, fids, index, con, graph, rasters, occupancy)
 
     def close(self) -> None:
         """Close the SQLite connection and the raster handles (the memory maps go with the object)."""
@@ -1100,6 +1145,18 @@ def _verify_descriptors(root: Path, info: StoreManifest, got: dict[str, int | No
     return fids
 
 
+def _verify_occupancy(root: Path, info: StoreManifest, got: dict[str, int | None], check: _Check) -> None:
+    """Check occupancy.npy against the manifest (when the store has it), recording its rows in ``got``."""
+    if info.occupancy is None:
+        return
+    try:
+        occ = _open_occupancy(root, info)
+        got["occupancy.npy rows"] = len(occ) if occ is not None else None
+        check(True, f"{info.occupancy.file}: grid {info.occupancy.shape}, {info.occupancy.bytes_per_tile} bytes per tile")
+    except StoreError as exc:
+        check(False, str(exc))
+
+
 def _verify_faiss_index(faiss: Any, root: Path, fids: np.ndarray | None, got: dict[str, int | None],
                         check: _Check) -> None:
     """Read descriptors.faiss with the ``faiss`` module, record its ntotal in ``got`` and compare its ids with
@@ -1200,6 +1257,7 @@ def verify_store(path: str | os.PathLike[str], *, check_sources: bool = False) -
                                   "manifest descriptors": info.counts.descriptors,
                                   "manifest faiss_ntotal": info.counts.faiss_ntotal}
     fids = _verify_descriptors(root, info, got, check)
+    _verify_occupancy(root, info, got, check)
     _verify_faiss_index(faiss, root, fids, got, check)
     _verify_sqlite(root, fids, got, check)
     _verify_graph(root, info, got, check)

@@ -24,7 +24,7 @@ from model.handcrafted import HandcraftedEmbedder, validate_points
 from model.network.config import NetworkConfig, count_parameters
 from model.network.ensemble import EnsembleNetwork
 from model.network.model import RetrievalModel, build_network
-from model.network.polar import PolarNetwork, polar_occupancy
+from model.network.polar import PolarConfig, PolarNetwork, polar_occupancy
 
 WEIGHTS_DIR: Path = Path(__file__).resolve().parent / "weights"
 """Where shipped models live (``<name>.safetensors`` + ``<name>.json``)."""
@@ -221,6 +221,34 @@ class Embedder:
             for i in range(0, len(pts), step):
                 out[i : i + step] = fn(torch.from_numpy(pts[i : i + step]).to(self.device)).float().cpu().numpy()
         return out
+
+    @property
+    def grid(self) -> tuple[int, int, tuple[float, ...]] | None:
+        """``(rings, sectors, heights_m)`` of the polar occupancy the network reads (a polar network, or an
+        ensemble of polar members on one grid), else None: what :meth:`occupancy` and :meth:`embed_occupancy` need."""
+        if isinstance(self.model, EnsembleNetwork):
+            return self.model.grid
+        return self.model.cfg.grid if isinstance(self.model, PolarNetwork) else None
+
+    def occupancy(self, points: np.ndarray) -> np.ndarray:
+        """``(B, N, 3)`` float32 in ``[-1, 1]`` -> ``(B, C, rings, sectors)`` bool: the polar occupancy of each cloud on
+        :attr:`grid` (:func:`model.network.polar.polar_occupancy`)."""
+        grid = self.grid
+        if grid is None:
+            raise ValueError(f"{self.name} reads no polar occupancy")
+        rings, sectors, heights = grid
+        cfg = PolarConfig(rings=rings, sectors=sectors, heights_m=heights)
+        return polar_occupancy(torch.from_numpy(validate_points(points)), cfg).numpy().astype(bool)
+
+    def embed_occupancy(self, occupancy: np.ndarray, batch_size: int = 32) -> np.ndarray:
+        """``(B, C, rings, sectors)`` bool occupancy on :attr:`grid` -> ``(B, descriptor_dim)`` float32, L2-normalised:
+        :meth:`embed` of clouds with that occupancy (of a tile with some sectors emptied, ``model.visibility``)."""
+        if self.grid is None:
+            raise ValueError(f"{self.name} reads no polar occupancy")
+        occ = np.ascontiguousarray(occupancy, dtype=np.float32)
+        if occ.ndim != 4 or occ.shape[2:] != self.grid[:2] or occ.shape[1] != len(self.grid[2]):
+            raise ValueError(f"occupancy of shape {occ.shape} is not on the grid {self.grid}")
+        return self._in_batches(occ, batch_size, (self.config.descriptor_dim,), self.model.embed_occupancy)
 
     @property
     def query_rotations(self) -> int:

@@ -15,7 +15,9 @@ city's aerial submaps) and one embedder (a trained model or the hand-crafted bas
   ``/localize`` runs: the ``shortlist`` = 100 nearest by cosine re-ranked by d_final, the rest
   after them in the initial order), ``er_joint`` (joint ER over all test queries, S = Q ∪ D, computed
   from scratch at its own k, ``joint_k``: what the paper and the batch endpoint do) and the baselines ``kr`` (k-reciprocal, k1 20, k2 6, lambda 0.3), ``alpha_qe`` (k 2, alpha 3),
-  ``superglobal`` (M 400, K 9, beta 0.15) and ``ecn`` (t 3, q 8);
+  ``superglobal`` (M 400, K 9, beta 0.15) and ``ecn`` (t 3, q 8); and, for a network that reads the polar
+  occupancy queried under rotations, ``visibility``: the pipeline without a re-ranker, a query that saw only part
+  of the circle scored on the sectors it saw (:func:`model.pipeline.rescore_visible`);
 * metrics (:mod:`model.metrics`): AR@1, AR@5, AR@10, AR@25, AR@1% and mAP with true matches within
   100 m, AR@1 within 25 m and 50 m, the AR@N curve N = 1..25;
 * the position estimate (the pipeline's estimate stage on the shortlist re-ranked by the pipeline's
@@ -85,10 +87,12 @@ from model.metrics import mean_average_precision, positives_within, ranking_from
 from model.pipeline import (
     MAX_YAW_TTA,
     RERANK_ER,
+    RERANK_NONE,
     RERANKERS,
     Candidates,
     InMemoryDatabase,
     Pipeline,
+    Query,
     QueryConfig,
     embed_rotations,
     pick_rotation,
@@ -117,6 +121,7 @@ LABELS: dict[str, str] = {
     "alpha_qe": "alpha-QE",
     "superglobal": "SuperGlobal",
     "ecn": "ECN",
+    "visibility": "partial views (cosine, visible sectors)",
 }
 RANK_BINS: tuple[int, ...] = (1, 5, 10, 15, 20, 25)
 OUTSIDE_MARGIN_M: float = 150.0
@@ -296,21 +301,35 @@ def cosine_distances(fq: np.ndarray, fd: np.ndarray, turns: np.ndarray | None = 
     return 1.0 - (turns.reshape(q * r, c) @ fd.T).reshape(q, r, -1).max(axis=1)
 
 
+@dataclass(frozen=True)
+class PartialViews:
+    """What the pipeline's partial-view stage (:func:`model.pipeline.rescore_visible`) reads in memory: the
+    ``embedder`` (one that reads the polar occupancy), the queries' preprocessed ``points (Q, N, 3)`` as the
+    pipeline embedded them and the database's ``occupancy (M, C, rings, sectors)`` bool."""
+
+    embedder: Any
+    points: np.ndarray
+    occupancy: np.ndarray
+
+
 def single_query_answers(fq: np.ndarray, fd: np.ndarray, k: int, shortlist: int = SHORTLIST, graph: Any = None,
                          centers: np.ndarray | None = None, rerank: str = RERANK_ER,
-                         turns: np.ndarray | None = None) -> list[Answer]:
+                         turns: np.ndarray | None = None, views: PartialViews | None = None) -> list[Answer]:
     """The pipeline's single-query answers (what ``/localize`` runs; ``rerank`` one of
     :data:`model.pipeline.RERANKERS`, default ER) of ``fq (Q, C)`` (and their rotations ``turns``, when the
     queries were embedded under several) against the in-memory database ``fd (M, C)`` (centres ``(M, 2)``
-    metres; None: estimates at the origin)."""
+    metres; None: estimates at the origin); with ``views``, partial views scored on what they saw."""
     from model.rerank import build_database_graph
 
     fq, fd = _normalise(fq), _normalise(fd)
     if graph is None:
         graph = build_database_graph(fd, k_max=max(DEFAULT_K_MAX, int(k)), k_default=int(k))
-    pipe = Pipeline(InMemoryDatabase(fd, centers, graph), config=QueryConfig(top_k=1, er_k=int(k), rerank=rerank,
-                                                                             shortlist=int(shortlist)))
-    return pipe.locate(fq if turns is None or turns.shape[1] <= 1 else turns, pipe.resolve())
+    db = InMemoryDatabase(fd, centers, graph, occupancy=None if views is None else views.occupancy)
+    pipe = Pipeline(db, None if views is None else views.embedder,
+                    config=QueryConfig(top_k=1, er_k=int(k), rerank=rerank, shortlist=int(shortlist)))
+    # in memory there is nothing to register: a query's xyz is never read, its points are the preprocessed cloud
+    queries = None if views is None else [Query(xyz=p, points=p) for p in views.points]
+    return pipe.locate(fq if turns is None or turns.shape[1] <= 1 else turns, pipe.resolve(), queries=queries)
 
 
 def answers_distances(answers: list[Answer], n_database: int) -> np.ndarray:
@@ -332,13 +351,14 @@ def er_single_distances(fq: np.ndarray, fd: np.ndarray, k: int, shortlist: int =
 
 def method_distances(fq: np.ndarray, fd: np.ndarray, k: int, *, baselines: bool = True, shortlist: int = SHORTLIST,
                      graph: Any = None, centers: np.ndarray | None = None, rerank: str = RERANK_ER,
-                     joint_k: int | None = None, turns: np.ndarray | None = None
+                     joint_k: int | None = None, turns: np.ndarray | None = None, views: PartialViews | None = None
                      ) -> tuple[dict[str, np.ndarray], dict[str, float], list[Answer]]:
     """``{method: (Q, M) distances}``, ``{method: seconds}`` for every ranking of the module docstring,
     and the pipeline's single-query answers under ``rerank`` (database centres ``centers (M, 2)`` metres).
     ``k``: ER's k of single-query ER; ``joint_k``: of joint ER (None: ``k``). With the queries' rotations
     ``turns`` the initial ranking and the pipeline's search score each row by the best rotation
-    (:func:`cosine_distances`); the re-rankers use ``fq``, the rotation kept."""
+    (:func:`cosine_distances`); the re-rankers use ``fq``, the rotation kept. With ``views`` (and ``turns``) also
+    ``visibility``: the pipeline's answers without a re-ranker, partial views scored on what they saw."""
     from model.rerank import expanded_reciprocal
 
     fq, fd = _normalise(fq), _normalise(fd)
@@ -367,8 +387,18 @@ def method_distances(fq: np.ndarray, fd: np.ndarray, k: int, *, baselines: bool 
         timed("alpha_qe", lambda: bl.alpha_qe(fq, fd, **BASELINES["alpha_qe"]))
         timed("superglobal", lambda: bl.superglobal(fq, fd, **BASELINES["superglobal"]))
         timed("ecn", lambda: bl.ecn(fq, fd, **BASELINES["ecn"]))
-    if rerank != RERANK_ER:
-        answers = single_query_answers(fq, fd, k, shortlist, graph, centers, rerank, turns)
+    visible: list[Answer] = []
+
+    def partial_views() -> np.ndarray:
+        visible.extend(single_query_answers(fq, fd, k, shortlist, graph, centers, RERANK_NONE, turns, views))
+        return answers_distances(visible, len(fd))
+
+    if views is not None and turns is not None:
+        timed("visibility", partial_views)
+    if rerank == RERANK_NONE and visible:
+        answers = visible
+    elif rerank != RERANK_ER:
+        answers = single_query_answers(fq, fd, k, shortlist, graph, centers, rerank, turns, views)
     return dists, secs, answers
 
 
@@ -536,6 +566,20 @@ def _database_descriptors(embedder: Any, data: EvalSetData, cache: dict[Any, Any
     return cache[key]
 
 
+def _partial_views(embedder: Any, data: EvalSetData, rotate: bool, seed: int, cache: dict[Any, Any]
+                   ) -> PartialViews | None:
+    """The set's :class:`PartialViews` (the database's occupancy cached per grid and set), None for an embedder
+    that reads no polar occupancy."""
+    grid = getattr(embedder, "grid", None)
+    if grid is None:
+        return None
+    key = ("occupancy", grid, data.key)
+    if key not in cache:
+        parts = [embedder.occupancy(data.database[i : i + 256]) for i in range(0, len(data.database), 256)]
+        cache[key] = np.concatenate(parts) if parts else np.zeros((0, len(grid[2]), grid[0], grid[1]), bool)
+    return PartialViews(embedder, _query_points(data, rotate, seed, cache), cache[key])
+
+
 def _query_descriptors(embedder: Any, data: EvalSetData, rotate: bool, seed: int, cache: dict[Any, Any]) -> np.ndarray:
     """``(Q, C)`` normalised descriptors of a set's queries, rotated by the seeded yaws or aligned (cached)."""
     key = ("fq", getattr(embedder, "model_hash", id(embedder)), data.key, bool(rotate), int(seed))
@@ -683,8 +727,10 @@ def evaluate(
     fq, turns = _queries_against(embedder, data, rotate_queries, seed, yaw_tta, fd, cache)
     t_q = time.time() - t0
     graph = _database_graph(embedder, data, fd, k, cache)
+    views = _partial_views(embedder, data, rotate_queries, seed, cache) if turns is not None else None
     dists, secs, answers = method_distances(fq, fd, k, baselines=baselines, shortlist=shortlist, graph=graph,
-                                            centers=data.d_xy, rerank=rerank, joint_k=joint_k, turns=turns)
+                                            centers=data.d_xy, rerank=rerank, joint_k=joint_k, turns=turns,
+                                            views=views)
     methods = {m: rank_metrics(d, data.q_xy, data.d_xy) for m, d in dists.items()}
     est = answer_estimates(answers, data.d_xy, data.q_xy)
     est_init = position_estimates(dists["initial"], data.d_xy, data.q_xy, shortlist=shortlist)

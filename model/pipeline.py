@@ -26,6 +26,9 @@ Stages, each a function over numpy and the database protocol:
    best" rather than a mean of the R descriptors: the network is not rotation invariant, so a mean blurs
    the one heading that matches the map with R - 1 that do not. Also the out-of-area density ratio
    (:func:`model.estimate.density_ratio`) from those cosine distances.
+   Then, for a query that saw only part of the circle (a solid-state scanner), :func:`rescore_visible` orders
+   the first rows of the shortlist by what they hold in the sectors it saw (:mod:`model.visibility`; under
+   ``rerank="none"`` only, as the other re-rankers score the shortlist afresh).
 4. :func:`rerank` — ``"er"``: single-query Expanded Reciprocal re-ranking on the database graph
    (:func:`model.rerank.er_single`); ``"none"``: the cosine order; ``"alpha_qe"`` /
    ``"superglobal"``: the shortlist baselines. :func:`rerank_joint` re-ranks a batch jointly
@@ -132,6 +135,13 @@ class QueryConfig:
     yaw_tta: int = 1
     """Heading test-time augmentation: 1..:data:`MAX_YAW_TTA` rotations of the query embedded, each tile scored by
     the one closest to it (:func:`embed_query`, :func:`search`; 1 = off)."""
+    visibility_coverage: float = 0.4
+    """A query whose points fill fewer than this fraction of the polar sectors has its first ``visibility_top``
+    rows scored on the sectors it saw (:func:`rescore_visible`, :mod:`model.visibility`; 0..1, 0 = never). 0.4:
+    the default model's validation cities (data_plan.md, tenth use)."""
+    visibility_top: int = 20
+    """Rows re-ordered by :func:`rescore_visible` (1..``shortlist``; 20: as good on validation as the whole
+    shortlist of 100 at a fifth of the cost)."""
 
     @property
     def n_short(self) -> int:
@@ -208,6 +218,11 @@ class QueryDatabase(Protocol):
         None when the database holds no such raster."""
         ...
 
+    def occupancy(self, rows: np.ndarray) -> np.ndarray | None:
+        """``(L, C, rings, sectors)`` bool: the polar occupancy of the rows' tiles on the grid of the network that
+        embedded them (:mod:`model.visibility`), or None when the database holds none."""
+        ...
+
 
 @runtime_checkable
 class DenseDatabase(Protocol):
@@ -236,15 +251,19 @@ class InMemoryDatabase:
     are those of its own normalisation). centers: ``(M, 2)`` metres (None: unknown, zeros). graph: the
     ER database graph or None. lonlat_to_xy: maps (lon, lat) to the centres' frame for a geo prior
     (None: priors are refused). ndsm: a :data:`model.registration.ReadWindow` of the nDSM in the centres'
-    frame (e.g. :func:`model.registration.array_reader`; None: no rasters, no verification).
+    frame (e.g. :func:`model.registration.array_reader`; None: no rasters, no verification). occupancy: ``(M, C,
+    rings, sectors)`` bool, the tiles' polar occupancy (``Embedder.occupancy``; None: no partial-view re-scoring).
     """
 
     def __init__(self, descriptors: np.ndarray, centers: np.ndarray | None = None, graph: Any = None, *,
                  tile_size: float = TILE_SIZE_M, default_k: int = DEFAULT_K,
                  lonlat_to_xy: Callable[[float, float], tuple[float, float]] | None = None,
-                 ndsm: ReadWindow | None = None) -> None:
+                 ndsm: ReadWindow | None = None, occupancy: np.ndarray | None = None) -> None:
         self.descriptors = np.asarray(descriptors, np.float32)
         m = len(self.descriptors)
+        if occupancy is not None and len(occupancy) != m:
+            raise ValueError(f"occupancy of {len(occupancy)} tiles for {m} descriptors")
+        self._occupancy = occupancy
         self._xy = np.zeros((m, 2)) if centers is None else np.asarray(centers, np.float64).reshape(m, 2)
         self.graph = graph
         self.tile_size = float(tile_size)
@@ -287,6 +306,9 @@ class InMemoryDatabase:
 
     def raster_window(self, bounds: tuple[float, float, float, float], res: float, band: str) -> MapWindow | None:
         return self._ndsm(bounds, res) if self._ndsm is not None and band == "ndsm" else None
+
+    def occupancy(self, rows: np.ndarray) -> np.ndarray | None:
+        return None if self._occupancy is None else np.asarray(self._occupancy[np.asarray(rows, np.int64)], bool)
 
 
 def top_rows(scores: np.ndarray, n: int) -> np.ndarray:
@@ -362,7 +384,8 @@ class Query:
 @dataclass
 class Candidates:
     """A query's shortlist: ``rows (L,)`` int64 in the search's order (initial rank = index + 1),
-    ``cosine (L,)`` float32 ascending, ``distance (L,)`` float32 after re-ranking (smaller is better),
+    ``cosine (L,)`` float32 ascending (but for the first rows of a partial view, :func:`rescore_visible`),
+    ``distance (L,)`` float32 after re-ranking (smaller is better),
     ``area_ratio``: the out-of-area density ratio (None without a graph), ``sims``: ``(M,)`` cosine
     similarities to every row when the database scored them all (dense), else None; ``rotation``: the query's
     rotation kept (r of 2πr/R, :func:`search`; 0 without rotations); ``verification``: what the verify stage
@@ -617,6 +640,34 @@ def _candidates(db: QueryDatabase, dist: np.ndarray, rows: np.ndarray, sims: np.
     return Candidates(rows=rows, cosine=cos, distance=cos.copy(), area_ratio=ratio, sims=sims, rotation=rotation)
 
 
+def rescore_visible(db: QueryDatabase, embedder: Any, query: Query, turns: np.ndarray, cand: Candidates,
+                    config: QueryConfig) -> Candidates:
+    """Stage 3b, partial views: when ``query.points`` fill fewer than ``config.visibility_coverage`` of the polar
+    sectors, the first ``config.visibility_top`` rows of the shortlist are scored on the sectors the query saw
+    (:func:`model.visibility.masked_similarities` with the query's rotations ``turns (R, C)``) and re-ordered by
+    that score, best first (ties by row). They keep their own ``cosine`` and, in the new order, the ascending
+    distances the search gave those ranks, so the estimate's confidence reads the same scale. The rotation kept for
+    the re-rankers stays the search's. Nothing changes without several rotations, an embedder that reads the polar
+    occupancy, or the rows' occupancy in the database. In place; returned."""
+    from model.visibility import masked_similarities, visible_sectors
+
+    grid = getattr(embedder, "grid", None)
+    if grid is None or len(turns) < 2 or len(cand.rows) == 0 or query.points is None:
+        return cand
+    seen = visible_sectors(query.points, grid[1])
+    if seen.mean() >= config.visibility_coverage:
+        return cand
+    n = min(int(config.visibility_top), len(cand.rows))
+    occupancy = db.occupancy(cand.rows[:n])
+    if occupancy is None or occupancy.shape[1:] != (len(grid[2]), grid[0], grid[1]):
+        return cand
+    sims = masked_similarities(embedder, occupancy, turns, db.normalised[cand.rows[:n]], seen)
+    new = np.lexsort((cand.rows[:n], -sims))
+    cand.distance[:n] = np.sort(cand.distance[:n])
+    cand.rows[:n], cand.cosine[:n] = cand.rows[:n][new], cand.cosine[:n][new]
+    return cand
+
+
 def _alpha_qe(shortlist_desc: np.ndarray, query: np.ndarray) -> np.ndarray:
     """alpha-QE (model.rerank.baselines.alpha_qe, its default k and alpha) over the shortlist rows."""
     from model.rerank.baselines import alpha_qe
@@ -817,6 +868,10 @@ class Pipeline:
             raise LocalizeParameterError(f"verify_top must be between 1 and {MAX_VERIFY_TOP}, got {cfg.verify_top}")
         if not 1 <= int(cfg.yaw_tta) <= MAX_YAW_TTA:
             raise LocalizeParameterError(f"yaw_tta must be between 1 and {MAX_YAW_TTA}, got {cfg.yaw_tta}")
+        if not 0.0 <= float(cfg.visibility_coverage) <= 1.0:
+            raise LocalizeParameterError(f"visibility_coverage must be between 0 and 1, got {cfg.visibility_coverage}")
+        if int(cfg.visibility_top) < 1:
+            raise LocalizeParameterError(f"visibility_top must be at least 1, got {cfg.visibility_top}")
         if cfg.rerank not in self.available_rerankers():
             raise LocalizeParameterError(f"rerank {cfg.rerank!r} is not available for this store; "
                                          f"available: {', '.join(self.available_rerankers())}")
@@ -846,10 +901,15 @@ class Pipeline:
         timing = {} if timing is None else timing
         t0 = time.perf_counter()
         cands = search(self.db, desc, config.n_short, rows_allowed, density_k=self.calibration.density_k)
+        timing["search"] = _ms(t0)
+        if queries is not None and np.ndim(desc) == 3 and config.visibility_coverage > 0 and config.rerank == RERANK_NONE:
+            t0 = time.perf_counter()
+            for q, turns, c in zip(queries, desc, cands, strict=True):
+                rescore_visible(self.db, self.embedder, q, turns, c, config)
+            timing["visibility"] = _ms(t0)
         desc = kept_descriptors(np.asarray(desc, np.float32), cands)
         for q, d in zip(queries or [], desc, strict=False):
             q.descriptor = d
-        timing["search"] = _ms(t0)
         t0 = time.perf_counter()
         if joint and config.rerank == RERANK_ER and any(len(c.rows) for c in cands):
             rerank_joint(self.db, cands, desc, int(config.er_k or 1))

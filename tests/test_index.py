@@ -47,6 +47,23 @@ class ToyEmbedder:
         return out
 
 
+class PolarToyEmbedder(ToyEmbedder):
+    """The stand-in with a polar occupancy grid (8 rings, 16 sectors, 2 heights), as a polar network has: the
+    store then keeps each tile's occupancy."""
+
+    name = "toy-histogram-polar"
+    model_hash = "0" * 63 + "2"
+    grid = (8, 16, (1.0, 3.0))
+
+    def occupancy(self, points: np.ndarray) -> np.ndarray:
+        import torch
+
+        from model.network.polar import PolarConfig, polar_occupancy
+
+        cfg = PolarConfig(rings=8, sectors=16, heights_m=(1.0, 3.0))
+        return polar_occupancy(torch.from_numpy(np.asarray(points, np.float32)), cfg).numpy().astype(bool)
+
+
 def crash_after(n: int) -> Callable[[int], None]:
     """An ``on_shard`` hook for ``run_index`` that ends the process with status 137 right after its ``n``-th shard
     (as a ``kill -9`` would, with no clean-up)."""
@@ -150,27 +167,33 @@ def test_resume_after_kill(tmp_path: Path, city: Path) -> None:
 
 
 def test_append_equals_scratch(tmp_path: Path, city: Path) -> None:
+    """With an embedder that reads a polar grid, so the old tiles' occupancy is carried over too."""
     ab = [str(city / "a.laz"), str(city / "b.laz")]
     out = tmp_path / "store"
-    run_index(_cfg(ab, out), embedder=ToyEmbedder())
-    summary = run_index(_cfg([str(city)], out, append=True), embedder=ToyEmbedder())  # a directory: c.laz is new
+    run_index(_cfg(ab, out), embedder=PolarToyEmbedder())
+    with Store.open(out) as s:
+        assert s.occupancy is not None and len(s.occupancy) == len(s) and s.occupancy.grid == PolarToyEmbedder.grid
+        assert s.manifest["occupancy"]["bytes_per_tile"] == 2 * 8 * 16 // 8
+        assert s.occupancy.unpacked(np.arange(len(s))).any(axis=(1, 2, 3)).all()  # every tile stands above 1 m
+    assert verify_store(out).ok
+    summary = run_index(_cfg([str(city)], out, append=True), embedder=PolarToyEmbedder())  # c.laz is new
     # Rows n = 0..57 m (4 rows × 16) are untouched by c.laz (footprints end ≤ N0+107 < N0+120 - 1 m).
     assert summary.kept == 64 and summary.tiles == 16 * 11 and summary.embedded == 16 * 11 - 64
     assert (tmp_path / "store.prev").is_dir()
     scratch = tmp_path / "scratch"
-    run_index(_cfg([str(city)], scratch), embedder=ToyEmbedder())
+    run_index(_cfg([str(city)], scratch), embedder=PolarToyEmbedder())
     _same_store(scratch, out)
     with pytest.raises(IndexJobError, match="already in the store"):
-        run_index(_cfg([str(city / "c.laz")], out, append=True), embedder=ToyEmbedder())
+        run_index(_cfg([str(city / "c.laz")], out, append=True), embedder=PolarToyEmbedder())
     with pytest.raises(IndexJobError, match="--min-points 99 differs"):
         run_index(_cfg([str(city / "c.laz")], tmp_path / "store.prev", append=True, min_points=99),
-                  embedder=ToyEmbedder())
+                  embedder=PolarToyEmbedder())
     # A crash between the two renames of the swap: --append --resume finishes it.
     import shutil
 
     shutil.copytree(out, tmp_path / "store.partial" / "store")
     shutil.rmtree(out)
-    summary = run_index(_cfg([str(city)], out, append=True, resume=True), embedder=ToyEmbedder())
+    summary = run_index(_cfg([str(city)], out, append=True, resume=True), embedder=PolarToyEmbedder())
     assert summary.tiles == 176 and not (tmp_path / "store.partial").exists()
     _same_store(scratch, out)
 
@@ -467,8 +490,28 @@ def test_shards_roundtrip_and_torn_writes(tmp_path: Path) -> None:
     back = Shards.scan(tmp_path)
     assert calls == [1, 2] and (back.count, back.consumed, back.embedded) == (2, 9, 1)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["000000.json", "000000.npz", "000001.json", "000001.npz"]
-    desc, recs, skipped = back.read()
-    assert desc.shape == (1, 16) and recs == [rec] and skipped == {"sparse": 2}
+    desc, occupancy, recs, skipped = back.read()
+    assert desc.shape == (1, 16) and occupancy is None and recs == [rec] and skipped == {"sparse": 2}
+
+
+def test_shards_keep_the_occupancy(tmp_path: Path) -> None:
+    """A shard written with its tiles' occupancy reads back with it; one shard without makes the whole None."""
+    from indexer.index_pipeline import Shards
+    from indexer.store import TileRecord
+    from model.visibility import PackedOccupancy
+
+    recs = [TileRecord(tile_id=f"t{i}", faiss_id=i, easting=1.0, northing=2.0, footprint_utm=(0, 0, 3, 4), n_points=9,
+                       n_nonground=4) for i in range(3)]
+    bits = np.random.default_rng(0).integers(0, 256, (3, 32), dtype=np.uint8)
+    grid = PolarToyEmbedder.grid
+    s = Shards(tmp_path)
+    s.write(np.ones((2, 16), np.float32), recs[:2], [], 2, PackedOccupancy(bits[:2], grid))
+    s.write(np.zeros((0, 16), np.float32), [], ["sparse"], 3, None)  # no tiles: says nothing about occupancy
+    s.write(np.ones((1, 16), np.float32), recs[2:], [], 4, PackedOccupancy(bits[2:], grid))
+    _, occupancy, _, _ = Shards.scan(tmp_path).read()
+    assert occupancy is not None and occupancy.grid == grid and np.array_equal(occupancy.bits, bits)
+    s.write(np.ones((1, 16), np.float32), recs[:1], [], 5, None)
+    assert Shards.scan(tmp_path).read()[1] is None
 
 
 # ------------------------------------------------------------------------------------------- Ray engine
@@ -496,6 +539,9 @@ def test_ray_engine_equals_local_and_resumes(tmp_path: Path, city: Path, ray_clu
     run_index(_cfg(inputs, tmp_path / "local", strip_width=95), embedder=ToyEmbedder())
     run_index(_cfg(inputs, tmp_path / "ray", strip_width=95, engine="ray"), embedder=ToyEmbedder())
     _same_store(tmp_path / "local", tmp_path / "ray")
+    run_index(_cfg(inputs, tmp_path / "local-polar", strip_width=95), embedder=PolarToyEmbedder())
+    run_index(_cfg(inputs, tmp_path / "ray-polar", strip_width=95, engine="ray"), embedder=PolarToyEmbedder())
+    _same_store(tmp_path / "local-polar", tmp_path / "ray-polar")  # the occupancy too
 
     def stop(n: int) -> None:
         if n >= 3:

@@ -328,3 +328,62 @@ def test_indexed_with_compares_the_weights_hash(tmp_path: Path) -> None:
     assert st.indexed_with(path, weights)
     weights.write_bytes(b"other weights")
     assert not st.indexed_with(path, weights)
+
+
+def test_occupancy_round_trip_verify_and_shards(tmp_path: Path) -> None:
+    """Tiles' packed polar occupancy: written in FAISS-id order with the rows (records given shuffled), read back
+    by row, counted by ``verify``; a truncated file is refused; a split keeps each shard's rows and a catalog reads
+    them by global row; a store built without occupancy has none and no manifest key."""
+    from indexer.catalog import Catalog, split_store
+    from indexer.localizer import StoreDatabase
+    from model.visibility import PackedOccupancy
+
+    recs = _records(6, 5)
+    desc = _desc(len(recs))
+    occ = np.random.default_rng(3).random((len(recs), 2, 8, 16)) < 0.2
+    packed = PackedOccupancy.of(_Grid(occ), np.zeros((len(recs), 1, 3)))
+    perm = np.random.default_rng(1).permutation(len(recs))
+    path = _build(tmp_path / "store", [recs[k] for k in perm], desc[perm], occupancy=packed.take(perm))
+    m = json.loads((path / st.MANIFEST).read_text())
+    assert m["occupancy"] == {"file": "occupancy.npy", "rings": 8, "sectors": 16, "heights_m": [1.0, 5.0],
+                              "bytes_per_tile": 32}
+    with st.Store.open(path) as s:
+        assert s.occupancy is not None and s.occupancy.grid == (8, 16, (1.0, 5.0))
+        rows = {t.tile_id: t.row for t in s.tiles_by_rows(range(len(s)))}
+        got = s.occupancy.unpacked(np.array([rows[r.tile_id] for r in recs]))
+        np.testing.assert_array_equal(got, occ)
+        np.testing.assert_array_equal(StoreDatabase(s).occupancy(np.array([rows[r.tile_id] for r in recs])), occ)
+    rep = st.verify_store(path)
+    assert rep.ok and any("occupancy.npy: grid (2, 8, 16)" in line for line in rep.lines), rep.lines
+    cut = split_store(path, tmp_path / "cat", block_m=60.0, origin=(recs[0].easting - 10, recs[0].northing - 10))
+    with Catalog.open(cut) as cat:
+        assert len(cat.stores) > 1 and cat.occupancy is not None
+        rows = {t.tile_id: t.row for t in cat.tiles_by_rows(range(len(cat)))}
+        got = cat.occupancy.unpacked(np.array([rows[r.tile_id] for r in recs]))
+        np.testing.assert_array_equal(got, occ)
+    bad = tmp_path / "bad"
+    shutil.copytree(path, bad)
+    np.save(bad / st.OCCUPANCY, np.load(bad / st.OCCUPANCY)[:-1])
+    manifest = json.loads((bad / st.MANIFEST).read_text())
+    manifest["files"][st.OCCUPANCY]["size"] = (bad / st.OCCUPANCY).stat().st_size
+    (bad / st.MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(st.StoreError, match="occupancy.npy uint8 .* does not match the manifest"):
+        st.Store.open(bad)
+    assert not st.verify_store(bad).ok
+    plain = _build(tmp_path / "plain", recs, desc)
+    assert "occupancy" not in json.loads((plain / st.MANIFEST).read_text())
+    with st.Store.open(plain) as s:
+        assert s.occupancy is None and not (plain / st.OCCUPANCY).exists()
+        assert StoreDatabase(s).occupancy(np.arange(3)) is None
+
+
+class _Grid:
+    """An embedder stand-in whose occupancy is a given array (one row per cloud asked for)."""
+
+    grid = (8, 16, (1.0, 5.0))
+
+    def __init__(self, occupancy: np.ndarray) -> None:
+        self._occ = occupancy
+
+    def occupancy(self, points: np.ndarray) -> np.ndarray:
+        return self._occ[: len(points)]

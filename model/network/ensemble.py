@@ -55,15 +55,20 @@ class EnsembleNetwork(nn.Module):
         self._stacks: dict[tuple[int, ...], PolarStack] = {}
         self._stacks_version: tuple = ()
 
-    def _member_parts(self, inputs: list[torch.Tensor], turns: list[int] | None = None) -> list[torch.Tensor]:
+    def _member_parts(self, inputs: list[torch.Tensor], turns: list[int] | None = None,
+                      given: torch.Tensor | None = None) -> list[torch.Tensor]:
         """Each member's L2-normalised descriptors of its own input ``(K, N, 3)`` (``inputs[i]`` for member ``i``):
         ``(K, D)``, or ``(K, turns[i], D)`` where ``turns[i] > 1`` (:meth:`PolarNetwork.embed_turns`). Polar members
         on the same grid given the same tensor share one occupancy (the same values as each computing its own); at
-        small batches without gradients those with the same layers run as one :class:`PolarStack`."""
+        small batches without gradients those with the same layers run as one :class:`PolarStack`. ``given``: the
+        ``(K, C, rings, sectors)`` occupancy of every member instead of one computed from the inputs (then
+        ``inputs`` only key the stacks)."""
         turns = turns or [1] * len(self.members)
         occupancy: dict[tuple[int, tuple[int, int, tuple[float, ...]]], torch.Tensor] = {}
 
         def occupancy_of(i: int) -> torch.Tensor:
+            if given is not None:
+                return given
             key = (id(inputs[i]), self.members[i].cfg.grid)
             if key not in occupancy:
                 occupancy[key] = polar_occupancy(inputs[i], self.members[i].cfg)
@@ -103,6 +108,23 @@ class EnsembleNetwork(nn.Module):
                 stack = stacks[idx] = PolarStack([self.members[i] for i in idx])
             out.append((idx, stack))
         return out
+
+    @property
+    def grid(self) -> tuple[int, int, tuple[float, ...]] | None:
+        """The polar grid (:attr:`PolarConfig.grid`) every member reads, or None when a member is not polar or
+        the members' grids differ."""
+        grids = {m.cfg.grid if isinstance(m, PolarNetwork) else None for m in self.members}
+        return grids.pop() if len(grids) == 1 else None
+
+    def embed_occupancy(self, occupancy: torch.Tensor) -> torch.Tensor:
+        """``(B, C, rings, sectors)`` occupancy on :attr:`grid` -> ``(B, descriptor_dim)``: :meth:`forward` of points
+        with that occupancy (each member's :meth:`PolarNetwork.embed_occupancy`), e.g. of a submap with some sectors
+        emptied."""
+        if self.grid is None:
+            raise ValueError("embed_occupancy needs every member polar on one grid")
+        parts = self._member_parts([occupancy] * len(self.members), given=occupancy)
+        x = torch.cat(parts, dim=1) / math.sqrt(len(parts))
+        return F.normalize(x @ self.projection.to(x.dtype).T, dim=1)
 
     def concatenated(self, points: torch.Tensor) -> torch.Tensor:
         """``(B, N, 3)`` in ``[-1, 1]`` -> ``(B, n * D)``: the members' descriptors side by side, divided by ``sqrt(n)``."""
