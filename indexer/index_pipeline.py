@@ -427,7 +427,12 @@ def merge_tiles(plan: IndexPlan, shards: Shards
         kept = len(keep)
     dim = plan.model.dim or (all_desc[0].shape[1] if all_desc else 1)
     desc = np.concatenate(all_desc) if all_desc else np.zeros((0, dim), dtype=np.float32)
-    return desc, PackedOccupancy.joined(occs), recs, skipped, kept
+    occupancy = PackedOccupancy.joined(occs)
+    if occupancy is None and any(o is not None for o in occs):
+        print(f"agloc index: {plan.out} holds no tile occupancy (indexed before stores kept it), so the grown store has"
+              " none either and scans that saw part of the circle keep their cosine order; index it again from"
+              " scratch to keep it", file=sys.stderr)
+    return desc, occupancy, recs, skipped, kept
 
 
 def build_and_swap(plan: IndexPlan, desc: np.ndarray, occupancy: PackedOccupancy | None, recs: list[Any],

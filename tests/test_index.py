@@ -198,6 +198,22 @@ def test_append_equals_scratch(tmp_path: Path, city: Path) -> None:
     _same_store(scratch, out)
 
 
+def test_append_to_a_store_without_occupancy(tmp_path: Path, city: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A store indexed before stores kept the tiles' occupancy grows without it, and says so."""
+    out = tmp_path / "store"
+    run_index(_cfg([str(city / "a.laz"), str(city / "b.laz")], out), embedder=PolarToyEmbedder())
+    manifest = json.loads((out / MANIFEST).read_text())
+    del manifest["occupancy"], manifest["files"]["occupancy.npy"]
+    (out / "occupancy.npy").unlink()
+    (out / MANIFEST).write_text(json.dumps(manifest))
+    capsys.readouterr()
+    run_index(_cfg([str(city)], out, append=True), embedder=PolarToyEmbedder())
+    assert "holds no tile occupancy" in capsys.readouterr().err
+    with Store.open(out) as s:
+        assert s.occupancy is None and len(s) == 176
+    assert verify_store(out).ok
+
+
 def test_out_url_builds_locally_then_pushes_and_append_pulls_first(tmp_path: Path, city: Path, s3_url: str) -> None:
     """``--out s3://...``: the store is built in the work directory and pushed; a second plain build to the URL is
     refused as for a local store; ``--append`` from another machine's empty work directory pulls the store first,
