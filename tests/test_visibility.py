@@ -100,9 +100,10 @@ def test_an_embedder_without_a_polar_grid_has_no_occupancy() -> None:
 
 class FlatEmbedder:
     """A stand-in that reads a polar grid of 2 rings x 16 sectors, one height: the descriptor is the occupancy
-    itself, flattened and L2-normalised, so cosines count shared cells."""
+    itself, flattened and L2-normalised, so cosines count shared cells (and turn with the heading)."""
 
     grid = (2, 16, (1.0,))
+    query_rotations = 4
 
     def embed_occupancy(self, occupancy: np.ndarray) -> np.ndarray:
         x = np.asarray(occupancy, np.float32).reshape(len(occupancy), -1)
@@ -149,6 +150,12 @@ def test_a_partial_view_is_scored_on_what_it_saw() -> None:
     assert _run(db, points, turns, visibility_top=1)[0] == [0, 1, 2]  # only the first row: nothing to re-order
     full = _sector_points(list(range(16)), 16)
     assert _run(db, full, turns)[0] == [0, 1, 2]  # a full view keeps its cosine order
+    assert _run(db, points, turns[:, :3])[0] == [0, 1, 2]  # 3 rotations do not turn 16 sectors by whole sectors
+    invariant = FlatEmbedder()
+    invariant.query_rotations = 1  # a heading-invariant network's rotations say nothing of how a tile lies
+    pipe = Pipeline(db, invariant, config=QueryConfig(top_k=3, shortlist=3, rerank=RERANK_NONE, verify=False))
+    [(cand, _)] = pipe.locate(turns, pipe.resolve(), queries=[Query(xyz=points, points=points)])
+    assert cand.rows[cand.order()].tolist() == [0, 1, 2]
     with pytest.raises(LocalizeParameterError, match="visibility_coverage"):
         Pipeline(db, FlatEmbedder()).resolve(visibility_coverage=1.5)
     with pytest.raises(LocalizeParameterError, match="visibility_top"):
