@@ -66,7 +66,7 @@ from indexer.index_plan import (
 from indexer.index_stream import PreparedTile, TileStream, peak_rss_mib, run_in_child
 from indexer.io import gps_to_utc
 from model.files import atomic_bytes
-from model.visibility import PackedOccupancy
+from model.visibility import PackedOccupancy, scores_partial_views
 
 __all__ = [
     "GROUND_CHOICES", "JOB_FORMAT", "EmbedderLike", "IndexConfig", "IndexJobError", "IndexSummary", "SourceFile",
@@ -273,10 +273,10 @@ def tile_record(t: PreparedTile, half: float) -> Any:
 def embed_batch(batch: list[PreparedTile], embedder: EmbedderLike, half: float, dim: int
                 ) -> tuple[np.ndarray, PackedOccupancy | None, list[Any], list[str]]:
     """One batch → (descriptors (B', C) float32 of its tiles with points, their packed polar occupancy when the
-    embedder reads one (else None), their records, the skip reasons); tiles that come with their descriptor (and
-    occupancy: embedded by the engine) are not embedded again."""
+    embedder can score partial views (``model.visibility.scores_partial_views``; else None), their records, the skip
+    reasons); tiles that come with their descriptor (and occupancy: embedded by the engine) are not embedded again."""
     ok = [t for t in batch if t.points is not None or t.descriptor is not None]
-    grid = getattr(embedder, "grid", None)
+    grid = embedder.grid if scores_partial_views(embedder) else None  # type: ignore[attr-defined]
     occ = None
     if ok and all(t.descriptor is not None for t in ok):
         d = np.stack([t.descriptor for t in ok]).astype(np.float32)  # type: ignore[misc]

@@ -37,7 +37,7 @@ import numpy as np
 
 from indexer.index_plan import IndexJobError, IndexPlan
 from indexer.index_stream import PreparedTile, Strip, StripJob, StripReport, plan_strips, prepare_strip
-from model.visibility import PackedOccupancy, packed_bytes
+from model.visibility import PackedOccupancy, packed_bytes, scores_partial_views
 
 TILE, SKIP, REPORT = 0, 1, 2
 """Row kinds of the pipeline."""
@@ -90,11 +90,11 @@ class EmbedActor:
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """(B,) rows with ``points`` (B, N, 3) → the same rows with ``descriptor`` (B, C) and without ``points``; with
-        ``occupancy`` (B, K) uint8 too when the embedder reads the polar occupancy (zeros for rows that are not
+        ``occupancy`` (B, K) uint8 too when the embedder can score partial views (zeros for rows that are not
         tiles)."""
         tiles = np.flatnonzero(batch["kind"] == TILE)
         desc = np.zeros((len(batch["kind"]), self.dim), np.float32)
-        grid = getattr(self.embedder, "grid", None)
+        grid = self.embedder.grid if scores_partial_views(self.embedder) else None
         occ = None if grid is None else np.zeros((len(batch["kind"]), packed_bytes(grid)), np.uint8)
         if len(tiles):
             pts = np.asarray(batch["points"][tiles], np.float32)

@@ -16,8 +16,8 @@ Layout of a store directory (``FORMAT_VERSION`` 2)::
                            first search; re-ranking always uses ``descriptors.npy``.
       occupancy.npy        (M, K) uint8, each row's polar occupancy on the grid of the network that embedded it,
                            bit-packed (``model.visibility.pack``); ``manifest["occupancy"]`` holds the grid and K.
-                           Only for a store indexed by a network that reads the polar occupancy (the partial-view
-                           stage of ``model.visibility``); absent, and no ``occupancy`` key, otherwise
+                           Only for a store indexed by a network that can score partial views (the stage of
+                           ``model.visibility``: the default model); absent, and no ``occupancy`` key, otherwise
       tiles.sqlite         table ``tiles`` (one row per tile, ``row`` = descriptor row) and two R*Trees on the
                            tile footprints: ``tiles_utm_rtree`` (metres, the store's UTM zone) and
                            ``tiles_wgs84_rtree`` (degrees); the R*Tree ``id`` is the row.
@@ -1150,8 +1150,7 @@ def _verify_occupancy(root: Path, info: StoreManifest, got: dict[str, int | None
     if info.occupancy is None:
         return
     try:
-        occ = _open_occupancy(root, info)
-        got["occupancy.npy rows"] = len(occ) if occ is not None else None
+        got["occupancy.npy rows"] = len(_open_occupancy(root, info) or [])
         check(True, f"{info.occupancy.file}: grid {info.occupancy.shape}, {info.occupancy.bytes_per_tile} bytes per tile")
     except StoreError as exc:
         check(False, str(exc))

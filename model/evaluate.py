@@ -569,10 +569,12 @@ def _database_descriptors(embedder: Any, data: EvalSetData, cache: dict[Any, Any
 def _partial_views(embedder: Any, data: EvalSetData, rotate: bool, seed: int, cache: dict[Any, Any]
                    ) -> PartialViews | None:
     """The set's :class:`PartialViews` (the database's occupancy cached per grid and set), None for an embedder
-    that reads no polar occupancy."""
-    grid = getattr(embedder, "grid", None)
-    if grid is None:
+    that cannot score them (:func:`model.visibility.scores_partial_views`)."""
+    from model.visibility import scores_partial_views
+
+    if not scores_partial_views(embedder):
         return None
+    grid = embedder.grid
     key = ("occupancy", grid, data.key)
     if key not in cache:
         parts = [embedder.occupancy(data.database[i : i + 256]) for i in range(0, len(data.database), 256)]

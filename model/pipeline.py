@@ -647,15 +647,15 @@ def rescore_visible(db: QueryDatabase, embedder: Any, query: Query, turns: np.nd
     (:func:`model.visibility.masked_similarities` with the query's rotations ``turns (R, C)``) and re-ordered by
     that score, best first (ties by row). They keep their own ``cosine`` and, in the new order, the ascending
     distances the search gave those ranks, so the estimate's confidence reads the same scale. The rotation kept for
-    the re-rankers stays the search's. Nothing changes without an embedder that reads the polar occupancy and is
-    not heading invariant (``query_rotations`` > 1: its rotations say how each row lies relative to the query),
-    rotations by whole sectors, or the rows' occupancy in the database. In place; returned."""
-    from model.visibility import masked_similarities, visible_sectors
+    the re-rankers stays the search's. Nothing changes without an embedder that can score partial views
+    (:func:`model.visibility.scores_partial_views`), rotations by whole sectors, or the rows' occupancy in the
+    database. In place; returned."""
+    from model.visibility import masked_similarities, scores_partial_views, visible_sectors
 
-    grid = getattr(embedder, "grid", None)
-    if grid is None or int(getattr(embedder, "query_rotations", 1)) < 2 or len(turns) < 2 or grid[1] % len(turns):
+    if not scores_partial_views(embedder) or len(cand.rows) == 0 or query.points is None:
         return cand
-    if len(cand.rows) == 0 or query.points is None:
+    grid = embedder.grid
+    if len(turns) < 2 or grid[1] % len(turns):
         return cand
     seen = visible_sectors(query.points, grid[1])
     if seen.mean() >= config.visibility_coverage:

@@ -27,6 +27,12 @@ VISIBILITY_DILATE = 1
 known to a sixteenth of a turn)."""
 
 
+def scores_partial_views(embedder: Any) -> bool:
+    """Whether ``embedder`` can score partial views: it reads the polar occupancy (``grid``) and is not heading
+    invariant (``query_rotations`` > 1), so its rotations say how each tile lies relative to the query."""
+    return getattr(embedder, "grid", None) is not None and int(getattr(embedder, "query_rotations", 1)) > 1
+
+
 def sector_of(points: np.ndarray, n_sectors: int) -> np.ndarray:
     """``(N, 3)`` -> ``(N,)`` int64: the sector of each point, counter-clockwise from +x, as
     :func:`model.network.polar.polar_occupancy` bins it."""

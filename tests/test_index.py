@@ -48,12 +48,13 @@ class ToyEmbedder:
 
 
 class PolarToyEmbedder(ToyEmbedder):
-    """The stand-in with a polar occupancy grid (8 rings, 16 sectors, 2 heights), as a polar network has: the
-    store then keeps each tile's occupancy."""
+    """The stand-in with a polar occupancy grid (8 rings, 16 sectors, 2 heights) and test-time rotations, as a
+    polar network that keeps its sectors has: the store then keeps each tile's occupancy."""
 
     name = "toy-histogram-polar"
     model_hash = "0" * 63 + "2"
     grid = (8, 16, (1.0, 3.0))
+    query_rotations = 16
 
     def occupancy(self, points: np.ndarray) -> np.ndarray:
         import torch

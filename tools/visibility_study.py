@@ -3,8 +3,9 @@
 Runs the pipeline's single-query path as ``agloc eval`` does (unknown heading: the eval's seeded yaws; the model's
 own rotations; no re-ranker) over an in-memory evaluation set with its tiles' occupancy, once per
 ``visibility_coverage`` x ``visibility_top`` (:class:`model.pipeline.QueryConfig`), and prints AR@1, AR@5 and AR@20
-of each, the number of partial views and the seconds the stage took. How the default threshold and row count
-were chosen on the validation cities (data_plan.md, tenth use):
+of each, the number of partial views and the seconds the stage took. The default threshold and row count were
+chosen on the validation cities (data_plan.md, tenth use) with an earlier form of this study that masked the
+tiles' points rather than their occupancy (the same figures where both were run), e.g.:
 
     .venv/bin/python tools/visibility_study.py polar_ensemble_oriented data/ds-va02 0 --coverage 0.3,0.4,0.5 --top 20,100
 """
