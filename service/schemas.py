@@ -124,9 +124,10 @@ class LocalizeResponse(BaseModel):
     query: QueryOut
     timing_ms: dict[str, float] = Field(
         ...,
-        description="per stage (ms): parse, preprocess, embed, search, rerank, estimate, total (= parse + the"
-        " localisation stages; the upload's transfer is not included). In a batch, shared stages are split evenly"
-        " and batch_total is the whole batch's time",
+        description="per stage (ms): parse, preprocess, embed, search, visibility (under rerank=none: a scan that saw"
+        " only part of the circle), rerank, estimate, verify, total (= parse + the localisation"
+        " stages; the upload's transfer is not included). In a batch, shared stages are split evenly and"
+        " batch_total is the whole batch's time",
     )
     rerank: str
     k: int | None = Field(None, description="ER's k used, the Expanded Reciprocal neighbourhood size (er_k)")
