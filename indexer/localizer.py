@@ -168,18 +168,20 @@ class Localizer:
 
     store: an :class:`indexer.store.Store` (wrapped in :class:`StoreDatabase`). embedder: ``embed((B, 4096, 3)
     float32) -> (B, C)``. calibration: defaults to :meth:`model.estimate.Calibration.resolve`. shortlist:
-    rows re-ranked per query (at least ``top_k``). ``pipeline`` is the :class:`model.pipeline.Pipeline`
+    rows re-ranked per query (at least ``top_k``). visibility_coverage: below it a scan is a partial view
+    (:attr:`model.pipeline.QueryConfig.visibility_coverage`). ``pipeline`` is the :class:`model.pipeline.Pipeline`
     (set ``localizer.pipeline.verify`` to add a verification stage). Thread-safe for concurrent
     :meth:`localize` calls as long as the store and embedder are.
     """
 
     def __init__(self, store: Any, embedder: Any, *, calibration: Calibration | None = None,
-                 shortlist: int = QueryConfig.shortlist) -> None:
+                 shortlist: int = QueryConfig.shortlist,
+                 visibility_coverage: float = QueryConfig.visibility_coverage) -> None:
         self.store = store
         self.embedder = embedder
         self.calibration = calibration or Calibration.resolve(store, embedder)
-        self.pipeline = Pipeline(StoreDatabase(store), embedder, config=QueryConfig(shortlist=int(shortlist)),
-                                 calibration=self.calibration)
+        config = QueryConfig(shortlist=int(shortlist), visibility_coverage=float(visibility_coverage))
+        self.pipeline = Pipeline(StoreDatabase(store), embedder, config=config, calibration=self.calibration)
 
     def available_rerankers(self) -> list[str]:
         """Names accepted by ``rerank=`` for this store (ER needs the store's database graph)."""

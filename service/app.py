@@ -116,7 +116,8 @@ def load_resources(settings: ServiceSettings) -> Resources:
     except ResourceError:
         store.close()
         raise
-    return Resources(store, embedder, Localizer(store, embedder, shortlist=settings.shortlist))
+    return Resources(store, embedder, Localizer(store, embedder, shortlist=settings.shortlist,
+                                                visibility_coverage=settings.visibility_coverage))
 
 
 def local_store(settings: ServiceSettings) -> Path:

@@ -13,6 +13,7 @@
 | model | ``AGLOC_MODEL`` | none = the model the store manifest names |
 | shortlist | ``AGLOC_SHORTLIST`` | 100 (rows re-ranked per query) |
 | yaw_tta | ``AGLOC_YAW_TTA`` | 1 = off (default ``yaw_tta`` of ``/localize``: rotations of the scan embedded, 1..16) |
+| visibility_coverage | ``AGLOC_VISIBILITY_COVERAGE`` | 0.4 (a scan filling fewer of the polar sectors is a partial view, its first matches scored on what it saw; 0 = off) |
 | linger_s | ``AGLOC_LINGER_S`` | 5 (seconds spent discarding the rest of an oversized upload) |
 | parse_memory_mb | ``AGLOC_PARSE_MEMORY_MB`` | 2048 (address-space cap of an upload-decoding process, MiB) |
 | parse_timeout_s | ``AGLOC_PARSE_TIMEOUT_S`` | 20 (wall-clock budget to decode one upload) |
@@ -39,6 +40,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from model.contract import MAX_YAW_TTA
+from model.pipeline import QueryConfig
 
 
 class ServiceSettings(BaseSettings):
@@ -64,6 +66,9 @@ class ServiceSettings(BaseSettings):
     yaw_tta: int = Field(1, ge=1, le=MAX_YAW_TTA, description="default heading test-time augmentation of /localize: rotations"
                          " of the scan embedded, each tile scored by the best (1 = off; at most"
                          " model.pipeline.MAX_YAW_TTA; a model that needs more gets its own)")
+    visibility_coverage: float = Field(QueryConfig.visibility_coverage, ge=0, le=1,
+                                       description="scans filling fewer of the polar sectors are partial views, their"
+                                       " first matches scored on the sectors they saw (model.visibility; 0 = off)")
     linger_s: float = Field(5.0, ge=0, description="max seconds discarding an oversized upload after 413")
     parse_memory_mb: int = Field(2048, ge=256, description="address-space cap of an upload-decoding process, MiB")
     parse_timeout_s: float = Field(20.0, gt=0, le=3600, description="wall-clock seconds to decode one upload")

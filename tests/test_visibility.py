@@ -206,3 +206,28 @@ def test_a_store_re_orders_as_the_in_memory_database(tmp_path: object) -> None:
                 answers.append(cand.rows[cand.order()].tolist())
                 assert ("visibility" in timing) == (coverage > 0)
     assert answers[0] == answers[2] and answers[1] == answers[3] and answers[0] != answers[1]
+
+
+def test_the_service_setting_reaches_the_pipeline(tmp_path: object, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``AGLOC_VISIBILITY_COVERAGE`` (0 = off) is the service's default threshold; out of 0..1 it is refused."""
+    from pathlib import Path
+
+    from pydantic import ValidationError
+    from service_fixtures import build_test_store, make_world
+
+    from service.app import load_resources
+    from service.settings import ServiceSettings
+
+    store = build_test_store(Path(str(tmp_path)) / "store", make_world(120.0, n_buildings=8, seed=3))
+    monkeypatch.setenv("AGLOC_VISIBILITY_COVERAGE", "0")
+    settings = ServiceSettings(store=str(store))
+    assert settings.visibility_coverage == 0.0
+    res = load_resources(settings)
+    try:
+        assert res.localizer.pipeline.config.visibility_coverage == 0.0
+    finally:
+        res.close()
+    monkeypatch.delenv("AGLOC_VISIBILITY_COVERAGE")
+    assert ServiceSettings().visibility_coverage == QueryConfig.visibility_coverage == 0.4
+    with pytest.raises(ValidationError):
+        ServiceSettings(visibility_coverage=1.5)
