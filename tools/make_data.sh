@@ -72,3 +72,7 @@ city tr24 --seed 124 --size 600 --trajectory-km 1.2 --style irregular --scanner 
 # all twenty-four training cities, the same evaluation sets in the same order
 dataset "${PLAN3_DATASET_DIR:-data/ds-plan3}" --train "$CITIES"/tr0? "$CITIES"/tr1? "$CITIES"/tr2[0-4] \
   --test "$CITIES"/va01 "$CITIES"/ho_suburban_os128 "$CITIES"/ho_industrial_livox
+# held-out C (tenth use): suburban + livox, both absent from training, as a second solid-state town; a data set of
+# its own (SLIVOX_DATASET_DIR, default data/ds-slivox; set 0; va01 only fills the data set's training side)
+city ho_suburban_livox --seed 303 --size 700 --trajectory-km 1.2 --style suburban --scanner livox --density 12
+dataset "${SLIVOX_DATASET_DIR:-data/ds-slivox}" --train "$CITIES"/va01 --test "$CITIES"/ho_suburban_livox
