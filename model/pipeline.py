@@ -658,7 +658,7 @@ def rescore_visible(db: QueryDatabase, embedder: Any, query: Query, turns: np.nd
     if len(turns) < 2 or grid[1] % len(turns):
         return cand
     seen = visible_sectors(query.points, grid[1])
-    if seen.mean() >= config.visibility_coverage:
+    if seen.mean() >= config.visibility_coverage or not seen.any():  # nothing inside the disc: nothing to mask by
         return cand
     n = min(int(config.visibility_top), len(cand.rows))
     occupancy = db.occupancy(cand.rows[:n])

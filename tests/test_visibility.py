@@ -150,6 +150,8 @@ def test_a_partial_view_is_scored_on_what_it_saw() -> None:
     assert _run(db, points, turns, visibility_top=1)[0] == [0, 1, 2]  # only the first row: nothing to re-order
     full = _sector_points(list(range(16)), 16)
     assert _run(db, full, turns)[0] == [0, 1, 2]  # a full view keeps its cosine order
+    outside = np.array([[0.9, 0.9, 0.1], [-0.95, 0.8, 0.1]], np.float32)  # corners: no point inside the disc
+    assert _run(db, outside, turns)[0] == [0, 1, 2]
     assert _run(db, points, turns[:, :3])[0] == [0, 1, 2]  # 3 rotations do not turn 16 sectors by whole sectors
     invariant = FlatEmbedder()
     invariant.query_rotations = 1  # a heading-invariant network's rotations say nothing of how a tile lies
