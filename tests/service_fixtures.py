@@ -101,13 +101,15 @@ def build_test_store(out: Path, world: World, embedder: Any | None = None, *, ca
     """Index every tile of ``world`` (its points in EPSG:``epsg``) with the real preprocessing and the real store
     writer, or only those at ``centers`` ((K, 2) metres, grid multiples). ``rasters``: also the DTM/DSM/nDSM
     layer from the world's points (written beside ``out`` first), so the service registers scans to a metric pose
-    and serves map tiles."""
+    and serves map tiles. The tiles' occupancy is written too when the embedder can score partial views (as
+    ``agloc index`` does)."""
     from indexer.crs import utm_zone_label
     from indexer.raster import build_rasters, memory_source
     from indexer.store import ModelInfo, TileRecord, build_store
     from indexer.tiling import faiss_id, grid_index, tile_id
     from model.handcrafted import HandcraftedEmbedder
     from model.preprocess import preprocess_submap
+    from model.visibility import PackedOccupancy, scores_partial_views
 
     embedder = embedder or HandcraftedEmbedder()
     zone = utm_zone_label(epsg)
@@ -123,6 +125,7 @@ def build_test_store(out: Path, world: World, embedder: Any | None = None, *, ca
         ))
         points.append(sub.points)
     desc = embedder.embed(np.stack(points))
+    occupancy = PackedOccupancy.of(embedder, np.stack(points)) if scores_partial_views(embedder) else None
     extra = {"calibration": calibration} if calibration else None
     raster_dir = None
     if rasters:
@@ -130,7 +133,7 @@ def build_test_store(out: Path, world: World, embedder: Any | None = None, *, ca
         build_rasters([memory_source(world.xyz, world.classification)], raster_dir, utm_epsg=epsg)
     return build_store(out, descriptors=desc, tiles=records, model=ModelInfo.from_embedder(embedder), city=CITY,
                        utm_epsg=epsg, tile_size=TILE_SIZE_M, stride=STRIDE_M, min_points=1000, k_max=16, default_k=8,
-                       extra=extra, created_utc="2026-01-01T00:00:00Z", rasters=raster_dir)
+                       extra=extra, created_utc="2026-01-01T00:00:00Z", rasters=raster_dir, occupancy=occupancy)
 
 
 def ply_bytes(xyz: np.ndarray, *, binary: bool = True) -> bytes:

@@ -233,3 +233,49 @@ def test_the_service_setting_reaches_the_pipeline(tmp_path: object, monkeypatch:
     assert ServiceSettings().visibility_coverage == QueryConfig.visibility_coverage == 0.4
     with pytest.raises(ValidationError):
         ServiceSettings(visibility_coverage=1.5)
+
+
+def test_the_service_scores_a_partial_view(tmp_path: object, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Through uvicorn with the default model: a scan cut to a 120° cone (towards most of its buildings) is a partial
+    view, whose matches the stage re-orders (the same scan with ``AGLOC_VISIBILITY_COVERAGE=0`` answers in its cosine
+    order); a whole scan is not."""
+    from pathlib import Path
+
+    import httpx
+    from service_fixtures import (
+        LiveServer,
+        build_test_store,
+        ground_scan,
+        make_world,
+        ply_bytes,
+        tile_centers,
+    )
+
+    from model.contract import DEFAULT_MODEL
+    from service.app import create_app
+    from service.settings import ServiceSettings
+
+    world = make_world(220.0, n_buildings=30, seed=7)
+    store = build_test_store(Path(str(tmp_path)) / "store", world, Embedder.load(DEFAULT_MODEL, device="cpu"))
+    e, n = (float(v) for v in tile_centers(world)[12])
+    scan = ground_scan(world, e, n)
+    azimuth = np.arctan2(scan[:, 1], scan[:, 0])
+    above = np.histogram(azimuth[scan[:, 2] > -1.0], bins=12, range=(-math.pi, math.pi))[0]
+    towards = -math.pi + (np.argmax(above) + 0.5) * math.pi / 6
+    cone = scan[np.abs(np.angle(np.exp(1j * (azimuth - towards)))) < math.radians(60)]
+
+    def answers(coverage: float) -> list[tuple[list[str], dict[str, float]]]:
+        monkeypatch.setenv("AGLOC_VISIBILITY_COVERAGE", str(coverage))
+        app = create_app(ServiceSettings(store=str(store), parse_sandbox=False))
+        out = []
+        with LiveServer(app) as srv, httpx.Client(base_url=srv.url, timeout=120) as client:
+            for cloud in (cone, scan):
+                r = client.post("/localize", params={"verify": "false", "top_k": 10},
+                                files={"file": ("scan.ply", ply_bytes(cloud))})
+                assert r.status_code == 200, r.text
+                out.append(([m["tile_id"] for m in r.json()["matches"]], r.json()["timing_ms"]))
+        return out
+
+    (cone_on, timing), (whole_on, _) = answers(0.4)
+    (cone_off, _), (whole_off, _) = answers(0.0)
+    assert "visibility" in timing and cone_on != cone_off and whole_on == whole_off
