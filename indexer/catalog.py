@@ -586,8 +586,7 @@ class Catalog:
                   ReprojectedLayer(s.rasters, s.utm_epsg, self.utm_epsg) for s in stores]
         self.rasters = RasterMosaic(layers) if all(ly is not None for ly in layers) else None
         parts = [s.occupancy for s in stores]
-        self.occupancy = ShardOccupancy(parts, self._split_rows) if parts and all(
-            p is not None for p in parts) and len({p.grid for p in parts}) == 1 else None
+        self.occupancy = ShardOccupancy(parts, self._split_rows) if PackedOccupancy.common_grid(parts) else None
         """The shards' tile occupancy by global row (:class:`ShardOccupancy`), None unless every shard has it."""
         self._coverage: dict[str, Any] | None = None
 

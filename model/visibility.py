@@ -133,10 +133,14 @@ class PackedOccupancy:
         return unpack(self.bits[np.asarray(rows, np.int64)], self.shape)
 
     @staticmethod
+    def common_grid(parts: list[PackedOccupancy | None]) -> tuple[int, int, tuple[float, ...]] | None:
+        """The one grid of ``parts``; None when there are none, or one is None (tiles without occupancy), or their
+        grids differ."""
+        grids = {None if p is None else p.grid for p in parts}
+        return grids.pop() if len(grids) == 1 else None
+
+    @staticmethod
     def joined(parts: list[PackedOccupancy | None]) -> PackedOccupancy | None:
-        """The rows of ``parts`` one after another; None when there are none, or one is None (tiles without
-        occupancy), or their grids differ."""
-        if not parts or any(p is None for p in parts) or len({p.grid for p in parts if p is not None}) != 1:
-            return None
-        have = [p for p in parts if p is not None]
-        return PackedOccupancy(np.concatenate([p.bits for p in have]), have[0].grid)
+        """The rows of ``parts`` one after another; None without a :meth:`common_grid`."""
+        grid = PackedOccupancy.common_grid(parts)
+        return None if grid is None else PackedOccupancy(np.concatenate([p.bits for p in parts if p is not None]), grid)
